@@ -1,0 +1,120 @@
+"""Link benchmarks: raw pty floor, protocol round trip, decoder throughput, clock error.
+
+Prints one `name: value unit` line per figure. The raw pty echo is the baseline the
+protocol's round trip is compared against, measured in the same run.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import threading
+import time
+import tty
+
+import serial
+
+from firmware_protocol.clock import ClockModel
+from firmware_protocol.framing import FrameDecoder, encode_frame
+from firmware_protocol.link import open_link
+from firmware_protocol.messages import TriggerEdge, decode_payload, encode_payload
+from rig.sim.mcu import SimMcu, SimMcuConfig
+
+
+def pty_echo_rtt_us(n: int = 500) -> float:
+    """Median round trip of 16 bytes through a pty with an echoing thread: the floor."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    stop = threading.Event()
+
+    def echo() -> None:
+        while not stop.is_set():
+            try:
+                data = os.read(master, 64)
+            except OSError:
+                return
+            os.write(master, data)
+
+    thread = threading.Thread(target=echo, daemon=True)
+    thread.start()
+    port = serial.serial_for_url(path, timeout=1.0)
+    message = bytes(range(1, 17))
+    rtts = []
+    for _ in range(n):
+        started = time.perf_counter_ns()
+        port.write(message)
+        got = port.read(16)
+        rtts.append((time.perf_counter_ns() - started) / 1000)
+        assert got == message
+    stop.set()
+    port.close()
+    os.close(master)
+    os.close(slave)
+    return statistics.median(rtts)
+
+
+def link_rtt_us(n: int = 500) -> float:
+    """Median PING round trip through the whole stack, simulated USB latency set to 0."""
+    with SimMcu(SimMcuConfig(usb_latency_us=0, usb_jitter_us=0, seed=1)) as sim:
+        link = open_link(sim.port)
+        try:
+            rtts = [link.ping().rtt_us for _ in range(n)]
+        finally:
+            link.close()
+    return statistics.median(rtts)
+
+
+def decode_frames_per_s(n: int = 20_000) -> tuple[float, float]:
+    """Frames per second through COBS+CRC+message decoding, and CRC-only as a baseline."""
+    import zlib
+
+    frames = b"".join(
+        encode_frame(encode_payload(TriggerEdge(0, 0, 0, i, i, 10_000_000 + i), i))
+        for i in range(n)
+    )
+    started = time.perf_counter()
+    decoder = FrameDecoder()
+    count = sum(1 for p in decoder.feed(frames) if decode_payload(p))
+    full = count / (time.perf_counter() - started)
+    chunks = frames.split(b"\x00")
+    started = time.perf_counter()
+    for chunk in chunks:
+        zlib.crc32(chunk)
+    crc_only = len(chunks) / (time.perf_counter() - started)
+    return full, crc_only
+
+
+def clock_offset_err_us(duration_s: float = 5.0) -> tuple[float, float]:
+    """Offset error against the simulator's truth after pinging for ``duration_s``."""
+    config = SimMcuConfig(drift_ppm=200.0, seed=2)
+    with SimMcu(config) as sim:
+        link = open_link(sim.port)
+        model = ClockModel(link.info.capabilities.tick_hz)
+        try:
+            started = time.monotonic()
+            while time.monotonic() - started < duration_s:
+                s = link.ping()
+                model.add_sample(s.host_send_ns, s.host_recv_ns, s.device_ticks)
+                time.sleep(0.02)
+        finally:
+            link.close()
+        now = time.monotonic_ns()
+        estimate = model.estimate(now)
+        return abs(estimate.offset_us - sim.true_offset_us(now)), estimate.uncertainty_us
+
+
+def main() -> None:
+    """Run every link benchmark and print its figures."""
+    print(f"pty_echo_rtt_us: {pty_echo_rtt_us():.1f} us")
+    print(f"link_rtt_us: {link_rtt_us():.1f} us")
+    full, crc_only = decode_frames_per_s()
+    print(f"decode_frames_per_s: {full:.0f} frames/s")
+    print(f"baseline_crc_only_frames_per_s: {crc_only:.0f} frames/s")
+    error, uncertainty = clock_offset_err_us()
+    print(f"clock_offset_err_us: {error:.1f} us")
+    print(f"clock_offset_uncertainty_us: {uncertainty:.1f} us")
+
+
+if __name__ == "__main__":
+    main()

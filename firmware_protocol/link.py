@@ -1,0 +1,487 @@
+"""Host side of the MCU link: handshake, stop-and-wait commands with retransmit, events.
+
+One command is in flight at a time. Each carries a fresh sequence number; the host
+resends it (same seq, RETRANSMIT flag) when no reply arrives within the attempt timeout,
+or at once when the MCU reports a garbled frame; the MCU answers a repeated seq from its
+reply cache without applying the command again. Replies carry the MCU's boot id, so a
+reply from a reset MCU is never taken for a reply from the one we configured.
+
+Events are numbered by the MCU (header seq); gaps are counted as lost events, a restart
+of the numbering or a BOOT event with a new boot id is reported as an MCU reset.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import serial
+
+from .errors import (
+    FrameError,
+    IncompatibleProtocolError,
+    LinkError,
+    LinkTimeoutError,
+    McuResetError,
+    MessageError,
+    NackError,
+)
+from .framing import FrameDecoder, encode_frame
+from .messages import (
+    EVENT_TYPES,
+    PROTOCOL_VERSION,
+    REPLY_TYPE,
+    Boot,
+    Flags,
+    Hello,
+    Info,
+    Message,
+    MessageType,
+    Nack,
+    NackCode,
+    Packet,
+    Ping,
+    decode_payload,
+    encode_payload,
+)
+from .schedule import NO_INDEX, Capabilities, ScheduleViolation
+
+DEFAULT_BAUDRATE = 1_000_000
+EVENT_QUEUE_SIZE = 65536
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What the handshake learned about the MCU."""
+
+    port: str
+    boot_id: int
+    protocol_version: int
+    firmware_version: str
+    capabilities: Capabilities
+
+    def as_dict(self) -> dict:
+        """JSON-ready form (used by ``rig mcu info --json``)."""
+        caps = self.capabilities
+        return {
+            "port": self.port,
+            "protocol_version": self.protocol_version,
+            "firmware_version": self.firmware_version,
+            "boot_id": f"{self.boot_id:08x}",
+            "capabilities": {
+                "tick_hz": caps.tick_hz,
+                "min_pulse_ticks": caps.min_pulse_ticks,
+                "trigger_channels": caps.trigger_channels,
+                "strobe_inputs": caps.strobe_inputs,
+                "has_led": caps.has_led,
+                "max_gs_offsets": caps.max_gs_offsets,
+                "max_led_pulses": caps.max_led_pulses,
+            },
+        }
+
+
+@dataclass(frozen=True)
+class Reply:
+    """A command's reply with when it arrived and how many sends it took."""
+
+    message: Message
+    flags: Flags
+    attempts: int
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class PingSample:
+    """One clock-sync exchange: host send and receive times, device time in between."""
+
+    host_send_ns: int
+    host_recv_ns: int
+    device_ticks: int
+
+    @property
+    def rtt_us(self) -> float:
+        """Round-trip time in microseconds."""
+        return (self.host_recv_ns - self.host_send_ns) / 1000.0
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    """An event from the MCU: its seq, the message, host receive time, events lost before it."""
+
+    seq: int
+    message: Message
+    host_time_ns: int
+    lost_before: int
+
+
+@dataclass(frozen=True)
+class ResetNotice:
+    """Put in the event queue when the link detects an MCU reset."""
+
+    old_boot_id: int
+    new_boot_id: int | None
+    host_time_ns: int
+    reason: str
+
+
+@dataclass
+class LinkStats:
+    """Counters of everything the link saw, for status displays and tests."""
+
+    commands: int = 0
+    retransmits: int = 0
+    duplicate_replies: int = 0
+    stale_replies: int = 0
+    frames_bad: int = 0
+    messages_bad: int = 0
+    bad_frame_nacks: int = 0
+    events_received: int = 0
+    events_lost: int = 0
+    events_dropped_host: int = 0
+    resets_detected: int = 0
+    bytes_received: int = 0
+
+
+@dataclass
+class _Pending:
+    seq: int
+    command: MessageType
+    done: threading.Event = field(default_factory=threading.Event)
+    resend_now: threading.Event = field(default_factory=threading.Event)
+    reply: Packet | None = None
+    received_ns: int = 0
+
+
+class McuLink:
+    """A reliable link to a sync MCU over any pyserial URL (device path, pty, ``loop://``)."""
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        baudrate: int = DEFAULT_BAUDRATE,
+        attempt_timeout_s: float = 0.03,
+        command_timeout_s: float = 2.0,
+    ) -> None:
+        self.port = port
+        self.attempt_timeout_s = attempt_timeout_s
+        self.command_timeout_s = command_timeout_s
+        self.stats = LinkStats()
+        self.events: queue.Queue[EventRecord | ResetNotice] = queue.Queue(EVENT_QUEUE_SIZE)
+        self.info: DeviceInfo | None = None
+        self._next_seq = int.from_bytes(os.urandom(2), "little") + 1
+        self._command_lock = threading.Lock()
+        self._state_lock = threading.Lock()
+        self._pending: _Pending | None = None
+        self._expected_event_seq: int | None = None
+        self._reset: McuResetError | None = None
+        self._reader_error: Exception | None = None
+        self._closing = threading.Event()
+        self._frames_ok = 0
+        try:
+            self._serial = serial.serial_for_url(
+                port, baudrate=baudrate, timeout=0.05, write_timeout=1.0
+            )
+        except (serial.SerialException, ValueError, OSError) as error:
+            raise LinkError(
+                f"cannot open serial port {port!r}: {error}. Check the path "
+                "(ls /dev/ttyACM* /dev/ttyUSB*), that the MCU is plugged in, and that you "
+                "may access it (group 'dialout')."
+            ) from error
+        self._serial.reset_input_buffer()
+        self._reader = threading.Thread(target=self._read_loop, name="mcu-link-rx", daemon=True)
+        self._reader.start()
+
+    # -- public API ------------------------------------------------------------------
+
+    def handshake(self) -> DeviceInfo:
+        """Send HELLO, check the protocol version and adopt the MCU's boot id.
+
+        Called on open and again after an McuResetError to resynchronise.
+        """
+        nonce = int.from_bytes(os.urandom(4), "little")
+        reply = self._transact(Hello(PROTOCOL_VERSION, nonce), check_boot=False, what="handshake")
+        info = reply.message
+        if not isinstance(info, Info) or info.host_nonce != nonce:
+            raise LinkError(f"{self.port}: handshake answered by a stale or foreign INFO")
+        if info.protocol_version != PROTOCOL_VERSION:
+            raise IncompatibleProtocolError(
+                f"{self.port}: the MCU speaks protocol version {info.protocol_version}, "
+                f"this host speaks version {PROTOCOL_VERSION}. Flash firmware built for "
+                f"protocol {PROTOCOL_VERSION}, or install the host version that matches "
+                "the firmware."
+            )
+        caps = Capabilities(
+            tick_hz=info.tick_hz,
+            min_pulse_ticks=info.min_pulse_ticks,
+            max_gs_offsets=info.max_gs_offsets,
+            max_led_pulses=info.max_led_pulses,
+            has_led=bool(info.has_led),
+            strobe_inputs=info.strobe_inputs,
+            trigger_channels=info.trigger_channels,
+        )
+        with self._state_lock:
+            self.info = DeviceInfo(
+                port=self.port,
+                boot_id=info.boot_id,
+                protocol_version=info.protocol_version,
+                firmware_version=f"{info.fw_major}.{info.fw_minor}.{info.fw_patch}",
+                capabilities=caps,
+            )
+            self._expected_event_seq = info.next_event_seq
+            self._reset = None
+        return self.info
+
+    def request(self, command: Message, *, timeout_s: float | None = None) -> Reply:
+        """Send ``command`` and return its reply; raise NackError if the MCU refused it.
+
+        Raises McuResetError if the MCU reset since the handshake (call handshake()
+        again), LinkTimeoutError if no reply came within the command timeout.
+        """
+        if self.info is None:
+            raise LinkError("handshake() must succeed before commands are sent")
+        with self._state_lock:
+            if self._reset is not None:
+                raise self._reset
+        return self._transact(command, check_boot=True, timeout_s=timeout_s)
+
+    def ping(self) -> PingSample:
+        """Send one PING; return the exchange's host times and the device stamp."""
+        reply = self.request(Ping(time.monotonic_ns()))
+        pong = reply.message
+        # The echoed send time is that of the PING the MCU stamped, even for a duplicate.
+        return PingSample(pong.host_time_ns, reply.received_ns, pong.device_time_ticks)
+
+    def get_event(self, timeout_s: float) -> EventRecord | ResetNotice | None:
+        """Return the next event or reset notice, or None after ``timeout_s``."""
+        try:
+            return self.events.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        """Stop the reader thread and close the port. Safe to call twice."""
+        self._closing.set()
+        self._reader.join(timeout=1.0)
+        self._serial.close()
+
+    def __enter__(self) -> McuLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- sending -----------------------------------------------------------------------
+
+    def _transact(
+        self,
+        command: Message,
+        *,
+        check_boot: bool,
+        timeout_s: float | None = None,
+        what: str = "",
+    ) -> Reply:
+        with self._command_lock:
+            seq = self._next_seq
+            self._next_seq = (self._next_seq + 1) & 0xFFFFFFFF or 1
+            pending = _Pending(seq=seq, command=command.TYPE)
+            with self._state_lock:
+                self._pending = pending
+            self.stats.commands += 1
+            deadline = time.monotonic() + (timeout_s or self.command_timeout_s)
+            attempts = 0
+            try:
+                while True:
+                    flags = Flags.RETRANSMIT if attempts else Flags.NONE
+                    pending.resend_now.clear()
+                    self._write(encode_frame(encode_payload(command, seq, flags)))
+                    attempts += 1
+                    if attempts > 1:
+                        self.stats.retransmits += 1
+                    wait_until = min(deadline, time.monotonic() + self.attempt_timeout_s)
+                    while not pending.done.is_set() and not pending.resend_now.is_set():
+                        remaining = wait_until - time.monotonic()
+                        if remaining <= 0 or self._reader_error is not None:
+                            break
+                        pending.done.wait(min(remaining, 0.005))
+                    if pending.done.is_set():
+                        break
+                    if self._reader_error is not None:
+                        raise LinkError(f"{self.port}: link lost: {self._reader_error}")
+                    if time.monotonic() >= deadline:
+                        raise self._timeout_error(command, attempts, what)
+            finally:
+                with self._state_lock:
+                    self._pending = None
+        return self._finish(command, pending, attempts, check_boot)
+
+    def _finish(self, command: Message, pending: _Pending, attempts: int, check_boot: bool):
+        packet = pending.reply
+        assert packet is not None
+        if Flags.DUPLICATE in packet.flags:
+            self.stats.duplicate_replies += 1
+        boot_id = packet.message.boot_id
+        if check_boot and self.info is not None and boot_id != self.info.boot_id:
+            error = self._note_reset(boot_id, "a reply carried a new boot id")
+            raise error
+        if isinstance(packet.message, Nack):
+            raise _nack_error(command, packet.message)
+        return Reply(packet.message, packet.flags, attempts, pending.received_ns)
+
+    def _timeout_error(self, command: Message, attempts: int, what: str) -> LinkError:
+        got = self.stats.bytes_received
+        ok = self._frames_ok
+        label = what or command.TYPE.name
+        if got and not ok:
+            return LinkError(
+                f"{self.port}: {label}: received {got} bytes but no valid frame. This port "
+                "is not speaking the sync-MCU protocol: wrong device, wrong firmware, or "
+                "a console is attached to it."
+            )
+        return LinkTimeoutError(
+            f"{self.port}: {label} not acknowledged after {attempts} attempts in "
+            f"{self.command_timeout_s:.1f} s. Check that the MCU is powered, runs the rig "
+            "firmware, and that nothing else holds the port."
+        )
+
+    def _write(self, frame: bytes) -> None:
+        try:
+            self._serial.write(frame)
+        except (serial.SerialException, OSError) as error:
+            raise LinkError(f"{self.port}: write failed: {error}") from error
+
+    # -- receiving ---------------------------------------------------------------------
+
+    def _read_loop(self) -> None:
+        decoder = FrameDecoder()
+        while not self._closing.is_set():
+            try:
+                data = self._serial.read(max(1, self._serial.in_waiting))
+            except (serial.SerialException, OSError, TypeError) as error:
+                if not self._closing.is_set():
+                    self._reader_error = error
+                return
+            if not data:
+                continue
+            now = time.monotonic_ns()
+            self.stats.bytes_received += len(data)
+            for item in decoder.feed(data):
+                if isinstance(item, FrameError):
+                    self.stats.frames_bad += 1
+                    self._request_resend()
+                    continue
+                self._frames_ok = decoder.stats.frames_ok
+                try:
+                    packet = decode_payload(item)
+                except MessageError:
+                    self.stats.messages_bad += 1
+                    self._request_resend()
+                    continue
+                self._dispatch(packet, now)
+
+    def _request_resend(self) -> None:
+        pending = self._pending
+        if pending is not None:
+            pending.resend_now.set()
+
+    def _dispatch(self, packet: Packet, now_ns: int) -> None:
+        mtype = packet.message.TYPE
+        if mtype in EVENT_TYPES:
+            self._on_event(packet, now_ns)
+            return
+        if mtype == MessageType.NACK and packet.message.code == NackCode.BAD_FRAME:
+            self.stats.bad_frame_nacks += 1
+            self._request_resend()
+            return
+        with self._state_lock:
+            pending = self._pending
+            matches = (
+                pending is not None
+                and packet.seq == pending.seq
+                and mtype in (REPLY_TYPE[pending.command], MessageType.NACK)
+                and not pending.done.is_set()
+            )
+            if matches:
+                pending.reply = packet
+                pending.received_ns = now_ns
+                pending.done.set()
+                return
+        self.stats.stale_replies += 1
+
+    def _on_event(self, packet: Packet, now_ns: int) -> None:
+        with self._state_lock:
+            if self.info is None or self._expected_event_seq is None:
+                return  # before the handshake there is no baseline to count against
+            message = packet.message
+            if isinstance(message, Boot):
+                if message.boot_id != self.info.boot_id:
+                    self._note_reset_locked(message.boot_id, "the MCU announced a new boot")
+                return
+            expected = self._expected_event_seq
+            if packet.seq < expected:
+                self._note_reset_locked(
+                    None, f"event numbering restarted (seq {packet.seq}, expected {expected})"
+                )
+                return
+            if self._reset is not None:
+                return  # events of a reset MCU are not this session's
+            lost = packet.seq - expected
+            self._expected_event_seq = packet.seq + 1
+        self.stats.events_lost += lost
+        self.stats.events_received += 1
+        self._enqueue(EventRecord(packet.seq, message, now_ns, lost))
+
+    def _note_reset(self, new_boot_id: int | None, reason: str) -> McuResetError:
+        with self._state_lock:
+            return self._note_reset_locked(new_boot_id, reason)
+
+    def _note_reset_locked(self, new_boot_id: int | None, reason: str) -> McuResetError:
+        if self._reset is None:
+            old = self.info.boot_id if self.info else 0
+            new = f"{new_boot_id:08x}" if new_boot_id is not None else "unknown"
+            self._reset = McuResetError(
+                f"{self.port}: MCU reset detected ({reason}; boot id {old:08x} -> {new}). "
+                "Its schedule and counters are gone: handshake again and re-apply them.",
+                old,
+                new_boot_id,
+            )
+            self.stats.resets_detected += 1
+            self._enqueue(ResetNotice(old, new_boot_id, time.monotonic_ns(), reason))
+        return self._reset
+
+    def _enqueue(self, item: EventRecord | ResetNotice) -> None:
+        try:
+            self.events.put_nowait(item)
+        except queue.Full:
+            self.stats.events_dropped_host += 1
+
+
+def _nack_error(command: Message, nack: Nack) -> NackError:
+    try:
+        code = NackCode(nack.code)
+        text = ScheduleViolation(code, nack.field_index, nack.value, nack.limit).describe()
+        text = f"{code.name}: {text}"
+    except (ValueError, KeyError):
+        where = f" at index {nack.field_index}" if nack.field_index != NO_INDEX else ""
+        text = f"code {nack.code}{where} (value {nack.value}, limit {nack.limit})"
+    return NackError(
+        f"MCU refused {command.TYPE.name}: {text}",
+        nack.code,
+        nack.field_index,
+        nack.value,
+        nack.limit,
+    )
+
+
+def open_link(port: str, **kwargs: float) -> McuLink:
+    """Open ``port`` and complete the handshake; close the port again if it fails."""
+    link = McuLink(port, **kwargs)
+    try:
+        link.handshake()
+    except BaseException:
+        link.close()
+        raise
+    return link

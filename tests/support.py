@@ -1,0 +1,59 @@
+"""Helpers shared by the tests: running the real CLI and the simulated MCU."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+RIG = [sys.executable, "-m", "rig.cli"]
+REPO = Path(__file__).resolve().parent.parent
+
+
+def run_rig(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """Run the real ``rig`` command line and return the completed process."""
+    return subprocess.run([*RIG, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+
+
+@contextmanager
+def rig_sim_mcu(*args: str) -> Iterator[str]:
+    """Start ``rig sim mcu ARGS`` as a process; yield its port; stop it with SIGTERM."""
+    proc = subprocess.Popen(
+        [*RIG, "sim", "mcu", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("port: "), f"unexpected first line {line!r}: {proc.stderr.read()}"
+        yield line.split(" ", 1)[1].strip()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def wait_for(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passed; return its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
+
+
+def pty_pair() -> tuple[int, str]:
+    """A raw pseudo-terminal: (master fd, slave path); the caller closes the master."""
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    os.close(slave)
+    return master, path

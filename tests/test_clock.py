@@ -1,0 +1,92 @@
+"""Clock model: synthetic exchanges with known truth, then the simulated MCU over a pty."""
+
+from __future__ import annotations
+
+import random
+import time
+
+from firmware_protocol.clock import ClockModel
+from firmware_protocol.link import open_link
+from rig.sim.mcu import SimMcu, SimMcuConfig
+
+TICK_HZ = 10_000_000
+
+
+def _synthetic(
+    model: ClockModel,
+    rng: random.Random,
+    n: int,
+    *,
+    offset_us: float,
+    drift_ppm: float,
+    rate_hz: float = 20.0,
+    spikes: float = 0.0,
+) -> None:
+    """Feed ``n`` exchanges of a link with 150 us +- jitter each way and rare long stalls."""
+    for i in range(n):
+        send_ns = int(i / rate_hz * 1e9)
+        up = 150 + rng.uniform(0, 60) + (rng.expovariate(1 / 3000) if rng.random() < spikes else 0)
+        down = 150 + rng.uniform(0, 60)
+        stamp_ns = send_ns + up * 1000
+        device_us = stamp_ns / 1000 + offset_us + drift_ppm * 1e-6 * stamp_ns / 1000
+        recv_ns = int(stamp_ns + down * 1000)
+        model.add_sample(send_ns, recv_ns, int(device_us * TICK_HZ / 1e6))
+
+
+def test_recovers_offset_and_drift_within_reported_uncertainty() -> None:
+    model = ClockModel(TICK_HZ)
+    _synthetic(model, random.Random(1), 100, offset_us=12_345.0, drift_ppm=200.0, spikes=0.1)
+    at_ns = int(5e9)
+    estimate = model.estimate(at_ns)
+    true_offset = 12_345.0 + 200e-6 * at_ns / 1000
+    assert estimate.converged, estimate.reason
+    assert abs(estimate.offset_us - true_offset) < estimate.uncertainty_us < 40
+    assert abs(estimate.drift_ppm - 200.0) < 5.0
+    assert estimate.n_used < estimate.n_samples  # the stalled exchanges were discarded
+    device_us = model.device_us_at(at_ns)
+    assert abs(model.host_ns_at(device_us) - at_ns) < 1_000  # inverse within 1 us
+
+
+def test_says_why_it_has_not_converged() -> None:
+    model = ClockModel(TICK_HZ)
+    assert model.estimate().reason == "no ping samples"
+    _synthetic(model, random.Random(2), 4, offset_us=0.0, drift_ppm=0.0)
+    assert "only 4 usable" in model.estimate().reason
+    _synthetic(model, random.Random(2), 12, offset_us=0.0, drift_ppm=0.0, rate_hz=20.0)
+    estimate = model.estimate()
+    assert not estimate.converged and "span" in estimate.reason
+
+
+def test_reset_forgets_samples() -> None:
+    model = ClockModel(TICK_HZ)
+    _synthetic(model, random.Random(3), 50, offset_us=0.0, drift_ppm=0.0)
+    model.reset()
+    assert model.estimate().n_samples == 0
+
+
+def test_converges_against_simulated_mcu_with_drift_and_jitter() -> None:
+    config = SimMcuConfig(drift_ppm=200.0, usb_latency_us=200.0, usb_jitter_us=150.0, seed=21)
+    with SimMcu(config) as sim:
+        link = open_link(sim.port)
+        model = ClockModel(link.info.capabilities.tick_hz)
+        started = time.monotonic()
+        converged_after_s = None
+        errors = []
+        try:
+            while time.monotonic() - started < 5.0:
+                sample = link.ping()
+                model.add_sample(sample.host_send_ns, sample.host_recv_ns, sample.device_ticks)
+                estimate = model.estimate()
+                if estimate.converged:
+                    now_ns = time.monotonic_ns()
+                    error = abs(model.estimate(now_ns).offset_us - sim.true_offset_us(now_ns))
+                    errors.append((error, model.estimate(now_ns).uncertainty_us))
+                    if converged_after_s is None:
+                        converged_after_s = time.monotonic() - started
+                time.sleep(0.02)
+        finally:
+            link.close()
+    assert converged_after_s is not None and converged_after_s < 5.0
+    assert len(errors) > 20
+    assert all(error < uncertainty for error, uncertainty in errors), errors[-5:]
+    assert abs(estimate.drift_ppm - 200.0) < 30.0
