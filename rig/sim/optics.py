@@ -1,0 +1,173 @@
+"""Camera optics: pinhole + OpenCV radial-tangential distortion, and the beam splitter.
+
+Pixel convention: OpenCV's, pixel (u, v) = (column, row) has its centre at integer
+coordinates. Distortion coefficients are ``(k1, k2, p1, p2, k3)`` in OpenCV's order, so
+``cv2.undistortPoints`` / ``cv2.initUndistortRectifyMap`` with the same K and coefficients
+invert :func:`project`.
+
+Beam splitter (domain.md section 3): the GS camera looks at the scene through a mirror.
+It is modelled as a *virtual* camera whose frame is rotated from the RS (rig) frame by a
+small rotation ``R_s`` and whose centre sits at ``baseline_m`` in the RS frame, followed by
+the reflection ``M = diag(-1, 1, 1)`` into the GS sensor's own (physical) frame, in which
+its own intrinsics and distortion apply. A rig-frame point ``X`` is at
+``A @ (X - b)`` in the GS camera frame, with ``A = M @ R_s.T`` (det -1). Undistorted GS
+pixels map to undistorted RS pixels by ``H = K_rs @ A.T @ inv(K_gs)``, exact when the
+baseline is zero; the left-right flip makes the upper-left 2x2 determinant negative.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from rig.config import from_dict as config_from_dict
+
+MIRROR_X = np.diag([-1.0, 1.0, 1.0])
+UNDISTORT_TOL = 1e-12  # normalized units: below 1e-8 px for any focal length < 1e4 px
+UNDISTORT_MAX_ITER = 50
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Resolution, pinhole parameters (pixels) and distortion ``(k1, k2, p1, p2, k3)``."""
+
+    width_px: int = 640
+    height_px: int = 400
+    fx_px: float = 500.0
+    fy_px: float = 500.0
+    cx_px: float = 319.5
+    cy_px: float = 199.5
+    dist: tuple[float, float, float, float, float] = (-0.12, 0.05, 4e-4, -3e-4, 0.0)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Intrinsics:
+        """Parse a plain dict; unknown keys are an error."""
+        return config_from_dict(cls, d, cls.__name__)
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 camera matrix."""
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+    @property
+    def dist_coeffs(self) -> np.ndarray:
+        """Distortion coefficients as a (5,) float64 array, OpenCV order."""
+        return np.asarray(self.dist, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class BeamSplitter:
+    """Pose of the GS camera relative to the RS camera through the beam splitter.
+
+    ``rotation_deg`` is a rotation vector (degrees, RS axes) of the virtual GS camera,
+    ``baseline_m`` its optical centre in the RS frame, ``mirrored`` the reflection.
+    """
+
+    rotation_deg: tuple[float, float, float] = (0.3, -0.4, 0.6)
+    baseline_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mirrored: bool = True
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BeamSplitter:
+        """Parse a plain dict; unknown keys are an error."""
+        return config_from_dict(cls, d, cls.__name__)
+
+    def cam_from_rig(self) -> np.ndarray:
+        """``A``: 3x3 orthogonal map from rig-frame directions to GS camera frame."""
+        rot, _ = cv2.Rodrigues(np.deg2rad(np.asarray(self.rotation_deg, dtype=np.float64)))
+        return (MIRROR_X if self.mirrored else np.eye(3)) @ rot.T
+
+    def centre_in_rig_m(self) -> np.ndarray:
+        """GS (virtual) optical centre in the rig frame, metres."""
+        return np.asarray(self.baseline_m, dtype=np.float64)
+
+
+def true_homography_gs_to_rs(
+    k_rs: np.ndarray, k_gs: np.ndarray, splitter: BeamSplitter
+) -> np.ndarray:
+    """3x3 homography from undistorted GS pixels to undistorted RS pixels (H[2, 2] = 1).
+
+    Exact for zero baseline; otherwise exact only for points at infinity.
+    """
+    h = np.asarray(k_rs) @ splitter.cam_from_rig().T @ np.linalg.inv(np.asarray(k_gs))
+    return h / h[2, 2]
+
+
+def distort_normalized(dist: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Apply OpenCV radial-tangential distortion to normalized coordinates (..., 2)."""
+    k1, k2, p1, p2, k3 = np.asarray(dist, dtype=np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def undistort_normalized(dist: np.ndarray, xy_distorted: np.ndarray) -> np.ndarray:
+    """Invert :func:`distort_normalized` by Newton iteration (..., 2) to convergence.
+
+    Raises ``ValueError`` if some point does not converge (distortion not invertible there).
+    """
+    k1, k2, p1, p2, k3 = np.asarray(dist, dtype=np.float64)
+    target = np.asarray(xy_distorted, dtype=np.float64)
+    xy = target.copy()
+    for _ in range(UNDISTORT_MAX_ITER):
+        residual = distort_normalized(dist, xy) - target
+        if np.max(np.abs(residual), initial=0.0) < UNDISTORT_TOL:
+            return xy
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        j_xx = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+        j_xy = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+        j_yy = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+        det = j_xx * j_yy - j_xy * j_xy
+        step_x = (j_yy * residual[..., 0] - j_xy * residual[..., 1]) / det
+        step_y = (j_xx * residual[..., 1] - j_xy * residual[..., 0]) / det
+        xy = xy - np.stack([step_x, step_y], axis=-1)
+    worst = np.max(np.abs(distort_normalized(dist, xy) - target))
+    raise ValueError(f"distortion inversion did not converge (residual {worst:.3g})")
+
+
+def undistort_pixels(k: np.ndarray, dist: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """Normalized undistorted coordinates (..., 2) of distorted pixels (..., 2)."""
+    k = np.asarray(k, dtype=np.float64)
+    pixels = np.asarray(pixels, dtype=np.float64)
+    xd = (pixels[..., 0] - k[0, 2]) / k[0, 0]
+    yd = (pixels[..., 1] - k[1, 2]) / k[1, 1]
+    return undistort_normalized(dist, np.stack([xd, yd], axis=-1))
+
+
+def pixel_rays(
+    k: np.ndarray,
+    dist: np.ndarray,
+    width: int,
+    height: int,
+    rows: np.ndarray | None = None,
+) -> np.ndarray:
+    """Unit ray directions (len(rows), width, 3) in the camera frame for pixel centres.
+
+    ``rows`` defaults to all ``height`` rows; distortion is inverted to convergence.
+    """
+    rows = np.arange(height) if rows is None else np.asarray(rows)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), rows.astype(np.float64))
+    xy = undistort_pixels(k, dist, np.stack([u, v], axis=-1))
+    rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+    return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+
+def project(k: np.ndarray, dist: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
+    """Distorted pixels (..., 2) of camera-frame points (..., 3) (same as cv2.projectPoints)."""
+    k = np.asarray(k, dtype=np.float64)
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    xy = points_cam[..., :2] / points_cam[..., 2:3]
+    xyd = distort_normalized(dist, xy)
+    return np.stack([k[0, 0] * xyd[..., 0] + k[0, 2], k[1, 1] * xyd[..., 1] + k[1, 2]], axis=-1)
