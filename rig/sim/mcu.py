@@ -144,6 +144,8 @@ class SimMcu:
         self._running = False
         self._reset_requested = False
         self._stall_until_ns = 0
+        self._reset_after_s = self.config.reset_after_s  # one-shot faults
+        self._stall_after_s = self.config.stall_after_s
         self._threads: list[threading.Thread] = []
         self._start_ns = time.monotonic_ns()
         self._boot(initial=True)
@@ -379,14 +381,13 @@ class SimMcu:
         return min(candidates) if candidates else None
 
     def _scheduled_faults(self, now: int) -> None:
-        c = self.config
         elapsed_s = (now - self._start_ns) / 1e9
-        if c.reset_after_s is not None and elapsed_s >= c.reset_after_s:
-            c.reset_after_s = None
+        if self._reset_after_s is not None and elapsed_s >= self._reset_after_s:
+            self._reset_after_s = None
             self.reset()
-        if c.stall_after_s is not None and elapsed_s >= c.stall_after_s:
-            c.stall_after_s = None
-            self.stall(c.stall_s)
+        if self._stall_after_s is not None and elapsed_s >= self._stall_after_s:
+            self._stall_after_s = None
+            self.stall(self.config.stall_s)
 
     def _emit(self, message: Message) -> None:
         """Send an event; report events lost to a full backlog first, once there is room."""

@@ -1,0 +1,117 @@
+"""A rig calibration: both cameras' intrinsics, the GS->RS homography and the RS/GS timing.
+
+Stored as one human-readable JSON file per calibration, never overwritten (the store of
+the calibration issue keeps them versioned); the daemon records ``calibration_id`` in
+every session and builds its registration maps from the one in force.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rig.config import ConfigError, from_dict, to_dict
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole + radial-tangential (OpenCV order k1, k2, p1, p2, k3) model of one camera."""
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    serial: str = ""  # camera serial or socket; "" = unknown
+    sensor_mode: str = ""  # e.g. "IMX378 1920x1080"
+
+    @property
+    def camera_matrix(self) -> np.ndarray:
+        """3x3 K."""
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+
+@dataclass(frozen=True)
+class TimingCalibration:
+    """RS/GS timing (domain.md section 2), all in MCU microseconds. Zero uncertainty means
+    "not measured". Which image row is read first is the camera's (SensorInfo), not this."""
+
+    line_time_us: float  # tau: between exposure starts of consecutive sensor rows
+    rs_latency_us: float  # L_rs: RS trigger edge to exposure start of readout row 0
+    gs_latency_us: float  # L_gs: GS trigger edge to exposure start
+    rows_read_out: int  # R, in sensor rows
+
+    def __post_init__(self) -> None:
+        if not self.line_time_us > 0:
+            raise ValueError(f"line_time_us must be positive, got {self.line_time_us}")
+        if self.rows_read_out < 1:
+            raise ValueError(f"rows_read_out must be at least 1, got {self.rows_read_out}")
+
+    line_time_uncertainty_us: float = 0.0  # 0 = not measured
+    rs_latency_uncertainty_us: float = 0.0
+    gs_latency_uncertainty_us: float = 0.0
+
+
+@dataclass(frozen=True)
+class RigCalibration:
+    """Everything the daemon needs to register pairs and place anchors."""
+
+    calibration_id: str
+    created_utc: str
+    method: str  # "simulator truth", "charuco+led sweep", ...
+    rs: CameraIntrinsics
+    gs: CameraIntrinsics
+    homography_gs_to_rs: tuple[tuple[float, float, float], ...]
+    timing: TimingCalibration
+    software_version: str = ""
+    residuals: dict = field(default_factory=dict)  # e.g. {"homography_rms_px": 0.12}
+
+    @property
+    def homography(self) -> np.ndarray:
+        """The GS->RS homography as a 3x3 array."""
+        return np.array(self.homography_gs_to_rs, dtype=np.float64)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form with the schema version."""
+        return {"schema_version": SCHEMA_VERSION, **to_dict(self)}
+
+    def save(self, path: str | Path) -> Path:
+        """Write to ``path`` (refuses to overwrite an existing calibration)."""
+        path = Path(path)
+        if path.exists():
+            raise FileExistsError(f"{path} exists; calibrations are never overwritten")
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.as_dict(), indent=1) + "\n")
+        tmp.rename(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> RigCalibration:
+        """Read a calibration file; ConfigError naming the file and the problem."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"calibration file {path} does not exist") from None
+        except json.JSONDecodeError as error:
+            raise ConfigError(f"calibration file {path} is not valid JSON: {error}") from None
+        version = data.pop("schema_version", None)
+        if version != SCHEMA_VERSION:
+            raise ConfigError(
+                f"calibration file {path} has schema version {version}, expected "
+                f"{SCHEMA_VERSION}; recalibrate or convert it"
+            )
+        calibration = from_dict(cls, data, "calibration")
+        if np.asarray(calibration.homography_gs_to_rs).shape != (3, 3):
+            raise ConfigError(f"calibration file {path}: homography_gs_to_rs must be 3x3")
+        return calibration

@@ -1,0 +1,140 @@
+"""Registration maps: undistortion, GS->RS homography, crop and resize folded into one remap.
+
+The dataset image is the *undistorted* RS view, cropped to ``crop`` (undistorted RS pixel
+coordinates) and resized to the output size. For each output pixel the RS map gives the
+raw RS pixel to sample; the GS map goes output -> undistorted RS -> homography inverse ->
+undistorted GS -> distorted raw GS pixel (domain.md section 3). Registering a frame is
+then one ``cv2.remap`` per camera.
+
+Pixel centres: output pixel ``p`` covers crop pixels ``(p + 0.5) * crop / out - 0.5``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .model import CameraIntrinsics, RigCalibration
+
+
+@dataclass(frozen=True)
+class OutputCrop:
+    """Crop of the undistorted RS image (pixels) and the output size it is resized to."""
+
+    x_px: float
+    y_px: float
+    width_px: float
+    height_px: float
+    output_width_px: int
+    output_height_px: int
+
+    def output_to_rs(self, xy_out: np.ndarray) -> np.ndarray:
+        """Output pixel coordinates (N, 2) -> undistorted RS pixel coordinates."""
+        scale = np.array(
+            [self.width_px / self.output_width_px, self.height_px / self.output_height_px]
+        )
+        return (np.asarray(xy_out, dtype=np.float64) + 0.5) * scale - 0.5 + [self.x_px, self.y_px]
+
+    def rs_to_output(self, xy_rs: np.ndarray) -> np.ndarray:
+        """Undistorted RS pixel coordinates (N, 2) -> output pixel coordinates."""
+        scale = np.array(
+            [self.output_width_px / self.width_px, self.output_height_px / self.height_px]
+        )
+        return (np.asarray(xy_rs, dtype=np.float64) - [self.x_px, self.y_px] + 0.5) * scale - 0.5
+
+
+def centred_square_crop(width_px: int, height_px: int, output_px: int) -> OutputCrop:
+    """The largest centred square crop of a ``width x height`` image, resized to ``output_px``."""
+    side = min(width_px, height_px)
+    return OutputCrop(
+        (width_px - side) / 2, (height_px - side) / 2, side, side, output_px, output_px
+    )
+
+
+def distort_pixels(cam: CameraIntrinsics, xy_undistorted: np.ndarray) -> np.ndarray:
+    """Undistorted pixel coordinates (N, 2) -> distorted (raw) pixel coordinates."""
+    k = cam.camera_matrix
+    xy = np.asarray(xy_undistorted, dtype=np.float64)
+    x = (xy[:, 0] - k[0, 2]) / k[0, 0]
+    y = (xy[:, 1] - k[1, 2]) / k[1, 1]
+    k1, k2, p1, p2, k3 = (tuple(cam.dist) + (0.0,) * 5)[:5]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=1)
+
+
+def undistort_pixels(cam: CameraIntrinsics, xy_raw: np.ndarray) -> np.ndarray:
+    """Distorted (raw) pixel coordinates (N, 2) -> undistorted pixel coordinates."""
+    k = cam.camera_matrix
+    points = np.asarray(xy_raw, dtype=np.float64).reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    out = cv2.undistortPoints(
+        points, k, np.asarray(cam.dist, dtype=np.float64), None, None, k, criteria
+    )
+    return out.reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class RegistrationMaps:
+    """One remap per camera, from a calibration and an output crop."""
+
+    calibration_id: str
+    crop: OutputCrop
+    rs_map: np.ndarray  # (H_out, W_out, 2) float32: raw RS pixel per output pixel
+    gs_map: np.ndarray  # (H_out, W_out, 2) float32: raw GS pixel per output pixel
+
+    def register(self, rs_raw: np.ndarray, gs_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (RS output, GS registered onto it), both at the output size."""
+        return (
+            cv2.remap(rs_raw, self.rs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+            cv2.remap(gs_raw, self.gs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+        )
+
+
+def build_maps(calibration: RigCalibration, crop: OutputCrop) -> RegistrationMaps:
+    """Precompute the RS and GS remaps for ``crop`` from ``calibration``."""
+    w, h = crop.output_width_px, crop.output_height_px
+    grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).reshape(-1, 2)
+    rs_undistorted = crop.output_to_rs(grid)
+    rs_raw = distort_pixels(calibration.rs, rs_undistorted)
+    h_inv = np.linalg.inv(calibration.homography)
+    homogeneous = np.column_stack([rs_undistorted, np.ones(len(grid))]) @ h_inv.T
+    gs_undistorted = homogeneous[:, :2] / homogeneous[:, 2:3]
+    gs_raw = distort_pixels(calibration.gs, gs_undistorted)
+    return RegistrationMaps(
+        calibration_id=calibration.calibration_id,
+        crop=crop,
+        rs_map=rs_raw.reshape(h, w, 2).astype(np.float32),
+        gs_map=gs_raw.reshape(h, w, 2).astype(np.float32),
+    )
+
+
+def output_row_to_raw_rs_row(
+    calibration: RigCalibration, crop: OutputCrop, row_out: float
+) -> float:
+    """Raw RS image row seen at output row ``row_out`` on the principal column.
+
+    Lens distortion bends rows; the anchor is defined on the RS principal column.
+    """
+    cx_out = crop.rs_to_output(np.array([[calibration.rs.cx_px, 0.0]]))[0, 0]
+    undistorted = crop.output_to_rs(np.array([[cx_out, row_out]]))
+    return float(distort_pixels(calibration.rs, undistorted)[0, 1])
+
+
+def raw_rs_row_to_output_row(
+    calibration: RigCalibration, crop: OutputCrop, row_raw: float
+) -> float:
+    """Inverse of :func:`output_row_to_raw_rs_row` (principal column), by Newton steps."""
+    cx = calibration.rs.cx_px
+    y = float(undistort_pixels(calibration.rs, np.array([[cx, row_raw]]))[0, 1])
+    for _ in range(20):
+        here, ahead = distort_pixels(calibration.rs, np.array([[cx, y], [cx, y + 1e-3]]))[:, 1]
+        step = (row_raw - here) / ((ahead - here) / 1e-3)
+        y += step
+        if abs(step) < 1e-10:
+            break
+    return float(crop.rs_to_output(np.array([[cx, y]]))[0, 1])

@@ -1,0 +1,473 @@
+"""Simulated RS and GS cameras wired to the simulated MCU's trigger lines.
+
+Each camera implements :class:`rig.cameras.base.CameraBackend`. A trigger edge on its
+line (from :meth:`rig.sim.mcu.SimMcu.add_trigger_listener`) becomes a render job; a
+worker waits until the exposure is over in real time (so every LED pulse inside it has
+happened), renders the frame at the physical times the edge dictates (domain.md
+section 2) and delivers it with a host timestamp, like a real camera would after
+readout. The simulated world runs on the MCU's clock: scene time is device microseconds.
+
+- RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
+  ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
+  than ``fsin_tolerance_us`` yields a frame flagged bad.
+- GS (OV9282-like, snapshot): one frame per edge, exposed from ``t_gs + L_gs``; an edge
+  closer than ``min_trigger_interval_us`` to the previous accepted one is ignored (the
+  sensor is busy), the first ``degraded_first_frames`` frames after start are bad.
+
+Faults per camera: dropped frames (sequence gaps), delayed delivery, a camera that stops
+delivering, a disconnect (and reconnect after a while).
+"""
+
+from __future__ import annotations
+
+import queue
+import random
+import threading
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from rig.cameras.base import (
+    CameraConfig,
+    ConfigurationRefusedError,
+    DisconnectedError,
+    Frame,
+    NoFramesError,
+    ReadoutDirection,
+    SensorInfo,
+    ShutterType,
+    TriggerMode,
+)
+from rig.sim.mcu import Channel, EdgeOnLine, SimMcu
+from rig.sim.optics import BeamSplitter, Intrinsics
+from rig.sim.render import GS_CAMERA_DEFAULT, RS_CAMERA_DEFAULT, Camera, render_gs, render_rs
+from rig.sim.render import CameraConfig as RenderConfig
+from rig.sim.scene import Scene
+from rig.sim.trajectory import Trajectory
+
+RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
+NO_FRAMES_TIMEOUT_S = 1.5
+
+
+@dataclass(frozen=True)
+class CameraFaults:
+    """Fault injection for one simulated camera. Zero means "never"."""
+
+    drop_rate: float = 0.0  # fraction of frames produced but never delivered
+    delay_rate: float = 0.0  # fraction of frames delivered late ...
+    delay_ms: float = 0.0  # ... by this much
+    stop_after_frames: int = 0  # the camera silently stops delivering after N frames
+    disconnect_after_frames: int = 0  # the camera disconnects after N frames ...
+    reconnect_after_s: float = 0.0  # ... and comes back after this long (0: never)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SimRsConfig:
+    """Physical truth of the simulated RS camera (IMX378-like)."""
+
+    line_time_us: float = 40.0
+    trigger_latency_us: float = 60.0
+    readout_direction: ReadoutDirection = ReadoutDirection.TOP_DOWN
+    intrinsics: Intrinsics = RS_CAMERA_DEFAULT.intrinsics
+    colour: bool = True
+    noise_sigma_dn: float = 2.0
+    seed: int = 0
+    fsin_tolerance_us: float = 200.0
+    delivery_latency_us: float = 3_000.0
+    timestamp_jitter_us: float = 20.0
+    strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
+    sensor_name: str = "SIM-IMX378"
+    faults: CameraFaults = CameraFaults()
+
+
+@dataclass(frozen=True)
+class SimGsConfig:
+    """Physical truth of the simulated GS camera (OV9282-like), seen through the splitter."""
+
+    trigger_latency_us: float = 25.0
+    min_trigger_interval_us: float = 4_000.0
+    intrinsics: Intrinsics = GS_CAMERA_DEFAULT.intrinsics
+    beam_splitter: BeamSplitter = BeamSplitter()
+    colour: bool = False
+    noise_sigma_dn: float = 2.0
+    seed: int = 1
+    n_subframes: int = 1
+    degraded_first_frames: int = 0
+    delivery_latency_us: float = 2_000.0
+    timestamp_jitter_us: float = 20.0
+    strobe_input: int = 1
+    sensor_name: str = "SIM-OV9282"
+    faults: CameraFaults = CameraFaults()
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """What the simulator knows about a frame it produced (tests compare against it)."""
+
+    sequence: int
+    frame_index: int  # RS frame index of the trigger edge
+    slot: int
+    edge_counter: int
+    edge_time_us: float
+    exposure_start_us: float
+    delivered: bool
+
+
+class SimWorld:
+    """The scene, the trajectory and the LED state shared by both cameras."""
+
+    def __init__(self, scene: Scene, trajectory: Trajectory) -> None:
+        self.scene = scene
+        self.trajectory = trajectory
+        self._led_on_us: list[tuple[float, float]] = []
+        self._lock = threading.Lock()
+
+    def on_edge(self, edge: EdgeOnLine) -> None:
+        """Trigger-line listener: an LED edge lights the LED for its pulse width."""
+        if edge.channel == Channel.LED:
+            with self._lock:
+                self._led_on_us.append((edge.device_time_us, edge.device_time_us + edge.pulse_us))
+                self._led_on_us = [
+                    iv for iv in self._led_on_us if iv[1] > edge.device_time_us - 2e6
+                ]
+
+    def scene_at(self, start_us: float, end_us: float) -> Scene:
+        """The scene with the LED intervals that overlap ``[start_us, end_us]``."""
+        if self.scene.led is None:
+            return self.scene
+        with self._lock:
+            intervals = [iv for iv in self._led_on_us if iv[1] > start_us and iv[0] < end_us]
+        return self.scene.with_led_on_intervals(intervals)
+
+
+class SimCamera(ABC):
+    """Common machinery of the simulated cameras; see :class:`SimRsCamera`, :class:`SimGsCamera`."""
+
+    channel: Channel
+    shutter: ShutterType
+    allowed_trigger_mode: TriggerMode
+    readout_direction = ReadoutDirection.TOP_DOWN
+
+    def __init__(
+        self,
+        mcu: SimMcu,
+        world: SimWorld,
+        render_config: RenderConfig,
+        sensor_name: str,
+        faults: CameraFaults,
+        delivery_latency_us: float,
+        timestamp_jitter_us: float,
+        strobe_input: int,
+    ) -> None:
+        self.mcu = mcu
+        self.world = world
+        self.camera = Camera(render_config)
+        self.sensor_name = sensor_name
+        self.faults = faults
+        self.delivery_latency_us = delivery_latency_us
+        self.timestamp_jitter_us = timestamp_jitter_us
+        self.strobe_input = strobe_input
+        self.truth: list[FrameTruth] = []
+        self.config: CameraConfig | None = None
+        self._rng = random.Random(faults.seed)
+        self._jobs: queue.Queue[EdgeOnLine | None] = queue.Queue()
+        self._frames: queue.Queue[Frame] = queue.Queue()
+        self._armed = False
+        self._opened = False
+        self._sequence = 0
+        self._frames_since_start = 0
+        self._started_s = 0.0
+        self._last_frame_s: float | None = None
+        self._disconnected_until_s: float | None = None
+        self._worker: threading.Thread | None = None
+        mcu.add_trigger_listener(self._on_edge)
+
+    # -- CameraBackend -----------------------------------------------------------------
+
+    def open(self) -> SensorInfo:
+        """Connect (always succeeds for a simulated camera) and return the sensor info."""
+        self._opened = True
+        return self.sensor_info
+
+    @property
+    def sensor_info(self) -> SensorInfo:
+        """Sensor facts in the simulated mode."""
+        return SensorInfo(
+            name=self.sensor_name,
+            shutter=self.shutter,
+            width=self.camera.width_px,
+            height=self.camera.height_px,
+            rows_read_out=self.camera.height_px,
+            readout_direction=self.readout_direction,
+            color=self.camera.config.colour,
+        )
+
+    def configure(self, config: CameraConfig) -> None:
+        """Check and apply a configuration; refuse what the real sensor would refuse."""
+        size = (self.camera.width_px, self.camera.height_px)
+        if (config.width, config.height) != size:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: resolution {config.width}x{config.height} is not the "
+                f"simulated sensor mode {size[0]}x{size[1]}; set the camera resolution to it"
+            )
+        if config.trigger_mode != self.allowed_trigger_mode:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: trigger mode {config.trigger_mode.value} is not supported; "
+                f"this sensor runs in {self.allowed_trigger_mode.value}"
+            )
+        period_us = 1e6 / config.fps
+        if not 0 < config.exposure_us < period_us:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: exposure {config.exposure_us:.0f} us must be positive and "
+                f"shorter than the {period_us:.0f} us frame period at {config.fps:g} fps"
+            )
+        self.config = config
+
+    def start(self) -> None:
+        """Arm for triggers; frames follow the trigger edges from now on."""
+        if self.config is None:
+            raise ConfigurationRefusedError(f"{self.sensor_name}: configure() before start()")
+        self._armed = True
+        self._started_s = time.monotonic()
+        self._last_frame_s = None
+        self._frames_since_start = 0
+        if self._worker is None:
+            self._worker = threading.Thread(
+                target=self._work, name=f"sim-{self.sensor_name}", daemon=True
+            )
+            self._worker.start()
+
+    def get_frame(self, timeout_s: float) -> Frame | None:
+        """Next delivered frame, None on timeout; NoFramesError / DisconnectedError on faults."""
+        now = time.monotonic()
+        if self._disconnected_until_s is not None:
+            if now < self._disconnected_until_s:
+                raise DisconnectedError(f"{self.sensor_name}: camera disconnected")
+            self._disconnected_until_s = None
+        try:
+            frame = self._frames.get(timeout=timeout_s)
+        except queue.Empty:
+            frame = None
+        now = time.monotonic()
+        if frame is not None:
+            self._last_frame_s = now
+            return frame
+        if (
+            self._armed
+            and self._last_frame_s is None
+            and now - self._started_s > NO_FRAMES_TIMEOUT_S
+        ):
+            raise NoFramesError(
+                f"{self.sensor_name}: armed for {self.allowed_trigger_mode.value} triggers but no "
+                f"frame for {now - self._started_s:.1f} s: is the MCU schedule running and "
+                "wired to this camera's trigger input?"
+            )
+        return None
+
+    def stop(self) -> None:
+        """Disarm: later trigger edges produce no frames."""
+        self._armed = False
+
+    def close(self) -> None:
+        """Stop the worker. Safe to call twice."""
+        self._armed = False
+        if self._worker is not None:
+            self._jobs.put(None)
+            self._worker.join(timeout=2.0)
+            self._worker = None
+
+    # -- internals -----------------------------------------------------------------------
+
+    def _on_edge(self, edge: EdgeOnLine) -> None:
+        self.world.on_edge(edge)
+        if edge.channel == self.channel and self._armed:
+            self._jobs.put(edge)
+
+    def _work(self) -> None:
+        while (edge := self._jobs.get()) is not None:
+            self._produce(edge)
+
+    def _wait_until_device_us(self, device_us: float) -> None:
+        delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
+        if delay_s > 0:
+            time.sleep(delay_s)
+
+    def _produce(self, edge: EdgeOnLine) -> None:
+        config = self.config
+        assert config is not None
+        accepted, bad = self._accept(edge, config)
+        if not accepted:
+            return
+        start_us, end_us = self._exposure_window_us(edge, config)
+        self._wait_until_device_us(end_us + RENDER_MARGIN_US)
+        image = self._render(edge, config, start_us)
+        sequence = self._sequence
+        self._sequence += 1
+        self._frames_since_start += 1
+        faults = self.faults
+        drop = self._rng.random() < faults.drop_rate
+        stopped = faults.stop_after_frames and sequence >= faults.stop_after_frames
+        self.truth.append(
+            FrameTruth(
+                sequence,
+                edge.frame_index,
+                edge.slot,
+                edge.edge_counter,
+                edge.device_time_us,
+                start_us,
+                not (drop or stopped),
+            )
+        )
+        self._strobe(start_us, end_us)
+        if faults.disconnect_after_frames and sequence + 1 == faults.disconnect_after_frames:
+            back = faults.reconnect_after_s or float("inf")
+            self._disconnected_until_s = time.monotonic() + back
+        if drop or stopped or self._disconnected_until_s is not None:
+            return
+        host_ns = self.mcu.host_ns_at(start_us)
+        jitter_ns = int(self._rng.uniform(-1, 1) * self.timestamp_jitter_us * 1000)
+        self._wait_until_device_us(end_us + self.delivery_latency_us)
+        if self._rng.random() < faults.delay_rate:
+            time.sleep(faults.delay_ms / 1000)
+        self._frames.put(
+            Frame(
+                image=image,
+                sequence=sequence,
+                device_time_ns=host_ns + jitter_ns,  # camera clock synced to the host, like depthai
+                host_time_ns=host_ns + jitter_ns,
+                exposure_us=config.exposure_us,
+                sensor=self.sensor_info,
+                timestamp_reference="exposure_start",
+                bad=bad,
+            )
+        )
+
+    def _strobe(self, start_us: float, end_us: float) -> None:
+        if self.strobe_input < 0:
+            return
+        tick_hz = self.mcu.config.tick_hz
+        self.mcu.strobe_edge(self.strobe_input, True, int(start_us * tick_hz / 1e6))
+        self.mcu.strobe_edge(self.strobe_input, False, int(end_us * tick_hz / 1e6))
+
+    @abstractmethod
+    def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
+        """Whether the sensor takes this edge, and whether the frame will be bad."""
+
+    @abstractmethod
+    def _exposure_window_us(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[float, float]:
+        """Device-time start and end of the whole frame's exposure."""
+
+    @abstractmethod
+    def _render(self, edge: EdgeOnLine, config: CameraConfig, start_us: float) -> np.ndarray:
+        """The frame's pixels."""
+
+
+class SimRsCamera(SimCamera):
+    """Rolling-shutter camera in continuous FSIN sync."""
+
+    channel = Channel.RS
+    shutter = ShutterType.ROLLING
+    allowed_trigger_mode = TriggerMode.CONTINUOUS_SYNC
+
+    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig) -> None:
+        render_config = RenderConfig(
+            intrinsics=config.intrinsics,
+            colour=config.colour,
+            noise_sigma_dn=config.noise_sigma_dn,
+            seed=config.seed,
+        )
+        super().__init__(
+            mcu,
+            world,
+            render_config,
+            config.sensor_name,
+            config.faults,
+            config.delivery_latency_us,
+            config.timestamp_jitter_us,
+            config.strobe_input,
+        )
+        self.sim_config = config
+        self.readout_direction = config.readout_direction
+        self._last_fsin_us: float | None = None
+
+    def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
+        previous, self._last_fsin_us = self._last_fsin_us, edge.device_time_us
+        if previous is None:
+            return True, False
+        interval_us = edge.device_time_us - previous
+        return True, abs(interval_us - 1e6 / config.fps) > self.sim_config.fsin_tolerance_us
+
+    def _exposure_window_us(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[float, float]:
+        c = self.sim_config
+        start = edge.device_time_us + c.trigger_latency_us
+        end = start + (self.camera.height_px - 1) * c.line_time_us + config.exposure_us
+        return start, end
+
+    def _render(self, edge: EdgeOnLine, config: CameraConfig, start_us: float) -> np.ndarray:
+        _, end_us = self._exposure_window_us(edge, config)
+        return render_rs(
+            self.world.scene_at(start_us, end_us),
+            self.world.trajectory,
+            self.camera,
+            start_us,
+            self.sim_config.line_time_us,
+            config.exposure_us,
+            self.sim_config.readout_direction,
+        )
+
+
+class SimGsCamera(SimCamera):
+    """Global-shutter camera in snapshot trigger mode, mirrored through the beam splitter."""
+
+    channel = Channel.GS
+    shutter = ShutterType.GLOBAL
+    allowed_trigger_mode = TriggerMode.SNAPSHOT
+
+    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimGsConfig) -> None:
+        render_config = RenderConfig(
+            intrinsics=config.intrinsics,
+            colour=config.colour,
+            noise_sigma_dn=config.noise_sigma_dn,
+            seed=config.seed,
+            beam_splitter=config.beam_splitter,
+        )
+        super().__init__(
+            mcu,
+            world,
+            render_config,
+            config.sensor_name,
+            config.faults,
+            config.delivery_latency_us,
+            config.timestamp_jitter_us,
+            config.strobe_input,
+        )
+        self.sim_config = config
+        self._last_accepted_us: float | None = None
+
+    def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
+        previous = self._last_accepted_us
+        if previous is not None and (
+            edge.device_time_us - previous < self.sim_config.min_trigger_interval_us
+        ):
+            return False, False  # the sensor is still busy with the previous frame
+        self._last_accepted_us = edge.device_time_us
+        degraded = self._frames_since_start < self.sim_config.degraded_first_frames
+        return True, degraded
+
+    def _exposure_window_us(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[float, float]:
+        start = edge.device_time_us + self.sim_config.trigger_latency_us
+        return start, start + config.exposure_us
+
+    def _render(self, edge: EdgeOnLine, config: CameraConfig, start_us: float) -> np.ndarray:
+        end_us = start_us + config.exposure_us
+        return render_gs(
+            self.world.scene_at(start_us, end_us),
+            self.world.trajectory,
+            self.camera,
+            start_us,
+            config.exposure_us,
+            self.sim_config.n_subframes,
+        )

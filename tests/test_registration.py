@@ -1,0 +1,108 @@
+"""Registration maps from a calibration: distortion model, row mapping, pixel alignment."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.model import RigCalibration
+from calibration.registration import (
+    OutputCrop,
+    build_maps,
+    centred_square_crop,
+    distort_pixels,
+    output_row_to_raw_rs_row,
+    raw_rs_row_to_output_row,
+    undistort_pixels,
+)
+from rig.config import ConfigError
+from rig.sim.render import render_gs, render_rs
+from rig.sim.rig import SimRig, SimRigConfig, truth_calibration
+
+
+@pytest.fixture(scope="module")
+def static_rig() -> SimRig:
+    config = SimRigConfig.from_dict(
+        {
+            "trajectory": {"kind": "static"},
+            "rs": {"noise_sigma_dn": 0.0},
+            "gs": {"noise_sigma_dn": 0.0},
+        }
+    )
+    return SimRig(config)
+
+
+def test_distortion_matches_opencv(static_rig: SimRig) -> None:
+    cal = truth_calibration(static_rig.config)
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0, 0], [640, 400], size=(200, 2))
+    raw = distort_pixels(cal.rs, points)
+    k, dist = cal.rs.camera_matrix, np.array(cal.rs.dist)
+    homogeneous = cv2.undistortPoints(points.reshape(-1, 1, 2), k, None)  # to normalised
+    projected, _ = cv2.projectPoints(
+        np.column_stack([homogeneous.reshape(-1, 2), np.ones(200)]),
+        np.zeros(3),
+        np.zeros(3),
+        k,
+        dist,
+    )
+    np.testing.assert_allclose(raw, projected.reshape(-1, 2), atol=1e-9)
+    np.testing.assert_allclose(undistort_pixels(cal.rs, raw), points, atol=1e-6)
+
+
+def test_crop_mapping_round_trip() -> None:
+    crop = centred_square_crop(640, 400, 300)
+    assert (crop.x_px, crop.width_px) == (120, 400)
+    xy = np.array([[0.0, 0.0], [299.0, 299.0], [149.5, 10.0]])
+    np.testing.assert_allclose(crop.rs_to_output(crop.output_to_rs(xy)), xy, atol=1e-12)
+    # Pixel centres: output pixel 0 covers crop pixels -0.5 .. 0.833, centred at 0.1667.
+    np.testing.assert_allclose(
+        crop.output_to_rs([[0, 0]]), [[120 + 0.5 * 400 / 300 - 0.5, 0.5 * 400 / 300 - 0.5]]
+    )
+
+
+def test_row_mapping_inverts(static_rig: SimRig) -> None:
+    cal = truth_calibration(static_rig.config)
+    crop = centred_square_crop(640, 400, 300)
+    for row_out in (0.0, 74.75, 149.5, 299.0):
+        raw = output_row_to_raw_rs_row(cal, crop, row_out)
+        assert raw_rs_row_to_output_row(cal, crop, raw) == pytest.approx(row_out, abs=1e-6)
+    # Barrel distortion pulls edge rows towards the centre in the raw image.
+    assert output_row_to_raw_rs_row(cal, crop, 0.0) > crop.output_to_rs([[0, 0]])[0, 1]
+
+
+def test_registered_gs_aligns_with_rs_on_static_scene(static_rig: SimRig) -> None:
+    """Through the true calibration the mirrored, distorted GS view lands on the RS view."""
+    rig = static_rig
+    rs = render_rs(rig.world.scene, rig.world.trajectory, rig.rs_camera.camera, 0.0, 40.0, 2000.0)
+    gs = render_gs(rig.world.scene, rig.world.trajectory, rig.gs_camera.camera, 0.0, 1000.0)
+    maps = build_maps(truth_calibration(rig.config), OutputCrop(60, 40, 520, 320, 520, 320))
+    rs_out, gs_out = maps.register(rs, gs)
+    rs_luma = cv2.cvtColor(rs_out, cv2.COLOR_RGB2GRAY).astype(float)
+    error = np.abs(rs_luma - gs_out.astype(float))[10:-10, 10:-10]
+    assert np.median(error) < 2.0
+    # A one-pixel shift of the map is clearly worse: the test can tell alignment apart.
+    shifted = cv2.remap(gs, maps.gs_map + np.float32([1.0, 0.0]), None, cv2.INTER_LINEAR)
+    assert np.median(np.abs(rs_luma - shifted.astype(float))[10:-10, 10:-10]) > np.median(error) + 1
+    # Without undoing the mirror the images do not match at all.
+    mirrored = cv2.flip(gs_out, 1).astype(float)
+    assert np.median(np.abs(rs_luma - mirrored)[10:-10, 10:-10]) > 5 * np.median(error)
+
+
+def test_calibration_file_round_trip_and_errors(tmp_path, static_rig: SimRig) -> None:
+    cal = truth_calibration(static_rig.config, software_version="0.1.0")
+    path = cal.save(tmp_path / "cal.json")
+    assert RigCalibration.load(path) == cal
+    with pytest.raises(FileExistsError, match="never overwritten"):
+        cal.save(path)
+    data = json.loads(path.read_text())
+    data["schema_version"] = 99
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(ConfigError, match="schema version 99"):
+        RigCalibration.load(bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        RigCalibration.load(tmp_path / "missing.json")

@@ -1,0 +1,211 @@
+"""Simulated cameras driven by the simulated MCU's trigger lines, through the real protocol."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from firmware_protocol.link import EventRecord, open_link
+from firmware_protocol.messages import Arm, GsMode, SetSchedule, Start, Stop, StrobeEdge
+from rig.cameras.base import (
+    CameraConfig,
+    ConfigurationRefusedError,
+    DisconnectedError,
+    NoFramesError,
+    TriggerMode,
+)
+from rig.sim.cameras import CameraFaults
+from rig.sim.rig import SimRig, SimRigConfig
+
+FPS = 30.0
+PERIOD_TICKS = 333_333
+RS_CONFIG = CameraConfig(640, 400, FPS, 2_000.0, trigger_mode=TriggerMode.CONTINUOUS_SYNC)
+GS_CONFIG = CameraConfig(640, 400, FPS, 1_000.0, trigger_mode=TriggerMode.SNAPSHOT)
+
+
+def _rig(**overrides) -> SimRig:
+    data = {"trajectory": {"kind": "handheld"}, **overrides}
+    return SimRig(SimRigConfig.from_dict(data))
+
+
+def _run(
+    rig: SimRig,
+    gs_offsets: tuple[int, ...],
+    duration_s: float,
+    *,
+    period=PERIOD_TICKS,
+    mode=GsMode.PER_FRAME,
+):
+    """Run a schedule; return (frames per camera, events, stop counts, start ticks)."""
+    link = open_link(rig.port)
+    try:
+        for camera, config in ((rig.rs_camera, RS_CONFIG), (rig.gs_camera, GS_CONFIG)):
+            camera.open()
+            camera.configure(config)
+            camera.start()
+        link.request(
+            SetSchedule(period, 1000, 1000, 0, mode, len(gs_offsets), 0, 0, gs_offsets, ())
+        )
+        link.request(Arm())
+        start = link.request(Start(0)).message.start_time_ticks
+        frames = {"rs": [], "gs": []}
+        deadline = time.monotonic() + duration_s
+        while time.monotonic() < deadline:
+            for name, camera in (("rs", rig.rs_camera), ("gs", rig.gs_camera)):
+                if (frame := camera.get_frame(0.002)) is not None:
+                    frames[name].append(frame)
+        counts = link.request(Stop()).message
+        settle = time.monotonic() + 0.3
+        while time.monotonic() < settle:
+            for name, camera in (("rs", rig.rs_camera), ("gs", rig.gs_camera)):
+                if (frame := camera.get_frame(0.01)) is not None:
+                    frames[name].append(frame)
+        events = []
+        while (item := link.get_event(0.05)) is not None:
+            events.append(item)
+    finally:
+        link.close()
+    return frames, events, counts, start
+
+
+def test_frames_follow_edges_with_matching_timestamps() -> None:
+    with _rig() as rig:
+        frames, events, counts, start = _run(rig, (0, 100_000), 1.5)
+        mcu = rig.mcu
+    assert counts.rs_edges >= 40 and len(frames["rs"]) == counts.rs_edges
+    assert len(frames["gs"]) == counts.gs_edges
+    assert [f.sequence for f in frames["rs"]] == list(range(len(frames["rs"])))
+    # Each frame's host timestamp is its exposure start: edge + latency, within the jitter.
+    rs_truth = rig.rs_camera.truth
+    for frame, truth in zip(frames["rs"], rs_truth, strict=True):
+        assert truth.edge_time_us == pytest.approx(
+            (start + truth.frame_index * PERIOD_TICKS) / 10, abs=1e-6
+        )
+        expected_ns = mcu.host_ns_at(truth.edge_time_us + rig.config.rs.trigger_latency_us)
+        assert abs(frame.host_time_ns - expected_ns) <= 21_000
+        assert not frame.bad
+    gs_slots = [t.slot for t in rig.gs_camera.truth]
+    assert gs_slots[:6] == [0, 1, 0, 1, 0, 1]
+    # Both cameras reported their exposure windows on the MCU's strobe inputs.
+    strobes = [
+        e.message
+        for e in events
+        if isinstance(e, EventRecord) and isinstance(e.message, StrobeEdge)
+    ]
+    assert {(s.input, s.rising) for s in strobes} == {(0, 1), (0, 0), (1, 1), (1, 0)}
+
+
+def test_dropped_frames_leave_sequence_gaps() -> None:
+    faults = {"drop_rate": 0.2, "seed": 3}
+    with _rig(gs={"faults": faults}) as rig:
+        frames, _, counts, _ = _run(rig, (50_000,), 1.5)
+    truth = rig.gs_camera.truth
+    dropped = sum(1 for t in truth if not t.delivered)
+    assert dropped > 0
+    assert len(frames["gs"]) == counts.gs_edges - dropped
+    delivered = [t.sequence for t in truth if t.delivered]
+    assert [f.sequence for f in frames["gs"]] == delivered  # gaps where frames were dropped
+
+
+def test_gs_ignores_triggers_while_busy() -> None:
+    # Two GS edges 2 ms apart: the sensor (4 ms minimum interval) takes only the first.
+    with _rig() as rig:
+        frames, _, counts, _ = _run(rig, (0, 20_000), 1.0)
+    assert counts.gs_edges == 2 * counts.rs_edges
+    assert len(frames["gs"]) == counts.rs_edges
+    assert {t.slot for t in rig.gs_camera.truth} == {0}
+
+
+def test_irregular_fsin_gives_bad_rs_frames() -> None:
+    # Triggering at 25 fps a sensor configured for 30 fps: every frame after the first is bad.
+    with _rig() as rig:
+        frames, _, _, _ = _run(rig, (0,), 1.0, period=400_000)
+    assert len(frames["rs"]) >= 15
+    assert not frames["rs"][0].bad and all(f.bad for f in frames["rs"][1:])
+
+
+def test_armed_without_triggers_raises_no_frames() -> None:
+    with _rig() as rig:
+        camera = rig.rs_camera
+        camera.open()
+        camera.configure(RS_CONFIG)
+        camera.start()
+        started = time.monotonic()
+        with pytest.raises(NoFramesError, match="no frame for"):
+            while time.monotonic() - started < 3.0:
+                camera.get_frame(0.1)
+        assert time.monotonic() - started < 2.5
+
+
+def test_disconnect_and_reconnect() -> None:
+    faults = {"disconnect_after_frames": 5, "reconnect_after_s": 0.5}
+    with _rig(rs={"faults": faults}) as rig:
+        link = open_link(rig.port)
+        camera = rig.rs_camera
+        camera.open()
+        camera.configure(RS_CONFIG)
+        camera.start()
+        link.request(SetSchedule(PERIOD_TICKS, 1000, 1000, 0, 0, 0, 0, 0, (), ()))
+        link.request(Arm())
+        link.request(Start(0))
+        seen, errors = [], []
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            try:
+                if (frame := camera.get_frame(0.01)) is not None:
+                    seen.append(frame.sequence)
+            except DisconnectedError as error:
+                errors.append(error)
+                time.sleep(0.05)
+        link.request(Stop())
+        link.close()
+    assert errors, "the camera never reported the disconnect"
+    assert seen[:4] == [0, 1, 2, 3] and max(seen) > 10  # frames resumed after reconnecting
+
+
+def test_configuration_refusals_name_the_value() -> None:
+    with _rig() as rig:
+        camera = rig.rs_camera
+        with pytest.raises(ConfigurationRefusedError, match="1920x1080 is not"):
+            camera.configure(dataclasses.replace(RS_CONFIG, width=1920, height=1080))
+        with pytest.raises(ConfigurationRefusedError, match="snapshot is not supported"):
+            camera.configure(dataclasses.replace(RS_CONFIG, trigger_mode=TriggerMode.SNAPSHOT))
+        with pytest.raises(ConfigurationRefusedError, match="exposure 40000 us"):
+            camera.configure(dataclasses.replace(RS_CONFIG, exposure_us=40_000.0))
+
+
+def test_rs_frame_rows_follow_their_own_times() -> None:
+    """The delivered RS frame equals the renderer's output at the edge's true times."""
+    from rig.sim.render import render_rs
+
+    with _rig(rs={"noise_sigma_dn": 0.0}) as rig:
+        frames, _, _, _ = _run(rig, (0,), 0.5)
+        truth = rig.rs_camera.truth[3]
+        expected = render_rs(
+            rig.world.scene,
+            rig.world.trajectory,
+            rig.rs_camera.camera,
+            truth.exposure_start_us,
+            rig.config.rs.line_time_us,
+            RS_CONFIG.exposure_us,
+        )
+        shifted = render_rs(
+            rig.world.scene,
+            rig.world.trajectory,
+            rig.rs_camera.camera,
+            truth.exposure_start_us + 3_000,
+            rig.config.rs.line_time_us,
+            RS_CONFIG.exposure_us,
+        )
+    image = frames["rs"][3].image
+    assert np.array_equal(image, expected)
+    assert np.abs(image.astype(int) - shifted).mean() > 1.0  # 3 ms later is visibly different
+
+
+def test_faults_config_rejects_unknown_keys() -> None:
+    with pytest.raises(ValueError, match="unknown key sim.gs.faults.drop_rat"):
+        SimRigConfig.from_dict({"gs": {"faults": {"drop_rat": 0.1}}})
+    assert CameraFaults().drop_rate == 0.0
