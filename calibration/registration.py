@@ -113,28 +113,28 @@ def build_maps(calibration: RigCalibration, crop: OutputCrop) -> RegistrationMap
     )
 
 
-def output_row_to_raw_rs_row(
-    calibration: RigCalibration, crop: OutputCrop, row_out: float
-) -> float:
-    """Raw RS image row seen at output row ``row_out`` on the principal column.
+@dataclass(frozen=True)
+class RsLensRows:
+    """Undistorted <-> raw RS rows on the principal column (lens distortion bends rows).
 
-    Lens distortion bends rows; the anchor is defined on the RS principal column.
+    Implements ``capture_sessions.timing.LensRows`` so the timing solver maps output rows
+    through the same undistortion as the registration maps.
     """
-    cx_out = crop.rs_to_output(np.array([[calibration.rs.cx_px, 0.0]]))[0, 0]
-    undistorted = crop.output_to_rs(np.array([[cx_out, row_out]]))
-    return float(distort_pixels(calibration.rs, undistorted)[0, 1])
 
+    rs: CameraIntrinsics
 
-def raw_rs_row_to_output_row(
-    calibration: RigCalibration, crop: OutputCrop, row_raw: float
-) -> float:
-    """Inverse of :func:`output_row_to_raw_rs_row` (principal column), by Newton steps."""
-    cx = calibration.rs.cx_px
-    y = float(undistort_pixels(calibration.rs, np.array([[cx, row_raw]]))[0, 1])
-    for _ in range(20):
-        here, ahead = distort_pixels(calibration.rs, np.array([[cx, y], [cx, y + 1e-3]]))[:, 1]
-        step = (row_raw - here) / ((ahead - here) / 1e-3)
-        y += step
-        if abs(step) < 1e-10:
-            break
-    return float(crop.rs_to_output(np.array([[cx, y]]))[0, 1])
+    def to_raw_row(self, row_undistorted: float) -> float:
+        """Raw RS image row seen at undistorted row ``row_undistorted``."""
+        return float(distort_pixels(self.rs, np.array([[self.rs.cx_px, row_undistorted]]))[0, 1])
+
+    def to_undistorted_row(self, row_raw: float) -> float:
+        """Inverse of :meth:`to_raw_row`, by Newton steps along the principal column."""
+        cx = self.rs.cx_px
+        y = float(undistort_pixels(self.rs, np.array([[cx, row_raw]]))[0, 1])
+        for _ in range(20):
+            here, ahead = distort_pixels(self.rs, np.array([[cx, y], [cx, y + 1e-3]]))[:, 1]
+            step = (row_raw - here) / ((ahead - here) / 1e-3)
+            y += step
+            if abs(step) < 1e-10:
+                break
+        return y

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 from calibration.model import TimingCalibration
 from firmware_protocol.messages import MAX_GS_OFFSETS, GsMode, SetSchedule
@@ -45,9 +46,24 @@ class InfeasiblePlanError(ValueError):
         self.nearest = dict(nearest)
 
 
+class LensRows(Protocol):
+    """Row mapping of an undistorting registration, on the RS principal column."""
+
+    def to_raw_row(self, row_undistorted: float) -> float:
+        """Raw (delivered) image row seen at an undistorted row."""
+        ...
+
+    def to_undistorted_row(self, row_raw: float) -> float:
+        """Inverse of :meth:`to_raw_row`."""
+        ...
+
+
 @dataclass(frozen=True, kw_only=True)
 class OutputGeometry:
     """How the dataset image is cut from the registered RS image (rows in RS image pixels).
+
+    With ``lens`` set, the crop is in undistorted RS coordinates (the registration maps
+    undistort), and ``lens`` maps those rows to the raw rows the sensor reads out.
 
     ``sensor_height`` counts image rows as delivered (after binning). ``binning`` is sensor
     rows per image row (1: none). ``first_sensor_row`` is the readout-order index of the first
@@ -67,6 +83,7 @@ class OutputGeometry:
     flip_vertical: bool = False  # output is upside down relative to the crop
     readout_direction: ReadoutDirection = ReadoutDirection.TOP_DOWN
     first_sensor_row: int = 0
+    lens: LensRows | None = None  # None: the crop is of the raw image (no undistortion)
 
     def __post_init__(self) -> None:
         sizes = {
@@ -165,10 +182,13 @@ def _output_to_image_row(row_output: float, geom: OutputGeometry) -> float:
     row_crop = (row_output + 0.5) * geom.crop_height / geom.output_height - 0.5
     if geom.flip_vertical:
         row_crop = geom.crop_height - 1 - row_crop
-    return geom.crop_y + row_crop
+    row_image = geom.crop_y + row_crop
+    return row_image if geom.lens is None else geom.lens.to_raw_row(row_image)
 
 
 def _image_to_output_row(row_image: float, geom: OutputGeometry) -> float:
+    if geom.lens is not None:
+        row_image = geom.lens.to_undistorted_row(row_image)
     row_crop = row_image - geom.crop_y
     if geom.flip_vertical:
         row_crop = geom.crop_height - 1 - row_crop

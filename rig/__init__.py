@@ -1,0 +1,3 @@
+"""Rig daemon, devices and the command line."""
+
+__version__ = "0.1.0"

@@ -11,11 +11,10 @@ import pytest
 from calibration.model import RigCalibration
 from calibration.registration import (
     OutputCrop,
+    RsLensRows,
     build_maps,
     centred_square_crop,
     distort_pixels,
-    output_row_to_raw_rs_row,
-    raw_rs_row_to_output_row,
     undistort_pixels,
 )
 from rig.config import ConfigError
@@ -64,14 +63,13 @@ def test_crop_mapping_round_trip() -> None:
     )
 
 
-def test_row_mapping_inverts(static_rig: SimRig) -> None:
-    cal = truth_calibration(static_rig.config)
-    crop = centred_square_crop(640, 400, 300)
-    for row_out in (0.0, 74.75, 149.5, 299.0):
-        raw = output_row_to_raw_rs_row(cal, crop, row_out)
-        assert raw_rs_row_to_output_row(cal, crop, raw) == pytest.approx(row_out, abs=1e-6)
+def test_lens_rows_invert(static_rig: SimRig) -> None:
+    lens = RsLensRows(truth_calibration(static_rig.config).rs)
+    for row in (0.0, 57.25, 199.5, 399.0):
+        assert lens.to_undistorted_row(lens.to_raw_row(row)) == pytest.approx(row, abs=1e-8)
     # Barrel distortion pulls edge rows towards the centre in the raw image.
-    assert output_row_to_raw_rs_row(cal, crop, 0.0) > crop.output_to_rs([[0, 0]])[0, 1]
+    assert lens.to_raw_row(0.0) > 0.0 and lens.to_raw_row(399.0) < 399.0
+    assert lens.to_raw_row(199.5) == pytest.approx(199.5, abs=0.01)
 
 
 def test_registered_gs_aligns_with_rs_on_static_scene(static_rig: SimRig) -> None:

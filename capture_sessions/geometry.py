@@ -1,0 +1,50 @@
+"""The output geometry of a session: crop and size of the dataset image, and its rows.
+
+One place decides how the dataset image is cut from the undistorted RS view, so that the
+registration maps, the timing solver and the recorded metadata agree on every row.
+"""
+
+from __future__ import annotations
+
+from calibration.model import RigCalibration
+from calibration.registration import OutputCrop, RsLensRows, centred_square_crop
+from capture_sessions.timing import OutputGeometry
+from rig.cameras.base import ReadoutDirection
+
+
+def output_crop(
+    calibration: RigCalibration, output_size: int, crop: tuple[float, ...] = ()
+) -> OutputCrop:
+    """The crop (x, y, w, h in undistorted RS pixels; default the centred square) and size."""
+    rs = calibration.rs
+    if not crop:
+        return centred_square_crop(rs.width_px, rs.height_px, output_size)
+    x, y, w, h = crop
+    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > rs.width_px or y + h > rs.height_px:
+        raise ValueError(
+            f"capture.crop {list(crop)} does not fit the {rs.width_px}x{rs.height_px} RS image; "
+            "give [x, y, width, height] inside it"
+        )
+    height_px = round(output_size * h / w)
+    return OutputCrop(x, y, w, h, output_size, height_px)
+
+
+def output_geometry(
+    calibration: RigCalibration, crop: OutputCrop, readout_direction: ReadoutDirection
+) -> OutputGeometry:
+    """Geometry for the timing solver: crop and resize, lens rows, readout direction."""
+    rs = calibration.rs
+    if crop.y_px != int(crop.y_px) or crop.height_px != int(crop.height_px):
+        raise ValueError(f"crop rows must be whole pixels, got y={crop.y_px}, h={crop.height_px}")
+    return OutputGeometry(
+        sensor_width=rs.width_px,
+        sensor_height=rs.height_px,
+        crop_x=int(crop.x_px),
+        crop_y=int(crop.y_px),
+        crop_width=int(crop.width_px),
+        crop_height=int(crop.height_px),
+        output_width=crop.output_width_px,
+        output_height=crop.output_height_px,
+        readout_direction=readout_direction,
+        lens=RsLensRows(rs),
+    )

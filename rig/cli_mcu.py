@@ -1,0 +1,154 @@
+"""``rig mcu``: bring-up of a sync MCU, real or simulated."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+PORT_OPTION = click.option(
+    "--port",
+    required=True,
+    help="Serial port or pyserial URL of the sync MCU "
+    "(/dev/ttyACM0, /dev/pts/N, socket://host:port).",
+)
+JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+TIMEOUT_OPTION = click.option(
+    "--timeout-s",
+    type=click.FloatRange(0.01),
+    default=2.0,
+    show_default=True,
+    help="Give up on a command after this long (retransmitting).",
+)
+
+
+@click.group()
+def mcu() -> None:
+    """Bring-up of a sync MCU, real or simulated: versions, capabilities, clock."""
+
+
+def _open(port: str, timeout_s: float):
+    from firmware_protocol.errors import LinkError
+    from firmware_protocol.link import open_link
+
+    try:
+        return open_link(port, command_timeout_s=timeout_s)
+    except LinkError as error:
+        raise click.ClickException(str(error)) from None
+
+
+@mcu.command("info")
+@PORT_OPTION
+@TIMEOUT_OPTION
+@JSON_OPTION
+def mcu_info(port: str, timeout_s: float, as_json: bool) -> None:
+    """Handshake with the MCU and print its versions, capabilities and boot id."""
+    link = _open(port, timeout_s)
+    try:
+        info = link.info.as_dict()
+    finally:
+        link.close()
+    if as_json:
+        click.echo(json.dumps(info))
+        return
+    click.echo(f"port:              {info['port']}")
+    click.echo(f"protocol version:  {info['protocol_version']}")
+    click.echo(f"firmware version:  {info['firmware_version']}")
+    click.echo(f"boot id:           {info['boot_id']}")
+    for key, value in info["capabilities"].items():
+        click.echo(f"{key + ':':<19}{value}")
+
+
+@mcu.command("ping")
+@PORT_OPTION
+@click.option(
+    "--count", type=click.IntRange(1), default=20, show_default=True, help="Number of pings."
+)
+@click.option(
+    "--interval-s",
+    type=click.FloatRange(0),
+    default=0.05,
+    show_default=True,
+    help="Pause between pings, seconds.",
+)
+@TIMEOUT_OPTION
+@JSON_OPTION
+def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json: bool) -> None:
+    """Ping the MCU COUNT times: round-trip statistics and the fitted clock model.
+
+    Exits with status 1 if any ping was lost for good (not answered after retries).
+    """
+    import time
+
+    from firmware_protocol.clock import ClockModel
+    from firmware_protocol.errors import LinkError, McuResetError
+
+    link = _open(port, timeout_s)
+    clock = ClockModel(link.info.capabilities.tick_hz)
+    rtts, lost, error_text = [], 0, ""
+    try:
+        for i in range(count):
+            try:
+                sample = link.ping()
+            except LinkError as error:
+                lost += 1
+                error_text = str(error)
+                if isinstance(error, McuResetError):
+                    link.handshake()
+                    clock.reset()
+                continue
+            rtts.append(sample.rtt_us)
+            clock.add_sample(sample.host_send_ns, sample.host_recv_ns, sample.device_ticks)
+            if i + 1 < count:
+                time.sleep(interval_s)
+        stats = link.stats
+    finally:
+        link.close()
+    estimate = clock.estimate()
+    result = {
+        "port": port,
+        "sent": count,
+        "answered": len(rtts),
+        "lost": lost,
+        "retransmits": stats.retransmits,
+        "frames_bad": stats.frames_bad,
+        "rtt_us": _summary(rtts),
+        "clock": estimate.as_dict(),
+    }
+    if error_text:
+        result["last_error"] = error_text
+    if as_json:
+        click.echo(json.dumps(result))
+    else:
+        r = result["rtt_us"]
+        click.echo(
+            f"{len(rtts)}/{count} answered, {lost} lost, {stats.retransmits} retransmits, "
+            f"{stats.frames_bad} bad frames"
+        )
+        if rtts:
+            click.echo(
+                f"rtt us: min {r['min']:.0f}  median {r['median']:.0f}  "
+                f"p95 {r['p95']:.0f}  max {r['max']:.0f}"
+            )
+        click.echo(
+            f"clock: offset {estimate.offset_us:.1f} us, drift {estimate.drift_ppm:.2f} "
+            f"ppm, uncertainty {estimate.uncertainty_us:.1f} us ({estimate.reason})"
+        )
+        if error_text:
+            click.echo(f"last error: {error_text}", err=True)
+    if lost:
+        sys.exit(1)
+
+
+def _summary(values: list[float]) -> dict:
+    if not values:
+        return {}
+    ordered = sorted(values)
+    n = len(ordered)
+    return {
+        "min": ordered[0],
+        "median": ordered[n // 2],
+        "p95": ordered[min(n - 1, int(0.95 * n))],
+        "max": ordered[-1],
+    }

@@ -1,0 +1,280 @@
+"""``rig sim``: the simulated rig (MCU on a pty, truth, calibration, offline pairs)."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+import click
+
+
+@click.group()
+def sim() -> None:
+    """The simulated rig: devices that behave like the real ones, for tests and demos."""
+
+
+@sim.command("mcu")
+@click.option(
+    "--corrupt-rate",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Fraction of bytes altered on the simulated USB link, each direction.",
+)
+@click.option(
+    "--drop-rate",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Fraction of bytes lost on the link, each direction.",
+)
+@click.option(
+    "--drift-ppm",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Device clock drift against the host clock, parts per million.",
+)
+@click.option(
+    "--offset-us",
+    type=float,
+    default=1_000_000.0,
+    show_default=True,
+    help="Device minus host clock at start, microseconds.",
+)
+@click.option(
+    "--latency-us",
+    type=click.FloatRange(0),
+    default=150.0,
+    show_default=True,
+    help="One-way USB latency, microseconds.",
+)
+@click.option(
+    "--jitter-us",
+    type=click.FloatRange(0),
+    default=50.0,
+    show_default=True,
+    help="Uniform one-way jitter added to the latency, microseconds.",
+)
+@click.option(
+    "--reset-after-s",
+    type=click.FloatRange(0),
+    default=None,
+    help="Reset the MCU (new boot id, state lost) after this many seconds.",
+)
+@click.option(
+    "--stall-after-s",
+    type=click.FloatRange(0),
+    default=None,
+    help="Hang the firmware after this many seconds ...",
+)
+@click.option(
+    "--stall-s", type=click.FloatRange(0), default=1.0, show_default=True, help="... for this long."
+)
+@click.option(
+    "--protocol-version",
+    type=int,
+    default=None,
+    help="Announce another protocol version (to test the host's refusal).",
+)
+@click.option("--seed", type=int, default=None, help="Random seed for faults and boot ids.")
+def sim_mcu(
+    corrupt_rate,
+    drop_rate,
+    drift_ppm,
+    offset_us,
+    latency_us,
+    jitter_us,
+    reset_after_s,
+    stall_after_s,
+    stall_s,
+    protocol_version,
+    seed,
+) -> None:
+    """Run a simulated sync MCU on a pseudo-terminal until SIGINT/SIGTERM.
+
+    The first line of standard output is `port: /dev/pts/N`; open it with any rig
+    command (`rig mcu info --port /dev/pts/N`). SIGUSR1 resets the simulated MCU.
+    """
+    from rig.sim.mcu import SimMcu, SimMcuConfig
+
+    config = SimMcuConfig(
+        corrupt_rate=corrupt_rate,
+        drop_rate=drop_rate,
+        drift_ppm=drift_ppm,
+        clock_offset_us=offset_us,
+        usb_latency_us=latency_us,
+        usb_jitter_us=jitter_us,
+        reset_after_s=reset_after_s,
+        stall_after_s=stall_after_s,
+        stall_s=stall_s,
+        seed=seed,
+    )
+    if protocol_version is not None:
+        config.protocol_version = protocol_version
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with SimMcu(config) as mcu:
+        signal.signal(signal.SIGUSR1, lambda *_: mcu.reset())
+        click.echo(f"port: {mcu.port}")
+        sys.stdout.flush()
+        while not stop.wait(0.2):
+            pass
+        truth = mcu.truth
+        click.echo(
+            f"stopped: {sum(truth.applied.values())} commands applied, "
+            f"{truth.duplicates} duplicates answered from cache, "
+            f"{len(truth.events_emitted)} events sent, {truth.resets} resets",
+            err=True,
+        )
+
+
+CONFIG_OPTION = click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults.",
+)
+SET_OPTION = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a config key, e.g. --set sim.rs.line_time_us=18.7 (repeatable).",
+)
+
+
+def load_config(config_path: str | None, overrides: tuple[str, ...]):
+    """The rig config from a file or the defaults, with overrides; ClickException on errors."""
+    from rig.config import ConfigError, apply_overrides
+    from rig.rig_config import load_rig_config, rig_config_from_dict
+
+    try:
+        if config_path is None:
+            return rig_config_from_dict(apply_overrides({}, list(overrides)))
+        return load_rig_config(config_path, overrides)
+    except (ConfigError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+
+
+@sim.command("truth")
+@CONFIG_OPTION
+@SET_OPTION
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def sim_truth(config_path: str | None, overrides: tuple[str, ...], as_json: bool) -> None:
+    """Print the simulator's physical truth: timing, optics, homography, motion, MCU clock.
+
+    Only tests, benchmarks and people look at this; the daemon never does.
+    """
+    import json
+
+    from rig.sim.rig import SimRigConfig, truth_dict
+
+    config = load_config(config_path, overrides)
+    truth = truth_dict(SimRigConfig.from_dict(config.sim))
+    if as_json:
+        click.echo(json.dumps(truth))
+        return
+    for section, values in truth.items():
+        if isinstance(values, dict):
+            click.echo(f"[{section}]")
+            for key, value in values.items():
+                click.echo(f"  {key} = {value}")
+        else:
+            click.echo(f"{section} = {values}")
+
+
+@sim.command("calibration")
+@CONFIG_OPTION
+@SET_OPTION
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Calibration file to write; default: the config's rig.calibration path.",
+)
+@click.option("--force", is_flag=True, help="Replace an existing file at that path.")
+def sim_calibration(
+    config_path: str | None, overrides: tuple[str, ...], out_path: str | None, force: bool
+) -> None:
+    """Write the calibration the simulator's truth implies (stands in for `rig calibrate`)."""
+    from pathlib import Path
+
+    from rig import __version__
+    from rig.sim.rig import SimRigConfig, truth_calibration
+
+    config = load_config(config_path, overrides)
+    path = Path(out_path) if out_path else config.calibration_path
+    if path.exists():
+        if not force:
+            raise click.ClickException(f"{path} exists; pass --force to replace it")
+        path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    calibration = truth_calibration(SimRigConfig.from_dict(config.sim), __version__)
+    calibration.save(path)
+    click.echo(f"calibration: {path} ({calibration.calibration_id})")
+
+
+@sim.command("render")
+@CONFIG_OPTION
+@SET_OPTION
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Directory for the pairs and pairs.jsonl (created).",
+)
+@click.option(
+    "--anchors",
+    default="0,0.25,0.5",
+    show_default=True,
+    help="Anchor fractions on the output image, cycled pair by pair.",
+)
+@click.option(
+    "--pairs",
+    "n_pairs",
+    type=click.IntRange(1),
+    default=30,
+    show_default=True,
+    help="Number of pairs to render.",
+)
+def sim_render(
+    config_path: str | None, overrides: tuple[str, ...], out_dir: str, anchors: str, n_pairs: int
+) -> None:
+    """Render a synthetic RS/GS dataset with exact ground-truth metadata, offline.
+
+    Each pair is registered (GS onto RS, pixel-aligned) and carries the anchor row the
+    timing implies; pairs.jsonl has one record per pair in the daemon's record shape.
+    """
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from rig.sim.dataset import render_dataset
+
+    config = load_config(config_path, overrides)
+    fractions = parse_anchors(anchors)
+    with tqdm(total=n_pairs, unit="pair", desc="rendering", disable=None) as bar:
+        try:
+            jsonl = render_dataset(config, Path(out_dir), fractions, n_pairs, bar.update)
+        except ValueError as error:
+            raise click.ClickException(str(error)) from None
+    click.echo(f"pairs: {jsonl}")
+
+
+def parse_anchors(text: str) -> tuple[float, ...]:
+    """Parse ``0,0.25,0.5`` into fractions; ClickException naming a bad item."""
+    try:
+        values = tuple(float(item) for item in text.split(",") if item.strip())
+    except ValueError:
+        raise click.ClickException(
+            f"--anchors {text!r}: expected numbers like 0,0.25,0.5"
+        ) from None
+    if not values:
+        raise click.ClickException("--anchors needs at least one fraction")
+    return values

@@ -1,0 +1,112 @@
+"""The rig config file (``configs/*.toml``): backend, cameras, capture defaults, simulator.
+
+Relative paths in the file are relative to the file's own directory, so a config works
+from any working directory. ``--set key=value`` overrides apply before validation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rig.config import ConfigError, apply_overrides, from_dict, load_toml
+
+
+@dataclass(frozen=True)
+class RigSection:
+    """``[rig]``: which devices, where data and calibration live."""
+
+    backend: str = "sim"  # "sim": the simulated rig; "oak": sync MCU + OAK cameras
+    name: str = "rig"
+    data_root: str = "data/sessions"
+    calibration: str = "data/calibrations/current.json"
+    mcu_port: str = ""  # serial port / pyserial URL of the sync MCU (oak backend)
+    oak_device_id: str = ""  # "" = the first OAK found
+    rs_socket: str = "CAM_A"
+    gs_socket: str = "CAM_B"
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """``[cameras.rs]`` / ``[cameras.gs]``: sensor mode and exposure."""
+
+    sensor: str = ""  # e.g. "IMX378", "OV9282"; "" = as the backend reports
+    width: int = 640
+    height: int = 400
+    exposure_us: float = 2_000.0
+    iso_gain: float = 100.0
+    min_trigger_interval_us: float = 4_000.0  # GS: shortest time between triggers
+    frames_to_discard: int = 0
+
+
+@dataclass(frozen=True)
+class CamerasSection:
+    """``[cameras]``."""
+
+    rs: CameraSection = CameraSection()
+    gs: CameraSection = CameraSection(exposure_us=1_000.0)
+
+
+@dataclass(frozen=True)
+class CaptureSection:
+    """``[capture]``: session defaults (each overridable per session)."""
+
+    fps: float = 30.0
+    anchors: tuple[float, ...] = (0.0, 0.25, 0.5)
+    mode: str = "auto"  # "auto" | "per_frame" | "round_robin"
+    output_size: int = 300  # square output, pixels
+    crop: tuple[float, ...] = ()  # (x, y, width, height) in undistorted RS pixels; () = centred
+    raw: bool = False  # also keep the raw full-size frames
+    pair_timeout_ms: float = 500.0  # a trigger whose frames have not arrived by then is a drop
+    device_timeout_s: float = 10.0  # a lost device that stays lost this long ends the session
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The whole config file."""
+
+    rig: RigSection = RigSection()
+    cameras: CamerasSection = CamerasSection()
+    capture: CaptureSection = CaptureSection()
+    sim: dict = field(default_factory=dict)  # the simulator's truth: see rig.sim.rig
+    base_dir: str = "."  # directory relative paths are resolved against
+
+    def path(self, value: str) -> Path:
+        """Resolve a path from the file against its directory."""
+        path = Path(value).expanduser()
+        return path if path.is_absolute() else Path(self.base_dir) / path
+
+    @property
+    def data_root(self) -> Path:
+        """Where sessions are recorded."""
+        return self.path(self.rig.data_root)
+
+    @property
+    def calibration_path(self) -> Path:
+        """The calibration file in force."""
+        return self.path(self.rig.calibration)
+
+
+def load_rig_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RigConfig:
+    """Read a rig config and apply ``--set`` overrides; ConfigError naming any bad key."""
+    path = Path(path)
+    raw = apply_overrides(load_toml(path), list(overrides))
+    return rig_config_from_dict(raw, base_dir=path.resolve().parent)
+
+
+def rig_config_from_dict(raw: dict[str, Any], base_dir: Path | str = ".") -> RigConfig:
+    """Validate a config dict (as parsed from TOML)."""
+    raw = dict(raw)
+    if "base_dir" in raw:
+        raise ConfigError("base_dir is set from the config file's location, not in the file")
+    config = from_dict(RigConfig, {**raw, "base_dir": str(base_dir)}, "config")
+    if config.rig.backend not in ("sim", "oak"):
+        raise ConfigError(f"rig.backend must be 'sim' or 'oak', got {config.rig.backend!r}")
+    if config.rig.backend == "sim":
+        from rig.sim.rig import SimRigConfig
+
+        SimRigConfig.from_dict(config.sim)  # validate the simulator section now
+    if config.capture.crop and len(config.capture.crop) != 4:
+        raise ConfigError(f"capture.crop must be [x, y, width, height], got {config.capture.crop}")
+    return config
