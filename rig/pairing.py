@@ -1,0 +1,243 @@
+"""Pairing: every RS trigger of a schedule run becomes recorded pairs or counted drops.
+
+The schedule is strictly periodic, so the edges of every RS frame are known in advance
+(:func:`firmware_protocol.schedule.frame_edges`); the MCU's TRIGGER_EDGE events, when
+they arrive, replace the predicted times with the achieved ones. A camera frame is
+matched to the trigger whose exposure start (edge + calibrated latency) is nearest its
+timestamp, converted to MCU time through the clock model, and only if it is within
+``tolerance_us``. A trigger is finalised when its deadline passes: one result per GS slot
+of the frame, a pair if both frames are there and good, otherwise a drop with a reason.
+Nothing is paired with the wrong trigger: a frame outside the tolerance of every trigger
+is counted as unmatched, never attached to the nearest one.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from firmware_protocol.messages import Channel, SetSchedule
+from firmware_protocol.schedule import frame_edges
+from rig.cameras.base import Frame
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A matched RS/GS pair for one GS slot of one RS trigger."""
+
+    frame_index: int
+    slot: int
+    rs_frame: Frame
+    gs_frame: Frame
+    rs_trigger_time_us: float
+    gs_trigger_time_us: float
+    rs_time_achieved: bool  # True: from the MCU's edge event; False: predicted
+    gs_time_achieved: bool
+
+
+@dataclass(frozen=True)
+class Drop:
+    """A GS slot of an RS trigger that produced no pair, and why."""
+
+    frame_index: int
+    slot: int
+    reason: str
+
+
+NO_RS_FRAME = "no RS frame"
+NO_GS_FRAME = "no GS frame"
+BAD_RS_FRAME = "bad RS frame"
+BAD_GS_FRAME = "bad GS frame"
+CLOCK_NOT_CONVERGED = "clock not converged"
+
+
+@dataclass
+class _Trigger:
+    frame_index: int
+    rs_time_us: float
+    gs_times_us: dict[int, float]
+    rs_achieved: bool = False
+    gs_achieved: dict[int, bool] = field(default_factory=dict)
+    rs_frame: Frame | None = None
+    gs_frames: dict[int, Frame] = field(default_factory=dict)
+
+
+@dataclass
+class PairingStats:
+    """Counts a status display shows."""
+
+    rs_frames: int = 0
+    gs_frames: int = 0
+    unmatched_frames: int = 0
+    duplicate_frames: int = 0
+    edge_events: int = 0
+
+
+class Pairer:
+    """Pairs the frames of one schedule run (from one START to its STOP)."""
+
+    def __init__(
+        self,
+        schedule: SetSchedule,
+        start_time_ticks: int,
+        tick_hz: int,
+        rs_latency_us: float,
+        gs_latency_us: float,
+        host_ns_to_device_us: Callable[[int], float | None],
+        *,
+        tolerance_us: float = 1_000.0,
+        deadline_us: float = 500_000.0,
+    ) -> None:
+        self.schedule = schedule
+        self.start_time_ticks = start_time_ticks
+        self.tick_us = 1e6 / tick_hz
+        self.rs_latency_us = rs_latency_us
+        self.gs_latency_us = gs_latency_us
+        self.to_device_us = host_ns_to_device_us
+        self.tolerance_us = tolerance_us
+        self.deadline_us = deadline_us
+        self.stats = PairingStats()
+        self.drop_reasons: Counter[str] = Counter()
+        self._triggers: dict[int, _Trigger] = {}
+        self._next_frame = 0
+        self._finalised_below = 0
+        self._seen: dict[str, set[int]] = {"rs": set(), "gs": set()}
+        self._period_us = schedule.rs_period_ticks * self.tick_us
+
+    # -- feeding -------------------------------------------------------------------------
+
+    def _trigger(self, frame_index: int) -> _Trigger | None:
+        if frame_index < self._finalised_below:
+            return None
+        while self._next_frame <= frame_index:
+            f = self._next_frame
+            edges = frame_edges(self.schedule, self.start_time_ticks, f)
+            rs = next(e for e in edges if e.channel == Channel.RS)
+            gs = {
+                e.slot: e.device_time_ticks * self.tick_us for e in edges if e.channel == Channel.GS
+            }
+            self._triggers[f] = _Trigger(f, rs.device_time_ticks * self.tick_us, gs)
+            self._next_frame += 1
+        return self._triggers.get(frame_index)
+
+    def add_edge(self, channel: int, frame_index: int, slot: int, device_time_ticks: int) -> None:
+        """Record an achieved edge time from the MCU (frame index relative to this run)."""
+        trigger = self._trigger(frame_index)
+        if trigger is None:
+            return
+        self.stats.edge_events += 1
+        time_us = device_time_ticks * self.tick_us
+        if channel == Channel.RS:
+            trigger.rs_time_us, trigger.rs_achieved = time_us, True
+        elif channel == Channel.GS and slot in trigger.gs_times_us:
+            trigger.gs_times_us[slot] = time_us
+            trigger.gs_achieved[slot] = True
+
+    def add_frame(self, camera: str, frame: Frame) -> bool:
+        """Attach an RS (``camera="rs"``) or GS frame to its trigger; False if unmatched."""
+        seen = self._seen[camera]
+        if frame.sequence in seen:
+            self.stats.duplicate_frames += 1
+            return False
+        seen.add(frame.sequence)
+        if camera == "rs":
+            self.stats.rs_frames += 1
+        else:
+            self.stats.gs_frames += 1
+        device_us = self.to_device_us(frame.host_time_ns)
+        if device_us is None:
+            self.stats.unmatched_frames += 1
+            return False
+        latency = self.rs_latency_us if camera == "rs" else self.gs_latency_us
+        edge_us = device_us - latency
+        start_us = self.start_time_ticks * self.tick_us
+        nearest = round((edge_us - start_us) / self._period_us)
+        best: tuple[float, _Trigger, int] | None = None
+        for f in (nearest - 1, nearest, nearest + 1):
+            if f < 0 or (trigger := self._trigger(f)) is None:
+                continue
+            candidates = (
+                [(trigger.rs_time_us, 0)]
+                if camera == "rs"
+                else [(t, s) for s, t in trigger.gs_times_us.items()]
+            )
+            for time_us, slot in candidates:
+                error = abs(edge_us - time_us)
+                if error <= self.tolerance_us and (best is None or error < best[0]):
+                    best = (error, trigger, slot)
+        if best is None:
+            self.stats.unmatched_frames += 1
+            return False
+        _, trigger, slot = best
+        if camera == "rs":
+            if trigger.rs_frame is not None:
+                self.stats.unmatched_frames += 1
+                return False
+            trigger.rs_frame = frame
+        else:
+            if slot in trigger.gs_frames:
+                self.stats.unmatched_frames += 1
+                return False
+            trigger.gs_frames[slot] = frame
+        return True
+
+    # -- results ---------------------------------------------------------------------------
+
+    def poll(
+        self, now_device_us: float, *, clock_ok: bool = True, flush: bool = False
+    ) -> list[Pair | Drop]:
+        """Finalise every trigger whose deadline has passed by ``now_device_us``.
+
+        ``flush`` finalises all pending triggers (at the end of a run). With ``clock_ok``
+        False (the clock model had not converged, so frames could not be placed in MCU
+        time) a trigger missing frames is dropped as "clock not converged".
+        """
+        self._trigger(
+            int((now_device_us - self.start_time_ticks * self.tick_us) // self._period_us)
+        )
+        results: list[Pair | Drop] = []
+        for f in sorted(self._triggers):
+            trigger = self._triggers[f]
+            if not flush and now_device_us < trigger.rs_time_us + self.deadline_us:
+                break
+            results += self._finalise(trigger, clock_ok)
+            del self._triggers[f]
+            self._finalised_below = f + 1
+        return results
+
+    def _finalise(self, trigger: _Trigger, clock_ok: bool) -> list[Pair | Drop]:
+        out: list[Pair | Drop] = []
+        for slot in sorted(trigger.gs_times_us):
+            reason = self._problem(trigger, slot)
+            if reason in (NO_RS_FRAME, NO_GS_FRAME) and not clock_ok:
+                reason = CLOCK_NOT_CONVERGED
+            if reason:
+                self.drop_reasons[reason] += 1
+                out.append(Drop(trigger.frame_index, slot, reason))
+                continue
+            out.append(
+                Pair(
+                    trigger.frame_index,
+                    slot,
+                    trigger.rs_frame,
+                    trigger.gs_frames[slot],
+                    trigger.rs_time_us,
+                    trigger.gs_times_us[slot],
+                    trigger.rs_achieved,
+                    trigger.gs_achieved.get(slot, False),
+                )
+            )
+        return out
+
+    @staticmethod
+    def _problem(trigger: _Trigger, slot: int) -> str | None:
+        if trigger.rs_frame is None:
+            return NO_RS_FRAME
+        if slot not in trigger.gs_frames:
+            return NO_GS_FRAME
+        if trigger.rs_frame.bad:
+            return BAD_RS_FRAME
+        if trigger.gs_frames[slot].bad:
+            return BAD_GS_FRAME
+        return None

@@ -1,0 +1,165 @@
+"""Pairing of trigger edges with RS and GS frames (pure logic, synthetic frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_protocol.messages import Channel, GsMode, SetSchedule
+from rig.cameras.base import Frame, ReadoutDirection, SensorInfo, ShutterType
+from rig.pairing import (
+    BAD_GS_FRAME,
+    CLOCK_NOT_CONVERGED,
+    NO_GS_FRAME,
+    NO_RS_FRAME,
+    Drop,
+    Pair,
+    Pairer,
+)
+
+TICK_HZ = 10_000_000
+PERIOD = 333_333
+START = 50_000_000  # 5 s in ticks
+L_RS, L_GS = 60.0, 25.0
+SCHEDULE = SetSchedule(PERIOD, 1000, 1000, 0, GsMode.PER_FRAME, 2, 0, 0, (0, 80_000), ())
+SENSOR = SensorInfo("test", ShutterType.ROLLING, 4, 4, 4, ReadoutDirection.TOP_DOWN, False)
+OFFSET_NS = 123_456_789  # host minus device clock
+
+
+def device_us_of(host_ns: int) -> float:
+    return (host_ns - OFFSET_NS) / 1000.0
+
+
+def frame(seq: int, device_us: float, bad: bool = False) -> Frame:
+    host_ns = int(device_us * 1000) + OFFSET_NS
+    return Frame(np.zeros((4, 4), np.uint8), seq, host_ns, host_ns, 1000.0, SENSOR, bad=bad)
+
+
+def rs_frame(f: int, seq: int | None = None, shift_us: float = 0.0, **kw) -> Frame:
+    t = (START + f * PERIOD) / 10 + L_RS + shift_us
+    return frame(f if seq is None else seq, t, **kw)
+
+
+def gs_frame(f: int, slot: int, seq: int | None = None, shift_us: float = 0.0, **kw) -> Frame:
+    t = (START + f * PERIOD + SCHEDULE.gs_offsets_ticks[slot]) / 10 + L_GS + shift_us
+    return frame(2 * f + slot if seq is None else seq, t, **kw)
+
+
+def pairer() -> Pairer:
+    return Pairer(
+        SCHEDULE,
+        START,
+        TICK_HZ,
+        L_RS,
+        L_GS,
+        device_us_of,
+        tolerance_us=1000.0,
+        deadline_us=200_000.0,
+    )
+
+
+def end_us(frames: int) -> float:
+    """Just past the deadline of the last of ``frames`` triggers, before the next one's."""
+    return (START + (frames - 1) * PERIOD) / 10 + 201_000.0
+
+
+def test_complete_frames_make_one_pair_per_slot() -> None:
+    p = pairer()
+    for f in range(5):
+        p.add_frame("rs", rs_frame(f, shift_us=15.0))  # within timestamp jitter
+        for slot in (0, 1):
+            p.add_frame("gs", gs_frame(f, slot, shift_us=-20.0))
+    results = p.poll(end_us(5))
+    pairs = [r for r in results if isinstance(r, Pair)]
+    assert len(pairs) == 10 and not [r for r in results if isinstance(r, Drop)]
+    for pair in pairs:
+        assert pair.rs_frame.sequence == pair.frame_index
+        assert pair.gs_frame.sequence == 2 * pair.frame_index + pair.slot
+        assert (
+            pair.gs_trigger_time_us - pair.rs_trigger_time_us
+            == SCHEDULE.gs_offsets_ticks[pair.slot] / 10
+        )
+        assert not pair.rs_time_achieved  # no edge events: times come from the schedule
+
+
+def test_missing_and_bad_frames_become_drops_with_reasons() -> None:
+    p = pairer()
+    p.add_frame("rs", rs_frame(0))
+    p.add_frame("gs", gs_frame(0, 0))  # slot 1 of frame 0 missing
+    p.add_frame("gs", gs_frame(1, 0))
+    p.add_frame("gs", gs_frame(1, 1))  # RS frame 1 missing
+    p.add_frame("rs", rs_frame(2))
+    p.add_frame("gs", gs_frame(2, 0, bad=True))
+    p.add_frame("gs", gs_frame(2, 1))
+    results = p.poll(end_us(3))
+    by_key = {(r.frame_index, r.slot): r for r in results}
+    assert isinstance(by_key[(0, 0)], Pair)
+    assert by_key[(0, 1)] == Drop(0, 1, NO_GS_FRAME)
+    assert by_key[(1, 0)] == Drop(1, 0, NO_RS_FRAME) and by_key[(1, 1)] == Drop(1, 1, NO_RS_FRAME)
+    assert by_key[(2, 0)] == Drop(2, 0, BAD_GS_FRAME) and isinstance(by_key[(2, 1)], Pair)
+    assert len(results) == 6  # every slot of every trigger accounted for exactly once
+    assert p.drop_reasons == {NO_GS_FRAME: 1, NO_RS_FRAME: 2, BAD_GS_FRAME: 1}
+
+
+def test_frame_between_triggers_is_not_paired() -> None:
+    p = pairer()
+    p.add_frame("rs", rs_frame(0))
+    assert not p.add_frame("gs", gs_frame(0, 0, shift_us=3_000.0))  # 3 ms off every edge
+    assert p.stats.unmatched_frames == 1
+    results = p.poll(end_us(1))
+    assert Drop(0, 0, NO_GS_FRAME) in results
+
+
+def test_duplicates_and_late_frames_are_counted_not_paired() -> None:
+    p = pairer()
+    p.add_frame("rs", rs_frame(0))
+    assert not p.add_frame("rs", rs_frame(0))
+    assert p.stats.duplicate_frames == 1
+    p.poll(end_us(1))
+    assert not p.add_frame("gs", gs_frame(0, 0))  # arrives after its trigger was finalised
+    assert p.stats.unmatched_frames == 1
+
+
+def test_edge_events_give_achieved_times() -> None:
+    p = pairer()
+    p.add_edge(Channel.RS, 0, 0, START + 3)
+    p.add_edge(Channel.GS, 0, 1, START + 80_000 + 7)
+    p.add_frame("rs", rs_frame(0))
+    p.add_frame("gs", gs_frame(0, 0))
+    p.add_frame("gs", gs_frame(0, 1))
+    pairs = {r.slot: r for r in p.poll(end_us(1)) if isinstance(r, Pair)}
+    assert pairs[1].rs_time_achieved and pairs[1].gs_time_achieved
+    assert pairs[1].rs_trigger_time_us == (START + 3) / 10
+    assert pairs[1].gs_trigger_time_us == (START + 80_007) / 10
+    assert not pairs[0].gs_time_achieved  # that edge's event was lost: predicted time
+
+
+def test_pending_triggers_wait_for_their_deadline() -> None:
+    p = pairer()
+    p.add_frame("rs", rs_frame(0))
+    assert p.poll((START / 10) + 100_000) == []  # before the 200 ms deadline
+    assert len(p.poll((START / 10) + 210_000)) == 2
+
+
+def test_clock_not_converged_reason() -> None:
+    p = Pairer(SCHEDULE, START, TICK_HZ, L_RS, L_GS, lambda _: None, deadline_us=200_000.0)
+    p.add_frame("rs", rs_frame(0))
+    results = p.poll(end_us(1), clock_ok=False)
+    assert {r.reason for r in results} == {CLOCK_NOT_CONVERGED}
+    assert p.stats.unmatched_frames == 1
+
+
+def test_round_robin_has_one_slot_per_frame() -> None:
+    schedule = SetSchedule(
+        PERIOD, 1000, 1000, 0, GsMode.ROUND_ROBIN, 3, 0, 0, (0, 80_000, 160_000), ()
+    )
+    p = Pairer(schedule, START, TICK_HZ, L_RS, L_GS, device_us_of, deadline_us=200_000.0)
+    results = p.poll(end_us(7))
+    assert [(r.frame_index, r.slot) for r in results][:7] == [
+        (0, 0),
+        (1, 1),
+        (2, 2),
+        (3, 0),
+        (4, 1),
+        (5, 2),
+        (6, 0),
+    ]
