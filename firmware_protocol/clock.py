@@ -66,7 +66,7 @@ class ClockModel:
         *,
         window: int = 400,
         rtt_gate: float = 1.5,
-        target_uncertainty_us: float = 100.0,
+        target_uncertainty_us: float = 250.0,
         asymmetry_fraction: float = 0.1,
     ) -> None:
         self.tick_hz = tick_hz

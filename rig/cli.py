@@ -6,6 +6,7 @@ from __future__ import annotations
 import click
 
 from rig.cli_mcu import mcu
+from rig.cli_session import daemon, session, status
 from rig.cli_sim import sim
 
 
@@ -20,8 +21,8 @@ def main() -> None:
     """
 
 
-main.add_command(sim)
-main.add_command(mcu)
+for command in (daemon, status, session, sim, mcu):
+    main.add_command(command)
 
 
 if __name__ == "__main__":

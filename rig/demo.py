@@ -1,102 +1,115 @@
-"""`make demo`: drive the simulated sync MCU through the real protocol and report.
+"""`make demo`: record a real session on the simulated rig, through the real CLI.
 
-Starts the simulated MCU on a pseudo-terminal with a noisy USB link and clock drift,
-handshakes, fits the clock model, runs a three-anchor trigger schedule for two seconds,
-and writes what it saw (device info, clock fit, every trigger event) to a JSON file
-under ``data/demo/``. Later issues grow this into a full capture session.
+1. write the calibration the simulator's truth implies (stands in for `rig calibrate`);
+2. start `rig daemon --config configs/sim.toml` (simulated MCU on a pty, simulated
+   cameras, strong hand-held motion);
+3. `rig session start --anchors 0,0.25,0.5 --pairs 60 --wait`;
+4. `rig session verify`, and a contact sheet of one pair per anchor with the anchor row
+   drawn (``data/demo/<session>_contact_sheet.png``);
+5. stop the daemon and print ``session: <directory>`` as the last line.
 """
 
 from __future__ import annotations
 
 import json
-import time
+import subprocess
+import sys
 from pathlib import Path
 
-from firmware_protocol.clock import ClockModel
-from firmware_protocol.link import EventRecord, open_link
-from firmware_protocol.messages import Arm, Channel, GsMode, SetSchedule, Start, Stop, TriggerEdge
-from rig.sim.mcu import SimMcu, SimMcuConfig
+import cv2
+import numpy as np
 
-OUT_DIR = Path(__file__).resolve().parent.parent / "data" / "demo"
-FPS = 30.0
-ANCHOR_DELAYS_US = (0.0, 5_000.0, 10_000.0)  # GS delays for three anchors per RS frame
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / "configs" / "sim.toml"
+RIG = [sys.executable, "-m", "rig.cli"]
+
+
+def _rig(*args: str) -> subprocess.CompletedProcess:
+    result = subprocess.run([*RIG, *args], capture_output=True, text=True, cwd=REPO)
+    if result.returncode != 0:
+        sys.exit(f"demo: rig {' '.join(args)} failed:\n{result.stdout}{result.stderr}")
+    return result
+
+
+def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
+    """One row per anchor: RS output, registered GS, |difference| with the anchor row."""
+    rows = []
+    for fraction in sorted({r["anchor_fraction"] for r in records}):
+        record = next(r for r in records if r["anchor_fraction"] == fraction)
+        rs = cv2.imread(str(session_dir / record["rs_path"]), cv2.IMREAD_COLOR)
+        gs = cv2.imread(str(session_dir / record["gs_path"]), cv2.IMREAD_COLOR)
+        diff = cv2.absdiff(
+            cv2.cvtColor(rs, cv2.COLOR_BGR2GRAY), cv2.cvtColor(gs, cv2.COLOR_BGR2GRAY)
+        )
+        diff = cv2.cvtColor(cv2.convertScaleAbs(diff, alpha=3.0), cv2.COLOR_GRAY2BGR)
+        y = int(round(record["anchor_row_output"]))
+        for image in (rs, gs, diff):
+            cv2.line(image, (0, y), (image.shape[1] - 1, y), (0, 0, 255), 1)
+        row = np.hstack([rs, gs, diff])
+        cv2.putText(
+            row,
+            f"anchor {fraction:g}: row {record['anchor_row_output']:.1f}",
+            (6, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (0, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
+        rows.append(row)
+    out = REPO / "data" / "demo" / f"{session_dir.name}_contact_sheet.png"
+    cv2.imwrite(str(out), np.vstack(rows))
+    return out
 
 
 def main() -> None:
-    """Run the demo and print where its result is."""
-    config = SimMcuConfig(corrupt_rate=0.01, drift_ppm=150.0, seed=7)
-    with SimMcu(config) as sim:
-        print(f"simulated MCU on {sim.port} (1 % of bytes corrupted, 150 ppm drift)")
-        link = open_link(sim.port)
-        try:
-            info = link.info
-            print(
-                f"handshake: protocol {info.protocol_version}, firmware "
-                f"{info.firmware_version}, boot id {info.boot_id:08x}"
-            )
-            clock = ClockModel(info.capabilities.tick_hz)
-            started = time.monotonic()
-            while not clock.estimate().converged and time.monotonic() - started < 5.0:
-                sample = link.ping()
-                clock.add_sample(sample.host_send_ns, sample.host_recv_ns, sample.device_ticks)
-                time.sleep(0.02)
-            estimate = clock.estimate()
-            truth_error = abs(estimate.offset_us - sim.true_offset_us(time.monotonic_ns()))
-            print(
-                f"clock: {estimate.reason} after {estimate.n_samples} pings, drift "
-                f"{estimate.drift_ppm:.1f} ppm, uncertainty {estimate.uncertainty_us:.1f} us "
-                f"(true error {truth_error:.1f} us)"
-            )
-            ticks_per_us = info.capabilities.tick_hz / 1e6
-            offsets = tuple(round(d * ticks_per_us) for d in ANCHOR_DELAYS_US)
-            schedule = SetSchedule(
-                round(1e6 / FPS * ticks_per_us),
-                round(100 * ticks_per_us),
-                round(100 * ticks_per_us),
-                0,
-                GsMode.PER_FRAME,
-                len(offsets),
-                0,
-                0,
-                offsets,
-                (),
-            )
-            link.request(schedule)
-            link.request(Arm())
-            link.request(Start(0))
-            time.sleep(2.0)
-            counts = link.request(Stop()).message
-            time.sleep(0.2)
-            events = []
-            while (item := link.get_event(0.05)) is not None:
-                if isinstance(item, EventRecord) and isinstance(item.message, TriggerEdge):
-                    events.append(item.message.fields_dict())
-            stats = link.stats
-        finally:
-            link.close()
-    rs = sum(1 for e in events if e["channel"] == Channel.RS)
-    gs = len(events) - rs
-    print(
-        f"schedule: {counts.rs_edges} RS and {counts.gs_edges} GS edges produced; "
-        f"{rs} RS and {gs} GS edge events received, {stats.events_lost} lost, "
-        f"{stats.retransmits} command retransmits"
+    """Run the demo."""
+    demo_dir = REPO / "data" / "demo"
+    demo_dir.mkdir(parents=True, exist_ok=True)
+    socket = demo_dir / "rig.sock"
+    print(_rig("sim", "calibration", "--config", str(CONFIG), "--force").stdout.strip())
+    daemon = subprocess.Popen(
+        [*RIG, "daemon", "--config", str(CONFIG), "--socket", str(socket)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
     )
-    OUT_DIR.mkdir(parents=True, exist_ok=True)
-    out = OUT_DIR / "mcu_demo.json"
-    out.write_text(
-        json.dumps(
-            {
-                "device": info.as_dict(),
-                "clock": estimate.as_dict(),
-                "edges_produced": counts.fields_dict(),
-                "link": stats.__dict__,
-                "trigger_events": events,
-            },
-            indent=1,
-            default=float,
+    try:
+        for line in daemon.stdout:
+            print(line.rstrip())
+            if line.startswith("socket: "):
+                break
+        else:
+            sys.exit("demo: the daemon did not start (see the messages above)")
+        started = _rig(
+            "session",
+            "start",
+            "--scene",
+            "demo-handheld",
+            "--tag",
+            "motion=handheld",
+            "--anchors",
+            "0,0.25,0.5",
+            "--pairs",
+            "60",
+            "--wait",
+            "--socket",
+            str(socket),
         )
-    )
-    print(f"result: {out}")
+        print(started.stdout.strip())
+        session_dir = Path(started.stdout.splitlines()[0].split(": ", 1)[1])
+        print(_rig("status", "--socket", str(socket)).stdout.strip())
+    finally:
+        subprocess.run([*RIG, "session", "stop", "--socket", str(socket)], capture_output=True)
+        daemon.terminate()
+        daemon.wait(timeout=30)
+    print(_rig("session", "verify", str(session_dir)).stdout.strip().splitlines()[-1])
+    pairs = _rig("session", "pairs", str(session_dir), "--json").stdout.splitlines()
+    records = [json.loads(line) for line in pairs]
+    sheet = contact_sheet(session_dir, records)
+    print(f"{len(records)} pairs; one per anchor with its anchor row drawn: {sheet}")
+    print(f"read the pairs: rig session pairs {session_dir} --json")
+    print(f"session: {session_dir}")
 
 
 if __name__ == "__main__":

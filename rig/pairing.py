@@ -45,11 +45,12 @@ class Drop:
     reason: str
 
 
-NO_RS_FRAME = "no RS frame"
-NO_GS_FRAME = "no GS frame"
-BAD_RS_FRAME = "bad RS frame"
-BAD_GS_FRAME = "bad GS frame"
-CLOCK_NOT_CONVERGED = "clock not converged"
+# Drop reasons (identifiers: they are stored in the session manifest).
+NO_RS_FRAME = "no_rs_frame"
+NO_GS_FRAME = "no_gs_frame"
+BAD_RS_FRAME = "bad_rs_frame"
+BAD_GS_FRAME = "bad_gs_frame"
+CLOCK_NOT_CONVERGED = "clock_not_converged"
 
 
 @dataclass
@@ -104,6 +105,7 @@ class Pairer:
         self._finalised_below = 0
         self._seen: dict[str, set[int]] = {"rs": set(), "gs": set()}
         self._period_us = schedule.rs_period_ticks * self.tick_us
+        self.last_poll_us = start_time_ticks * self.tick_us
 
     # -- feeding -------------------------------------------------------------------------
 
@@ -205,6 +207,35 @@ class Pairer:
             del self._triggers[f]
             self._finalised_below = f + 1
         return results
+
+    def finish(self, stop_device_us: float) -> list[Pair | Drop]:
+        """End of the run: finalise every trigger the MCU produced before it stopped.
+
+        Edges scheduled after ``stop_device_us`` never fired and are not accounted.
+        """
+        self._trigger(
+            int((stop_device_us - self.start_time_ticks * self.tick_us) // self._period_us)
+        )
+        results: list[Pair | Drop] = []
+        for f in sorted(self._triggers):
+            trigger = self._triggers.pop(f)
+            if trigger.rs_time_us > stop_device_us:
+                continue
+            for slot in [s for s, t in trigger.gs_times_us.items() if t > stop_device_us]:
+                del trigger.gs_times_us[slot]
+            results += self._finalise(trigger, True)
+            self._finalised_below = f + 1
+        return results
+
+    @property
+    def triggers_finalised(self) -> int:
+        """RS triggers accounted for so far (frame indices below this are final)."""
+        return self._finalised_below
+
+    @property
+    def period_us(self) -> float:
+        """RS trigger period."""
+        return self._period_us
 
     def _finalise(self, trigger: _Trigger, clock_ok: bool) -> list[Pair | Drop]:
         out: list[Pair | Drop] = []

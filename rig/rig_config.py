@@ -75,7 +75,7 @@ class RigConfig:
     def path(self, value: str) -> Path:
         """Resolve a path from the file against its directory."""
         path = Path(value).expanduser()
-        return path if path.is_absolute() else Path(self.base_dir) / path
+        return (path if path.is_absolute() else Path(self.base_dir) / path).resolve()
 
     @property
     def data_root(self) -> Path:

@@ -57,3 +57,44 @@ def pty_pair() -> tuple[int, str]:
     path = os.ttyname(slave)
     os.close(slave)
     return master, path
+
+
+@contextmanager
+def rig_daemon(tmp_path: Path, *overrides: str, config: str = "configs/sim.toml"):
+    """Run `rig daemon` on the simulated rig with its own data root, calibration, socket.
+
+    Yields ``(socket_path, data_root, process)``; the daemon is asked to shut down (and
+    killed if it does not) on exit.
+    """
+    sets = [item for o in overrides for item in ("--set", o)]
+    calibration = tmp_path / "calibration.json"
+    data_root = tmp_path / "sessions"
+    socket_path = tmp_path / "rig.sock"
+    made = run_rig(
+        "sim", "calibration", "--config", str(REPO / config), *sets, "--out", str(calibration)
+    )
+    assert made.returncode == 0, made.stderr
+    sets += ["--set", f'rig.data_root="{data_root}"', "--set", f'rig.calibration="{calibration}"']
+    proc = subprocess.Popen(
+        [*RIG, "daemon", "--config", str(REPO / config), *sets, "--socket", str(socket_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        for line in proc.stdout:
+            if line.startswith("socket: "):
+                break
+        else:
+            raise AssertionError(f"daemon did not start: {proc.stderr.read()}")
+        yield socket_path, data_root, proc
+    finally:
+        if proc.poll() is None:
+            run_rig("session", "stop", "--socket", str(socket_path), timeout=10)
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import queue
 import random
+import struct
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -80,6 +81,7 @@ class SimRsConfig:
     timestamp_jitter_us: float = 20.0
     strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
     sensor_name: str = "SIM-IMX378"
+    stamp_truth: bool = False  # write the trigger edge's truth into row 0 (see stamp_truth)
     faults: CameraFaults = CameraFaults()
 
 
@@ -100,7 +102,30 @@ class SimGsConfig:
     timestamp_jitter_us: float = 20.0
     strobe_input: int = 1
     sensor_name: str = "SIM-OV9282"
+    stamp_truth: bool = False
     faults: CameraFaults = CameraFaults()
+
+
+TRUTH_STAMP = struct.Struct("<dII")  # edge time us, frame index, slot
+TRUTH_STAMP_PIXELS = TRUTH_STAMP.size
+
+
+def stamp_truth(image: np.ndarray, edge: EdgeOnLine) -> None:
+    """Write the edge's time, frame index and slot into the first pixels of row 0.
+
+    Tests read them back from recorded raw frames to prove each frame was paired with the
+    trigger that exposed it (the pymmcore-plus trick).
+    """
+    plane = image[0] if image.ndim == 2 else image[0, :, 0]
+    plane[:TRUTH_STAMP_PIXELS] = np.frombuffer(
+        TRUTH_STAMP.pack(edge.device_time_us, edge.frame_index, edge.slot), np.uint8
+    )
+
+
+def read_truth_stamp(image: np.ndarray) -> tuple[float, int, int]:
+    """Inverse of :func:`stamp_truth`: (edge time us, frame index, slot)."""
+    plane = image[0] if image.ndim == 2 else image[0, :, 0]
+    return TRUTH_STAMP.unpack(np.ascontiguousarray(plane[:TRUTH_STAMP_PIXELS]).tobytes())
 
 
 @dataclass(frozen=True)
@@ -161,6 +186,7 @@ class SimCamera(ABC):
         delivery_latency_us: float,
         timestamp_jitter_us: float,
         strobe_input: int,
+        stamp: bool,
     ) -> None:
         self.mcu = mcu
         self.world = world
@@ -170,6 +196,7 @@ class SimCamera(ABC):
         self.delivery_latency_us = delivery_latency_us
         self.timestamp_jitter_us = timestamp_jitter_us
         self.strobe_input = strobe_input
+        self.stamp = stamp
         self.truth: list[FrameTruth] = []
         self.config: CameraConfig | None = None
         self._rng = random.Random(faults.seed)
@@ -304,6 +331,8 @@ class SimCamera(ABC):
         start_us, end_us = self._exposure_window_us(edge, config)
         self._wait_until_device_us(end_us + RENDER_MARGIN_US)
         image = self._render(edge, config, start_us)
+        if self.stamp:
+            stamp_truth(image, edge)
         sequence = self._sequence
         self._sequence += 1
         self._frames_since_start += 1
@@ -388,6 +417,7 @@ class SimRsCamera(SimCamera):
             config.delivery_latency_us,
             config.timestamp_jitter_us,
             config.strobe_input,
+            config.stamp_truth,
         )
         self.sim_config = config
         self.readout_direction = config.readout_direction
@@ -443,6 +473,7 @@ class SimGsCamera(SimCamera):
             config.delivery_latency_us,
             config.timestamp_jitter_us,
             config.strobe_input,
+            config.stamp_truth,
         )
         self.sim_config = config
         self._last_accepted_us: float | None = None

@@ -1,0 +1,298 @@
+"""``rig daemon``, ``rig status`` and ``rig session ...``: running and using the rig.
+
+Clients talk to the daemon over its control socket (``--socket``). ``list``, ``pairs`` and
+``verify`` read the session files directly, so they work without a daemon (after a
+crash too): give a session directory, or an id with ``--config``/``--data-root``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from rig.cli_sim import CONFIG_OPTION, SET_OPTION, load_config, parse_anchors
+
+SOCKET_OPTION = click.option(
+    "--socket",
+    "socket_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
+    "else /tmp/rig-$UID/rig.sock).",
+)
+DATA_ROOT_OPTION = click.option(
+    "--data-root",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where sessions live, to find a session by id (default: from --config).",
+)
+
+
+def _socket(socket_path: str | None) -> Path:
+    from rig.control import default_socket_path
+
+    return Path(socket_path) if socket_path else default_socket_path()
+
+
+def _call(socket_path: str | None, command: str, **args) -> dict:
+    from rig.control import ControlError, request
+
+    try:
+        return request(_socket(socket_path), command, **args)
+    except ControlError as error:
+        raise click.ClickException(str(error)) from None
+
+
+@click.command("daemon")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    required=True,
+    help="Rig config file (configs/sim.toml runs the simulated rig).",
+)
+@SET_OPTION
+@SOCKET_OPTION
+def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None) -> None:
+    """Run the rig daemon in the foreground: owns the MCU and cameras, serves the socket.
+
+    Stop it with Ctrl-C or SIGTERM; a session in progress is ended cleanly first.
+    """
+    from rig.config import ConfigError
+    from rig.daemon import RigDaemon
+
+    config = load_config(config_path, overrides)
+    try:
+        rig = RigDaemon(config)
+    except (ConfigError, OSError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+    path = _socket(socket_path)
+    info = rig.sync.info
+
+    def ready() -> None:
+        click.echo(
+            f"rig daemon: {config.rig.name} ({rig.devices.backend}), MCU {info.port} "
+            f"boot {info.boot_id:08x}, calibration {rig.calibration.calibration_id}"
+        )
+        click.echo(f"socket: {path}")
+        sys.stdout.flush()
+
+    rig.serve(path, on_ready=ready)
+    click.echo("rig daemon: stopped")
+
+
+@click.command("status")
+@SOCKET_OPTION
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def status(socket_path: str | None, as_json: bool) -> None:
+    """Devices, clock model, frame rates, drops, disk free and the current session."""
+    reply = _call(socket_path, "status")
+    reply.pop("ok", None)
+    if as_json:
+        click.echo(json.dumps(reply))
+        return
+    mcu, clock = reply["mcu"], reply["clock"]
+    click.echo(f"backend:      {reply['backend']}")
+    click.echo(
+        f"mcu:          {mcu['port']} fw {mcu['firmware_version']} boot {mcu['boot_id']}, "
+        f"{mcu['link']['retransmits']} retransmits, {mcu['link']['events_lost']} events "
+        "lost"
+    )
+    click.echo(
+        f"clock:        {clock['reason']}; offset {clock['offset_us']:.1f} us, drift "
+        f"{clock['drift_ppm']:.2f} ppm, +-{clock['uncertainty_us']:.1f} us"
+    )
+    for name, cam in reply["cameras"].items():
+        state = f"LOST: {cam['lost']}" if cam["lost"] else f"{cam['fps']:.1f} fps"
+        click.echo(f"{name} camera:    {cam['sensor']} {cam['size']}, {state}")
+    click.echo(f"calibration:  {reply['calibration_id']}")
+    click.echo(f"disk free:    {reply['disk_free_gb']} GB at {reply['data_root']}")
+    if reply["fault"]:
+        click.echo(f"fault:        {reply['fault']}")
+    session = reply["session"]
+    if session:
+        click.echo(
+            f"session:      {session['session_id']} ({session['scene']}): "
+            f"{session['pairs']} pairs, {session['drops']} drops, "
+            f"{session['elapsed_s']:.0f} s"
+        )
+    else:
+        click.echo("session:      none")
+
+
+@click.group("session")
+def session() -> None:
+    """Record, stop, list, read and verify capture sessions."""
+
+
+@session.command("start")
+@click.option("--scene", required=True, help="Scene name (letters, digits, . _ -).")
+@click.option(
+    "--anchors",
+    default=None,
+    help="Anchor fractions on the output image, e.g. 0,0.25,0.5 (default: config).",
+)
+@click.option("--tag", "tags", multiple=True, metavar="KEY=VALUE", help="Tag the session.")
+@click.option(
+    "--duration",
+    "duration_s",
+    type=click.FloatRange(0.1),
+    default=None,
+    help="Stop after this many seconds.",
+)
+@click.option("--pairs", type=click.IntRange(1), default=None, help="Stop after N pairs.")
+@click.option("--raw", is_flag=True, default=None, help="Also keep the raw full-size frames.")
+@click.option(
+    "--mode",
+    type=click.Choice(["auto", "per_frame", "round_robin"]),
+    default=None,
+    help="Several anchors per RS frame, or one per frame in turn (default: config).",
+)
+@click.option(
+    "--wait",
+    is_flag=True,
+    help="Block until the session ends; exit non-zero if it ended abnormally.",
+)
+@SOCKET_OPTION
+def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, socket_path) -> None:
+    """Start recording a session; prints `session: <directory>` once recording has begun."""
+    if duration_s is None and pairs is None:
+        raise click.UsageError("give --duration S or --pairs N (or both)")
+    tag_dict = {}
+    for item in tags:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise click.UsageError(f"--tag {item!r}: expected KEY=VALUE")
+        tag_dict[key] = value
+    args = {
+        "scene": scene,
+        "tags": tag_dict,
+        "duration_s": duration_s,
+        "pairs": pairs,
+        "mode": mode,
+    }
+    if anchors is not None:
+        args["anchors"] = list(parse_anchors(anchors))
+    if raw is not None:
+        args["raw"] = raw
+    reply = _call(socket_path, "session_start", **args)
+    click.echo(f"session: {reply['session_dir']}")
+    sys.stdout.flush()
+    if not wait:
+        return
+    session_id = reply["session_id"]
+    while True:
+        current = _call(socket_path, "status")["session"]
+        if not current or current["session_id"] != session_id:
+            break
+        time.sleep(0.3)
+    record = json.loads((Path(reply["session_dir"]) / "session.json").read_text())
+    stop = record.get("stop") or {}
+    click.echo(
+        f"ended: {stop.get('end_reason', 'unknown')}; {stop.get('pairs_recorded', 0)} "
+        f"pairs, drops {stop.get('drops_by_reason', {})}"
+    )
+    if not stop.get("ended_normally"):
+        sys.exit(1)
+
+
+@session.command("stop")
+@SOCKET_OPTION
+def session_stop(socket_path: str | None) -> None:
+    """Stop the session being recorded (keeps everything recorded so far)."""
+    reply = _call(socket_path, "session_stop")
+    click.echo(f"stopping: {reply['session_dir']} ({reply['pairs']} pairs so far)")
+
+
+def _data_root(config_path: str | None, overrides: tuple[str, ...], data_root: str | None):
+    if data_root:
+        return Path(data_root)
+    if config_path:
+        return load_config(config_path, overrides).data_root
+    return None
+
+
+def _open(ref: str, config_path, overrides, data_root):
+    from capture_sessions.store import SessionNotFoundError, open_session
+
+    try:
+        return open_session(ref, _data_root(config_path, overrides, data_root))
+    except (SessionNotFoundError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+
+
+@session.command("list")
+@CONFIG_OPTION
+@SET_OPTION
+@DATA_ROOT_OPTION
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per line.")
+def session_list(config_path, overrides, data_root, as_json) -> None:
+    """List the sessions under the data root, oldest first, with how each ended."""
+    from capture_sessions.store import SessionNotFoundError, list_sessions
+
+    root = _data_root(config_path, overrides, data_root)
+    if root is None:
+        raise click.UsageError("give --config FILE or --data-root DIR")
+    try:
+        sessions = list_sessions(root)
+    except SessionNotFoundError as error:
+        raise click.ClickException(str(error)) from None
+    for s in sessions:
+        if as_json:
+            click.echo(json.dumps({**s.__dict__, "path": str(s.path)}))
+        else:
+            click.echo(f"{s.session_id}  {s.pairs:6d} pairs  {s.status}")
+
+
+@session.command("pairs")
+@click.argument("session_ref")
+@CONFIG_OPTION
+@SET_OPTION
+@DATA_ROOT_OPTION
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per pair (per line).")
+def session_pairs(session_ref, config_path, overrides, data_root, as_json) -> None:
+    """Print the pair records of SESSION_REF (a session directory or id)."""
+    reader = _open(session_ref, config_path, overrides, data_root)
+    for record in reader.pairs():
+        if as_json:
+            click.echo(json.dumps(record))
+        else:
+            click.echo(
+                f"{record['pair_index']:6d}  anchor {record['anchor_fraction']:.3f} "
+                f"row {record['anchor_row_output']:.2f}  {record['rs_path']}"
+            )
+
+
+@session.command("verify")
+@click.argument("session_ref")
+@CONFIG_OPTION
+@SET_OPTION
+@DATA_ROOT_OPTION
+@click.option(
+    "--repair",
+    is_flag=True,
+    help="Move files no pair references into orphans/ (never touches pairs).",
+)
+def session_verify(session_ref, config_path, overrides, data_root, repair) -> None:
+    """Check that every recorded pair is complete and consistent; exit 1 if not."""
+    from capture_sessions.store import SessionFormatError, SessionInUseError, verify
+    from capture_sessions.store import repair as repair_session
+
+    reader = _open(session_ref, config_path, overrides, data_root)
+    if repair:
+        try:
+            moved = repair_session(reader.session_dir)
+        except (SessionInUseError, SessionFormatError) as error:
+            raise click.ClickException(str(error)) from None
+        click.echo(f"repair: moved {len(moved)} unreferenced files to orphans/")
+    report = verify(reader.session_dir)
+    click.echo(f"{report.session_dir}: {report.pairs_checked} pairs, {report.status}")
+    for problem in report.problems:
+        click.echo(f"  {problem}")
+    click.echo("ok" if report.ok else "FAILED")
+    if not report.ok:
+        sys.exit(1)

@@ -1,0 +1,133 @@
+"""The sync-MCU driver the daemon uses: link, clock model, schedules, events, resets.
+
+It pings the MCU in the background to keep the clock model fresh, pumps the MCU's events
+to a callback, and turns an MCU reset into a callback plus a fresh handshake and clock,
+so the daemon can pause, reload its schedule and go on.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from firmware_protocol.clock import ClockEstimate, ClockModel
+from firmware_protocol.errors import LinkError, McuResetError
+from firmware_protocol.link import DeviceInfo, EventRecord, McuLink, ResetNotice, open_link
+from firmware_protocol.messages import Arm, ResetCounters, SetSchedule, Start, Stop, StopAck
+
+PING_INTERVAL_S = 0.1
+PING_INTERVAL_CONVERGING_S = 0.03
+
+
+class SyncController:
+    """Owns the link to the sync MCU; thread-safe."""
+
+    def __init__(
+        self,
+        port: str,
+        on_event: Callable[[EventRecord], None],
+        on_reset: Callable[[str], None],
+    ) -> None:
+        self.port = port
+        self._on_event = on_event
+        self._on_reset = on_reset
+        self.link: McuLink = open_link(port)
+        self.clock = ClockModel(self.info.capabilities.tick_hz)
+        self._clock_lock = threading.Lock()
+        self._closing = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._ping_loop, name="mcu-ping", daemon=True),
+            threading.Thread(target=self._event_loop, name="mcu-events", daemon=True),
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    @property
+    def info(self) -> DeviceInfo:
+        """What the last handshake learned."""
+        assert self.link.info is not None
+        return self.link.info
+
+    # -- clock ---------------------------------------------------------------------------
+
+    def estimate(self) -> ClockEstimate:
+        """The clock model's current fit."""
+        with self._clock_lock:
+            return self.clock.estimate(time.monotonic_ns())
+
+    def wait_converged(self, timeout_s: float) -> ClockEstimate:
+        """Block until the clock model converged or ``timeout_s`` passed; return the fit."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            estimate = self.estimate()
+            if estimate.converged or time.monotonic() > deadline:
+                return estimate
+            time.sleep(0.05)
+
+    def device_us_at(self, host_ns: int) -> float | None:
+        """MCU time at host time ``host_ns``, or None while the clock is not converged."""
+        with self._clock_lock:
+            if not self.clock.estimate(host_ns).converged:
+                return None
+            return self.clock.device_us_at(host_ns)
+
+    # -- schedules ---------------------------------------------------------------------
+
+    def run_schedule(self, schedule: SetSchedule, lead_us: float = 100_000.0) -> int:
+        """Load, arm and start ``schedule`` ``lead_us`` from now; return its start ticks.
+
+        Edge counters are reset first, so event frame indices count from 0 for this run.
+        """
+        self.link.request(schedule)
+        self.link.request(ResetCounters())
+        self.link.request(Arm())
+        now_us = self.device_us_at(time.monotonic_ns())
+        ticks_per_us = self.info.capabilities.tick_hz / 1e6
+        start = 0 if now_us is None else round((now_us + lead_us) * ticks_per_us)
+        return self.link.request(Start(start)).message.start_time_ticks
+
+    def stop(self) -> StopAck:
+        """Stop the trigger outputs; return the edge counts."""
+        return self.link.request(Stop()).message
+
+    def rehandshake(self) -> DeviceInfo:
+        """After a reset: handshake again and start a fresh clock model."""
+        info = self.link.handshake()
+        with self._clock_lock:
+            self.clock.reset()
+        return info
+
+    def close(self) -> None:
+        """Stop the background threads and close the link."""
+        self._closing.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self.link.close()
+
+    # -- background ----------------------------------------------------------------------
+
+    def _ping_loop(self) -> None:
+        while not self._closing.is_set():
+            try:
+                sample = self.link.ping()
+            except McuResetError:
+                time.sleep(0.05)  # the event loop handles the reset notice
+                continue
+            except LinkError:
+                time.sleep(0.2)
+                continue
+            with self._clock_lock:
+                self.clock.add_sample(sample.host_send_ns, sample.host_recv_ns, sample.device_ticks)
+                converged = self.clock.estimate().converged
+            self._closing.wait(PING_INTERVAL_S if converged else PING_INTERVAL_CONVERGING_S)
+
+    def _event_loop(self) -> None:
+        while not self._closing.is_set():
+            item = self.link.get_event(0.1)
+            if item is None:
+                continue
+            if isinstance(item, ResetNotice):
+                self._on_reset(item.reason)
+            else:
+                self._on_event(item)
