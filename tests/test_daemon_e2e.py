@@ -293,3 +293,56 @@ def test_daemon_refuses_a_calibration_for_other_cameras(tmp_path) -> None:
 def test_clients_without_a_daemon_say_how_to_start_one(tmp_path) -> None:
     result = run_rig("status", "--socket", str(tmp_path / "none.sock"))
     assert result.returncode != 0 and "start one with `rig daemon --config FILE`" in result.stderr
+
+
+def test_camera_disconnect_pauses_and_resumes(tmp_path) -> None:
+    lost = ["sim.gs.faults.disconnect_after_frames=40", "sim.gs.faults.reconnect_after_s=1.0"]
+    with rig_daemon(tmp_path, *lost) as (socket, _, _):
+        result = run_rig(
+            "session",
+            "start",
+            "--scene",
+            "unplug",
+            "--duration",
+            "5",
+            "--wait",
+            "--socket",
+            str(socket),
+            timeout=120,
+        )
+    assert result.returncode == 0, result.stdout + result.stderr
+    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    events = _events(session_dir)
+    kinds = [e["kind"] for e in events]
+    assert kinds.index("pause") < kinds.index("resume"), kinds
+    pause = next(e for e in events if e["kind"] == "pause")
+    assert "gs camera lost" in pause["reason"]
+    records = _pairs(str(session_dir))
+    resumed_at = [e for e in events if e["kind"] == "schedule_started"][1]
+    assert len(records) > 40 and resumed_at  # pairs on both sides of the outage
+    segments = [e for e in events if e["kind"] == "segment_end"]
+    session = json.loads((session_dir / "session.json").read_text())
+    drops = sum(session["stop"]["drops_by_reason"].values())
+    assert sum(s["slot_results"] for s in segments) == len(records) + drops
+
+
+def test_camera_that_never_comes_back_ends_the_session(tmp_path) -> None:
+    lost = ["sim.rs.faults.disconnect_after_frames=20", "capture.device_timeout_s=1.5"]
+    with rig_daemon(tmp_path, *lost) as (socket, _, _):
+        result = run_rig(
+            "session",
+            "start",
+            "--scene",
+            "gone",
+            "--duration",
+            "30",
+            "--wait",
+            "--socket",
+            str(socket),
+            timeout=120,
+        )
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "device lost: rs camera lost" in result.stdout
+    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    assert len(_pairs(str(session_dir))) > 5
+    assert run_rig("session", "verify", str(session_dir)).returncode == 0

@@ -163,3 +163,24 @@ def test_round_robin_has_one_slot_per_frame() -> None:
         (5, 2),
         (6, 0),
     ]
+
+
+def test_finish_accounts_only_for_edges_that_fired() -> None:
+    p = pairer()
+    for f in range(3):
+        p.add_frame("rs", rs_frame(f))
+        p.add_frame("gs", gs_frame(f, 0))
+    p.add_frame("gs", gs_frame(0, 1))
+    p.add_frame("gs", gs_frame(1, 1))
+    # STOP between frame 2's RS edge and its second GS edge (offset 8 ms).
+    stop_us = (START + 2 * PERIOD) / 10 + 5_000.0
+    results = p.finish(stop_us)
+    assert sorted((r.frame_index, r.slot) for r in results) == [
+        (0, 0),
+        (0, 1),
+        (1, 0),
+        (1, 1),
+        (2, 0),
+    ]  # frame 2 slot 1 never fired: not a drop
+    assert all(isinstance(r, Pair) for r in results)
+    assert p.triggers_finalised == 3
