@@ -79,11 +79,18 @@ def timing(i: int) -> PairTiming:
     )
 
 
-def recorder_pairs_per_s(root: Path, raw: bool, seconds: float) -> tuple[float, float]:
+def recorder_pairs_per_s(
+    root: Path, raw: bool, seconds: float, compress_pairs: bool = False
+) -> tuple[float, float]:
     """Pairs/s and MB/s through SessionRecorder.submit (all fsyncs and manifest commits)."""
     frames = frame_set(raw)
     rec = SessionRecorder.create(
-        root, scene="bench", calibration_id="bench", software_version="bench", raw=raw
+        root,
+        scene="bench",
+        calibration_id="bench",
+        software_version="bench",
+        raw=raw,
+        compress_pairs=compress_pairs,
     )
     started = time.perf_counter()
     n_pairs = 0
@@ -192,6 +199,8 @@ def main() -> None:
         dataset, dataset_mb = recorder_pairs_per_s(root, raw=False, seconds=args.seconds)
         figures.append(("recorder_pairs_per_s_dataset", dataset, "pairs/s"))
         figures.append(("recorder_mb_per_s_dataset", dataset_mb, "MB/s"))
+        deflate, _ = recorder_pairs_per_s(root, False, args.seconds, compress_pairs=True)
+        figures.append(("recorder_pairs_per_s_dataset_deflate", deflate, "pairs/s"))
         raw, raw_mb = recorder_pairs_per_s(root, raw=True, seconds=args.seconds)
         figures.append(("recorder_pairs_per_s_raw", raw, "pairs/s"))
         figures.append(("recorder_mb_per_s_raw", raw_mb, "MB/s"))

@@ -55,7 +55,7 @@ ORPHANS_DIR = "orphans"
 RESERVE_FILE = "space.reserve"
 TMP_SUFFIX = ".tmp"
 IMAGE_EXT = "tif"
-PAIR_DEFLATE_LEVEL = 1  # output pairs: deflate + predictor (0005: ~25 % smaller, ~7 ms/pair)
+COMPRESSED_PAIR_DEFLATE_LEVEL = 1  # compress_pairs=True: deflate + predictor (0005: -27 %)
 RAW_DEFLATE_LEVEL = None  # raw frames: uncompressed (0005: deflate cannot keep 60 pairs/s)
 RESERVE_BYTES = 256 * 1024  # freed on disk full so the stop record can still be written
 FILE_ROLES = ("rs", "gs", "raw_rs", "raw_gs")
@@ -416,6 +416,9 @@ class SessionRecorder:
         self.session_dir = session_dir
         self.session_id: str = record["session_id"]
         self.raw: bool = record["raw"]
+        self._pair_deflate_level = (
+            COMPRESSED_PAIR_DEFLATE_LEVEL if record["compress_pairs"] else None
+        )
         self._record = record
         self._lock_fd = lock_fd
         self._db = _open_manifest(session_dir / MANIFEST_FILE)
@@ -458,6 +461,7 @@ class SessionRecorder:
         calibration: Mapping[str, Any] | None = None,
         plan: Mapping[str, Any] | None = None,
         raw: bool = False,
+        compress_pairs: bool = False,
         writer_threads: int = 4,
         queue_depth: int = 8,
     ) -> SessionRecorder:
@@ -476,10 +480,13 @@ class SessionRecorder:
             "calibration": _check_json(calibration, "calibration"),
             "plan": _check_json(plan, "plan"),
             "raw": bool(raw),
+            "compress_pairs": bool(compress_pairs),
             "files": {
                 "container": "TIFF (baseline, one strip, 8-bit, RGB or BlackIsZero)",
                 "metadata": "ImageDescription tag: the pair record as JSON plus image_role",
-                "pairs_compression": "deflate level 1 with horizontal predictor",
+                "pairs_compression": (
+                    "deflate level 1 with horizontal predictor" if compress_pairs else "none"
+                ),
                 "raw_compression": "none",
                 "checksum": "crc32 (zlib) of the whole file",
             },
@@ -565,8 +572,8 @@ class SessionRecorder:
             index = self._next_index
             stem = f"{index:06d}"
             images = [
-                ("rs", f"{PAIRS_DIR}/{stem}_rs.{IMAGE_EXT}", rs, PAIR_DEFLATE_LEVEL),
-                ("gs", f"{PAIRS_DIR}/{stem}_gs.{IMAGE_EXT}", gs, PAIR_DEFLATE_LEVEL),
+                ("rs", f"{PAIRS_DIR}/{stem}_rs.{IMAGE_EXT}", rs, self._pair_deflate_level),
+                ("gs", f"{PAIRS_DIR}/{stem}_gs.{IMAGE_EXT}", gs, self._pair_deflate_level),
             ]
             for role, image in zip(("raw_rs", "raw_gs"), raws, strict=False):
                 rel_path = f"{RAW_DIR}/{stem}_{role[4:]}.{IMAGE_EXT}"

@@ -58,6 +58,7 @@ class CaptureSection:
     output_size: int = 300  # square output, pixels
     crop: tuple[float, ...] = ()  # (x, y, width, height) in undistorted RS pixels; () = centred
     raw: bool = False  # also keep the raw full-size frames
+    compress_pairs: bool = False  # deflate the output pairs: 27 % smaller, ~3x slower writes
     pair_timeout_ms: float = 500.0  # a trigger whose frames have not arrived by then is a drop
     device_timeout_s: float = 10.0  # a lost device that stays lost this long ends the session
 

@@ -92,6 +92,7 @@ class SessionRun:
                 "anchors": [to_dict(a) for a in self.plan.anchors],
             },
             raw=request.raw,
+            compress_pairs=config.capture.compress_pairs,
         )
         self.session_id = self.recorder.session_id
         self.session_dir = self.recorder.session_dir
