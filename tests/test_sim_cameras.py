@@ -209,3 +209,17 @@ def test_faults_config_rejects_unknown_keys() -> None:
     with pytest.raises(ValueError, match="unknown key sim.gs.faults.drop_rat"):
         SimRigConfig.from_dict({"gs": {"faults": {"drop_rat": 0.1}}})
     assert CameraFaults().drop_rate == 0.0
+
+
+def test_first_gs_frames_are_degraded_and_delayed_frames_keep_timestamps() -> None:
+    overrides = {"degraded_first_frames": 3, "faults": {"delay_rate": 1.0, "delay_ms": 40.0}}
+    with _rig(gs=overrides) as rig:
+        frames, _, _, _ = _run(rig, (50_000,), 1.0)
+        mcu = rig.mcu
+    gs = frames["gs"]
+    assert [f.bad for f in gs[:5]] == [True, True, True, False, False]
+    # Every frame was held back 40 ms, yet its timestamp still says when it was exposed.
+    truth = {t.sequence: t for t in rig.gs_camera.truth}
+    for frame in gs:
+        exposed_ns = mcu.host_ns_at(truth[frame.sequence].exposure_start_us)
+        assert abs(frame.host_time_ns - exposed_ns) <= 21_000
