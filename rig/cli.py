@@ -6,6 +6,7 @@ from __future__ import annotations
 import click
 
 from rig.cli_mcu import mcu
+from rig.cli_preview import preview
 from rig.cli_session import daemon, session, status
 from rig.cli_sim import sim
 
@@ -21,7 +22,7 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu):
+for command in (daemon, status, session, sim, mcu, preview):
     main.add_command(command)
 
 

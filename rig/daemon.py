@@ -32,6 +32,7 @@ from rig.cameras.base import (
 from rig.config import ConfigError
 from rig.control import ControlServer
 from rig.devices import Devices, open_devices
+from rig.preview import PreviewHub
 from rig.rig_config import RigConfig
 from rig.session import SessionRequest, SessionRun
 from rig.sync import SyncController
@@ -97,6 +98,7 @@ class _CameraReader:
             pairer = session.pairer if session is not None else None
             if pairer is not None:
                 pairer.add_frame(self.name, frame)
+            self.daemon.preview.offer_frame(self.name, frame)
 
 
 class RigDaemon:
@@ -112,6 +114,7 @@ class RigDaemon:
         self.fault_device_us: float | None = None
         self._lock = threading.Lock()
         self._mcu_reset_pending = False
+        self.preview = PreviewHub(self)
         self.devices: Devices = open_devices(config)
         try:
             self.rs_sensor = self.devices.rs_camera.open()
@@ -158,6 +161,8 @@ class RigDaemon:
             pairer.add_edge(
                 message.channel, message.frame_index, message.slot, message.device_time_ticks
             )
+        if isinstance(message, TriggerEdge):
+            self.preview.offer_edge(message)
 
     def _on_reset(self, reason: str) -> None:
         with self._lock:
@@ -204,6 +209,7 @@ class RigDaemon:
                 raise RuntimeError(f"the rig has a device fault: {self.fault}")
             session = SessionRun(self, request)
             self.session = session
+        self.preview.pause_alignment()  # an aligning preview hands the MCU over
         session.start()
         return session.summary()
 
@@ -276,6 +282,8 @@ class RigDaemon:
             return self.stop_session()
         if command == "sessions":
             return {"sessions": [s.__dict__ for s in list_sessions(self.config.data_root)]}
+        if command.startswith("preview_"):
+            return self.preview.handle(command, args)
         if command == "shutdown":
             threading.Thread(target=self.shutdown, daemon=True).start()
             return {}
@@ -310,6 +318,7 @@ class RigDaemon:
     def close(self) -> None:
         """Release every device."""
         self.closing.set()
+        self.preview.close()
         try:
             self.sync.close()
         finally:

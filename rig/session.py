@@ -297,6 +297,7 @@ class SessionRun:
         )
         raw = (pair.rs_frame.image, pair.gs_frame.image) if self.request.raw else (None, None)
         future = self.recorder.submit(timing, rs_out, gs_out, *raw)
+        self.daemon.preview.offer_pair(pair, timing.rs_trigger_index, row_out, (rs_out, gs_out))
         self.pairs_submitted += 1
         future.add_done_callback(self._on_committed)
 
