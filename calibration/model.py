@@ -75,6 +75,9 @@ class RigCalibration:
     timing: TimingCalibration
     software_version: str = ""
     residuals: dict = field(default_factory=dict)  # e.g. {"homography_rms_px": 0.12}
+    rig_name: str = ""  # the config's rig.name; "" = unknown
+    board: dict = field(default_factory=dict)  # the ChArUco board used (BoardSpec.as_dict)
+    sources: dict = field(default_factory=dict)  # ids of the calibrations combined into this
 
     @property
     def homography(self) -> np.ndarray:

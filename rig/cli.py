@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import click
 
+from rig.cli_calibrate import calibrate
 from rig.cli_mcu import mcu
 from rig.cli_preview import preview
 from rig.cli_session import daemon, session, status
@@ -24,6 +25,7 @@ def main() -> None:
 
 for command in (daemon, status, session, sim, mcu, preview):
     main.add_command(command)
+main.add_command(calibrate)
 
 
 if __name__ == "__main__":

@@ -195,28 +195,48 @@ def sim_truth(config_path: str | None, overrides: tuple[str, ...], as_json: bool
     "out_path",
     type=click.Path(dir_okay=False),
     default=None,
-    help="Calibration file to write; default: the config's rig.calibration path.",
+    help="Write the calibration to this file instead of the calibration store.",
 )
-@click.option("--force", is_flag=True, help="Replace an existing file at that path.")
+@click.option("--force", is_flag=True, help="With --out: replace an existing file.")
 def sim_calibration(
     config_path: str | None, overrides: tuple[str, ...], out_path: str | None, force: bool
 ) -> None:
-    """Write the calibration the simulator's truth implies (stands in for `rig calibrate`)."""
+    """Write the calibration the simulator's truth implies (stands in for `rig calibrate`).
+
+    Without --out it is saved in the calibration store (the directory of the config's
+    rig.calibration) and put in force when rig.calibration is the store's current.json.
+    """
+    import datetime
+    from dataclasses import replace
     from pathlib import Path
 
+    from calibration.store import CURRENT_NAME, CalibrationStore
     from rig import __version__
     from rig.sim.rig import SimRigConfig, truth_calibration
 
     config = load_config(config_path, overrides)
-    path = Path(out_path) if out_path else config.calibration_path
-    if path.exists():
-        if not force:
-            raise click.ClickException(f"{path} exists; pass --force to replace it")
-        path.unlink()
-    path.parent.mkdir(parents=True, exist_ok=True)
     calibration = truth_calibration(SimRigConfig.from_dict(config.sim), __version__)
-    calibration.save(path)
-    click.echo(f"calibration: {path} ({calibration.calibration_id})")
+    if out_path is not None:
+        path = Path(out_path)
+        if path.exists():
+            if not force:
+                raise click.ClickException(f"{path} exists; pass --force to replace it")
+            path.unlink()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        calibration.save(path)
+        click.echo(f"calibration: {path} ({calibration.calibration_id})")
+        return
+    target = config.calibration_path
+    if target.name != CURRENT_NAME:
+        raise click.ClickException(
+            f"rig.calibration is {target}, not a store's {CURRENT_NAME}: give --out FILE"
+        )
+    store = CalibrationStore(target.parent, target)
+    now = datetime.datetime.now(datetime.UTC)
+    calibration = replace(calibration, calibration_id=store.new_id("sim-truth", now))
+    path = store.save(calibration)
+    store.use(calibration.calibration_id)
+    click.echo(f"calibration: {path} ({calibration.calibration_id}, in force)")
 
 
 @sim.command("render")

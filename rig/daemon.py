@@ -13,6 +13,7 @@ import signal
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from rig.cameras.base import (
     CameraConfig,
     CameraError,
     DisconnectedError,
+    Frame,
     NoFramesError,
     SensorInfo,
     TriggerMode,
@@ -99,6 +101,8 @@ class _CameraReader:
             if pairer is not None:
                 pairer.add_frame(self.name, frame)
             self.daemon.preview.offer_frame(self.name, frame)
+            for tap in self.daemon.frame_taps:
+                tap(self.name, frame)
 
 
 class RigDaemon:
@@ -115,6 +119,8 @@ class RigDaemon:
         self._lock = threading.Lock()
         self._mcu_reset_pending = False
         self.preview = PreviewHub(self)
+        self.frame_taps: list[Callable[[str, Frame], None]] = []  # calibration runs
+        self.mcu_busy = ""  # what holds the MCU outside sessions ("timing calibration")
         self.devices: Devices = open_devices(config)
         try:
             self.rs_sensor = self.devices.rs_camera.open()
@@ -207,6 +213,8 @@ class RigDaemon:
                 )
             if self.fault:
                 raise RuntimeError(f"the rig has a device fault: {self.fault}")
+            if self.mcu_busy:
+                raise RuntimeError(f"the MCU is busy ({self.mcu_busy}); wait for it to finish")
             session = SessionRun(self, request)
             self.session = session
         self.preview.pause_alignment()  # an aligning preview hands the MCU over
@@ -227,6 +235,41 @@ class RigDaemon:
             if self.session is session:
                 self.session = None
             self.last_session = session.summary()
+
+    def calibrate_timing(self, pulse_us: float) -> dict[str, Any]:
+        """Run the LED timing sweep (no session may be recording); return the fit."""
+        from dataclasses import asdict
+
+        from rig.timing_run import FrameTap, run_led_sweep
+
+        with self._lock:
+            if self.session is not None or self.mcu_busy:
+                raise RuntimeError(
+                    f"the MCU is busy ({self.mcu_busy or 'a session is recording'}); "
+                    "stop that before timing calibration"
+                )
+            if self.fault:
+                raise RuntimeError(f"the rig has a device fault: {self.fault}")
+            self.mcu_busy = "timing calibration"
+        self.preview.pause_alignment()
+        tap = FrameTap()
+        self.frame_taps.append(tap)
+        try:
+            outcome = run_led_sweep(self, tap, pulse_us=pulse_us)
+        finally:
+            self.frame_taps.remove(tap)
+            self.mcu_busy = ""
+        return {
+            **asdict(outcome.result),
+            "pulse_us": pulse_us,
+            "rs_exposure_us": self.config.cameras.rs.exposure_us,
+            "verify_anchor_row": outcome.verify_anchor_row,
+            "verify_measured_row": outcome.verify_measured_row,
+            "rs_samples": outcome.rs_samples,
+            "gs_samples": outcome.gs_samples,
+            "rows_read_out": self.rs_sensor.rows_read_out,
+            "calibration_id": self.calibration.calibration_id,
+        }
 
     # -- status and control --------------------------------------------------------------
 
@@ -284,6 +327,8 @@ class RigDaemon:
             return {"sessions": [s.__dict__ for s in list_sessions(self.config.data_root)]}
         if command.startswith("preview_"):
             return self.preview.handle(command, args)
+        if command == "calibrate_timing":
+            return self.calibrate_timing(float(args.get("pulse_us", 200.0)))
         if command == "shutdown":
             threading.Thread(target=self.shutdown, daemon=True).start()
             return {}

@@ -67,7 +67,7 @@ def main() -> None:
     demo_dir = REPO / "data" / "demo"
     demo_dir.mkdir(parents=True, exist_ok=True)
     socket = demo_dir / "rig.sock"
-    print(_rig("sim", "calibration", "--config", str(CONFIG), "--force").stdout.strip())
+    print(_rig("sim", "calibration", "--config", str(CONFIG)).stdout.strip())
     daemon = subprocess.Popen(
         [*RIG, "daemon", "--config", str(CONFIG), "--socket", str(socket)],
         stdout=subprocess.PIPE,

@@ -910,7 +910,7 @@ class AlignmentRun:
     def _may_arm(self) -> bool:
         daemon = self._daemon
         with self._lock:
-            if daemon.session is not None or self._stop.is_set():
+            if daemon.session is not None or daemon.mcu_busy or self._stop.is_set():
                 return False
             if daemon.fault and not daemon.recover_fault():
                 return False
@@ -947,7 +947,9 @@ class AlignmentRun:
         )
         self._pairer = pairer
         try:
-            while not (self._stop.is_set() or daemon.session is not None or daemon.fault):
+            while not (
+                self._stop.is_set() or daemon.session is not None or daemon.mcu_busy or daemon.fault
+            ):
                 now_us = sync.device_us_at(time.monotonic_ns())
                 if now_us is not None:
                     self._consume(pairer.poll(now_us))

@@ -6,6 +6,7 @@ from any working directory. ``--set key=value`` overrides apply before validatio
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,7 +77,8 @@ class RigConfig:
     def path(self, value: str) -> Path:
         """Resolve a path from the file against its directory."""
         path = Path(value).expanduser()
-        return (path if path.is_absolute() else Path(self.base_dir) / path).resolve()
+        joined = path if path.is_absolute() else Path(self.base_dir) / path
+        return Path(os.path.normpath(joined))  # no symlink resolution: current.json stays a link
 
     @property
     def data_root(self) -> Path:

@@ -60,18 +60,26 @@ def pty_pair() -> tuple[int, str]:
 
 
 @contextmanager
-def rig_daemon(tmp_path: Path, *overrides: str, config: str = "configs/sim.toml"):
+def rig_daemon(
+    tmp_path: Path,
+    *overrides: str,
+    config: str = "configs/sim.toml",
+    calibration_overrides: tuple[str, ...] | None = None,
+):
     """Run `rig daemon` on the simulated rig with its own data root, calibration, socket.
 
-    Yields ``(socket_path, data_root, process)``; the daemon is asked to shut down (and
-    killed if it does not) on exit.
+    The calibration is the simulator's truth under ``calibration_overrides`` (default: the
+    same overrides as the daemon's). Yields ``(socket_path, data_root, process)``; the
+    daemon is asked to shut down (and killed if it does not) on exit.
     """
     sets = [item for o in overrides for item in ("--set", o)]
     calibration = tmp_path / "calibration.json"
     data_root = tmp_path / "sessions"
     socket_path = tmp_path / "rig.sock"
+    cal_overrides = overrides if calibration_overrides is None else calibration_overrides
+    cal_sets = [item for o in cal_overrides for item in ("--set", o)]
     made = run_rig(
-        "sim", "calibration", "--config", str(REPO / config), *sets, "--out", str(calibration)
+        "sim", "calibration", "--config", str(REPO / config), *cal_sets, "--out", str(calibration)
     )
     assert made.returncode == 0, made.stderr
     sets += ["--set", f'rig.data_root="{data_root}"', "--set", f'rig.calibration="{calibration}"']

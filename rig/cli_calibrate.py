@@ -1,0 +1,735 @@
+"""``rig calibrate``: intrinsics and the GS->RS homography from ChArUco images, and the store.
+
+Calibrations are versioned files in the store (the directory of the config's
+``rig.calibration``, or ``--store DIR``); see :mod:`calibration.store` and
+docs/calibration.md. Every command takes ``--json`` to print one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+
+from rig.cli_sim import CONFIG_OPTION, SET_OPTION, load_config
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+STORE_OPTION = click.option(
+    "--store",
+    "store_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Calibration store directory (default: the directory of the config's rig.calibration).",
+)
+JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+
+
+def _board_options(command):
+    """The ChArUco board options shared by intrinsics and homography."""
+    options = [
+        click.option(
+            "--board",
+            "board_file",
+            type=click.Path(dir_okay=False),
+            default=None,
+            help="Board file (JSON/TOML: squares, square_mm, marker_mm, dictionary); "
+            "replaces the --board-* options.",
+        ),
+        click.option(
+            "--board-squares", default="11x8", show_default=True, help="Squares, COLUMNSxROWS."
+        ),
+        click.option(
+            "--square-mm", type=float, default=20.0, show_default=True, help="Square side, mm."
+        ),
+        click.option(
+            "--marker-mm", type=float, default=15.0, show_default=True, help="Marker side, mm."
+        ),
+        click.option(
+            "--dictionary", default="DICT_5X5_250", show_default=True, help="ArUco dictionary."
+        ),
+        click.option(
+            "--legacy-pattern",
+            is_flag=True,
+            help="Board made by OpenCV < 4.6 or calib.io (matters for an even row count).",
+        ),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+class _Context:
+    """The config, the store and the calibration in force, for one command."""
+
+    def __init__(self, config_path: str | None, overrides: tuple[str, ...], store_dir: str | None):
+        from calibration.store import CalibrationStore
+
+        self.config = load_config(config_path, overrides)
+        root = Path(store_dir) if store_dir else self.config.calibration_path.parent
+        in_force = self.config.calibration_path if config_path or not store_dir else None
+        self.store = CalibrationStore(root, in_force)
+
+    def in_force(self):
+        """The rig calibration in force, or None."""
+        return _guard(self.store.in_force)
+
+
+def _guard(function, *args, **kwargs):
+    """Call ``function``; the calibration package's errors become ClickExceptions."""
+    from calibration.charuco import CalibrationInputError
+    from rig.config import ConfigError
+
+    try:
+        return function(*args, **kwargs)
+    except (CalibrationInputError, ConfigError, FileExistsError) as error:
+        raise click.ClickException(str(error)) from None
+
+
+def _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern):
+    from calibration.charuco import BoardSpec, parse_squares
+
+    if board_file:
+        return _guard(BoardSpec.from_file, board_file)
+    columns, rows = _guard(parse_squares, board_squares)
+    return _guard(BoardSpec, columns, rows, square_mm, marker_mm, dictionary, legacy_pattern)
+
+
+def image_files(directory: str | Path) -> list[Path]:
+    """The image files of ``directory`` sorted by name; ClickException if there are none."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise click.ClickException(f"image folder {directory} does not exist")
+    files = sorted(p for p in directory.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise click.ClickException(
+            f"no images ({', '.join(IMAGE_SUFFIXES)}) in {directory}: point --images at the "
+            "folder of board views"
+        )
+    return files
+
+
+def read_image(path: Path):
+    """An 8-bit grey image; ClickException if it cannot be read."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise click.ClickException(f"cannot read image {path}")
+    return image
+
+
+def paired_files(rs_dir: str, gs_dir: str) -> list[tuple[str, Path, Path]]:
+    """(name, RS file, GS file) for file names present in both folders; all must pair."""
+    rs_files = {p.name: p for p in image_files(rs_dir)}
+    gs_files = {p.name: p for p in image_files(gs_dir)}
+    only_rs = sorted(set(rs_files) - set(gs_files))
+    only_gs = sorted(set(gs_files) - set(rs_files))
+    if only_rs or only_gs:
+        parts = [
+            f"{len(names)} in {folder} without a same-named image in {other} "
+            f"({', '.join(names[:4])}{' ...' if len(names) > 4 else ''})"
+            for names, folder, other in ((only_rs, rs_dir, gs_dir), (only_gs, gs_dir, rs_dir))
+            if names
+        ]
+        raise click.ClickException(
+            "RS and GS images do not pair: "
+            + "; ".join(parts)
+            + ". Name the two images of each board pose the same in both folders"
+        )
+    return [(name, rs_files[name], gs_files[name]) for name in sorted(rs_files)]
+
+
+def _progress(total: int, description: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=description, unit="view", disable=None, leave=False)
+
+
+@click.group()
+def calibrate() -> None:
+    """Calibrate the rig from images of a still ChArUco board, and manage calibrations.
+
+    First the intrinsics of each camera (rig calibrate intrinsics --camera rs / gs), then
+    the GS->RS homography (rig calibrate homography), which combines them with the timing
+    of the calibration in force into a new rig calibration; rig calibrate use ID puts it
+    in force. See docs/calibration.md.
+    """
+
+
+@calibrate.command("intrinsics")
+@click.option("--camera", type=click.Choice(["rs", "gs"]), required=True, help="Which camera.")
+@click.option(
+    "--images", "images_dir", type=click.Path(file_okay=False), required=True, help="View folder."
+)
+@_board_options
+@click.option(
+    "--serial", default=None, help="Camera serial (default: from the calibration in force)."
+)
+@click.option("--sensor-mode", default=None, help="Sensor mode name (default: as in force).")
+@click.option("--min-views", type=click.IntRange(3), default=8, show_default=True)
+@click.option(
+    "--max-blur-px", type=float, default=1.6, show_default=True, help="Edge spread limit."
+)
+@click.option(
+    "--free-k3", is_flag=True, help="Also fit k3 (wide-angle lenses); fixed at 0 otherwise."
+)
+@click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Report directory (default: STORE/reports/ID).",
+)
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def intrinsics_command(
+    camera, images_dir, board_file, board_squares, square_mm, marker_mm, dictionary,
+    legacy_pattern, serial, sensor_mode, min_views, max_blur_px, free_k3, report_dir,
+    config_path, overrides, store_dir, as_json,
+) -> None:  # fmt: skip
+    """Fit one camera's pinhole + radial-tangential model from board views in a folder.
+
+    Rejects blurred, moving-board and duplicate views, reports the per-view reprojection
+    error and the board poses still missing, and stores a new intrinsics calibration.
+    """
+    from calibration.intrinsics import ScreeningLimits, calibrate_intrinsics
+    from calibration.report import write_intrinsics_report
+    from calibration.store import IntrinsicsCalibration, utc_now
+    from rig import __version__
+
+    context = _Context(config_path, overrides, store_dir)
+    board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    files = image_files(images_dir)
+    views = [(p.name, read_image(p)) for p in files]
+    height, width = views[0][1].shape
+    default_serial, default_mode = _camera_defaults(context, camera, width, height)
+    limits = ScreeningLimits(min_views=min_views, max_blur_px=max_blur_px)
+    with _progress(len(views), f"detecting {camera.upper()}") as bar:
+        result = _guard(
+            calibrate_intrinsics,
+            views,
+            board,
+            camera,
+            limits=limits,
+            fix_k3=not free_k3,
+            serial=default_serial if serial is None else serial,
+            sensor_mode=default_mode if sensor_mode is None else sensor_mode,
+            where=str(images_dir),
+            progress=bar.update,
+        )
+    now = utc_now()
+    record = IntrinsicsCalibration(
+        calibration_id=context.store.new_id(f"{camera}-intrinsics", now),
+        created_utc=now.isoformat(timespec="milliseconds"),
+        camera=camera,
+        intrinsics=result.intrinsics,
+        board=board.as_dict(),
+        residuals=result.summary(),
+        rig_name=context.config.rig.name,
+        software_version=__version__,
+    )
+    path = _guard(context.store.save, record)
+    report = write_intrinsics_report(
+        Path(report_dir) if report_dir else context.store.report_dir(record.calibration_id),
+        result,
+        dict(views),
+        record.calibration_id,
+        board.describe(),
+    )
+    summary = result.summary()
+    if as_json:
+        output = {
+            "calibration_id": record.calibration_id,
+            "path": str(path),
+            "report": str(report),
+            "intrinsics": record.as_dict()["intrinsics"],
+            **summary,
+        }
+        click.echo(json.dumps(output))
+        return
+    intr = result.intrinsics
+    click.echo(f"calibration: {record.calibration_id} ({path})")
+    click.echo(
+        f"{camera.upper()}: fx {intr.fx_px:.2f} fy {intr.fy_px:.2f} cx {intr.cx_px:.2f} "
+        f"cy {intr.cy_px:.2f} px, dist " + ", ".join(f"{v:.5f}" for v in intr.dist)
+    )
+    click.echo(
+        f"reprojection: {summary['rms_px']} px RMS, max {summary['max_px']} px, "
+        f"{result.n_views} of {len(result.views)} views"
+    )
+    _echo_rejected((v.name, v.rejected) for v in result.views)
+    for hint in result.missing_poses:
+        click.echo(f"missing: {hint}")
+    click.echo(f"report: {report}")
+
+
+def _camera_defaults(context: _Context, camera: str, width: int, height: int) -> tuple[str, str]:
+    """Serial and sensor mode for new intrinsics: as in force if the size matches."""
+    in_force = context.in_force()
+    if in_force is not None:
+        intr = getattr(in_force, camera)
+        if (intr.width_px, intr.height_px) == (width, height):
+            return intr.serial, intr.sensor_mode
+    sensor = getattr(context.config.cameras, camera).sensor
+    return "", f"{sensor} {width}x{height}".strip()
+
+
+def _echo_rejected(items) -> None:
+    for name, reason in items:
+        if reason:
+            click.echo(f"rejected {name}: {reason}")
+
+
+@calibrate.command("homography")
+@click.option(
+    "--rs", "rs_dir", type=click.Path(file_okay=False), required=True, help="Folder of RS images."
+)
+@click.option(
+    "--gs",
+    "gs_dir",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Folder of GS images, named like their RS pairs.",
+)
+@_board_options
+@click.option("--rs-intrinsics", default=None, help="RS intrinsics id (default: the newest).")
+@click.option("--gs-intrinsics", default=None, help="GS intrinsics id (default: the newest).")
+@click.option(
+    "--ransac-px",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="RANSAC inlier threshold, undistorted RS pixels.",
+)
+@click.option("--min-views", type=click.IntRange(1), default=3, show_default=True)
+@click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Report directory (default: STORE/reports/ID).",
+)
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def homography_command(
+    rs_dir, gs_dir, board_file, board_squares, square_mm, marker_mm, dictionary,
+    legacy_pattern, rs_intrinsics, gs_intrinsics, ransac_px, min_views, report_dir,
+    config_path, overrides, store_dir, as_json,
+) -> None:  # fmt: skip
+    """Fit the GS->RS homography from same-named RS/GS image pairs of a still board.
+
+    The GS view is mirrored by the beam splitter and is flipped for marker detection.
+    Corners are undistorted with the newest intrinsics of each camera (or --rs-intrinsics /
+    --gs-intrinsics); the result, with the timing of the calibration in force, is stored
+    as a new rig calibration. Views at two board distances measure the parallax left by
+    the camera position.
+    """
+    from calibration.homography import HomographyLimits, calibrate_homography
+    from calibration.report import write_homography_report
+    from calibration.store import utc_now
+
+    context = _Context(config_path, overrides, store_dir)
+    in_force = context.in_force()
+    if in_force is None:
+        raise click.ClickException(
+            f"no calibration in force at {context.store.in_force_path} to take the timing "
+            "from: create one (rig sim calibration on the simulator) or set rig.calibration"
+        )
+    board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    files = paired_files(rs_dir, gs_dir)
+    pairs = [(name, read_image(rs), read_image(gs)) for name, rs, gs in files]
+    rs_record = _intrinsics_for(context, "rs", rs_intrinsics, in_force.rs)
+    gs_record = _intrinsics_for(context, "gs", gs_intrinsics, in_force.gs)
+    limits = HomographyLimits(ransac_px=ransac_px, min_pairs=min_views)
+    with _progress(len(pairs), "detecting pairs") as bar:
+        result = _guard(
+            calibrate_homography,
+            pairs,
+            board,
+            rs_record.intrinsics if rs_record else None,
+            gs_record.intrinsics if gs_record else None,
+            limits=limits,
+            where=f"{rs_dir} and {gs_dir}",
+            progress=bar.update,
+        )
+    now = utc_now()
+    calibration = _rig_calibration(
+        context, in_force, result, board, rs_record, gs_record, pairs[0][1].shape, now
+    )
+    path = _guard(context.store.save, calibration)
+    report = write_homography_report(
+        Path(report_dir) if report_dir else context.store.report_dir(calibration.calibration_id),
+        result,
+        {name: (rs, gs) for name, rs, gs in pairs},
+        calibration.calibration_id,
+        board.describe(),
+        (rs_record.intrinsics if rs_record else None, gs_record.intrinsics if gs_record else None),
+    )
+    summary = result.summary()
+    if as_json:
+        output = {
+            "calibration_id": calibration.calibration_id,
+            "path": str(path),
+            "report": str(report),
+            "sources": calibration.sources,
+            **summary,
+        }
+        click.echo(json.dumps(output))
+        return
+    click.echo(f"calibration: {calibration.calibration_id} ({path})")
+    click.echo("homography GS->RS:")
+    for row in result.homography_gs_to_rs:
+        click.echo("  " + "  ".join(f"{v: .6g}" for v in row))
+    click.echo(
+        f"residual: {summary['rms_px']} px RMS, max {summary['max_px']} px, "
+        f"RANSAC inliers {100 * result.inlier_share:.1f} %, {result.n_views} of "
+        f"{len(result.pairs)} pairs"
+    )
+    for group in result.distance_groups:
+        click.echo(
+            f"at {group.distance_mm / 1000:.2f} m ({group.n_views} pairs): residual "
+            f"{group.rms_px:.3f} px RMS, parallax {group.parallax_px:.2f} px"
+        )
+    _echo_rejected((p.name, p.rejected) for p in result.pairs)
+    for hint in result.hints:
+        click.echo(f"note: {hint}")
+    click.echo(f"report: {report}")
+    click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
+
+
+def _intrinsics_for(context: _Context, camera: str, calibration_id: str | None, expected):
+    """The intrinsics record to undistort ``camera`` with (None: none in the store)."""
+    from calibration.store import IntrinsicsCalibration, check_same_camera
+
+    store = context.store
+    if calibration_id is None:
+        record = _guard(store.newest_intrinsics, camera)
+        if record is None:
+            return None
+    else:
+        record = _guard(store.load, calibration_id)
+        if not isinstance(record, IntrinsicsCalibration) or record.camera != camera:
+            raise click.ClickException(
+                f"{calibration_id} is not a {camera.upper()} intrinsics calibration "
+                "(see rig calibrate list)"
+            )
+    _guard(
+        check_same_camera,
+        expected,
+        record.intrinsics,
+        f"{camera.upper()} intrinsics {record.calibration_id}",
+    )
+    return record
+
+
+def _rig_calibration(context, in_force, result, board, rs_record, gs_record, shape, now):
+    """The new rig calibration: intrinsics + homography + the timing in force."""
+    from calibration.model import CameraIntrinsics, RigCalibration
+    from rig import __version__
+
+    height, width = shape
+
+    def camera(record, force: CameraIntrinsics) -> CameraIntrinsics:
+        if record is not None:
+            return record.intrinsics
+        # No intrinsics: the homography was fitted on raw pixels; no distortion to undo.
+        focal = float(max(width, height))
+        return CameraIntrinsics(
+            width, height, focal, focal, (width - 1) / 2, (height - 1) / 2,
+            serial=force.serial, sensor_mode=force.sensor_mode,
+        )  # fmt: skip
+
+    summary = result.summary()
+    return RigCalibration(
+        calibration_id=context.store.new_id("rig", now),
+        created_utc=now.isoformat(timespec="milliseconds"),
+        method="charuco homography (RANSAC)",
+        rs=camera(rs_record, in_force.rs),
+        gs=camera(gs_record, in_force.gs),
+        homography_gs_to_rs=tuple(
+            tuple(float(v) for v in row) for row in summary.pop("homography_gs_to_rs")
+        ),
+        timing=in_force.timing,
+        software_version=__version__,
+        residuals={
+            "homography_rms_px": summary["rms_px"],
+            "homography_max_px": summary["max_px"],
+            **{k: v for k, v in summary.items() if k not in ("rms_px", "max_px", "pairs")},
+        },
+        rig_name=context.config.rig.name,
+        board=board.as_dict(),
+        sources={
+            "rs_intrinsics": rs_record.calibration_id if rs_record else None,
+            "gs_intrinsics": gs_record.calibration_id if gs_record else None,
+            "timing": in_force.calibration_id,
+        },
+    )
+
+
+@calibrate.command("timing")
+@click.option(
+    "--live",
+    is_flag=True,
+    help="Run the LED sweep on the rig through the running daemon (required).",
+)
+@click.option(
+    "--pulse-us",
+    type=click.FloatRange(1.0),
+    default=200.0,
+    show_default=True,
+    help="LED pulse width; long enough to see, shorter than the exposures.",
+)
+@click.option(
+    "--use",
+    "put_in_force",
+    is_flag=True,
+    help="Put the new calibration in force (restart the daemon to load it).",
+)
+@click.option(
+    "--socket",
+    "socket_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Control socket of the daemon (as for rig status).",
+)
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def timing_command(
+    live, pulse_us, put_in_force, socket_path, config_path, overrides, store_dir, as_json
+) -> None:
+    """Fit line time, RS and GS latency and the GS exposure with the MCU's LED, then verify.
+
+    The daemon sweeps an LED pulse over the RS readout and the GS exposure window
+    (domain.md section 5), fits, and checks that a pulse fired at the GS mid-exposure of
+    a commanded anchor lights the anchor row. The result is saved as a new calibration:
+    the one the daemon runs with, with its timing replaced.
+    """
+    import datetime
+    from dataclasses import replace
+
+    from calibration.model import TimingCalibration
+    from calibration.store import StoreError
+    from calibration.timing_report import write_timing_report
+    from rig.cli_session import _call
+
+    if not live:
+        raise click.UsageError(
+            "timing calibration needs the rig: pass --live (the LED sweep runs in the daemon)"
+        )
+    context = _Context(config_path, overrides, store_dir)
+    click.echo("running the LED sweep in the daemon (about 20 s)...", err=True)
+    fit = _call(socket_path, "calibrate_timing", timeout_s=300.0, pulse_us=pulse_us)
+    base_id = fit["calibration_id"]
+    try:
+        base = context.store.load(base_id)
+    except StoreError:  # the daemon's calibration is not in this store: use the one in force
+        base = context.in_force()
+    if base is None:
+        raise click.ClickException(
+            f"the daemon runs calibration {base_id}, which is not in {context.store.root}; "
+            "give --store with the store it came from"
+        )
+    now = datetime.datetime.now(datetime.UTC)
+    timing = TimingCalibration(
+        line_time_us=fit["line_time_us"],
+        rs_latency_us=fit["rs_latency_us"],
+        gs_latency_us=fit["gs_latency_us"],
+        rows_read_out=fit["rows_read_out"],
+        line_time_uncertainty_us=fit["line_time_uncertainty_us"],
+        rs_latency_uncertainty_us=fit["rs_latency_uncertainty_us"],
+        gs_latency_uncertainty_us=fit["gs_latency_uncertainty_us"],
+    )
+    verify_error = fit["verify_measured_row"] - fit["verify_anchor_row"]
+    calibration = replace(
+        base,
+        calibration_id=context.store.new_id("timing", now),
+        created_utc=now.isoformat(timespec="seconds"),
+        method=f"{base.method}; timing: LED sweep",
+        timing=timing,
+        residuals={
+            **base.residuals,
+            "timing_rs_residual_rows": fit["rs_residual_rms_rows"],
+            "timing_gs_exposure_us": fit["gs_exposure_us"],
+            "timing_verify_error_rows": verify_error,
+        },
+    )
+    path = _guard(context.store.save, calibration)
+    report = write_timing_report(
+        context.store.report_dir(calibration.calibration_id), fit, calibration.calibration_id
+    )
+    if put_in_force:
+        _guard(context.store.use, calibration.calibration_id, base)
+    result = {
+        "calibration_id": calibration.calibration_id,
+        "path": str(path),
+        "report": str(report),
+        "in_force": put_in_force,
+        **{
+            key: fit[key]
+            for key in (
+                "line_time_us",
+                "line_time_uncertainty_us",
+                "rs_latency_us",
+                "rs_latency_uncertainty_us",
+                "gs_latency_us",
+                "gs_latency_uncertainty_us",
+                "gs_exposure_us",
+                "gs_exposure_uncertainty_us",
+                "verify_anchor_row",
+                "verify_measured_row",
+            )
+        },
+        "verify_error_rows": verify_error,
+        "rs_samples": len(fit["rs_samples"]),
+        "gs_samples": len(fit["gs_samples"]),
+    }
+    if as_json:
+        click.echo(json.dumps(result))
+        return
+    click.echo(f"line time   {fit['line_time_us']:.4f} +- {fit['line_time_uncertainty_us']:.4f} us")
+    click.echo(
+        f"RS latency  {fit['rs_latency_us']:.2f} +- {fit['rs_latency_uncertainty_us']:.2f} us"
+    )
+    click.echo(
+        f"GS latency  {fit['gs_latency_us']:.2f} +- {fit['gs_latency_uncertainty_us']:.2f} us"
+    )
+    click.echo(f"GS exposure {fit['gs_exposure_us']:.1f} us (actually used)")
+    click.echo(
+        f"verify      anchor row {fit['verify_anchor_row']:.2f}, LED lit row "
+        f"{fit['verify_measured_row']:.2f} ({verify_error:+.3f} rows)"
+    )
+    click.echo(f"saved {calibration.calibration_id}: {path}")
+    click.echo(f"report: {report}")
+    if not put_in_force:
+        click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
+
+
+@calibrate.command("show")
+@click.argument("calibration_id", required=False)
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def show_command(calibration_id, config_path, overrides, store_dir, as_json) -> None:
+    """Show a calibration (default: the one in force)."""
+    context = _Context(config_path, overrides, store_dir)
+    if calibration_id is None:
+        calibration = context.in_force()
+        if calibration is None:
+            raise click.ClickException(
+                f"no calibration in force ({context.store.in_force_path} does not exist); "
+                "see rig calibrate list and rig calibrate use ID"
+            )
+    else:
+        calibration = _guard(context.store.load, calibration_id)
+    data = calibration.as_dict()
+    if as_json:
+        click.echo(json.dumps(data))
+        return
+    _echo_tree(data, 0)
+
+
+def _echo_tree(data: Any, depth: int) -> None:
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            click.echo(f"{'  ' * depth}{key}:")
+            _echo_tree(value, depth + 1)
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            click.echo(f"{'  ' * depth}{key}: {len(value)} entries (--json for all)")
+        else:
+            click.echo(f"{'  ' * depth}{key}: {value}")
+
+
+@calibrate.command("list")
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def list_command(config_path, overrides, store_dir, as_json) -> None:
+    """List the calibrations in the store, oldest first; * marks the one in force."""
+    context = _Context(config_path, overrides, store_dir)
+    entries = context.store.entries()
+    if as_json:
+        click.echo(
+            json.dumps(
+                {
+                    "store": str(context.store.root),
+                    "in_force": context.store.in_force_id(),
+                    "calibrations": [e.as_dict() for e in entries],
+                }
+            )
+        )
+        return
+    if not entries:
+        click.echo(f"no calibrations in {context.store.root}")
+        return
+    for entry in entries:
+        mark = "*" if entry.in_force else " "
+        click.echo(f"{mark} {entry.calibration_id:36s} {entry.created_utc:29s} {entry.summary}")
+
+
+@calibrate.command("use")
+@click.argument("calibration_id")
+@click.option(
+    "--new-cameras",
+    is_flag=True,
+    help="Accept other camera serials than the calibration in force (cameras replaced).",
+)
+@CONFIG_OPTION
+@SET_OPTION
+@STORE_OPTION
+@JSON_OPTION
+def use_command(calibration_id, new_cameras, config_path, overrides, store_dir, as_json) -> None:
+    """Put a rig calibration in force: point the store's current.json at it.
+
+    Refused if it was made for other cameras or another sensor mode than the calibration
+    in force and the config's [cameras] (pass --new-cameras after replacing a camera).
+    """
+    from calibration.model import RigCalibration
+
+    context = _Context(config_path, overrides, store_dir)
+    calibration = _guard(context.store.load, calibration_id)
+    cams = context.config.cameras
+    for name, intr, section in (
+        ("RS", getattr(calibration, "rs", None), cams.rs),
+        ("GS", getattr(calibration, "gs", None), cams.gs),
+    ):
+        if isinstance(calibration, RigCalibration) and (intr.width_px, intr.height_px) != (
+            section.width,
+            section.height,
+        ):
+            raise click.ClickException(
+                f"{calibration_id} is for {intr.width_px}x{intr.height_px} {name} images but the "
+                f"config's cameras.{name.lower()} is {section.width}x{section.height}: "
+                "calibrate that sensor mode, or fix the config"
+            )
+    in_force = None if new_cameras else context.in_force()
+    _guard(context.store.use, calibration_id, in_force)
+    link = context.store.current_link
+    effective = context.config.calibration_path.resolve() == link.resolve()
+    if as_json:
+        click.echo(
+            json.dumps(
+                {
+                    "calibration_id": calibration_id,
+                    "current": str(link),
+                    "daemon_loads_it": effective,
+                }
+            )
+        )
+        return
+    click.echo(f"in force: {calibration_id} ({link})")
+    if not effective:
+        click.echo(
+            f"note: the daemon loads rig.calibration = {context.config.calibration_path}; set it "
+            f"to {link} for rig calibrate use to take effect"
+        )
