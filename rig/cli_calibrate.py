@@ -25,6 +25,44 @@ STORE_OPTION = click.option(
     help="Calibration store directory (default: the directory of the config's rig.calibration).",
 )
 JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+LIVE_OPTION = click.option(
+    "--live",
+    "live_views",
+    type=click.IntRange(3),
+    default=None,
+    help="Capture N still board views on the rig through the running daemon instead of "
+    "reading folders (hold the board still in each pose, then move it).",
+)
+LIVE_TIMEOUT_OPTION = click.option(
+    "--live-timeout-s",
+    type=click.FloatRange(1.0),
+    default=120.0,
+    show_default=True,
+    help="With --live: give up when the views are not all captured by then.",
+)
+SOCKET_OPTION = click.option(
+    "--socket",
+    "socket_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Control socket of the daemon (with --live; as for rig status).",
+)
+
+
+def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict:
+    """Ask the daemon for ``views`` still views; returns the folders it wrote."""
+    from rig.cli_session import _call
+
+    click.echo(f"capturing {views} still views on the rig...", err=True)
+    reply = _call(
+        socket_path,
+        "capture_views",
+        timeout_s=timeout_s + 30.0,
+        views=views,
+        capture_timeout_s=timeout_s,
+    )
+    click.echo(f"captured {reply['views']} views into {reply['directory']}", err=True)
+    return reply
 
 
 def _board_options(command):
@@ -162,8 +200,15 @@ def calibrate() -> None:
 @calibrate.command("intrinsics")
 @click.option("--camera", type=click.Choice(["rs", "gs"]), required=True, help="Which camera.")
 @click.option(
-    "--images", "images_dir", type=click.Path(file_okay=False), required=True, help="View folder."
+    "--images",
+    "images_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="View folder (or --live N).",
 )
+@LIVE_OPTION
+@LIVE_TIMEOUT_OPTION
+@SOCKET_OPTION
 @_board_options
 @click.option(
     "--serial", default=None, help="Camera serial (default: from the calibration in force)."
@@ -188,9 +233,9 @@ def calibrate() -> None:
 @STORE_OPTION
 @JSON_OPTION
 def intrinsics_command(
-    camera, images_dir, board_file, board_squares, square_mm, marker_mm, dictionary,
-    legacy_pattern, serial, sensor_mode, min_views, max_blur_px, free_k3, report_dir,
-    config_path, overrides, store_dir, as_json,
+    camera, images_dir, live_views, live_timeout_s, socket_path, board_file, board_squares,
+    square_mm, marker_mm, dictionary, legacy_pattern, serial, sensor_mode, min_views, max_blur_px,
+    free_k3, report_dir, config_path, overrides, store_dir, as_json,
 ) -> None:  # fmt: skip
     """Fit one camera's pinhole + radial-tangential model from board views in a folder.
 
@@ -204,6 +249,10 @@ def intrinsics_command(
 
     context = _Context(config_path, overrides, store_dir)
     board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    if (images_dir is None) == (live_views is None):
+        raise click.UsageError("give --images DIR or --live N (one of them)")
+    if live_views is not None:
+        images_dir = _live_capture(socket_path, live_views, live_timeout_s)[f"{camera}_dir"]
     files = image_files(images_dir)
     views = [(p.name, read_image(p)) for p in files]
     height, width = views[0][1].shape
@@ -287,15 +336,18 @@ def _echo_rejected(items) -> None:
 
 @calibrate.command("homography")
 @click.option(
-    "--rs", "rs_dir", type=click.Path(file_okay=False), required=True, help="Folder of RS images."
+    "--rs", "rs_dir", type=click.Path(file_okay=False), default=None, help="Folder of RS images."
 )
 @click.option(
     "--gs",
     "gs_dir",
     type=click.Path(file_okay=False),
-    required=True,
+    default=None,
     help="Folder of GS images, named like their RS pairs.",
 )
+@LIVE_OPTION
+@LIVE_TIMEOUT_OPTION
+@SOCKET_OPTION
 @_board_options
 @click.option("--rs-intrinsics", default=None, help="RS intrinsics id (default: the newest).")
 @click.option("--gs-intrinsics", default=None, help="GS intrinsics id (default: the newest).")
@@ -319,9 +371,9 @@ def _echo_rejected(items) -> None:
 @STORE_OPTION
 @JSON_OPTION
 def homography_command(
-    rs_dir, gs_dir, board_file, board_squares, square_mm, marker_mm, dictionary,
-    legacy_pattern, rs_intrinsics, gs_intrinsics, ransac_px, min_views, report_dir,
-    config_path, overrides, store_dir, as_json,
+    rs_dir, gs_dir, live_views, live_timeout_s, socket_path, board_file, board_squares, square_mm,
+    marker_mm, dictionary, legacy_pattern, rs_intrinsics, gs_intrinsics, ransac_px,
+    min_views, report_dir, config_path, overrides, store_dir, as_json,
 ) -> None:  # fmt: skip
     """Fit the GS->RS homography from same-named RS/GS image pairs of a still board.
 
@@ -343,6 +395,13 @@ def homography_command(
             "from: create one (rig sim calibration on the simulator) or set rig.calibration"
         )
     board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    if live_views is not None:
+        if rs_dir or gs_dir:
+            raise click.UsageError("give --rs DIR --gs DIR or --live N, not both")
+        captured = _live_capture(socket_path, live_views, live_timeout_s)
+        rs_dir, gs_dir = captured["rs_dir"], captured["gs_dir"]
+    elif not (rs_dir and gs_dir):
+        raise click.UsageError("give --rs DIR and --gs DIR, or --live N")
     files = paired_files(rs_dir, gs_dir)
     pairs = [(name, read_image(rs), read_image(gs)) for name, rs, gs in files]
     rs_record = _intrinsics_for(context, "rs", rs_intrinsics, in_force.rs)

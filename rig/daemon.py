@@ -236,29 +236,37 @@ class RigDaemon:
                 self.session = None
             self.last_session = session.summary()
 
-    def calibrate_timing(self, pulse_us: float) -> dict[str, Any]:
-        """Run the LED timing sweep (no session may be recording); return the fit."""
-        from dataclasses import asdict
-
-        from rig.timing_run import FrameTap, run_led_sweep
+    def _with_mcu(self, what: str, run: Callable[[object], dict[str, Any]]) -> dict[str, Any]:
+        """Run a calibration capture that needs the MCU and the frames (no session)."""
+        from rig.timing_run import FrameTap
 
         with self._lock:
             if self.session is not None or self.mcu_busy:
                 raise RuntimeError(
                     f"the MCU is busy ({self.mcu_busy or 'a session is recording'}); "
-                    "stop that before timing calibration"
+                    f"stop that before {what}"
                 )
             if self.fault:
                 raise RuntimeError(f"the rig has a device fault: {self.fault}")
-            self.mcu_busy = "timing calibration"
+            self.mcu_busy = what
         self.preview.pause_alignment()
         tap = FrameTap()
         self.frame_taps.append(tap)
         try:
-            outcome = run_led_sweep(self, tap, pulse_us=pulse_us)
+            return run(tap)
         finally:
             self.frame_taps.remove(tap)
             self.mcu_busy = ""
+
+    def calibrate_timing(self, pulse_us: float) -> dict[str, Any]:
+        """Run the LED timing sweep (no session may be recording); return the fit."""
+        from dataclasses import asdict
+
+        from rig.timing_run import run_led_sweep
+
+        outcome = self._with_mcu(
+            "timing calibration", lambda tap: run_led_sweep(self, tap, pulse_us=pulse_us)
+        )
         return {
             **asdict(outcome.result),
             "pulse_us": pulse_us,
@@ -270,6 +278,18 @@ class RigDaemon:
             "rows_read_out": self.rs_sensor.rows_read_out,
             "calibration_id": self.calibration.calibration_id,
         }
+
+    def capture_views(self, views: int, timeout_s: float) -> dict[str, Any]:
+        """Capture still board views for intrinsics / homography calibration."""
+        import datetime
+
+        from rig.view_capture import capture_views
+
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        out_dir = self.config.calibration_path.parent / "captures" / stamp
+        return self._with_mcu(
+            "view capture", lambda tap: capture_views(self, tap, views, out_dir, timeout_s)
+        )
 
     # -- status and control --------------------------------------------------------------
 
@@ -329,6 +349,8 @@ class RigDaemon:
             return self.preview.handle(command, args)
         if command == "calibrate_timing":
             return self.calibrate_timing(float(args.get("pulse_us", 200.0)))
+        if command == "capture_views":
+            return self.capture_views(int(args["views"]), float(args.get("capture_timeout_s", 120)))
         if command == "shutdown":
             threading.Thread(target=self.shutdown, daemon=True).start()
             return {}

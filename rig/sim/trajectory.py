@@ -19,7 +19,7 @@ Conventions (shared by every ``rig.sim`` module):
 Kinds: ``static``, ``constant`` (constant body angular velocity, constant linear velocity),
 ``handheld`` (sums of sinusoids with seeded incommensurate frequencies on all six axes) and
 ``legged`` (a gait: bounce, pitch, roll and yaw at the step or stride frequency plus a walk
-forward).
+forward) and ``poses`` (still poses held in turn, for calibration).
 """
 
 from __future__ import annotations
@@ -175,13 +175,52 @@ class LeggedConfig:
         return rotvec, offset
 
 
-TrajectoryConfig = StaticConfig | ConstantConfig | HandheldConfig | LeggedConfig
+@dataclass(frozen=True)
+class PosesConfig:
+    """Still poses held in turn (a board shown to the cameras for calibration).
+
+    Pose ``i`` (rotation vector deg, position m, both in the start frame) is held for
+    ``hold_s`` from ``t0_us + i * hold_s``; the list repeats. The jumps between poses are
+    instantaneous, so a frame exposed across one is a "moving" view to reject.
+    """
+
+    t0_us: float = 0.0
+    start_position_m: Vec3 = (0.0, 0.0, 0.0)
+    start_rotation_deg: Vec3 = (0.0, 0.0, 0.0)
+    rotations_deg: tuple[Vec3, ...] = ((0.0, 0.0, 0.0),)
+    positions_m: tuple[Vec3, ...] = ((0.0, 0.0, 0.0),)
+    hold_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if len(self.rotations_deg) != len(self.positions_m) or not self.rotations_deg:
+            raise ValueError(
+                f"poses: {len(self.rotations_deg)} rotations_deg but {len(self.positions_m)} "
+                "positions_m; give one of each per pose"
+            )
+        if self.hold_s <= 0:
+            raise ValueError(f"poses: hold_s must be positive, got {self.hold_s}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PosesConfig:
+        """Parse a plain dict; unknown keys are an error."""
+        return config_from_dict(cls, d, cls.__name__)
+
+    def motion(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation vector (N, 3) rad and offset (N, 3) m of the pose held at ``t_s``."""
+        index = np.floor(np.asarray(t_s) / self.hold_s).astype(np.int64) % len(self.positions_m)
+        rotations = np.deg2rad(np.asarray(self.rotations_deg, dtype=np.float64))
+        return rotations[index], np.asarray(self.positions_m, dtype=np.float64)[index]
+
+
+TrajectoryConfig = StaticConfig | ConstantConfig | HandheldConfig | LeggedConfig | PosesConfig
+
 
 TRAJECTORY_KINDS: dict[str, type] = {
     "static": StaticConfig,
     "constant": ConstantConfig,
     "handheld": HandheldConfig,
     "legged": LeggedConfig,
+    "poses": PosesConfig,
 }
 
 

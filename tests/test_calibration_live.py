@@ -1,0 +1,109 @@
+"""`rig calibrate ... --live N` through the daemon: still views of a board shown in turn."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from calibration.store import load_calibration
+from rig.sim.rig import SimRigConfig
+from tests.support import REPO, rig_daemon, run_rig
+from tests.test_calibration import (
+    BOARD_ARGS,
+    POSES,
+    rig_config,
+    trajectory_for,
+    true_mapping_error_px,
+)
+
+
+def _poses_overrides(config: SimRigConfig) -> list[str]:
+    """The rig holds each calibration pose for 0.6 s in turn, looking at the board."""
+    from rig.sim.render import Camera
+    from rig.sim.render import CameraConfig as RenderConfig
+
+    k_rs = Camera(RenderConfig(config.rs.intrinsics)).K
+    starts = [trajectory_for(pose, k_rs) for pose in POSES]
+    rotations = ", ".join(str(list(s["start_rotation_deg"])) for s in starts)
+    positions = ", ".join(str(list(s["start_position_m"])) for s in starts)
+    gs = config.gs
+    return [
+        "sim.trajectory.kind=poses",
+        f"sim.trajectory.rotations_deg=[{rotations}]",
+        f"sim.trajectory.positions_m=[{positions}]",
+        "sim.trajectory.hold_s=0.6",
+        "sim.scene.charuco.dictionary=DICT_5X5_250",
+        "sim.scene.charuco.centre_m=[0.0, 0.0, 2.0]",
+        f"sim.gs.intrinsics.fx_px={gs.intrinsics.fx_px}",
+        f"sim.gs.intrinsics.fy_px={gs.intrinsics.fy_px}",
+        f"sim.gs.intrinsics.cx_px={gs.intrinsics.cx_px}",
+        f"sim.gs.intrinsics.cy_px={gs.intrinsics.cy_px}",
+        f"sim.gs.intrinsics.dist={list(gs.intrinsics.dist)}",
+        f"sim.gs.beam_splitter.rotation_deg={list(gs.beam_splitter.rotation_deg)}",
+    ]
+
+
+def test_live_views_calibrate_the_rig_to_the_true_mapping(tmp_path) -> None:
+    config = rig_config()
+    overrides = _poses_overrides(config)
+    common = [
+        "--config",
+        str(REPO / "configs/sim.toml"),
+        "--set",
+        f'rig.calibration="{tmp_path / "calibration.json"}"',
+        *BOARD_ARGS,
+        "--json",
+    ]
+    with rig_daemon(tmp_path, *overrides) as (socket, _, _):
+        rs = run_rig(
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "rs",
+            "--live",
+            str(len(POSES)),
+            "--socket",
+            str(socket),
+            *common,
+            timeout=300,
+        )
+    assert rs.returncode == 0, rs.stdout + rs.stderr
+    captured = rs.stderr.split("captured ", 1)[1].split(" views into ")
+    assert int(captured[0]) == len(POSES)
+    capture_dir = captured[1].split()[0]
+    gs = run_rig(
+        "calibrate", "intrinsics", "--camera", "gs", "--images", f"{capture_dir}/gs", *common
+    )
+    assert gs.returncode == 0, gs.stdout + gs.stderr
+    homography = run_rig(
+        "calibrate", "homography", "--rs", f"{capture_dir}/rs", "--gs", f"{capture_dir}/gs", *common
+    )
+    assert homography.returncode == 0, homography.stdout + homography.stderr
+    out = json.loads(homography.stdout)
+    assert out["n_views"] >= len(POSES) - 1 and out["rms_px"] < 0.4
+    error = true_mapping_error_px(load_calibration(out["path"]), config)  # optics truth
+    assert np.sqrt(np.mean(error**2)) < 0.3, np.sqrt(np.mean(error**2))
+
+
+def test_live_capture_without_a_still_board_gives_advice(tmp_path) -> None:
+    with rig_daemon(tmp_path) as (socket, _, _):  # hand-held motion: never still
+        result = run_rig(
+            "calibrate",
+            "intrinsics",
+            "--camera",
+            "rs",
+            "--live",
+            "5",
+            "--live-timeout-s",
+            "4",
+            "--socket",
+            str(socket),
+            "--config",
+            str(REPO / "configs/sim.toml"),
+            "--set",
+            f'rig.calibration="{tmp_path / "calibration.json"}"',
+            *BOARD_ARGS,
+            timeout=300,
+        )
+    assert result.returncode != 0 and "hold the board still" in result.stderr
