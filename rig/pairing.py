@@ -70,7 +70,7 @@ class PairingStats:
 
     rs_frames: int = 0
     gs_frames: int = 0
-    unmatched_frames: int = 0
+    unmatched_frames: int = 0  # outside the tolerance of every trigger, or arrived too late
     duplicate_frames: int = 0
     edge_events: int = 0
 
@@ -104,6 +104,7 @@ class Pairer:
         self._next_frame = 0
         self._finalised_below = 0
         self._seen: dict[str, set[int]] = {"rs": set(), "gs": set()}
+        self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
         self._period_us = schedule.rs_period_ticks * self.tick_us
         self.last_poll_us = start_time_ticks * self.tick_us
 
@@ -137,7 +138,11 @@ class Pairer:
             trigger.gs_achieved[slot] = True
 
     def add_frame(self, camera: str, frame: Frame) -> bool:
-        """Attach an RS (``camera="rs"``) or GS frame to its trigger; False if unmatched."""
+        """Attach an RS (``camera="rs"``) or GS frame to its trigger; False if not (yet) placed.
+
+        A frame that cannot be placed in MCU time because the clock model has not
+        converged is kept and placed at a later poll, once it has.
+        """
         seen = self._seen[camera]
         if frame.sequence in seen:
             self.stats.duplicate_frames += 1
@@ -147,9 +152,12 @@ class Pairer:
             self.stats.rs_frames += 1
         else:
             self.stats.gs_frames += 1
+        return self._place(camera, frame)
+
+    def _place(self, camera: str, frame: Frame) -> bool:
         device_us = self.to_device_us(frame.host_time_ns)
         if device_us is None:
-            self.stats.unmatched_frames += 1
+            self._unplaced.append((camera, frame))
             return False
         latency = self.rs_latency_us if camera == "rs" else self.gs_latency_us
         edge_us = device_us - latency
@@ -186,15 +194,19 @@ class Pairer:
 
     # -- results ---------------------------------------------------------------------------
 
-    def poll(
-        self, now_device_us: float, *, clock_ok: bool = True, flush: bool = False
-    ) -> list[Pair | Drop]:
+    def _retry_unplaced(self) -> None:
+        waiting, self._unplaced = self._unplaced, []
+        for camera, frame in waiting:
+            self._place(camera, frame)
+
+    def poll(self, now_device_us: float, *, flush: bool = False) -> list[Pair | Drop]:
         """Finalise every trigger whose deadline has passed by ``now_device_us``.
 
-        ``flush`` finalises all pending triggers (at the end of a run). With ``clock_ok``
-        False (the clock model had not converged, so frames could not be placed in MCU
-        time) a trigger missing frames is dropped as "clock not converged".
+        ``flush`` finalises all pending triggers (at the end of a run). A trigger missing
+        frames while frames are still waiting for the clock model to converge is dropped
+        as "clock not converged" rather than "no frame".
         """
+        self._retry_unplaced()
         self._trigger(
             int((now_device_us - self.start_time_ticks * self.tick_us) // self._period_us)
         )
@@ -203,7 +215,7 @@ class Pairer:
             trigger = self._triggers[f]
             if not flush and now_device_us < trigger.rs_time_us + self.deadline_us:
                 break
-            results += self._finalise(trigger, clock_ok)
+            results += self._finalise(trigger)
             del self._triggers[f]
             self._finalised_below = f + 1
         return results
@@ -213,6 +225,7 @@ class Pairer:
 
         Edges scheduled after ``stop_device_us`` never fired and are not accounted.
         """
+        self._retry_unplaced()
         self._trigger(
             int((stop_device_us - self.start_time_ticks * self.tick_us) // self._period_us)
         )
@@ -223,7 +236,7 @@ class Pairer:
                 continue
             for slot in [s for s, t in trigger.gs_times_us.items() if t > stop_device_us]:
                 del trigger.gs_times_us[slot]
-            results += self._finalise(trigger, True)
+            results += self._finalise(trigger)
             self._finalised_below = f + 1
         return results
 
@@ -237,11 +250,11 @@ class Pairer:
         """RS trigger period."""
         return self._period_us
 
-    def _finalise(self, trigger: _Trigger, clock_ok: bool) -> list[Pair | Drop]:
+    def _finalise(self, trigger: _Trigger) -> list[Pair | Drop]:
         out: list[Pair | Drop] = []
         for slot in sorted(trigger.gs_times_us):
             reason = self._problem(trigger, slot)
-            if reason in (NO_RS_FRAME, NO_GS_FRAME) and not clock_ok:
+            if reason in (NO_RS_FRAME, NO_GS_FRAME) and self._unplaced:
                 reason = CLOCK_NOT_CONVERGED
             if reason:
                 self.drop_reasons[reason] += 1

@@ -140,12 +140,28 @@ def test_pending_triggers_wait_for_their_deadline() -> None:
     assert len(p.poll((START / 10) + 210_000)) == 2
 
 
-def test_clock_not_converged_reason() -> None:
-    p = Pairer(SCHEDULE, START, TICK_HZ, L_RS, L_GS, lambda _: None, deadline_us=200_000.0)
+def test_frames_wait_for_the_clock_and_drops_say_why() -> None:
+    clock = {"ok": False}
+    p = Pairer(
+        SCHEDULE,
+        START,
+        TICK_HZ,
+        L_RS,
+        L_GS,
+        lambda ns: device_us_of(ns) if clock["ok"] else None,
+        deadline_us=200_000.0,
+    )
     p.add_frame("rs", rs_frame(0))
-    results = p.poll(end_us(1), clock_ok=False)
+    p.add_frame("gs", gs_frame(0, 0))
+    p.add_frame("rs", rs_frame(1))
+    # Trigger 0's deadline passes while the clock still cannot place frames.
+    results = p.poll(end_us(1))
     assert {r.reason for r in results} == {CLOCK_NOT_CONVERGED}
-    assert p.stats.unmatched_frames == 1
+    clock["ok"] = True  # converged: the waiting frames of trigger 1 are placed now
+    results = p.poll(end_us(2))
+    assert [type(r) for r in results] == [Drop, Drop]
+    assert {r.reason for r in results} == {NO_GS_FRAME}  # RS frame 1 was placed after all
+    assert p.stats.unmatched_frames == 2  # trigger 0's two frames were placed too late
 
 
 def test_round_robin_has_one_slot_per_frame() -> None:
