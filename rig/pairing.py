@@ -51,6 +51,7 @@ NO_GS_FRAME = "no_gs_frame"
 BAD_RS_FRAME = "bad_rs_frame"
 BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
+LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
 
 
 @dataclass
@@ -105,6 +106,7 @@ class Pairer:
         self._finalised_below = 0
         self._seen: dict[str, set[int]] = {"rs": set(), "gs": set()}
         self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
+        self._newest_edge_us = {"rs": float("-inf"), "gs": float("-inf")}  # placed frames
         self._period_us = schedule.rs_period_ticks * self.tick_us
         self.last_poll_us = start_time_ticks * self.tick_us
 
@@ -180,6 +182,8 @@ class Pairer:
             self.stats.unmatched_frames += 1
             return False
         _, trigger, slot = best
+        edge_time_us = trigger.rs_time_us if camera == "rs" else trigger.gs_times_us[slot]
+        self._newest_edge_us[camera] = max(self._newest_edge_us[camera], edge_time_us)
         if camera == "rs":
             if trigger.rs_frame is not None:
                 self.stats.unmatched_frames += 1
@@ -254,8 +258,8 @@ class Pairer:
         out: list[Pair | Drop] = []
         for slot in sorted(trigger.gs_times_us):
             reason = self._problem(trigger, slot)
-            if reason in (NO_RS_FRAME, NO_GS_FRAME) and self._unplaced:
-                reason = CLOCK_NOT_CONVERGED
+            if reason in (NO_RS_FRAME, NO_GS_FRAME):
+                reason = self._why_missing(trigger, slot, reason)
             if reason:
                 self.drop_reasons[reason] += 1
                 out.append(Drop(trigger.frame_index, slot, reason))
@@ -273,6 +277,17 @@ class Pairer:
                 )
             )
         return out
+
+    def _why_missing(self, trigger: _Trigger, slot: int, reason: str) -> str:
+        """Tell a lost frame (the camera delivered newer ones) from a late one (it did not)."""
+        if self._unplaced:
+            return CLOCK_NOT_CONVERGED
+        camera, edge_us = (
+            ("rs", trigger.rs_time_us)
+            if reason == NO_RS_FRAME
+            else ("gs", trigger.gs_times_us[slot])
+        )
+        return reason if self._newest_edge_us[camera] > edge_us else LATE
 
     @staticmethod
     def _problem(trigger: _Trigger, slot: int) -> str | None:

@@ -9,6 +9,7 @@ from rig.cameras.base import Frame, ReadoutDirection, SensorInfo, ShutterType
 from rig.pairing import (
     BAD_GS_FRAME,
     CLOCK_NOT_CONVERGED,
+    LATE,
     NO_GS_FRAME,
     NO_RS_FRAME,
     Drop,
@@ -105,8 +106,20 @@ def test_frame_between_triggers_is_not_paired() -> None:
     p.add_frame("rs", rs_frame(0))
     assert not p.add_frame("gs", gs_frame(0, 0, shift_us=3_000.0))  # 3 ms off every edge
     assert p.stats.unmatched_frames == 1
+    assert p.add_frame("gs", gs_frame(0, 1))
     results = p.poll(end_us(1))
     assert Drop(0, 0, NO_GS_FRAME) in results
+
+
+def test_missing_frames_are_lost_when_newer_ones_came_else_late() -> None:
+    p = pairer()
+    for f in range(3):
+        p.add_frame("rs", rs_frame(f))
+    p.add_frame("gs", gs_frame(2, 0))  # GS frames of triggers 0 and 1 never came; 2's did
+    results = {(r.frame_index, r.slot): r for r in p.poll(end_us(3))}
+    assert results[(0, 0)].reason == NO_GS_FRAME and results[(1, 1)].reason == NO_GS_FRAME
+    assert results[(2, 1)].reason == LATE  # nothing newer from the GS camera: behind, not lost
+    assert isinstance(results[(2, 0)], Pair)
 
 
 def test_duplicates_and_late_frames_are_counted_not_paired() -> None:
@@ -160,7 +173,7 @@ def test_frames_wait_for_the_clock_and_drops_say_why() -> None:
     clock["ok"] = True  # converged: the waiting frames of trigger 1 are placed now
     results = p.poll(end_us(2))
     assert [type(r) for r in results] == [Drop, Drop]
-    assert {r.reason for r in results} == {NO_GS_FRAME}  # RS frame 1 was placed after all
+    assert {r.reason for r in results} == {LATE}  # RS frame 1 was placed; no GS frame came
     assert p.stats.unmatched_frames == 2  # trigger 0's two frames were placed too late
 
 
