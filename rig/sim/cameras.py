@@ -141,6 +141,17 @@ class FrameTruth:
     delivered: bool
 
 
+def render_config(config: SimRsConfig | SimGsConfig) -> RenderConfig:
+    """The renderer's camera for a simulated camera's truth (GS: seen through the splitter)."""
+    return RenderConfig(
+        intrinsics=config.intrinsics,
+        colour=config.colour,
+        noise_sigma_dn=config.noise_sigma_dn,
+        seed=config.seed,
+        beam_splitter=getattr(config, "beam_splitter", None),
+    )
+
+
 class SimWorld:
     """The scene, the trajectory and the LED state shared by both cameras."""
 
@@ -176,30 +187,20 @@ class SimCamera(ABC):
     allowed_trigger_mode: TriggerMode
     readout_direction = ReadoutDirection.TOP_DOWN
 
-    def __init__(
-        self,
-        mcu: SimMcu,
-        world: SimWorld,
-        render_config: RenderConfig,
-        sensor_name: str,
-        faults: CameraFaults,
-        delivery_latency_us: float,
-        timestamp_jitter_us: float,
-        strobe_input: int,
-        stamp: bool,
-    ) -> None:
+    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig | SimGsConfig) -> None:
         self.mcu = mcu
         self.world = world
-        self.camera = Camera(render_config)
-        self.sensor_name = sensor_name
-        self.faults = faults
-        self.delivery_latency_us = delivery_latency_us
-        self.timestamp_jitter_us = timestamp_jitter_us
-        self.strobe_input = strobe_input
-        self.stamp = stamp
+        self.sim_config = config
+        self.camera = Camera(render_config(config))
+        self.sensor_name = config.sensor_name
+        self.faults = config.faults
+        self.delivery_latency_us = config.delivery_latency_us
+        self.timestamp_jitter_us = config.timestamp_jitter_us
+        self.strobe_input = config.strobe_input
+        self.stamp = config.stamp_truth
         self.truth: list[FrameTruth] = []
         self.config: CameraConfig | None = None
-        self._rng = random.Random(faults.seed)
+        self._rng = random.Random(config.faults.seed)
         self._jobs: queue.Queue[EdgeOnLine | None] = queue.Queue()
         self._frames: queue.Queue[Frame] = queue.Queue()
         self._armed = False
@@ -402,24 +403,7 @@ class SimRsCamera(SimCamera):
     allowed_trigger_mode = TriggerMode.CONTINUOUS_SYNC
 
     def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig) -> None:
-        render_config = RenderConfig(
-            intrinsics=config.intrinsics,
-            colour=config.colour,
-            noise_sigma_dn=config.noise_sigma_dn,
-            seed=config.seed,
-        )
-        super().__init__(
-            mcu,
-            world,
-            render_config,
-            config.sensor_name,
-            config.faults,
-            config.delivery_latency_us,
-            config.timestamp_jitter_us,
-            config.strobe_input,
-            config.stamp_truth,
-        )
-        self.sim_config = config
+        super().__init__(mcu, world, config)
         self.readout_direction = config.readout_direction
         self._last_fsin_us: float | None = None
 
@@ -457,25 +441,7 @@ class SimGsCamera(SimCamera):
     allowed_trigger_mode = TriggerMode.SNAPSHOT
 
     def __init__(self, mcu: SimMcu, world: SimWorld, config: SimGsConfig) -> None:
-        render_config = RenderConfig(
-            intrinsics=config.intrinsics,
-            colour=config.colour,
-            noise_sigma_dn=config.noise_sigma_dn,
-            seed=config.seed,
-            beam_splitter=config.beam_splitter,
-        )
-        super().__init__(
-            mcu,
-            world,
-            render_config,
-            config.sensor_name,
-            config.faults,
-            config.delivery_latency_us,
-            config.timestamp_jitter_us,
-            config.strobe_input,
-            config.stamp_truth,
-        )
-        self.sim_config = config
+        super().__init__(mcu, world, config)
         self._last_accepted_us: float | None = None
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:

@@ -25,9 +25,8 @@ from calibration.registration import build_maps
 from capture_sessions.geometry import output_crop, output_geometry
 from capture_sessions.timing import gs_delay_for_row_us, output_row_to_sensor_row
 from rig.rig_config import RigConfig
-from rig.sim.cameras import SimWorld
+from rig.sim.cameras import SimWorld, render_config
 from rig.sim.render import Camera, render_gs, render_rs
-from rig.sim.render import CameraConfig as RenderConfig
 from rig.sim.rig import SimRigConfig, true_homography, truth_calibration
 from rig.sim.scene import build_scene
 from rig.sim.trajectory import trajectory_from_config
@@ -57,18 +56,7 @@ def render_dataset(
         if not 0.0 <= a <= 1.0:
             raise ValueError(f"anchor fraction {a} is outside [0, 1]")
     world = SimWorld(build_scene(sim.scene), trajectory_from_config(sim.trajectory))
-    rs_cam = Camera(
-        RenderConfig(sim.rs.intrinsics, sim.rs.colour, sim.rs.noise_sigma_dn, sim.rs.seed)
-    )
-    gs_cam = Camera(
-        RenderConfig(
-            sim.gs.intrinsics,
-            sim.gs.colour,
-            sim.gs.noise_sigma_dn,
-            sim.gs.seed,
-            sim.gs.beam_splitter,
-        )
-    )
+    rs_cam, gs_cam = Camera(render_config(sim.rs)), Camera(render_config(sim.gs))
     calibration = truth_calibration(sim)
     crop = output_crop(calibration, rig_config.capture.output_size, rig_config.capture.crop)
     geometry = output_geometry(calibration, crop, sim.rs.readout_direction)
