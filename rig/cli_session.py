@@ -62,14 +62,18 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
 
     Stop it with Ctrl-C or SIGTERM; a session in progress is ended cleanly first.
     """
+    from firmware_protocol.errors import ProtocolError
+    from rig.cameras.base import CameraError
     from rig.config import ConfigError
     from rig.daemon import RigDaemon
 
     config = load_config(config_path, overrides)
     try:
         rig = RigDaemon(config)
-    except (ConfigError, OSError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+    except (ConfigError, OSError, ValueError, CameraError, ProtocolError) as error:
+        raise click.ClickException(
+            f"the rig daemon could not start: {error} (config {config_path})"
+        ) from None
     path = _socket(socket_path)
     info = rig.sync.info
 

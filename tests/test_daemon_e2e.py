@@ -346,3 +346,32 @@ def test_camera_that_never_comes_back_ends_the_session(tmp_path) -> None:
     session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
     assert len(_pairs(str(session_dir))) > 5
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
+
+
+def test_real_rig_config_without_hardware_fails_clearly(tmp_path) -> None:
+    calibration = tmp_path / "oak.json"
+    made = run_rig(
+        "sim",
+        "calibration",
+        "--set",
+        "sim.rs.intrinsics.width_px=1920",
+        "--set",
+        "sim.rs.intrinsics.height_px=1080",
+        "--out",
+        str(calibration),
+    )
+    assert made.returncode == 0, made.stderr
+    result = run_rig(
+        "daemon",
+        "--config",
+        str(REPO / "configs/oak.toml"),
+        "--set",
+        f'rig.calibration="{calibration}"',
+        "--set",
+        f'rig.data_root="{tmp_path / "data"}"',
+        "--socket",
+        str(tmp_path / "s.sock"),
+        timeout=60,
+    )
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert "could not start" in result.stderr and "OAK" in result.stderr
