@@ -42,6 +42,7 @@ class ClockEstimate:
 
     offset_us: float  # device time minus host time at the evaluation instant
     drift_ppm: float
+    drift_uncertainty_ppm: float  # three standard errors of the fitted drift
     uncertainty_us: float
     bound_us: float  # half the smallest RTT: the error no link asymmetry can exceed
     rtt_min_us: float
@@ -126,7 +127,9 @@ class ClockModel:
         """Fit and evaluate at ``host_ns`` (default: the newest sample)."""
         if not self._samples:
             inf = float("inf")
-            return ClockEstimate(0, 0, inf, inf, 0, 0, 0, 0, 0.0, False, "no ping samples")
+            return ClockEstimate(
+                0.0, 0.0, inf, inf, inf, 0.0, 0.0, 0, 0, 0.0, False, "no ping samples"
+            )
         fit = self._fitted()
         rtts = np.array([s[2] for s in self._samples])
         host_ns = self._samples[-1][0] if host_ns is None else host_ns
@@ -151,6 +154,9 @@ class ClockModel:
         return ClockEstimate(
             offset_us=fit.intercept + fit.slope * x,
             drift_ppm=fit.slope,  # us of offset per second of host time == ppm
+            drift_uncertainty_ppm=(
+                3.0 * float(np.sqrt(fit.s2 / fit.sxx)) if fit.sxx > 0 else float("inf")
+            ),
             uncertainty_us=uncertainty,
             bound_us=float(rtts.min()) / 2,
             rtt_min_us=float(rtts.min()),

@@ -133,7 +133,8 @@ def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json
             )
         click.echo(
             f"clock: offset {estimate.offset_us:.1f} us, drift {estimate.drift_ppm:.2f} "
-            f"ppm, uncertainty {estimate.uncertainty_us:.1f} us ({estimate.reason})"
+            f"+- {estimate.drift_uncertainty_ppm:.2f} ppm, uncertainty "
+            f"{estimate.uncertainty_us:.1f} us ({estimate.reason})"
         )
         if error_text:
             click.echo(f"last error: {error_text}", err=True)

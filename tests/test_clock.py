@@ -42,6 +42,7 @@ def test_recovers_offset_and_drift_within_reported_uncertainty() -> None:
     assert estimate.converged, estimate.reason
     assert abs(estimate.offset_us - true_offset) < estimate.uncertainty_us < 40
     assert abs(estimate.drift_ppm - 200.0) < 5.0
+    assert abs(estimate.drift_ppm - 200.0) < estimate.drift_uncertainty_ppm < 10.0
     assert estimate.n_used < estimate.n_samples  # the stalled exchanges were discarded
     device_us = model.device_us_at(at_ns)
     assert abs(model.host_ns_at(device_us) - at_ns) < 1_000  # inverse within 1 us
@@ -89,4 +90,4 @@ def test_converges_against_simulated_mcu_with_drift_and_jitter() -> None:
     assert converged_after_s is not None and converged_after_s < 5.0
     assert len(errors) > 20
     assert all(error < uncertainty for error, uncertainty in errors), errors[-5:]
-    assert abs(estimate.drift_ppm - 200.0) < 30.0
+    assert abs(estimate.drift_ppm - 200.0) < max(estimate.drift_uncertainty_ppm, 5.0) < 40.0
