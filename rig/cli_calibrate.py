@@ -25,6 +25,13 @@ STORE_OPTION = click.option(
     help="Calibration store directory (default: the directory of the config's rig.calibration).",
 )
 JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+REPORT_OPTION = click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Report directory (default: STORE/reports/ID).",
+)
 LIVE_OPTION = click.option(
     "--live",
     "live_views",
@@ -221,13 +228,7 @@ def calibrate() -> None:
 @click.option(
     "--free-k3", is_flag=True, help="Also fit k3 (wide-angle lenses); fixed at 0 otherwise."
 )
-@click.option(
-    "--report",
-    "report_dir",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Report directory (default: STORE/reports/ID).",
-)
+@REPORT_OPTION
 @CONFIG_OPTION
 @SET_OPTION
 @STORE_OPTION
@@ -359,13 +360,7 @@ def _echo_rejected(items) -> None:
     help="RANSAC inlier threshold, undistorted RS pixels.",
 )
 @click.option("--min-views", type=click.IntRange(1), default=3, show_default=True)
-@click.option(
-    "--report",
-    "report_dir",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Report directory (default: STORE/reports/ID).",
-)
+@REPORT_OPTION
 @CONFIG_OPTION
 @SET_OPTION
 @STORE_OPTION

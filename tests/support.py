@@ -38,6 +38,13 @@ def rig_sim_mcu(*args: str) -> Iterator[str]:
         proc.wait(timeout=10)
 
 
+def session_dir_of(result: subprocess.CompletedProcess) -> Path:
+    """The directory `rig session start` printed on its first line (`session: DIR`)."""
+    first = result.stdout.splitlines()[0]
+    assert first.startswith("session: "), result.stdout + result.stderr
+    return Path(first.split(": ", 1)[1].strip())
+
+
 def wait_for(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
     """Poll ``predicate`` until it is true or ``timeout_s`` passed; return its last value."""
     deadline = time.monotonic() + timeout_s

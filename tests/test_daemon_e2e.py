@@ -22,7 +22,7 @@ import pytest
 from calibration.model import CameraIntrinsics
 from calibration.registration import RsLensRows, centred_square_crop
 from rig.sim.cameras import read_truth_stamp
-from tests.support import REPO, rig_daemon, run_rig
+from tests.support import REPO, rig_daemon, run_rig, session_dir_of
 
 STAMPS = ["sim.rs.stamp_truth=true", "sim.gs.stamp_truth=true", "capture.raw=true"]
 
@@ -99,7 +99,7 @@ def test_session_records_pairs_that_match_the_truth(tmp_path) -> None:
             timeout=120,
         )
     assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    session_dir = session_dir_of(result)
     records = _pairs(str(session_dir))
     assert len(records) >= 45
     assert {r["anchor_fraction"] for r in records} == {0.0, 0.25, 0.5}
@@ -139,7 +139,7 @@ def test_faults_leave_every_trigger_accounted_for(tmp_path) -> None:
             timeout=120,
         )
     assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    session_dir = session_dir_of(result)
     records = _pairs(str(session_dir))
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
@@ -170,7 +170,7 @@ def test_kill_9_mid_session_leaves_a_verifiable_session(tmp_path) -> None:
             time.sleep(rng.uniform(0.5, 2.5))
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
-        session_dir = Path(started.stdout.split(": ", 1)[1].strip())
+        session_dir = session_dir_of(started)
         verify = run_rig("session", "verify", str(session_dir))
         assert verify.returncode == 0, verify.stdout
         assert "no stop record" in verify.stdout  # reported, but the pairs are intact
@@ -208,7 +208,7 @@ def test_full_disk_stops_cleanly(tmp_path) -> None:
         assert result.returncode == 1, result.stdout + result.stderr
         assert "disk full" in result.stdout
         assert status["session"] is None  # the daemon is idle again, not wedged
-        session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+        session_dir = session_dir_of(result)
         records = _pairs(str(session_dir))
         assert len(records) > 3
         assert run_rig("session", "verify", str(session_dir)).returncode == 0
@@ -311,7 +311,7 @@ def test_camera_disconnect_pauses_and_resumes(tmp_path) -> None:
             timeout=120,
         )
     assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    session_dir = session_dir_of(result)
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
     assert kinds.index("pause") < kinds.index("resume"), kinds
@@ -343,7 +343,7 @@ def test_camera_that_never_comes_back_ends_the_session(tmp_path) -> None:
         )
     assert result.returncode == 1, result.stdout + result.stderr
     assert "device lost: rs camera lost" in result.stdout
-    session_dir = Path(result.stdout.splitlines()[0].split(": ", 1)[1])
+    session_dir = session_dir_of(result)
     assert len(_pairs(str(session_dir))) > 5
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
 
