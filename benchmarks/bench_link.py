@@ -18,7 +18,7 @@ from firmware_protocol.clock import ClockModel
 from firmware_protocol.framing import FrameDecoder, encode_frame
 from firmware_protocol.link import open_link
 from firmware_protocol.messages import TriggerEdge, decode_payload, encode_payload
-from rig.sim.mcu import SimMcu, SimMcuConfig
+from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 
 
 def pty_echo_rtt_us(n: int = 500) -> float:

@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.control import request
+from rig.daemon.control import request
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "configs" / "sim.toml"

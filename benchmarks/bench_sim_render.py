@@ -15,10 +15,16 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from rig.sim.optics import Intrinsics
-from rig.sim.render import GS_CAMERA_DEFAULT, RS_CAMERA_DEFAULT, Camera, render_gs, render_rs
-from rig.sim.scene import LedConfig, SceneConfig, build_scene
-from rig.sim.trajectory import trajectory_from_config
+from rig.backends.sim.optics import Intrinsics
+from rig.backends.sim.render import (
+    GS_CAMERA_DEFAULT,
+    RS_CAMERA_DEFAULT,
+    Camera,
+    render_gs,
+    render_rs,
+)
+from rig.backends.sim.scene import LedConfig, SceneConfig, build_scene
+from rig.backends.sim.trajectory import trajectory_from_config
 
 WARMUP = 3
 REPEATS = 21

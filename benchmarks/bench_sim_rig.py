@@ -13,8 +13,8 @@ import time
 
 from firmware_protocol.link import open_link
 from firmware_protocol.messages import Arm, GsMode, SetSchedule, Start, Stop
-from rig.cameras.base import CameraConfig, TriggerMode
-from rig.sim.rig import SimRig, SimRigConfig
+from rig.backends.base import CameraConfig, TriggerMode
+from rig.backends.sim.rig import SimRig, SimRigConfig
 
 FPS = 30.0
 DURATION_S = 5.0

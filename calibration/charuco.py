@@ -1,4 +1,6 @@
-"""ChArUco board description and corner detection, mirror-aware (domain.md sections 3-4).
+"""ChArUco board description and corner detection, mirror-aware.
+
+See docs/timing-model.md, "Registration through the mirror".
 
 Uses the OpenCV 4.7+/5.x API (``cv2.aruco.CharucoBoard``, ``CharucoDetector.detectBoard``);
 output shapes differ between versions, so every array is reshaped to (-1, 2). ArUco

@@ -2,12 +2,13 @@
 
 Per pair (same board pose, one RS and one GS image): corners are detected in each image
 (the GS view is mirrored: flipped before marker detection, see :mod:`calibration.charuco`),
-matched by corner id and undistorted with each camera's intrinsics when given (domain.md
-section 3: the homography maps undistorted GS pixels to undistorted RS pixels).
+matched by corner id and undistorted with each camera's intrinsics when given: the homography
+maps undistorted GS pixels to undistorted RS pixels (docs/timing-model.md, "Registration
+through the mirror").
 
 - Estimation: ``cv2.findHomography`` with RANSAC over the corners of all pairs, refined on
   the inliers. RANSAC (and LMEDS) accept the orientation-reversing mirror mapping; the
-  USAC_* and RHO estimators return None for it (domain.md section 4).
+  USAC_* and RHO estimators return None for it (docs/hardware.md).
 - Moving target: a pair that the model fitted to the *other* pairs does not explain
   (held-out RMS above ``max(max_pair_rms_px, outlier_factor * median)``) saw the board move
   between or during the exposures; it is dropped (the worst first) and the test repeated.

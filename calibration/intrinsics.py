@@ -9,8 +9,9 @@ Views are screened before and after the fit:
    ``duplicate_px`` in the median);
 4. moved: after the fit, a view whose reprojection RMS exceeds ``max(max_view_rms_px,
    outlier_factor * median)`` is dropped and the camera refitted. A board moving during an
-   RS exposure is sheared row by row (domain.md section 3), which no pinhole pose can
-   explain, so such views stand out here; the GS camera shows motion as blur (2.).
+   RS exposure is sheared row by row (docs/timing-model.md, "Registration through the
+   mirror"), which no pinhole pose can explain, so such views stand out here; the GS
+   camera shows motion as blur (2.).
 
 The result names the board poses that are missing: image regions without corners
 (distortion is strongest in the corners) and tilts about either image axis.

@@ -1,4 +1,6 @@
-"""RS/GS timing calibration with the MCU's LED (domain.md section 5).
+"""RS/GS timing calibration with the MCU's LED.
+
+See docs/timing-model.md, "Timing calibration with the LED".
 
 The MCU fires an LED pulse of width ``w`` at a swept delay after each RS trigger; a
 diffuser panel in front of both cameras shows it.

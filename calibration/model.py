@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from rig.config import ConfigError, from_dict, to_dict
+from strictdata import ConfigError, from_dict, to_dict
 
 SCHEMA_VERSION = 1
 
@@ -43,8 +43,10 @@ class CameraIntrinsics:
 
 @dataclass(frozen=True)
 class TimingCalibration:
-    """RS/GS timing (domain.md section 2), all in MCU microseconds. Zero uncertainty means
-    "not measured". Which image row is read first is the camera's (SensorInfo), not this."""
+    """RS/GS timing (docs/timing-model.md, "Anchor formula"), all in MCU microseconds.
+
+    Zero uncertainty means "not measured". Which image row is read first is the camera's
+    (SensorInfo), not this."""
 
     line_time_us: float  # tau: between exposure starts of consecutive sensor rows
     rs_latency_us: float  # L_rs: RS trigger edge to exposure start of readout row 0

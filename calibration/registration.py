@@ -3,8 +3,8 @@
 The dataset image is the *undistorted* RS view, cropped to ``crop`` (undistorted RS pixel
 coordinates) and resized to the output size. For each output pixel the RS map gives the
 raw RS pixel to sample; the GS map goes output -> undistorted RS -> homography inverse ->
-undistorted GS -> distorted raw GS pixel (domain.md section 3). Registering a frame is
-then one ``cv2.remap`` per camera.
+undistorted GS -> distorted raw GS pixel (docs/timing-model.md, "Registration through the
+mirror"). Registering a frame is then one ``cv2.remap`` per camera.
 
 Pixel centres: output pixel ``p`` covers crop pixels ``(p + 0.5) * crop / out - 0.5``.
 """

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from calibration.model import SCHEMA_VERSION, CameraIntrinsics, RigCalibration
-from rig.config import ConfigError, from_dict, to_dict
+from strictdata import ConfigError, from_dict, to_dict
 
 CURRENT_NAME = "current.json"
 REPORTS_DIR = "reports"

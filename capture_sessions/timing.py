@@ -1,34 +1,28 @@
 """Anchor timing solver: the MCU schedule that puts the GS mid-exposure on chosen RS rows.
 
-Forward: a session's anchor fractions (on the output image) are mapped back to RS
-readout rows, the GS trigger delay for each is solved from the timing model of
-the domain primer (domain.md, section 2), rounded to MCU ticks and packed into a ``SetSchedule``
-(per frame or round robin). Backward: achieved trigger times give the anchor row they imply.
-
-Row conventions (all rows are float coordinates of pixel centres):
-
-- output row ``y_o`` of an ``H_out``-row output made from a ``crop_h``-row crop sits on crop
-  row ``(y_o + 0.5) * crop_h / H_out - 0.5``; a vertical flip maps crop row ``c`` to
-  ``crop_h - 1 - c``; the crop starts at RS image row ``crop_y``;
-- RS image rows are put in readout order (``TOP_DOWN``: unchanged, ``BOTTOM_UP``:
-  ``H_img - 1 - row``); binning ``b`` is a resize by ``b`` with the same pixel-centre rule
-  (readout image row ``q`` covers sensor rows ``b*q .. b*q + b - 1``, centre ``b*q + (b-1)/2``);
-  ``first_sensor_row`` is added last, giving the readout-order sensor row ``k`` of the formula
-  (0 = first row read out, ``R`` rows read out, ``tau`` between consecutive rows).
-
-Rows read out cover ``k`` in ``[-0.5, R - 0.5]`` (their pixel edges); anchors outside are refused.
+Forward: a session's anchor fractions (on the output image) are mapped back to RS readout
+rows and the GS trigger delay of each is solved with the timing model
+(:mod:`calibration.timing_model`, explained in ``docs/timing-model.md``), rounded to MCU
+ticks and packed into a ``SetSchedule`` (per frame or round robin). Every infeasible
+request is refused here, before anything is armed, with the nearest feasible setting.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Protocol
 
 from calibration.model import TimingCalibration
+from calibration.timing_model import (
+    OutputGeometry,
+    anchor_row_from_delay,
+    gs_delay_for_row_us,
+    image_row_to_sensor_row,
+    output_row_to_image_row,
+    output_row_to_sensor_row,
+)
 from firmware_protocol.messages import MAX_GS_OFFSETS, GsMode, SetSchedule
 from firmware_protocol.schedule import Capabilities, validate_schedule
-from rig.cameras.base import ReadoutDirection
 
 US_PER_S = 1_000_000.0
 MODES = ("auto", "per_frame", "round_robin")
@@ -44,60 +38,6 @@ class InfeasiblePlanError(ValueError):
     def __init__(self, message: str, nearest: dict[str, object]) -> None:
         super().__init__(message)
         self.nearest = dict(nearest)
-
-
-class LensRows(Protocol):
-    """Row mapping of an undistorting registration, on the RS principal column."""
-
-    def to_raw_row(self, row_undistorted: float) -> float:
-        """Raw (delivered) image row seen at an undistorted row."""
-        ...
-
-    def to_undistorted_row(self, row_raw: float) -> float:
-        """Inverse of :meth:`to_raw_row`."""
-        ...
-
-
-@dataclass(frozen=True, kw_only=True)
-class OutputGeometry:
-    """How the dataset image is cut from the registered RS image (rows in RS image pixels).
-
-    With ``lens`` set, the crop is in undistorted RS coordinates (the registration maps
-    undistort), and ``lens`` maps those rows to the raw rows the sensor reads out.
-
-    ``sensor_height`` counts image rows as delivered (after binning). ``binning`` is sensor
-    rows per image row (1: none). ``first_sensor_row`` is the readout-order index of the first
-    sensor row of the delivered image, i.e. rows read out before it (0: the image starts with
-    the first row read out, the usual case; windowed or ISP-cropped modes may differ).
-    """
-
-    sensor_width: int
-    sensor_height: int
-    crop_x: int
-    crop_y: int
-    crop_width: int
-    crop_height: int
-    output_width: int
-    output_height: int
-    binning: int = 1
-    flip_vertical: bool = False  # output is upside down relative to the crop
-    readout_direction: ReadoutDirection = ReadoutDirection.TOP_DOWN
-    first_sensor_row: int = 0
-    lens: LensRows | None = None  # None: the crop is of the raw image (no undistortion)
-
-    def __post_init__(self) -> None:
-        sizes = {
-            "sensor_width": self.sensor_width,
-            "sensor_height": self.sensor_height,
-            "crop_width": self.crop_width,
-            "crop_height": self.crop_height,
-            "output_width": self.output_width,
-            "output_height": self.output_height,
-            "binning": self.binning,
-        }
-        for name, value in sizes.items():
-            if value < 1:
-                raise ValueError(f"OutputGeometry.{name} must be at least 1, got {value}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -173,88 +113,6 @@ class TimingPlan:
             for a in self.anchors
         ]
         return "\n".join(lines)
-
-
-# --- Row mapping -------------------------------------------------------------------------
-
-
-def _output_to_image_row(row_output: float, geom: OutputGeometry) -> float:
-    row_crop = (row_output + 0.5) * geom.crop_height / geom.output_height - 0.5
-    if geom.flip_vertical:
-        row_crop = geom.crop_height - 1 - row_crop
-    row_image = geom.crop_y + row_crop
-    return row_image if geom.lens is None else geom.lens.to_raw_row(row_image)
-
-
-def _image_to_output_row(row_image: float, geom: OutputGeometry) -> float:
-    if geom.lens is not None:
-        row_image = geom.lens.to_undistorted_row(row_image)
-    row_crop = row_image - geom.crop_y
-    if geom.flip_vertical:
-        row_crop = geom.crop_height - 1 - row_crop
-    return (row_crop + 0.5) * geom.output_height / geom.crop_height - 0.5
-
-
-def _image_to_sensor_row(row_image: float, geom: OutputGeometry) -> float:
-    if geom.readout_direction is ReadoutDirection.BOTTOM_UP:
-        row_image = geom.sensor_height - 1 - row_image
-    return geom.first_sensor_row + (row_image + 0.5) * geom.binning - 0.5
-
-
-def _sensor_to_image_row(row_sensor: float, geom: OutputGeometry) -> float:
-    row_image = (row_sensor - geom.first_sensor_row + 0.5) / geom.binning - 0.5
-    if geom.readout_direction is ReadoutDirection.BOTTOM_UP:
-        row_image = geom.sensor_height - 1 - row_image
-    return row_image
-
-
-def output_row_to_sensor_row(row_output: float, geom: OutputGeometry) -> float:
-    """Readout-order sensor row ``k`` of output row ``row_output`` (pixel centres)."""
-    return _image_to_sensor_row(_output_to_image_row(row_output, geom), geom)
-
-
-def sensor_row_to_output_row(row_sensor: float, geom: OutputGeometry) -> float:
-    """Output row of readout-order sensor row ``row_sensor``; inverse of the above."""
-    return _image_to_output_row(_sensor_to_image_row(row_sensor, geom), geom)
-
-
-# --- Timing model (domain.md section 2) ---------------------------------------------------
-
-
-def gs_delay_for_row_us(
-    k: float, cal: TimingCalibration, rs_exposure_us: float, gs_exposure_us: float
-) -> float:
-    """GS-minus-RS trigger delay putting the GS mid-exposure on sensor row ``k`` (may be < 0)."""
-    # domain.md section 2: d = L_rs - L_gs + (E_rs - E_gs)/2 + k*tau
-    return (
-        cal.rs_latency_us
-        - cal.gs_latency_us
-        + (rs_exposure_us - gs_exposure_us) / 2
-        + k * cal.line_time_us
-    )
-
-
-def anchor_row_from_delay(
-    d_us: float, cal: TimingCalibration, rs_exposure_us: float, gs_exposure_us: float
-) -> float:
-    """Fractional sensor row ``k`` whose RS mid-exposure meets the GS mid-exposure at delay d."""
-    # domain.md section 2: k = (t_gs - t_rs - L_rs + L_gs + (E_gs - E_rs)/2) / tau
-    return (
-        d_us - cal.rs_latency_us + cal.gs_latency_us + (gs_exposure_us - rs_exposure_us) / 2
-    ) / cal.line_time_us
-
-
-def anchor_from_trigger_times(
-    t_rs_us: float,
-    t_gs_us: float,
-    cal: TimingCalibration,
-    rs_exposure_us: float,
-    gs_exposure_us: float,
-    geom: OutputGeometry,
-) -> tuple[float, float]:
-    """(sensor row, output row) of the anchor that achieved RS and GS edge times imply."""
-    k = anchor_row_from_delay(t_gs_us - t_rs_us, cal, rs_exposure_us, gs_exposure_us)
-    return k, sensor_row_to_output_row(k, geom)
 
 
 # --- Planning ----------------------------------------------------------------------------
@@ -441,8 +299,8 @@ def _solve_anchor(
 ) -> AnchorPlan:
     """Map one anchor fraction to its rows and GS delay; refuse rows not read out or |d| >= P."""
     row_output = fraction * (geom.output_height - 1)
-    row_image = _output_to_image_row(row_output, geom)
-    row_sensor = _image_to_sensor_row(row_image, geom)
+    row_image = output_row_to_image_row(row_output, geom)
+    row_sensor = image_row_to_sensor_row(row_image, geom)
     height = geom.sensor_height
     rows = cal.rows_read_out
     if not -0.5 <= row_image <= height - 0.5:
@@ -513,8 +371,8 @@ def _nearest_fraction(
     """
 
     def rows_at(a: float) -> tuple[float, float, float]:
-        row_image = _output_to_image_row(a * (geom.output_height - 1), geom)
-        row_sensor = _image_to_sensor_row(row_image, geom)
+        row_image = output_row_to_image_row(a * (geom.output_height - 1), geom)
+        row_sensor = image_row_to_sensor_row(row_image, geom)
         delay = gs_delay_for_row_us(row_sensor, cal, timing.rs_exposure_us, timing.gs_exposure_us)
         return row_image, row_sensor, delay
 

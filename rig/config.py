@@ -1,163 +1,115 @@
-"""Configuration files: TOML, dotted ``--set`` overrides, and strict conversion to dataclasses.
+"""The rig config file (``configs/*.toml``): backend, cameras, capture defaults, simulator.
 
-A malformed config never half-applies: every error names the key, the bad value and
-what is expected, and nothing is started until the whole config converted.
+Relative paths in the file are relative to the file's own directory, so a config works
+from any working directory. ``--set key=value`` overrides apply before validation.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import enum
-import tomllib
-import types
-import typing
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A config file or override is malformed; the message names the key and the fix."""
+from strictdata import ConfigError, apply_overrides, from_dict, load_toml
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file into a dict; ConfigError on a missing file or bad syntax."""
+@dataclass(frozen=True)
+class RigSection:
+    """``[rig]``: which devices, where data and calibration live."""
+
+    backend: str = "sim"  # "sim": the simulated rig; "oak": sync MCU + OAK cameras
+    name: str = "rig"
+    data_root: str = "data/sessions"
+    calibration: str = "data/calibrations/current.json"
+    mcu_port: str = ""  # serial port / pyserial URL of the sync MCU (oak backend)
+    oak_device_id: str = ""  # "" = the first OAK found
+    rs_socket: str = "CAM_A"
+    gs_socket: str = "CAM_B"
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """``[cameras.rs]`` / ``[cameras.gs]``: sensor mode and exposure."""
+
+    sensor: str = ""  # e.g. "IMX378", "OV9282"; "" = as the backend reports
+    width: int = 640
+    height: int = 400
+    exposure_us: float = 2_000.0
+    iso_gain: float = 100.0
+    min_trigger_interval_us: float = 4_000.0  # GS: shortest time between triggers
+    frames_to_discard: int = 0
+
+
+@dataclass(frozen=True)
+class CamerasSection:
+    """``[cameras]``."""
+
+    rs: CameraSection = CameraSection()
+    gs: CameraSection = CameraSection(exposure_us=1_000.0)
+
+
+@dataclass(frozen=True)
+class CaptureSection:
+    """``[capture]``: session defaults (each overridable per session)."""
+
+    fps: float = 30.0
+    anchors: tuple[float, ...] = (0.0, 0.25, 0.5)
+    mode: str = "auto"  # "auto" | "per_frame" | "round_robin"
+    output_size: int = 300  # square output, pixels
+    crop: tuple[float, ...] = ()  # (x, y, width, height) in undistorted RS pixels; () = centred
+    raw: bool = False  # also keep the raw full-size frames
+    compress_pairs: bool = False  # deflate the output pairs: 27 % smaller, ~3x slower writes
+    pair_timeout_ms: float = 500.0  # a trigger whose frames have not arrived by then is a drop
+    device_timeout_s: float = 10.0  # a lost device that stays lost this long ends the session
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The whole config file."""
+
+    rig: RigSection = RigSection()
+    cameras: CamerasSection = CamerasSection()
+    capture: CaptureSection = CaptureSection()
+    sim: dict = field(default_factory=dict)  # the simulator's truth: see rig.backends.sim.rig
+    base_dir: str = "."  # directory relative paths are resolved against
+
+    def path(self, value: str) -> Path:
+        """Resolve a path from the file against its directory."""
+        path = Path(value).expanduser()
+        joined = path if path.is_absolute() else Path(self.base_dir) / path
+        return Path(os.path.normpath(joined))  # no symlink resolution: current.json stays a link
+
+    @property
+    def data_root(self) -> Path:
+        """Where sessions are recorded."""
+        return self.path(self.rig.data_root)
+
+    @property
+    def calibration_path(self) -> Path:
+        """The calibration file in force."""
+        return self.path(self.rig.calibration)
+
+
+def load_rig_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RigConfig:
+    """Read a rig config and apply ``--set`` overrides; ConfigError naming any bad key."""
     path = Path(path)
-    try:
-        with path.open("rb") as handle:
-            return tomllib.load(handle)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
+    raw = apply_overrides(load_toml(path), list(overrides))
+    return rig_config_from_dict(raw, base_dir=path.resolve().parent)
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """Split ``a.b.c=value`` into its key path and value (a TOML literal, else a string)."""
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key or any(not part for part in key.split(".")):
-        raise ConfigError(
-            f"--set {text!r}: expected KEY=VALUE with a dotted key, "
-            "e.g. --set sim.rs.line_time_us=18.7"
-        )
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.split("."), value
+def rig_config_from_dict(raw: dict[str, Any], base_dir: Path | str = ".") -> RigConfig:
+    """Validate a config dict (as parsed from TOML)."""
+    raw = dict(raw)
+    if "base_dir" in raw:
+        raise ConfigError("base_dir is set from the config file's location, not in the file")
+    config = from_dict(RigConfig, {**raw, "base_dir": str(base_dir)}, "config")
+    if config.rig.backend not in ("sim", "oak"):
+        raise ConfigError(f"rig.backend must be 'sim' or 'oak', got {config.rig.backend!r}")
+    if config.rig.backend == "sim":
+        from rig.backends.sim.rig import SimRigConfig
 
-
-def apply_overrides(config: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Return a copy of ``config`` with each ``key=value`` override applied."""
-    result = _deep_copy(config)
-    for text in overrides:
-        path, value = parse_override(text)
-        node = result
-        for depth, part in enumerate(path[:-1]):
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                where = ".".join(path[: depth + 1])
-                raise ConfigError(f"--set {text!r}: {where} is a value, not a section")
-            node = child
-        node[path[-1]] = value
-    return result
-
-
-def _deep_copy(config: dict[str, Any]) -> dict[str, Any]:
-    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in config.items()}
-
-
-def from_dict(cls: type, data: dict[str, Any] | None, where: str) -> Any:
-    """Build dataclass ``cls`` from ``data``; unknown keys and wrong types are ConfigErrors.
-
-    Nested dataclass fields take nested tables. Ints are accepted for float fields;
-    lists for tuple fields. ``where`` is the dotted prefix used in messages (``sim.rs``).
-    """
-    data = data or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where} must be a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(
-            f"unknown key {where}.{unknown[0]}; known keys of {where}: {', '.join(sorted(names))}"
-        )
-    kwargs = {}
-    for name, value in data.items():
-        kwargs[name] = _convert(hints[name], value, f"{where}.{name}")
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as error:
-        raise ConfigError(f"{where}: {error}") from None
-
-
-def _convert(hint: Any, value: Any, key: str) -> Any:
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        options = [a for a in args if a is not type(None)]
-        errors = []
-        for option in options:
-            try:
-                return _convert(option, value, key)
-            except ConfigError as error:
-                errors.append(str(error))
-        raise ConfigError(errors[0])
-    if dataclasses.is_dataclass(hint):
-        return from_dict(hint, value, key)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key} must be a list, got {value!r}")
-        item = args[0] if args else Any
-        return tuple(_convert(item, v, f"{key}[{i}]") for i, v in enumerate(value))
-    if origin is list:
-        if not isinstance(value, list):
-            raise ConfigError(f"{key} must be a list, got {value!r}")
-        return [_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value)]
-    if origin is dict or hint is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key} must be a table, got {value!r}")
-        return dict(value)
-    if hint is Any:
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key} must be a number, got {value!r}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} must be an integer, got {value!r}")
-        return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}")
-        return value
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        try:
-            return hint(value)
-        except ValueError:
-            choices = ", ".join(repr(m.value) for m in hint)
-            raise ConfigError(f"{key} must be one of {choices}, got {value!r}") from None
-    return value
-
-
-def to_dict(instance: Any) -> dict[str, Any]:
-    """Plain-data form of a config dataclass (enums as values, tuples as lists)."""
-
-    def plain(value: Any) -> Any:
-        if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-        if isinstance(value, tuple | list):
-            return [plain(v) for v in value]
-        if isinstance(value, enum.Enum):
-            return value.value
-        return value
-
-    return plain(instance)
+        SimRigConfig.from_dict(config.sim)  # validate the simulator section now
+    if config.capture.crop and len(config.capture.crop) != 4:
+        raise ConfigError(f"capture.crop must be [x, y, width, height], got {config.capture.crop}")
+    return config

@@ -27,12 +27,12 @@ from calibration.store import (
     StoreError,
     load_calibration,
 )
-from rig.cli_calibrate import calibrate
-from rig.sim.optics import project
-from rig.sim.render import Camera, CameraConfig, render_gs, render_rs
-from rig.sim.rig import SimRigConfig, truth_calibration
-from rig.sim.scene import CharucoConfig, SceneConfig, build_scene
-from rig.sim.trajectory import trajectory_from_config
+from rig.backends.sim.optics import project
+from rig.backends.sim.render import Camera, CameraConfig, render_gs, render_rs
+from rig.backends.sim.rig import SimRigConfig, truth_calibration
+from rig.backends.sim.scene import CharucoConfig, SceneConfig, build_scene
+from rig.backends.sim.trajectory import trajectory_from_config
+from rig.cli.calibrate import calibrate
 from tests.support import run_rig
 
 BOARD_CONFIG = CharucoConfig(dictionary="DICT_5X5_250", centre_m=(0.0, 0.0, 2.0))

@@ -7,7 +7,7 @@ import json
 import numpy as np
 
 from calibration.store import load_calibration
-from rig.sim.rig import SimRigConfig
+from rig.backends.sim.rig import SimRigConfig
 from tests.support import REPO, rig_daemon, run_rig
 from tests.test_calibration import (
     BOARD_ARGS,
@@ -20,8 +20,8 @@ from tests.test_calibration import (
 
 def _poses_overrides(config: SimRigConfig) -> list[str]:
     """The rig holds each calibration pose for 0.6 s in turn, looking at the board."""
-    from rig.sim.render import Camera
-    from rig.sim.render import CameraConfig as RenderConfig
+    from rig.backends.sim.render import Camera
+    from rig.backends.sim.render import CameraConfig as RenderConfig
 
     k_rs = Camera(RenderConfig(config.rs.intrinsics)).K
     starts = [trajectory_for(pose, k_rs) for pose in POSES]

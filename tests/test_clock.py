@@ -7,7 +7,7 @@ import time
 
 from firmware_protocol.clock import ClockModel
 from firmware_protocol.link import open_link
-from rig.sim.mcu import SimMcu, SimMcuConfig
+from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 
 TICK_HZ = 10_000_000
 

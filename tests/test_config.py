@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from rig.config import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
+from strictdata import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
 
 
 class Direction(enum.Enum):

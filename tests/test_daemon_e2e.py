@@ -1,7 +1,7 @@
 """The daemon end to end on the simulated rig, through the real CLI and real files.
 
 Raw frames carry the simulator's truth stamp (the trigger edge that exposed them, see
-rig.sim.cameras.stamp_truth), so every recorded pair can be checked against the trigger
+rig.backends.sim.cameras.stamp_truth), so every recorded pair can be checked against the trigger
 it claims, and its anchor row against the one the true physics gives.
 """
 
@@ -21,7 +21,7 @@ import pytest
 
 from calibration.model import CameraIntrinsics
 from calibration.registration import RsLensRows, centred_square_crop
-from rig.sim.cameras import read_truth_stamp
+from rig.backends.sim.cameras import read_truth_stamp
 from tests.support import REPO, rig_daemon, run_rig, session_dir_of
 
 STAMPS = ["sim.rs.stamp_truth=true", "sim.gs.stamp_truth=true", "capture.raw=true"]

@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig.cameras import depthai_backend as backend
-from rig.cameras.base import (
+from rig.backends.base import (
     CameraConfig,
     CameraError,
     CameraNotFoundError,
@@ -26,7 +25,8 @@ from rig.cameras.base import (
     ShutterType,
     TriggerMode,
 )
-from rig.cameras.depthai_backend import ExposurePoint
+from rig.backends.oak import backend
+from rig.backends.oak.backend import ExposurePoint
 
 dai = pytest.importorskip("depthai")
 
@@ -70,7 +70,7 @@ def test_attribute_list_covers_every_dai_reference_in_the_source() -> None:
 
 
 def test_module_import_does_not_import_depthai() -> None:
-    code = "import sys, rig.cameras.depthai_backend; print('depthai' in sys.modules)"
+    code = "import sys, rig.backends.oak.backend; print('depthai' in sys.modules)"
     result = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )

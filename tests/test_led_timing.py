@@ -13,9 +13,15 @@ from calibration.led_timing import (
     plan_sweep,
 )
 from firmware_protocol.schedule import Capabilities, validate_schedule
-from rig.sim.render import GS_CAMERA_DEFAULT, RS_CAMERA_DEFAULT, Camera, render_gs, render_rs
-from rig.sim.scene import LedConfig, SceneConfig, build_scene
-from rig.sim.trajectory import trajectory_from_config
+from rig.backends.sim.render import (
+    GS_CAMERA_DEFAULT,
+    RS_CAMERA_DEFAULT,
+    Camera,
+    render_gs,
+    render_rs,
+)
+from rig.backends.sim.scene import LedConfig, SceneConfig, build_scene
+from rig.backends.sim.trajectory import trajectory_from_config
 
 TRUE_TAU_US, TRUE_L_RS_US, TRUE_L_GS_US = 37.3, 83.0, 41.0  # not the simulator defaults
 E_RS_US, E_GS_US, PULSE_US = 2000.0, 1000.0, 200.0

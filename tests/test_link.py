@@ -30,7 +30,7 @@ from firmware_protocol.messages import (
     TriggerEdge,
     encode_body,
 )
-from rig.sim.mcu import SimMcu, SimMcuConfig
+from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 from tests.support import pty_pair, wait_for
 
 PERIOD = 50_000  # 200 Hz at 10 MHz: plenty of events in little time

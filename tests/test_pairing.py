@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from calibration.timing_model import ReadoutDirection
 from firmware_protocol.messages import Channel, GsMode, SetSchedule
-from rig.cameras.base import Frame, ReadoutDirection, SensorInfo, ShutterType
-from rig.pairing import (
+from rig.backends.base import Frame, SensorInfo, ShutterType
+from rig.engine.pairing import (
     BAD_GS_FRAME,
     CLOCK_NOT_CONVERGED,
     LATE,

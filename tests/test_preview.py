@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig import preview
+from rig.preview import hub as preview
 from tests.support import REPO, rig_daemon, run_rig
 
 RERUN = str(Path(sys.executable).parent / "rerun")

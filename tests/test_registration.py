@@ -17,9 +17,9 @@ from calibration.registration import (
     distort_pixels,
     undistort_pixels,
 )
-from rig.config import ConfigError
-from rig.sim.render import render_gs, render_rs
-from rig.sim.rig import SimRig, SimRigConfig, truth_calibration
+from rig.backends.sim.render import render_gs, render_rs
+from rig.backends.sim.rig import SimRig, SimRigConfig, truth_calibration
+from strictdata import ConfigError
 
 
 @pytest.fixture(scope="module")

@@ -10,15 +10,15 @@ import pytest
 
 from firmware_protocol.link import EventRecord, open_link
 from firmware_protocol.messages import Arm, GsMode, SetSchedule, Start, Stop, StrobeEdge
-from rig.cameras.base import (
+from rig.backends.base import (
     CameraConfig,
     ConfigurationRefusedError,
     DisconnectedError,
     NoFramesError,
     TriggerMode,
 )
-from rig.sim.cameras import CameraFaults
-from rig.sim.rig import SimRig, SimRigConfig
+from rig.backends.sim.cameras import CameraFaults
+from rig.backends.sim.rig import SimRig, SimRigConfig
 
 FPS = 30.0
 PERIOD_TICKS = 333_333
@@ -179,7 +179,7 @@ def test_configuration_refusals_name_the_value() -> None:
 
 def test_rs_frame_rows_follow_their_own_times() -> None:
     """The delivered RS frame equals the renderer's output at the edge's true times."""
-    from rig.sim.render import render_rs
+    from rig.backends.sim.render import render_rs
 
     with _rig(rs={"noise_sigma_dn": 0.0}) as rig:
         frames, _, _, _ = _run(rig, (0,), 0.5)

@@ -119,7 +119,8 @@ def test_render_writes_aligned_pairs_with_true_anchor(tmp_path) -> None:
         rs_gray = cv2.cvtColor(rs.get_pixels(oiio.UINT8), cv2.COLOR_RGB2GRAY)
         gs_gray = oiio.ImageBuf(str(out / record["gs_path"])).get_pixels(oiio.UINT8)[..., 0]
         shifts = _row_displacement(rs_gray, gs_gray)
-        # Per-row displacement crosses zero at the anchor row (domain.md section 6).
+        # Per-row displacement crosses zero at the anchor row (docs/timing-model.md,
+        # "Checking an anchor from the pixels").
         slope, intercept = _robust_line(shifts)
         zero_row = -intercept / slope
         assert abs(zero_row - record["anchor_row_output"]) < 6.0, (zero_row, record)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.sim.optics import (
+from rig.backends.sim.optics import (
     BeamSplitter,
     Intrinsics,
     pixel_rays,
@@ -16,7 +16,7 @@ from rig.sim.optics import (
     true_homography_gs_to_rs,
     undistort_pixels,
 )
-from rig.sim.render import (
+from rig.backends.sim.render import (
     GS_CAMERA_DEFAULT,
     RS_CAMERA_DEFAULT,
     Camera,
@@ -25,8 +25,8 @@ from rig.sim.render import (
     render_rs,
     rs_row_times_us,
 )
-from rig.sim.scene import SceneConfig, scene_from_config
-from rig.sim.trajectory import HandheldConfig, trajectory_from_config
+from rig.backends.sim.scene import SceneConfig, scene_from_config
+from rig.backends.sim.trajectory import HandheldConfig, trajectory_from_config
 
 LINE_TIME_US = 50.0  # 400 rows -> 20 ms readout
 EXPOSURE_US = 2000.0

@@ -8,19 +8,22 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from capture_sessions import timing as timing_module
-from capture_sessions.timing import (
-    InfeasiblePlanError,
+from calibration.model import TimingCalibration
+from calibration.timing_model import (
     OutputGeometry,
-    SessionTiming,
-    TimingCalibration,
-    TimingPlan,
+    ReadoutDirection,
     anchor_from_trigger_times,
     anchor_row_from_delay,
     gs_delay_for_row_us,
     output_row_to_sensor_row,
-    plan_timing,
     sensor_row_to_output_row,
+)
+from capture_sessions import timing as timing_module
+from capture_sessions.timing import (
+    InfeasiblePlanError,
+    SessionTiming,
+    TimingPlan,
+    plan_timing,
 )
 from firmware_protocol.messages import Channel, GsMode, NackCode
 from firmware_protocol.schedule import (
@@ -29,7 +32,6 @@ from firmware_protocol.schedule import (
     frame_edges,
     validate_schedule,
 )
-from rig.cameras.base import ReadoutDirection
 
 CAPS = Capabilities(
     tick_hz=10_000_000,
@@ -170,7 +172,7 @@ def test_delay_formula_matches_mid_exposures() -> None:
     k = 539.5
     d = gs_delay_for_row_us(k, CAL, E_RS_US, E_GS_US)
     assert d == pytest.approx(60.0 - 25.0 + 500.0 + k * 14.8)
-    # m_rs(k) = m_gs with t_rs = 0 and t_gs = d (domain.md section 2).
+    # m_rs(k) = m_gs with t_rs = 0 and t_gs = d (docs/timing-model.md, Anchor formula).
     m_rs = CAL.rs_latency_us + k * CAL.line_time_us + E_RS_US / 2
     m_gs = d + CAL.gs_latency_us + E_GS_US / 2
     assert m_rs == pytest.approx(m_gs)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from firmware_protocol.messages import Channel, SetSchedule
 from firmware_protocol.schedule import frame_edges
-from rig.cameras.base import Frame
+from rig.backends.base import Frame
 
 
 @dataclass(frozen=True)

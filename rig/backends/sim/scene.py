@@ -1,6 +1,6 @@
 """A static world of textured planar rectangles (and an LED disc) for the simulator.
 
-World frame as in :mod:`rig.sim.trajectory` (x right, y down, z forward, metres; the rig
+World frame as in :mod:`rig.backends.sim.trajectory` (x right, y down, z forward, metres; the rig
 at rest sits at the origin looking along +z). The default layout: a back wall at
 ``wall_depth_m``, a floor ``floor_drop_m`` below the rig, a box and a tilted panel at
 2-3 m and a pole at ~1.6 m, plus an optional ChArUco board and an optional LED disc.
@@ -18,7 +18,8 @@ gives the hit at ``s = 1 / q3`` (in front iff ``q3 > 0``) and local coordinates
 ``(q1 / q3, q2 / q3)``. The nearest hit has the largest ``q3``.
 
 The LED emits ``on_level`` times the fraction of the exposure window it is on
-(domain.md section 5): ``overlap(window, on-intervals) / window length``.
+(docs/timing-model.md, "Timing calibration with the LED"):
+``overlap(window, on-intervals) / window length``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rig.config import from_dict as config_from_dict
+from strictdata import from_dict as config_from_dict
 
 Vec3 = tuple[float, float, float]
 LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # Rec. 601, RGB order

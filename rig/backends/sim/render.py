@@ -1,6 +1,6 @@
-"""Render RS and GS frames of a :class:`~rig.sim.scene.Scene` along a trajectory.
+"""Render RS and GS frames of a :class:`~rig.backends.sim.scene.Scene` along a trajectory.
 
-Timing follows domain.md section 2, all in MCU microseconds:
+Timing follows docs/timing-model.md, Anchor formula, all in MCU microseconds:
 
 - GS: the whole frame is exposed over ``[t_start_us, t_start_us + exposure_us]`` and
   rendered at the rig pose at mid-exposure; with ``n_subframes > 1`` it is the mean of
@@ -27,11 +27,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rig.cameras.base import ReadoutDirection
-from rig.config import from_dict as config_from_dict
-from rig.sim.optics import BeamSplitter, Intrinsics, pixel_rays
-from rig.sim.scene import RayGrid, Scene
-from rig.sim.trajectory import Trajectory
+from calibration.timing_model import ReadoutDirection
+from rig.backends.sim.optics import BeamSplitter, Intrinsics, pixel_rays
+from rig.backends.sim.scene import RayGrid, Scene
+from rig.backends.sim.trajectory import Trajectory
+from strictdata import from_dict as config_from_dict
 
 FULL_SCALE_DN = 255.0
 
@@ -95,7 +95,7 @@ def rs_row_exposure_start_us(
     line_time_us: float,
     readout_direction: ReadoutDirection | str,
 ) -> np.ndarray:
-    """Exposure start (H,) of each IMAGE row of an RS frame (domain.md section 2)."""
+    """Exposure start (H,) of each IMAGE row of an RS frame (docs/timing-model.md)."""
     sensor_start_us = t_first_row_start_us + np.arange(height_px) * float(line_time_us)
     if ReadoutDirection(readout_direction) is ReadoutDirection.BOTTOM_UP:
         return sensor_start_us[::-1].copy()

@@ -5,7 +5,8 @@ coordinates. Distortion coefficients are ``(k1, k2, p1, p2, k3)`` in OpenCV's or
 ``cv2.undistortPoints`` / ``cv2.initUndistortRectifyMap`` with the same K and coefficients
 invert :func:`project`.
 
-Beam splitter (domain.md section 3): the GS camera looks at the scene through a mirror.
+Beam splitter (docs/timing-model.md, "Registration through the mirror"): the GS camera
+looks at the scene through a mirror.
 It is modelled as a *virtual* camera whose frame is rotated from the RS (rig) frame by a
 small rotation ``R_s`` and whose centre sits at ``baseline_m`` in the RS frame, followed by
 the reflection ``M = diag(-1, 1, 1)`` into the GS sensor's own (physical) frame, in which
@@ -24,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rig.config import from_dict as config_from_dict
+from strictdata import from_dict as config_from_dict
 
 MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 UNDISTORT_TOL = 1e-12  # normalized units: below 1e-8 px for any focal length < 1e4 px

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from rig.cli_sim import CONFIG_OPTION, SET_OPTION, load_config, parse_anchors
+from rig.cli.sim import CONFIG_OPTION, SET_OPTION, load_config, parse_anchors
 
 SOCKET_OPTION = click.option(
     "--socket",
@@ -33,13 +33,13 @@ DATA_ROOT_OPTION = click.option(
 
 
 def _socket(socket_path: str | None) -> Path:
-    from rig.control import default_socket_path
+    from rig.daemon.control import default_socket_path
 
     return Path(socket_path) if socket_path else default_socket_path()
 
 
 def _call(socket_path: str | None, command: str, **args) -> dict:
-    from rig.control import ControlError, request
+    from rig.daemon.control import ControlError, request
 
     try:
         return request(_socket(socket_path), command, **args)
@@ -63,9 +63,9 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
     Stop it with Ctrl-C or SIGTERM; a session in progress is ended cleanly first.
     """
     from firmware_protocol.errors import ProtocolError
-    from rig.cameras.base import CameraError
-    from rig.config import ConfigError
-    from rig.daemon import RigDaemon
+    from rig.backends.base import CameraError
+    from rig.daemon.daemon import RigDaemon
+    from strictdata import ConfigError
 
     config = load_config(config_path, overrides)
     try:

@@ -12,6 +12,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from calibration.timing_model import ReadoutDirection
+
 
 class CameraError(Exception):
     """Base class of every camera error."""
@@ -46,13 +48,6 @@ class TriggerMode(enum.Enum):
     FREE_RUN = "free_run"
     CONTINUOUS_SYNC = "continuous_sync"  # FSIN pulses at the configured rate (IMX378)
     SNAPSHOT = "snapshot"  # one frame per trigger edge (OV9282, AR0234)
-
-
-class ReadoutDirection(enum.Enum):
-    """Order in which sensor rows are read out, in image coordinates."""
-
-    TOP_DOWN = "top_down"
-    BOTTOM_UP = "bottom_up"  # e.g. a sensor mounted upside down
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Rig pose as an analytic function of physical time (simulator ground truth).
 
-Conventions (shared by every ``rig.sim`` module):
+Conventions (shared by every ``rig.backends.sim`` module):
 
 - Frames are OpenCV-style: x right, y down, z forward (optical axis).
 - The rig frame is the RS camera frame. The world frame is the rig frame at the start pose
@@ -9,7 +9,7 @@ Conventions (shared by every ``rig.sim`` module):
 - ``pose_at(t_us)`` returns ``R_wc`` (rig-to-world rotation: a rig-frame vector ``v`` is
   ``R_wc @ v`` in the world) and ``c_w`` (rig optical centre in world, metres), so a
   rig-frame point ``X`` is at ``R_wc @ X + c_w`` in the world.
-- Time is ``t_us``: float microseconds on the sync MCU clock (domain.md section 2).
+- Time is ``t_us``: float microseconds on the sync MCU clock (docs/timing-model.md, Anchor formula).
   ``t0_us`` is the instant at which the rig is at its start pose.
 - Motion is expressed in the start frame: the pose at time t is ``R0 @ exp([theta(t)]x)``
   and ``c0 + R0 @ offset(t)``, with ``theta`` a rotation vector (radians) about the start
@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from rig.config import from_dict as config_from_dict
+from strictdata import from_dict as config_from_dict
 
 T = TypeVar("T")
 Vec3 = tuple[float, float, float]

@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from capture_sessions.geometry import output_crop, output_geometry
+from calibration.geometry import output_crop, output_geometry
 from capture_sessions.timing import SessionTiming, plan_timing
-from rig.pairing import Pair, Pairer
+from rig.engine.pairing import Pair, Pairer
 
 if TYPE_CHECKING:
-    from rig.daemon import RigDaemon
-    from rig.timing_run import FrameTap
+    from rig.daemon.daemon import RigDaemon
+    from rig.engine.led_sweep import FrameTap
 
 STILL_DN = 3.5  # mean |difference| of two still frames: noise only (2 DN sensor noise)
 NEW_POSE_DN = 8.0  # mean |difference| from the last view kept: the board moved

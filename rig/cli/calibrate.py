@@ -13,7 +13,7 @@ from typing import Any
 
 import click
 
-from rig.cli_sim import CONFIG_OPTION, SET_OPTION, load_config
+from rig.cli.sim import CONFIG_OPTION, SET_OPTION, load_config
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -58,7 +58,7 @@ SOCKET_OPTION = click.option(
 
 def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict:
     """Ask the daemon for ``views`` still views; returns the folders it wrote."""
-    from rig.cli_session import _call
+    from rig.cli.session import _call
 
     click.echo(f"capturing {views} still views on the rig...", err=True)
     reply = _call(
@@ -125,7 +125,7 @@ class _Context:
 def _guard(function, *args, **kwargs):
     """Call ``function``; the calibration package's errors become ClickExceptions."""
     from calibration.charuco import CalibrationInputError
-    from rig.config import ConfigError
+    from strictdata import ConfigError
 
     try:
         return function(*args, **kwargs)
@@ -563,9 +563,9 @@ def timing_command(
     """Fit line time, RS and GS latency and the GS exposure with the MCU's LED, then verify.
 
     The daemon sweeps an LED pulse over the RS readout and the GS exposure window
-    (domain.md section 5), fits, and checks that a pulse fired at the GS mid-exposure of
-    a commanded anchor lights the anchor row. The result is saved as a new calibration:
-    the one the daemon runs with, with its timing replaced.
+    (docs/timing-model.md, "Timing calibration with the LED"), fits, and checks that a pulse
+    fired at the GS mid-exposure of a commanded anchor lights the anchor row. The result is
+    saved as a new calibration: the one the daemon runs with, with its timing replaced.
     """
     import datetime
     from dataclasses import replace
@@ -573,7 +573,7 @@ def timing_command(
     from calibration.model import TimingCalibration
     from calibration.store import StoreError
     from calibration.timing_report import write_timing_report
-    from rig.cli_session import _call
+    from rig.cli.session import _call
 
     if not live:
         raise click.UsageError(

@@ -8,7 +8,7 @@ Everything that needs no device is a pure function (configuration plan, FSIN wir
 timestamp arithmetic, error mapping, sensor info, frame conversion) so it is tested without
 hardware. ``depthai`` is imported lazily (1.2 s, 240 MB): never at module import.
 
-Facts used here are collected in ``docs/hardware.md`` and ``/work/shared/domain.md`` section 4.
+Facts used here are collected in ``docs/hardware.md``.
 Timestamps: depthai stamps a frame at MIPI start of frame, i.e. at the end of the exposure (of
 the first row, for RS); ``getTimestamp()`` is on the host steady clock (``time.monotonic_ns``
 on Linux), ``getTimestampDevice()`` on the device clock. Both come as ``datetime.timedelta``,
@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from rig.cameras.base import (
+from rig.backends.base import (
     CameraConfig,
     CameraError,
     CameraNotFoundError,

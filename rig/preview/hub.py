@@ -3,7 +3,7 @@
 Capture never waits for the preview. Camera readers, the MCU event thread and sessions only
 *offer* data: the hub drops it at once when no client is attached, decimates pairs to
 ``rate_hz`` and puts the rest in a bounded queue that drops its oldest item when full
-(domain.md section 4: the gRPC sink applies back-pressure). One worker thread registers,
+(docs/hardware.md: the gRPC sink applies back-pressure). One worker thread registers,
 measures, JPEG-compresses and logs to the rerun recording stream of each client (a file
 sink for ``rig preview --save``, a gRPC server a viewer connects to otherwise).
 
@@ -11,12 +11,14 @@ Per pair the worker measures (all in output pixels, the dataset image):
 
 - the per-row displacement between RS and the registered GS: texture-masked dense flow,
   median per row, projected on the direction it varies along. Under motion it crosses zero
-  at the anchor row (domain.md section 6); the row of least displacement estimates it;
+  at the anchor row (docs/timing-model.md, "Checking an anchor from the pixels"); the row of
+  least displacement estimates it;
 - the alignment residual: median flow magnitude over textured pixels. With the rig still
   it is what the calibration fails to register (stale homography, parallax);
 - with ArUco markers in view (a ChArUco board), the marker-corner residual and the parallax:
   what the board moves beyond an affine model of the background's flow. A homography error
-  moves every depth alike, a baseline ``b`` moves them by ``f*b/Z`` (domain.md section 3).
+  moves every depth alike, a baseline ``b`` moves them by ``f*b/Z`` (docs/timing-model.md,
+  "Registration through the mirror").
 
 The entity paths below are stable (docs/preview.md). Pair data is logged on the timelines
 ``trigger_index`` (the session's RS trigger index) and ``mcu_time`` (RS trigger time on the
@@ -41,15 +43,16 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from capture_sessions.geometry import output_crop, output_geometry
-from capture_sessions.timing import SessionTiming, anchor_from_trigger_times, plan_timing
+from calibration.geometry import output_crop, output_geometry
+from calibration.timing_model import anchor_from_trigger_times
+from capture_sessions.timing import SessionTiming, plan_timing
 from firmware_protocol.messages import Channel, TriggerEdge
-from rig.cameras.base import Frame
-from rig.pairing import Drop, Pair, Pairer
+from rig.backends.base import Frame
+from rig.engine.pairing import Drop, Pair, Pairer
 
 if TYPE_CHECKING:
     from calibration.registration import RegistrationMaps
-    from rig.daemon import RigDaemon
+    from rig.daemon.daemon import RigDaemon
 
 # -- entity paths (stable: documented in docs/preview.md) -------------------------------------
 RS_IMAGE = "rs/image"
@@ -169,7 +172,7 @@ def signed_row_displacement_px(rows_xy_px: np.ndarray) -> np.ndarray:
     The per-row (x, y) medians are projected on their principal direction of variation
     across rows (the motion; a constant misregistration offsets the curve), with the sign
     chosen so the curve rises from top to bottom: under roughly constant motion it crosses
-    zero at the anchor row (domain.md section 6).
+    zero at the anchor row (docs/timing-model.md, Checking an anchor from the pixels).
     """
     valid = np.isfinite(rows_xy_px).all(axis=1)
     if valid.sum() < 2:
@@ -240,7 +243,7 @@ def measure_board(
     """Match ArUco markers between RS and registered GS by id; None if none is in both.
 
     The registered GS is no longer mirrored, so markers decode in it directly
-    (domain.md section 4: they would not in the raw GS image).
+    (docs/hardware.md: they would not in the raw GS image).
     """
     detector = cv2.aruco.ArucoDetector(
         cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),

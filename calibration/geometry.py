@@ -8,8 +8,7 @@ from __future__ import annotations
 
 from calibration.model import RigCalibration
 from calibration.registration import OutputCrop, RsLensRows, centred_square_crop
-from capture_sessions.timing import OutputGeometry
-from rig.cameras.base import ReadoutDirection
+from calibration.timing_model import OutputGeometry, ReadoutDirection
 
 
 def output_crop(

@@ -2,8 +2,8 @@
 
 No MCU and no real time: trigger times are computed, not produced. For pair ``i`` with
 anchor fraction ``a`` the RS trigger is at ``i`` frame periods and the GS trigger at the
-delay that puts the GS mid-exposure on output row ``a * (H_out - 1)`` (domain.md
-section 2), using the simulator's true timing. Both frames are registered to the output
+delay that puts the GS mid-exposure on output row ``a * (H_out - 1)`` (docs/timing-model.md,
+Anchor formula), using the simulator's true timing. Both frames are registered to the output
 geometry through the true calibration, so each pair is pixel-aligned like a dataset pair;
 the raw mirrored GS frame is written beside it.
 
@@ -21,15 +21,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calibration.geometry import output_crop, output_geometry
 from calibration.registration import build_maps
-from capture_sessions.geometry import output_crop, output_geometry
-from capture_sessions.timing import gs_delay_for_row_us, output_row_to_sensor_row
-from rig.rig_config import RigConfig
-from rig.sim.cameras import SimWorld, render_config
-from rig.sim.render import Camera, render_gs, render_rs
-from rig.sim.rig import SimRigConfig, true_homography, truth_calibration
-from rig.sim.scene import build_scene
-from rig.sim.trajectory import trajectory_from_config
+from calibration.timing_model import gs_delay_for_row_us, output_row_to_sensor_row
+from rig.backends.sim.cameras import SimWorld, render_config
+from rig.backends.sim.render import Camera, render_gs, render_rs
+from rig.backends.sim.rig import SimRigConfig, true_homography, truth_calibration
+from rig.backends.sim.scene import build_scene
+from rig.backends.sim.trajectory import trajectory_from_config
+from rig.config import RigConfig
 
 T0_US = 1_000_000.0  # scene time of the first RS trigger
 

@@ -1,10 +1,10 @@
 """Simulated RS and GS cameras wired to the simulated MCU's trigger lines.
 
-Each camera implements :class:`rig.cameras.base.CameraBackend`. A trigger edge on its
-line (from :meth:`rig.sim.mcu.SimMcu.add_trigger_listener`) becomes a render job; a
+Each camera implements :class:`rig.backends.base.CameraBackend`. A trigger edge on its
+line (from :meth:`rig.backends.sim.mcu.SimMcu.add_trigger_listener`) becomes a render job; a
 worker waits until the exposure is over in real time (so every LED pulse inside it has
-happened), renders the frame at the physical times the edge dictates (domain.md
-section 2) and delivers it with a host timestamp, like a real camera would after
+happened), renders the frame at the physical times the edge dictates (docs/timing-model.md,
+Anchor formula) and delivers it with a host timestamp, like a real camera would after
 readout. The simulated world runs on the MCU's clock: scene time is device microseconds.
 
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.cameras.base import (
+from rig.backends.base import (
     CameraConfig,
     ConfigurationRefusedError,
     DisconnectedError,
@@ -41,12 +41,18 @@ from rig.cameras.base import (
     ShutterType,
     TriggerMode,
 )
-from rig.sim.mcu import Channel, EdgeOnLine, SimMcu
-from rig.sim.optics import BeamSplitter, Intrinsics
-from rig.sim.render import GS_CAMERA_DEFAULT, RS_CAMERA_DEFAULT, Camera, render_gs, render_rs
-from rig.sim.render import CameraConfig as RenderConfig
-from rig.sim.scene import Scene
-from rig.sim.trajectory import Trajectory
+from rig.backends.sim.mcu import Channel, EdgeOnLine, SimMcu
+from rig.backends.sim.optics import BeamSplitter, Intrinsics
+from rig.backends.sim.render import (
+    GS_CAMERA_DEFAULT,
+    RS_CAMERA_DEFAULT,
+    Camera,
+    render_gs,
+    render_rs,
+)
+from rig.backends.sim.render import CameraConfig as RenderConfig
+from rig.backends.sim.scene import Scene
+from rig.backends.sim.trajectory import Trajectory
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 NO_FRAMES_TIMEOUT_S = 1.5

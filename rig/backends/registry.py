@@ -9,8 +9,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from rig.cameras.base import CameraBackend
-from rig.rig_config import RigConfig
+from rig.backends.base import CameraBackend
+from rig.config import RigConfig
 
 
 @dataclass
@@ -27,11 +27,11 @@ class Devices:
 def open_devices(config: RigConfig) -> Devices:
     """Open the backend named by ``config.rig.backend``."""
     if config.rig.backend == "sim":
-        from rig.sim.rig import SimRig, SimRigConfig
+        from rig.backends.sim.rig import SimRig, SimRigConfig
 
         sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
         return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim")
-    from rig.cameras.depthai_backend import DepthaiCameraBackend, DepthaiDevice
+    from rig.backends.oak.backend import DepthaiCameraBackend, DepthaiDevice
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")

@@ -1,6 +1,6 @@
 """``rig preview``: watch the running daemon in rerun (native viewer, web viewer or a file).
 
-The daemon owns the rerun recording (rig.preview): this client asks it to start a sink,
+The daemon owns the rerun recording (rig.preview.hub): this client asks it to start a sink,
 keeps the preview's lease alive while it waits, and asks it to stop and flush at the end.
 """
 
@@ -16,7 +16,7 @@ from urllib.parse import quote
 
 import click
 
-from rig.cli_session import SOCKET_OPTION, _call
+from rig.cli.session import SOCKET_OPTION, _call
 
 POLL_INTERVAL_S = 1.0
 WEB_PORT = 9090
@@ -34,7 +34,7 @@ def _viewer_executable() -> str:
 
 def _metrics_line(latest: dict) -> str:
     """One terminal line of the alignment metrics, for `--align`."""
-    from rig import preview as p
+    from rig.preview import hub as p
 
     parts = []
     for label, key, unit in (

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import click
 
-from rig.cli_calibrate import calibrate
-from rig.cli_mcu import mcu
-from rig.cli_preview import preview
-from rig.cli_session import daemon, session, status
-from rig.cli_sim import sim
+from rig.cli.calibrate import calibrate
+from rig.cli.mcu import mcu
+from rig.cli.preview import preview
+from rig.cli.session import daemon, session, status
+from rig.cli.sim import sim
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -97,7 +97,7 @@ def sim_mcu(
     The first line of standard output is `port: /dev/pts/N`; open it with any rig
     command (`rig mcu info --port /dev/pts/N`). SIGUSR1 resets the simulated MCU.
     """
-    from rig.sim.mcu import SimMcu, SimMcuConfig
+    from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 
     config = SimMcuConfig(
         corrupt_rate=corrupt_rate,
@@ -149,8 +149,8 @@ SET_OPTION = click.option(
 
 def load_config(config_path: str | None, overrides: tuple[str, ...]):
     """The rig config from a file or the defaults, with overrides; ClickException on errors."""
-    from rig.config import ConfigError, apply_overrides
-    from rig.rig_config import load_rig_config, rig_config_from_dict
+    from rig.config import load_rig_config, rig_config_from_dict
+    from strictdata import ConfigError, apply_overrides
 
     try:
         if config_path is None:
@@ -171,7 +171,7 @@ def sim_truth(config_path: str | None, overrides: tuple[str, ...], as_json: bool
     """
     import json
 
-    from rig.sim.rig import SimRigConfig, truth_dict
+    from rig.backends.sim.rig import SimRigConfig, truth_dict
 
     config = load_config(config_path, overrides)
     truth = truth_dict(SimRigConfig.from_dict(config.sim))
@@ -212,7 +212,7 @@ def sim_calibration(
 
     from calibration.store import CURRENT_NAME, CalibrationStore
     from rig import __version__
-    from rig.sim.rig import SimRigConfig, truth_calibration
+    from rig.backends.sim.rig import SimRigConfig, truth_calibration
 
     config = load_config(config_path, overrides)
     calibration = truth_calibration(SimRigConfig.from_dict(config.sim), __version__)
@@ -275,7 +275,7 @@ def sim_render(
 
     from tqdm import tqdm
 
-    from rig.sim.dataset import render_dataset
+    from rig.backends.sim.dataset import render_dataset
 
     config = load_config(config_path, overrides)
     fractions = parse_anchors(anchors)

@@ -21,7 +21,7 @@ from calibration.model import RigCalibration
 from capture_sessions.store import list_sessions
 from firmware_protocol.link import EventRecord
 from firmware_protocol.messages import TriggerEdge
-from rig.cameras.base import (
+from rig.backends.base import (
     CameraBackend,
     CameraConfig,
     CameraError,
@@ -31,13 +31,13 @@ from rig.cameras.base import (
     SensorInfo,
     TriggerMode,
 )
-from rig.config import ConfigError
-from rig.control import ControlServer
-from rig.devices import Devices, open_devices
-from rig.preview import PreviewHub
-from rig.rig_config import RigConfig
-from rig.session import SessionRequest, SessionRun
-from rig.sync import SyncController
+from rig.backends.registry import Devices, open_devices
+from rig.config import RigConfig
+from rig.daemon.control import ControlServer
+from rig.daemon.sync import SyncController
+from rig.engine.session import SessionRequest, SessionRun
+from rig.preview.hub import PreviewHub
+from strictdata import ConfigError
 
 
 class CalibrationMismatchError(ConfigError):
@@ -238,7 +238,7 @@ class RigDaemon:
 
     def _with_mcu(self, what: str, run: Callable[[object], dict[str, Any]]) -> dict[str, Any]:
         """Run a calibration capture that needs the MCU and the frames (no session)."""
-        from rig.timing_run import FrameTap
+        from rig.engine.led_sweep import FrameTap
 
         with self._lock:
             if self.session is not None or self.mcu_busy:
@@ -262,7 +262,7 @@ class RigDaemon:
         """Run the LED timing sweep (no session may be recording); return the fit."""
         from dataclasses import asdict
 
-        from rig.timing_run import run_led_sweep
+        from rig.engine.led_sweep import run_led_sweep
 
         outcome = self._with_mcu(
             "timing calibration", lambda tap: run_led_sweep(self, tap, pulse_us=pulse_us)
@@ -283,7 +283,7 @@ class RigDaemon:
         """Capture still board views for intrinsics / homography calibration."""
         import datetime
 
-        from rig.view_capture import capture_views
+        from rig.engine.view_capture import capture_views
 
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
         out_dir = self.config.calibration_path.parent / "captures" / stamp

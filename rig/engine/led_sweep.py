@@ -26,12 +26,12 @@ from calibration.led_timing import (
     plan_sweep,
 )
 from calibration.model import TimingCalibration
-from capture_sessions.timing import gs_delay_for_row_us
+from calibration.timing_model import gs_delay_for_row_us, image_row_to_readout_row
 from firmware_protocol.messages import GsMode, SetSchedule
-from rig.cameras.base import Frame, ReadoutDirection
+from rig.backends.base import Frame
 
 if TYPE_CHECKING:
-    from rig.daemon import RigDaemon
+    from rig.daemon.daemon import RigDaemon
 
 SETTLE_FRAMES = 2  # frames after a START before the LED delays are trusted
 
@@ -98,9 +98,7 @@ def _sensor_row(daemon: RigDaemon, image_row: float | None) -> float | None:
     if image_row is None:
         return None
     sensor = daemon.rs_sensor
-    if sensor.readout_direction is ReadoutDirection.BOTTOM_UP:
-        return sensor.height - 1 - image_row
-    return image_row
+    return image_row_to_readout_row(image_row, sensor.height, sensor.readout_direction)
 
 
 def _mean_frames(frames: list[Frame]) -> np.ndarray:

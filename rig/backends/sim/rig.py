@@ -15,12 +15,12 @@ from typing import Any
 import numpy as np
 
 from calibration.model import CameraIntrinsics, RigCalibration, TimingCalibration
-from rig.config import ConfigError, from_dict, to_dict
-from rig.sim.cameras import SimGsCamera, SimGsConfig, SimRsCamera, SimRsConfig, SimWorld
-from rig.sim.mcu import SimMcu, SimMcuConfig
-from rig.sim.optics import Intrinsics, true_homography_gs_to_rs
-from rig.sim.scene import SceneConfig, build_scene
-from rig.sim.trajectory import trajectory_from_config
+from rig.backends.sim.cameras import SimGsCamera, SimGsConfig, SimRsCamera, SimRsConfig, SimWorld
+from rig.backends.sim.mcu import SimMcu, SimMcuConfig
+from rig.backends.sim.optics import Intrinsics, true_homography_gs_to_rs
+from rig.backends.sim.scene import SceneConfig, build_scene
+from rig.backends.sim.trajectory import trajectory_from_config
+from strictdata import ConfigError, from_dict, to_dict
 
 
 @dataclass(frozen=True)

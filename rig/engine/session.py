@@ -2,7 +2,7 @@
 
 The plan is solved and checked before anything is armed, so an infeasible request is
 refused with the solver's message and nothing changes. While recording, every RS
-trigger ends as pairs or counted drops (see :mod:`rig.pairing`). Faults pause the
+trigger ends as pairs or counted drops (see :mod:`rig.engine.pairing`). Faults pause the
 session: an MCU reset (re-handshake, reload the schedule, go on) or a lost camera (stop
 triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
 once with every committed pair kept.
@@ -16,21 +16,17 @@ import traceback
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from calibration.geometry import output_crop, output_geometry
 from calibration.model import RigCalibration
 from calibration.registration import RegistrationMaps, build_maps
-from capture_sessions.geometry import output_crop, output_geometry
+from calibration.timing_model import anchor_from_trigger_times
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
-from capture_sessions.timing import (
-    SessionTiming,
-    TimingPlan,
-    anchor_from_trigger_times,
-    plan_timing,
-)
-from rig.config import to_dict
-from rig.pairing import Drop, Pair, Pairer
+from capture_sessions.timing import SessionTiming, TimingPlan, plan_timing
+from rig.engine.pairing import Drop, Pair, Pairer
+from strictdata import to_dict
 
 if TYPE_CHECKING:
-    from rig.daemon import RigDaemon
+    from rig.daemon.daemon import RigDaemon
 
 POLL_INTERVAL_S = 0.02
 CLOCK_WAIT_S = 5.0
