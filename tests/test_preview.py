@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.preview import hub as preview
+from rig.preview import metrics as preview_metrics
+from rig.preview import paths
 from tests.support import REPO, rig_daemon, run_rig
 
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -42,9 +43,9 @@ def _warp(image: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
 def test_residual_is_the_shift_between_the_views() -> None:
     rs = _texture()
     gs = _warp(rs, np.full(rs.shape, 1.5), np.full(rs.shape, -2.0))
-    metrics = preview.measure_pair(rs, gs)
+    metrics = preview_metrics.measure_pair(rs, gs)
     assert metrics.residual_px == pytest.approx(2.5, abs=0.15)
-    assert preview.measure_pair(rs, rs).residual_px < 0.05
+    assert preview_metrics.measure_pair(rs, rs).residual_px < 0.05
     assert metrics.board is None and metrics.parallax_px is None
 
 
@@ -54,13 +55,15 @@ def test_per_row_displacement_crosses_zero_at_the_anchor_row() -> None:
     rows = np.indices(rs.shape)[0].astype(np.float64)
     for anchor_row in (0.0, 75.0, 149.5):
         gs = _warp(rs, 0.03 * (rows - anchor_row), np.zeros(rs.shape))
-        metrics = preview.measure_pair(gs, rs)  # either direction: the sign is normalised
+        metrics = preview_metrics.measure_pair(gs, rs)  # either direction: the sign is normalised
         curve = metrics.displacement_px
         valid = np.isfinite(curve)
         assert valid.sum() > 250
         assert np.polyfit(np.flatnonzero(valid), curve[valid], 1)[0] > 0  # rises downwards
         assert metrics.estimated_anchor_row == pytest.approx(anchor_row, abs=3.0)
-    assert preview.measure_pair(rs, rs).estimated_anchor_row is None  # no motion: no estimate
+    assert (
+        preview_metrics.measure_pair(rs, rs).estimated_anchor_row is None
+    )  # no motion: no estimate
 
 
 def test_board_residual_and_parallax_separate_depths() -> None:
@@ -78,22 +81,24 @@ def test_board_residual_and_parallax_separate_depths() -> None:
         return image
 
     rs, gs = view(0.0, 0.0), view(4.0, 1.0)
-    metrics = preview.measure_pair(rs, gs)
+    metrics = preview_metrics.measure_pair(rs, gs)
     assert metrics.board is not None and metrics.board.markers >= 10
     assert metrics.board.residual_px == pytest.approx(4.0, abs=0.3)
     assert metrics.parallax_px == pytest.approx(3.0, abs=0.5)
-    assert preview.measure_pair(rs, rs).board.residual_px < 0.1
+    assert preview_metrics.measure_pair(rs, rs).board.residual_px < 0.1
 
 
 def test_trigger_jitter_is_the_spread_of_the_period() -> None:
     periods = [33_333.0, 33_343.0, 33_323.0, 33_333.0]
     times = np.concatenate([[0.0], np.cumsum(periods)])
     edges = list(enumerate(times))
-    assert preview.trigger_jitter_us(edges) == pytest.approx(np.std(periods))
+    assert preview_metrics.trigger_jitter_us(edges) == pytest.approx(np.std(periods))
     # a new schedule run restarts the frame index: that step is not a period
     restarted = edges + [(0, 9e6), (1, 9e6 + 33_333.0)]
-    assert preview.trigger_jitter_us(restarted) == pytest.approx(np.std(periods + [33_333.0]))
-    assert preview.trigger_jitter_us(edges[:3]) is None
+    assert preview_metrics.trigger_jitter_us(restarted) == pytest.approx(
+        np.std(periods + [33_333.0])
+    )
+    assert preview_metrics.trigger_jitter_us(edges[:3]) is None
 
 
 def test_preview_without_a_display_says_what_to_do() -> None:
@@ -163,16 +168,16 @@ def test_headless_alignment_recording_has_every_view_and_metric(tmp_path: Path) 
     assert during.returncode == 0, during.stderr
 
     rows = _rows_per_entity(tmp_path / "align.rrd")
-    image_rows = {path: rows.get((path, "EncodedImage"), 0) for path in preview.IMAGE_ENTITIES}
+    image_rows = {path: rows.get((path, "EncodedImage"), 0) for path in paths.IMAGE_ENTITIES}
     assert sum(image_rows.values()) == images
-    pairs = image_rows[preview.RS_IMAGE]
+    pairs = image_rows[paths.RS_IMAGE]
     assert pairs >= 6  # 5 pairs/s for 3.5 s, less the arming
     assert set(image_rows.values()) == {pairs}  # every view of every previewed pair
-    assert rows[(preview.DISPLACEMENT_PER_ROW, "BarChart")] == pairs
-    assert rows[(preview.RS_ANCHOR_ROW, "LineStrips2D")] == pairs
-    for path in (*preview.PAIR_SCALARS, *preview.BOARD_SCALARS):
+    assert rows[(paths.DISPLACEMENT_PER_ROW, "BarChart")] == pairs
+    assert rows[(paths.RS_ANCHOR_ROW, "LineStrips2D")] == pairs
+    for path in (*paths.PAIR_SCALARS, *paths.BOARD_SCALARS):
         assert rows[(path, "Scalars")] == pairs, path
-    for path in preview.STATUS_SCALARS:
+    for path in paths.STATUS_SCALARS:
         assert rows[(path, "Scalars")] >= 4, path  # sampled every 0.5 s
     assert sum(n for (_, kind), n in rows.items() if kind == "Scalars") == scalars
 
@@ -183,7 +188,7 @@ def test_headless_alignment_recording_has_every_view_and_metric(tmp_path: Path) 
     assert metrics["rs"] > 20 and metrics["gs"] > 20
 
     session_rows = _rows_per_entity(tmp_path / "session.rrd")
-    assert session_rows[(preview.RS_IMAGE, "EncodedImage")] >= 3
+    assert session_rows[(paths.RS_IMAGE, "EncodedImage")] >= 3
     assert len([d for d in data_root.iterdir() if d.is_dir()]) == 1  # aligning records nothing
 
 

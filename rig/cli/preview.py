@@ -34,7 +34,7 @@ def _viewer_executable() -> str:
 
 def _metrics_line(latest: dict) -> str:
     """One terminal line of the alignment metrics, for `--align`."""
-    from rig.preview import hub as p
+    from rig.preview import paths as p
 
     parts = []
     for label, key, unit in (

@@ -1,0 +1,98 @@
+"""The preview's rerun layout: stable entity paths, timelines and the default blueprint.
+
+The entity paths are part of the preview's interface (docs/preview.md): analysis scripts and
+saved recordings rely on them. Pair data is logged on the timelines ``trigger_index`` (the
+session's RS trigger index) and ``mcu_time`` (RS trigger time on the MCU clock); health
+samples on the latest trigger index and the MCU time of the sample.
+"""
+
+from __future__ import annotations
+
+# -- entity paths (stable: documented in docs/preview.md) -------------------------------------
+RS_IMAGE = "rs/image"
+RS_ANCHOR_ROW = "rs/image/anchor_row"
+RS_ESTIMATED_ANCHOR_ROW = "rs/image/estimated_anchor_row"
+GS_RAW = "gs/raw"
+GS_REGISTERED = "gs/registered"
+OVERLAY_FALSE_COLOUR = "overlay/false_colour"
+OVERLAY_CHECKERBOARD = "overlay/checkerboard"
+OVERLAY_EDGES = "overlay/edges"
+DISPLACEMENT_PER_ROW = "displacement/per_row_px"
+ANCHOR_ROW = "metrics/anchor/row"
+ANCHOR_ROW_ESTIMATED = "metrics/anchor/estimated_row"
+ALIGNMENT_RESIDUAL = "metrics/alignment/residual_px"
+BOARD_RESIDUAL = "metrics/alignment/board_residual_px"
+PARALLAX = "metrics/alignment/parallax_px"
+BOARD_MARKERS = "metrics/board/markers"
+RS_FPS = "metrics/rate/rs_fps"
+GS_FPS = "metrics/rate/gs_fps"
+PAIRS_PER_S = "metrics/rate/pairs_per_s"
+TRIGGER_RATE = "metrics/rate/trigger_hz"
+PAIR_DROPS = "metrics/drops/pairs"
+PREVIEW_DROPS = "metrics/drops/preview"
+CLOCK_OFFSET = "metrics/clock/offset_us"
+CLOCK_UNCERTAINTY = "metrics/clock/uncertainty_us"
+TRIGGER_JITTER = "metrics/trigger/jitter_us"
+PREVIEW_ERRORS = "preview/errors"
+
+IMAGE_ENTITIES = (
+    RS_IMAGE,
+    GS_RAW,
+    GS_REGISTERED,
+    OVERLAY_FALSE_COLOUR,
+    OVERLAY_CHECKERBOARD,
+    OVERLAY_EDGES,
+)
+PAIR_SCALARS = (ALIGNMENT_RESIDUAL, ANCHOR_ROW)
+BOARD_SCALARS = (BOARD_RESIDUAL, PARALLAX, BOARD_MARKERS)
+STATUS_SCALARS = (
+    RS_FPS,
+    GS_FPS,
+    PAIRS_PER_S,
+    TRIGGER_RATE,
+    PAIR_DROPS,
+    PREVIEW_DROPS,
+    CLOCK_OFFSET,
+    CLOCK_UNCERTAINTY,
+    TRIGGER_JITTER,
+)
+TRIGGER_INDEX_TIMELINE = "trigger_index"
+MCU_TIME_TIMELINE = "mcu_time"
+
+APPLICATION_ID = "rsgs-rig-preview"
+
+
+def blueprint():
+    """The default layout, made for aligning: images, overlays, displacement, time series."""
+    import rerun.blueprint as rrb
+
+    def series(origin: str, name: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=origin, name=name)
+
+    images = rrb.Horizontal(
+        rrb.Spatial2DView(origin="rs", name="RS + anchor row"),
+        rrb.Spatial2DView(origin=GS_RAW, name="GS as captured (mirrored)"),
+        rrb.Spatial2DView(origin=GS_REGISTERED, name="GS registered onto RS"),
+    )
+    alignment = rrb.Horizontal(
+        rrb.Tabs(
+            rrb.Spatial2DView(origin=OVERLAY_FALSE_COLOUR, name="RS magenta / GS green"),
+            rrb.Spatial2DView(origin=OVERLAY_CHECKERBOARD, name="checkerboard"),
+            rrb.Spatial2DView(origin=OVERLAY_EDGES, name="edges RS red / GS cyan"),
+        ),
+        rrb.BarChartView(origin=DISPLACEMENT_PER_ROW, name="per-row displacement (px)"),
+    )
+    plots = rrb.Vertical(
+        series("metrics/alignment", "alignment residual / parallax (px)"),
+        series("metrics/board", "board markers matched"),
+        series("metrics/anchor", "anchor row (output rows)"),
+        series("metrics/rate", "rates"),
+        series("metrics/drops", "drops"),
+        series("metrics/clock", "clock offset / uncertainty (us)"),
+        series("metrics/trigger", "trigger jitter (us)"),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(images, alignment), plots, column_shares=[3, 2]),
+        rrb.TimePanel(timeline=TRIGGER_INDEX_TIMELINE),
+        collapse_panels=True,
+    )
