@@ -20,7 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture_sessions.recorder import PairTiming, SessionRecorder, encode_tiff
+from capture_sessions import PairTiming, SessionRecorder
+from capture_sessions.tiff import encode_tiff
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLES = REPO.parent / "shared" / "data" / "rs-gs-pairs" / "Fastec"

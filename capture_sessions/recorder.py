@@ -1,36 +1,26 @@
 """The session recorder: registered RS/GS pairs to crash-safe files plus a SQLite manifest.
 
-A session is a directory (layout in docs/dataset.md). Every image is encoded in memory,
-written to ``<name>.tmp`` in its final directory, fsync'ed and renamed; the directory is
-fsync'ed; only then does the manifest row commit (SQLite WAL, ``synchronous=FULL``). So a
-crash at any instant can leave unreferenced files behind but never a manifest row whose
-files are missing or truncated. Rows commit in ``pair_index`` order, so the manifest always
-holds pairs ``0..n-1`` without gaps.
-
-Images are baseline TIFF written by this module (see docs/decisions/0005): the metadata
-travels in the standard ImageDescription tag as JSON, pixels are written from memory so
-that a full disk raises ``ENOSPC`` here instead of inside an image library that reports
-it unreliably.
+A session is a directory in the format of ``capture_sessions.format`` (documented in
+docs/dataset.md). Every image is encoded in memory (``capture_sessions.tiff``), written to
+``<name>.tmp`` in its final directory, fsync'ed and renamed (``capture_sessions.durable``);
+the directory is fsync'ed; only then does the manifest row commit (SQLite WAL,
+``synchronous=FULL``). So a crash at any instant can leave unreferenced files behind but
+never a manifest row whose files are missing or truncated. Rows commit in ``pair_index``
+order, so the manifest always holds pairs ``0..n-1`` without gaps.
 """
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import fcntl
 import json
 import logging
-import math
-import numbers
 import os
 import queue
 import secrets
 import shutil
 import sqlite3
-import struct
 import threading
 import time
-import zlib
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, wait
 from dataclasses import dataclass, fields
@@ -40,26 +30,45 @@ from typing import Any
 
 import numpy as np
 
+from .durable import (
+    RESERVE_BYTES,
+    TMP_SUFFIX,
+    free_bytes,
+    fsync_dir,
+    is_disk_full,
+    reserve_space,
+    unlink_quietly,
+    write_atomic,
+    write_json_atomic,
+)
+from .format import (
+    FILE_ROLES,
+    MANIFEST_FILE,
+    MANIFEST_SCHEMA,
+    PAIR_RECORD_KEYS,
+    PAIRS_DIR,
+    RAW_DIR,
+    RAW_ROLES,
+    RESERVE_FILE,
+    ROLE_CHANNELS,
+    SESSION_FILE,
+    PairRecord,
+    PairTiming,
+    crc32_column,
+    data_columns,
+    deflate_level,
+    image_description,
+    insert_statement,
+    pair_file,
+    path_key,
+    session_document,
+    size_column,
+    stop_document,
+)
 from .names import validate_name, validate_tags, validate_text
+from .tiff import encode_tiff
 
 log = logging.getLogger(__name__)
-
-SESSION_SCHEMA_VERSION = 1
-MANIFEST_SCHEMA_VERSION = 1
-IMAGE_METADATA_VERSION = 1
-SESSION_FILE = "session.json"
-MANIFEST_FILE = "manifest.sqlite"
-PAIRS_DIR = "pairs"
-RAW_DIR = "raw"
-ORPHANS_DIR = "orphans"
-RESERVE_FILE = "space.reserve"
-TMP_SUFFIX = ".tmp"
-IMAGE_EXT = "tif"
-COMPRESSED_PAIR_DEFLATE_LEVEL = 1  # compress_pairs=True: deflate + predictor (0005: -27 %)
-RAW_DEFLATE_LEVEL = None  # raw frames: uncompressed (0005: deflate cannot keep 60 pairs/s)
-RESERVE_BYTES = 256 * 1024  # freed on disk full so the stop record can still be written
-FILE_ROLES = ("rs", "gs", "raw_rs", "raw_gs")
-_DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
 
 
 class RecorderError(Exception):
@@ -75,289 +84,17 @@ class DiskFullError(RecorderError):
         self.free_bytes = free_bytes
 
 
-@dataclass(frozen=True, kw_only=True)
-class PairTiming:
-    """What the daemon measured for one pair (everything except where and in which session).
-
-    Times on the MCU clock are microseconds (float); ``host_time_ns`` is the host's
-    ``time.time_ns()`` when the pair was assembled. Units per field: docs/dataset.md.
-    """
-
-    anchor_fraction: float
-    anchor_row_output: float
-    anchor_row_sensor: float
-    gs_delay_us_commanded: float
-    gs_delay_us_achieved: float
-    rs_trigger_time_us: float
-    gs_trigger_time_us: float
-    rs_exposure_us: float
-    gs_exposure_us: float
-    line_time_us: float
-    rs_frame_seq: int
-    gs_frame_seq: int
-    host_time_ns: int
-    rs_trigger_index: int | None = None
-    anchor_slot: int | None = None
-
-    def __post_init__(self) -> None:
-        for f in fields(PairTiming):
-            value = getattr(self, f.name)
-            if f.type == "float":
-                if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                    raise TypeError(f"{f.name} must be a number, got {value!r}")
-                if not math.isfinite(value):
-                    raise ValueError(f"{f.name} must be finite, got {value!r}")
-                object.__setattr__(self, f.name, float(value))
-            elif f.type == "int" or value is not None:
-                if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-                    raise TypeError(f"{f.name} must be an int, got {value!r}")
-                object.__setattr__(self, f.name, int(value))
-        if not 0.0 <= self.anchor_fraction <= 1.0:
-            raise ValueError(f"anchor_fraction must be in [0, 1], got {self.anchor_fraction}")
-
-
-@dataclass(frozen=True, kw_only=True)
-class PairRecord(PairTiming):
-    """One recorded pair: the dataset's contract (same shape as ``pairs.jsonl`` lines)."""
-
-    session_id: str
-    pair_index: int
-    rs_path: str
-    gs_path: str
-    width: int
-    height: int
-    calibration_id: str
-    scene: str
-    raw_rs_path: str | None = None
-    raw_gs_path: str | None = None
-
-    def as_json(self) -> dict[str, Any]:
-        """The record as a JSON-ready dict: the contract keys in order, then the extras."""
-        return {key: getattr(self, key) for key in PAIR_RECORD_KEYS + PAIR_RECORD_EXTRAS}
-
-
-PAIR_RECORD_KEYS = (
-    "session_id",
-    "pair_index",
-    "rs_path",
-    "gs_path",
-    "width",
-    "height",
-    "anchor_fraction",
-    "anchor_row_output",
-    "anchor_row_sensor",
-    "gs_delay_us_commanded",
-    "gs_delay_us_achieved",
-    "rs_trigger_time_us",
-    "gs_trigger_time_us",
-    "rs_exposure_us",
-    "gs_exposure_us",
-    "line_time_us",
-    "rs_frame_seq",
-    "gs_frame_seq",
-    "host_time_ns",
-    "calibration_id",
-    "scene",
+_PAIR_FILE_COLUMNS = tuple(
+    column(role) for role in FILE_ROLES for column in (size_column, crc32_column)
 )
-PAIR_RECORD_EXTRAS = ("rs_trigger_index", "anchor_slot", "raw_rs_path", "raw_gs_path")
-
-MANIFEST_SCHEMA = f"""
-CREATE TABLE pairs (
-    pair_index INTEGER PRIMARY KEY,
-    session_id TEXT NOT NULL,
-    rs_path TEXT NOT NULL,
-    gs_path TEXT NOT NULL,
-    width INTEGER NOT NULL,
-    height INTEGER NOT NULL,
-    anchor_fraction REAL NOT NULL,
-    anchor_row_output REAL NOT NULL,
-    anchor_row_sensor REAL NOT NULL,
-    gs_delay_us_commanded REAL NOT NULL,
-    gs_delay_us_achieved REAL NOT NULL,
-    rs_trigger_time_us REAL NOT NULL,
-    gs_trigger_time_us REAL NOT NULL,
-    rs_exposure_us REAL NOT NULL,
-    gs_exposure_us REAL NOT NULL,
-    line_time_us REAL NOT NULL,
-    rs_frame_seq INTEGER NOT NULL,
-    gs_frame_seq INTEGER NOT NULL,
-    host_time_ns INTEGER NOT NULL,
-    calibration_id TEXT NOT NULL,
-    scene TEXT NOT NULL,
-    rs_trigger_index INTEGER,
-    anchor_slot INTEGER,
-    raw_rs_path TEXT,
-    raw_gs_path TEXT,
-    rs_bytes INTEGER NOT NULL,
-    rs_crc32 INTEGER NOT NULL,
-    gs_bytes INTEGER NOT NULL,
-    gs_crc32 INTEGER NOT NULL,
-    raw_rs_bytes INTEGER,
-    raw_rs_crc32 INTEGER,
-    raw_gs_bytes INTEGER,
-    raw_gs_crc32 INTEGER
-) STRICT;
-CREATE TABLE drops (
-    id INTEGER PRIMARY KEY,
-    rs_trigger_index INTEGER,
-    anchor_slot INTEGER,
-    reason TEXT NOT NULL,
-    detail TEXT NOT NULL,
-    host_time_ns INTEGER NOT NULL
-) STRICT;
-CREATE TABLE events (
-    id INTEGER PRIMARY KEY,
-    host_time_ns INTEGER NOT NULL,
-    kind TEXT NOT NULL,
-    detail_json TEXT NOT NULL
-) STRICT;
-PRAGMA user_version = {MANIFEST_SCHEMA_VERSION};
-"""
-_PAIR_COLUMNS = (
-    PAIR_RECORD_KEYS
-    + PAIR_RECORD_EXTRAS
-    + tuple(f"{role}_{what}" for role in FILE_ROLES for what in ("bytes", "crc32"))
-)
-_INSERT_PAIR = (
-    f"INSERT INTO pairs ({', '.join(_PAIR_COLUMNS)}) VALUES ({', '.join('?' * len(_PAIR_COLUMNS))})"
-)
-
-
-# --- TIFF encoding -------------------------------------------------------------------------
-
-_SHORT, _LONG, _ASCII = 3, 4, 2
-
-
-def encode_tiff(
-    image: np.ndarray, description: str, software: str, deflate_level: int | None
-) -> tuple[list[Any], int]:
-    """Baseline little-endian TIFF of an (H, W, 1|3) uint8 image in one strip.
-
-    Returns the byte chunks to write (header+IFD, pixel strip) and their total length.
-    ``deflate_level`` None writes uncompressed; otherwise Adobe deflate with the horizontal
-    differencing predictor. ``description`` (ASCII) goes into ImageDescription.
-    """
-    height, width, channels = image.shape
-    if deflate_level is None:
-        strip: Any = memoryview(image).cast("B")
-        compression = 1
-    else:
-        diff = image.copy()
-        np.subtract(image[:, 1:], image[:, :-1], out=diff[:, 1:])  # wraps modulo 256
-        strip = zlib.compress(diff, deflate_level)
-        compression = 8
-    entries: list[tuple[int, int, bytes]] = [
-        (256, _LONG, struct.pack("<I", width)),
-        (257, _LONG, struct.pack("<I", height)),
-        (258, _SHORT, struct.pack(f"<{channels}H", *([8] * channels))),
-        (259, _SHORT, struct.pack("<H", compression)),
-        (262, _SHORT, struct.pack("<H", 2 if channels == 3 else 1)),  # RGB / BlackIsZero
-        (270, _ASCII, description.encode("ascii") + b"\0"),
-        (273, _LONG, b""),  # StripOffsets: filled in below
-        (277, _SHORT, struct.pack("<H", channels)),
-        (278, _LONG, struct.pack("<I", height)),
-        (279, _LONG, struct.pack("<I", len(strip))),
-        (284, _SHORT, struct.pack("<H", 1)),
-        (305, _ASCII, software.encode("ascii", "replace") + b"\0"),
-    ]
-    if compression == 8:
-        entries.append((317, _SHORT, struct.pack("<H", 2)))
-    ifd_end = 8 + 2 + 12 * len(entries) + 4
-    out_of_line = sum(len(p) + len(p) % 2 for _, _, p in entries if len(p) > 4)
-    strip_offset = ifd_end + out_of_line
-    header = bytearray(b"II*\0" + struct.pack("<IH", 8, len(entries)))
-    extra = bytearray()
-    for tag, type_, payload in entries:
-        if tag == 273:
-            payload = struct.pack("<I", strip_offset)
-        count = len(payload) // {_SHORT: 2, _LONG: 4, _ASCII: 1}[type_]
-        if len(payload) <= 4:
-            header += struct.pack("<HHI", tag, type_, count) + payload.ljust(4, b"\0")
-        else:
-            header += struct.pack("<HHII", tag, type_, count, ifd_end + len(extra))
-            extra += payload + b"\0" * (len(payload) % 2)
-    header += struct.pack("<I", 0) + extra
-    return [bytes(header), strip], len(header) + len(strip)
-
-
-# --- small file helpers --------------------------------------------------------------------
-
-
-def _write_atomic(path: Path, chunks: Sequence[Any]) -> tuple[int, int]:
-    """Write ``chunks`` to ``path`` via ``path.tmp`` + fsync + rename; return (bytes, crc32).
-
-    On any error the temporary file is removed and the error re-raised; the caller fsyncs
-    the directory to make the rename durable.
-    """
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-    size = crc = 0
-    try:
-        for chunk in chunks:
-            view = memoryview(chunk).cast("B")
-            crc = zlib.crc32(view, crc)
-            while view:
-                written = os.write(fd, view)
-                view = view[written:]
-                size += written
-        os.fsync(fd)
-    except BaseException:
-        os.close(fd)
-        _unlink_quietly(tmp)
-        raise
-    os.close(fd)
-    os.rename(tmp, path)
-    return size, crc
-
-
-def _unlink_quietly(path: Path) -> None:
-    """Remove ``path`` if it exists, ignoring errors (cleanup after a failure)."""
-    with contextlib.suppress(OSError):
-        os.unlink(path)
-
-
-def _fsync_dir(path: Path) -> None:
-    """fsync a directory so renames and creations inside it are durable."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_json_atomic(path: Path, document: Mapping[str, Any]) -> None:
-    """Write ``document`` as JSON to ``path`` atomically (temp file, fsync, rename, dir fsync)."""
-    text = json.dumps(document, indent=2, allow_nan=False) + "\n"
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    _unlink_quietly(tmp)
-    _write_atomic(path, [text.encode()])
-    _fsync_dir(path.parent)
-
-
-def _free_bytes(path: Path) -> int | None:
-    """Bytes available to this user on the file system holding ``path``."""
-    try:
-        st = os.statvfs(path)
-    except OSError:
-        return None
-    return st.f_bavail * st.f_frsize
+_INSERT_PAIR = insert_statement("pairs", PAIR_RECORD_KEYS + _PAIR_FILE_COLUMNS)
+_INSERT_DROP = insert_statement("drops", data_columns("drops"))
+_INSERT_EVENT = insert_statement("events", data_columns("events"))
 
 
 def _mb(n_bytes: int | None) -> str:
     """Human-readable megabytes for error messages."""
     return "an unknown amount" if n_bytes is None else f"{n_bytes / 1e6:.2f} MB"
-
-
-def _is_disk_full(exc: BaseException) -> bool:
-    """True for ENOSPC/EDQUOT from the OS and SQLITE_FULL from SQLite."""
-    if isinstance(exc, OSError):
-        return exc.errno in _DISK_FULL_ERRNOS
-    return isinstance(exc, sqlite3.Error) and getattr(exc, "sqlite_errorcode", None) == 13
-
-
-def _utc_now_iso() -> str:
-    """Current UTC time as ISO 8601 with microseconds and a Z suffix."""
-    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def _check_json(value: Mapping[str, Any] | None, what: str) -> dict[str, Any]:
@@ -416,9 +153,7 @@ class SessionRecorder:
         self.session_dir = session_dir
         self.session_id: str = record["session_id"]
         self.raw: bool = record["raw"]
-        self._pair_deflate_level = (
-            COMPRESSED_PAIR_DEFLATE_LEVEL if record["compress_pairs"] else None
-        )
+        self._compress_pairs: bool = record["compress_pairs"]
         self._record = record
         self._lock_fd = lock_fd
         self._db = _open_manifest(session_dir / MANIFEST_FILE)
@@ -469,56 +204,49 @@ class SessionRecorder:
 
         Every name is validated before anything touches the disk (``BadNameError``).
         """
-        record: dict[str, Any] = {
-            "schema_version": SESSION_SCHEMA_VERSION,
-            "session_id": None,
-            "scene": validate_name(scene, "scene name"),
-            "tags": validate_tags(tags),
-            "calibration_id": validate_text(calibration_id, "calibration id"),
-            "software_version": validate_text(software_version, "software version"),
-            "rig_config": _check_json(rig_config, "rig_config"),
-            "calibration": _check_json(calibration, "calibration"),
-            "plan": _check_json(plan, "plan"),
-            "raw": bool(raw),
-            "compress_pairs": bool(compress_pairs),
-            "files": {
-                "container": "TIFF (baseline, one strip, 8-bit, RGB or BlackIsZero)",
-                "metadata": "ImageDescription tag: the pair record as JSON plus image_role",
-                "pairs_compression": (
-                    "deflate level 1 with horizontal predictor" if compress_pairs else "none"
-                ),
-                "raw_compression": "none",
-                "checksum": "crc32 (zlib) of the whole file",
-            },
-            "start": None,
-            "stop": None,
-        }
+        scene = validate_name(scene, "scene name")
+        tags = validate_tags(tags)
+        calibration_id = validate_text(calibration_id, "calibration id")
+        software_version = validate_text(software_version, "software version")
+        rig_config = _check_json(rig_config, "rig_config")
+        calibration = _check_json(calibration, "calibration")
+        plan = _check_json(plan, "plan")
         if writer_threads < 1 or queue_depth < 1:
             raise ValueError("writer_threads and queue_depth must be at least 1")
         root = Path(data_root)
         root.mkdir(parents=True, exist_ok=True)
-        session_dir = _make_session_dir(root, record["scene"])
-        record["session_id"] = session_dir.name
-        record["start"] = {"time_utc": _utc_now_iso(), "host_time_ns": str(time.time_ns())}
+        session_dir = _make_session_dir(root, scene)
+        record = session_document(
+            session_id=session_dir.name,
+            scene=scene,
+            tags=tags,
+            calibration_id=calibration_id,
+            software_version=software_version,
+            rig_config=rig_config,
+            calibration=calibration,
+            plan=plan,
+            raw=bool(raw),
+            compress_pairs=bool(compress_pairs),
+        )
         lock_fd = os.open(session_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         try:
             fcntl.flock(lock_fd, fcntl.LOCK_EX)  # readers hold LOCK_SH for microseconds
             (session_dir / PAIRS_DIR).mkdir()
             if raw:
                 (session_dir / RAW_DIR).mkdir()
-            _reserve_space(session_dir / RESERVE_FILE)
+            reserve_space(session_dir / RESERVE_FILE)
             _create_manifest(session_dir / MANIFEST_FILE)
-            _write_json_atomic(session_dir / SESSION_FILE, record)
+            write_json_atomic(session_dir / SESSION_FILE, record)
         except (OSError, sqlite3.Error) as exc:
             os.close(lock_fd)
             shutil.rmtree(session_dir, ignore_errors=True)
-            if _is_disk_full(exc):
+            if is_disk_full(exc):
                 raise DiskFullError(
                     f"disk full: creating session {session_dir.name} in {root}: "
-                    f"{_mb(_free_bytes(root))} free; free space or choose a data root on "
+                    f"{_mb(free_bytes(root))} free; free space or choose a data root on "
                     "a larger disk",
                     RESERVE_BYTES,
-                    _free_bytes(root),
+                    free_bytes(root),
                 ) from exc
             raise
         return cls(session_dir, record, lock_fd, writer_threads, queue_depth)
@@ -552,8 +280,8 @@ class SessionRecorder:
         """
         if not isinstance(timing, PairTiming) or isinstance(timing, PairRecord):
             raise TypeError(f"timing must be a PairTiming, got {type(timing).__name__}")
-        rs = _as_hwc(rs_image, "rs_image", (3,))
-        gs = _as_hwc(gs_image, "gs_image", (1, 3))
+        rs = _as_hwc(rs_image, "rs_image", ROLE_CHANNELS["rs"])
+        gs = _as_hwc(gs_image, "gs_image", ROLE_CHANNELS["gs"])
         if gs.shape[:2] != rs.shape[:2]:
             raise ValueError(f"gs_image is {gs.shape[:2]} but rs_image is {rs.shape[:2]} (H, W)")
         if self.raw != (raw_rs is not None) or self.raw != (raw_gs is not None):
@@ -561,35 +289,31 @@ class SessionRecorder:
                 f"session {self.session_id} was created with raw={self.raw}: pass both raw "
                 "frames exactly when raw=True"
             )
-        raws = (
-            [_as_hwc(raw_rs, "raw_rs", (3,)), _as_hwc(raw_gs, "raw_gs", (1, 3))] if self.raw else []
-        )
+        frames = {"rs": rs, "gs": gs}
+        if self.raw:
+            for role, image in zip(RAW_ROLES, (raw_rs, raw_gs), strict=True):
+                frames[role] = _as_hwc(image, role, ROLE_CHANNELS[role])
         with self._submit_lock:
             if self._failure is not None:
                 raise self._failure.with_traceback(None)
             if self._closing:
                 raise RecorderError(f"session {self.session_id} is closed; start a new session")
             index = self._next_index
-            stem = f"{index:06d}"
             images = [
-                ("rs", f"{PAIRS_DIR}/{stem}_rs.{IMAGE_EXT}", rs, self._pair_deflate_level),
-                ("gs", f"{PAIRS_DIR}/{stem}_gs.{IMAGE_EXT}", gs, self._pair_deflate_level),
+                (role, pair_file(role, index), image, deflate_level(role, self._compress_pairs))
+                for role, image in frames.items()
             ]
-            for role, image in zip(("raw_rs", "raw_gs"), raws, strict=False):
-                rel_path = f"{RAW_DIR}/{stem}_{role[4:]}.{IMAGE_EXT}"
-                images.append((role, rel_path, image, RAW_DEFLATE_LEVEL))
+            paths = {path_key(role): None for role in RAW_ROLES}  # null without raw frames
+            paths.update({path_key(role): rel_path for role, rel_path, _, _ in images})
             record = PairRecord(
                 **{f.name: getattr(timing, f.name) for f in fields(PairTiming)},
+                **paths,
                 session_id=self.session_id,
                 pair_index=index,
-                rs_path=images[0][1],
-                gs_path=images[1][1],
                 width=rs.shape[1],
                 height=rs.shape[0],
                 calibration_id=self._record["calibration_id"],
                 scene=self._record["scene"],
-                raw_rs_path=images[2][1] if self.raw else None,
-                raw_gs_path=images[3][1] if self.raw else None,
             )
             future: Future[PairRecord] = Future()
             self._pending.add(future)
@@ -621,8 +345,7 @@ class SessionRecorder:
         """Record that a trigger produced no pair (``reason`` e.g. ``gs_frame_missing``)."""
         reason = validate_name(reason, "drop reason")
         self._execute(
-            "INSERT INTO drops (rs_trigger_index, anchor_slot, reason, detail, host_time_ns) "
-            "VALUES (?, ?, ?, ?, ?)",
+            _INSERT_DROP,
             (rs_trigger_index, anchor_slot, reason, str(detail), time.time_ns()),
         )
 
@@ -630,10 +353,7 @@ class SessionRecorder:
         """Record a session event (``pause``, ``resume``, ``mcu_reset``, ``camera_lost``...)."""
         kind = validate_name(kind, "event kind")
         detail_json = json.dumps(_check_json(detail, "event detail"), sort_keys=True)
-        self._execute(
-            "INSERT INTO events (host_time_ns, kind, detail_json) VALUES (?, ?, ?)",
-            (time.time_ns(), kind, detail_json),
-        )
+        self._execute(_INSERT_EVENT, (time.time_ns(), kind, detail_json))
 
     def close(self, end_reason: str, normal: bool) -> dict[str, Any]:
         """Finish the session: wait for queued pairs, write the stop record, release files.
@@ -663,7 +383,7 @@ class SessionRecorder:
                 else:
                     self._write_stop(self._stop["end_reason"], False)
             self._finalize_manifest()
-            _unlink_quietly(self.session_dir / RESERVE_FILE)
+            unlink_quietly(self.session_dir / RESERVE_FILE)
             os.close(self._lock_fd)  # releases the flock
             self._lock_fd = -1
             return self._stop
@@ -682,7 +402,7 @@ class SessionRecorder:
             except sqlite3.Error as exc:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                if _is_disk_full(exc):
+                if is_disk_full(exc):
                     raise self._disk_full_error("a manifest row", 0) from exc
                 raise
 
@@ -707,19 +427,17 @@ class SessionRecorder:
         software = f"rsgs-rig {self._record['software_version']}"
         encoded = []
         for role, rel_path, image, level in job.images:
-            metadata = {"image_metadata_version": IMAGE_METADATA_VERSION, "image_role": role}
-            description = json.dumps({**metadata, **record}, ensure_ascii=True)
-            chunks, n_bytes = encode_tiff(image, description, software, level)
+            chunks, n_bytes = encode_tiff(image, image_description(record, role), software, level)
             encoded.append((role, rel_path, chunks, n_bytes))
         files: list[tuple[str, int, int]] = []
         try:
             for role, rel_path, chunks, _ in encoded:
-                size, crc = _write_atomic(self.session_dir / rel_path, chunks)
+                size, crc = write_atomic(self.session_dir / rel_path, chunks)
                 files.append((role, size, crc))
         except BaseException as exc:
             for _, rel_path, _, _ in encoded[: len(files)]:
-                _unlink_quietly(self.session_dir / rel_path)
-            if _is_disk_full(exc):
+                unlink_quietly(self.session_dir / rel_path)
+            if is_disk_full(exc):
                 what = f"{encoded[len(files)][1]} (pair {job.record.pair_index})"
                 raise self._disk_full_error(what, sum(n for *_, n in encoded)) from exc
             raise
@@ -753,14 +471,14 @@ class SessionRecorder:
         while (batch := self._next_batch()) is not None:
             first, last = batch[0][0].record.pair_index, batch[-1][0].record.pair_index
             try:
-                _fsync_dir(self.session_dir / PAIRS_DIR)
+                fsync_dir(self.session_dir / PAIRS_DIR)
                 if self.raw:
-                    _fsync_dir(self.session_dir / RAW_DIR)
+                    fsync_dir(self.session_dir / RAW_DIR)
                 with self._db_lock:
                     self._insert_pairs(batch)
             except Exception as exc:  # noqa: BLE001 - every failure must resolve the futures
                 error = exc
-                if _is_disk_full(exc):
+                if is_disk_full(exc):
                     error = self._disk_full_error(f"the manifest rows of pairs {first}-{last}", 0)
                     error.__cause__ = exc
                 with self._commit_lock:
@@ -782,7 +500,7 @@ class SessionRecorder:
             sizes = {role: (size, crc) for role, size, crc in files}
             file_values = [v for role in FILE_ROLES for v in sizes.get(role, (None, None))]
             record = job.record.as_json()
-            rows.append([record[k] for k in PAIR_RECORD_KEYS + PAIR_RECORD_EXTRAS] + file_values)
+            rows.append([record[k] for k in PAIR_RECORD_KEYS] + file_values)
         try:
             self._db.execute("BEGIN IMMEDIATE")
             self._db.executemany(_INSERT_PAIR, rows)
@@ -819,22 +537,22 @@ class SessionRecorder:
             waiting_job.future.set_exception(self._failure)
         self._written_cv.notify()  # the committer must stop waiting for a pair that failed
         if first_failure:
-            _unlink_quietly(self.session_dir / RESERVE_FILE)  # room for the stop record
+            unlink_quietly(self.session_dir / RESERVE_FILE)  # room for the stop record
             reason = str(error) if isinstance(error, DiskFullError) else f"write error: {error}"
             self._write_stop(reason, False)
 
     def _discard(self, job: _Job) -> None:
         """Remove the files of a pair that will never be committed (never a committed one)."""
         for _, rel_path, _, _ in job.images:
-            _unlink_quietly(self.session_dir / rel_path)
-            _unlink_quietly(self.session_dir / (rel_path + TMP_SUFFIX))
+            unlink_quietly(self.session_dir / rel_path)
+            unlink_quietly(self.session_dir / (rel_path + TMP_SUFFIX))
 
     def _disk_full_error(self, what: str, needed_bytes: int) -> DiskFullError:
         """A ``DiskFullError`` saying what was being written, space needed/free, what to do.
 
         ``needed_bytes`` 0 means a small manifest write (a few kB).
         """
-        free = _free_bytes(self.session_dir)
+        free = free_bytes(self.session_dir)
         total = shutil.disk_usage(self.session_dir).total if free is not None else None
         needs = f"needs {_mb(needed_bytes)}" if needed_bytes else "needs a few kB"
         return DiskFullError(
@@ -857,25 +575,15 @@ class SessionRecorder:
                 drops = dict(self._db.execute("SELECT reason, COUNT(*) FROM drops GROUP BY reason"))
         except sqlite3.Error:
             drops = {}
-        self._stop = {
-            "time_utc": _utc_now_iso(),
-            "host_time_ns": str(time.time_ns()),
-            "end_reason": end_reason,
-            "ended_normally": bool(normal),
-            "pairs_recorded": self._pairs_committed,
-            "drops_total": sum(drops.values()),
-            "drops_by_reason": drops,
-        }
+        self._stop = stop_document(end_reason, normal, self._pairs_committed, drops)
         self._record["stop"] = self._stop
         try:
-            _write_json_atomic(self.session_dir / SESSION_FILE, self._record)
+            write_json_atomic(self.session_dir / SESSION_FILE, self._record)
         except OSError as exc:
             log.error("could not write the stop record to %s: %s", SESSION_FILE, exc)
         try:
-            self._execute(
-                "INSERT INTO events (host_time_ns, kind, detail_json) VALUES (?, ?, ?)",
-                (time.time_ns(), "stop", json.dumps(self._stop, sort_keys=True)),
-            )
+            stop_json = json.dumps(self._stop, sort_keys=True)
+            self._execute(_INSERT_EVENT, (time.time_ns(), "stop", stop_json))
         except (RecorderError, sqlite3.Error) as exc:
             log.error("could not log the stop event in the manifest: %s", exc)
 
@@ -910,15 +618,6 @@ def _make_session_dir(root: Path, scene: str) -> Path:
             continue
         return path
     raise RecorderError(f"could not find a free session id under {root} for {stamp}-{scene}")
-
-
-def _reserve_space(path: Path) -> None:
-    """Pre-allocate a small file that is deleted on disk full to make room for the stop."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-    try:
-        os.posix_fallocate(fd, 0, RESERVE_BYTES)
-    finally:
-        os.close(fd)
 
 
 def _create_manifest(path: Path) -> None:

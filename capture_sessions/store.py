@@ -18,20 +18,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .names import validate_name
-from .recorder import (
+from .format import (
     FILE_ROLES,
     MANIFEST_FILE,
     MANIFEST_SCHEMA,
     MANIFEST_SCHEMA_VERSION,
     ORPHANS_DIR,
-    PAIR_RECORD_EXTRAS,
     PAIR_RECORD_KEYS,
     PAIRS_DIR,
     RAW_DIR,
+    RAW_ROLES,
+    ROLE_CHANNELS,
     SESSION_FILE,
     SESSION_SCHEMA_VERSION,
+    crc32_column,
+    data_columns,
+    path_key,
+    size_column,
 )
+from .names import validate_name
 
 RUNNING = "running"
 CRASHED = "crashed (no stop record)"
@@ -154,12 +159,11 @@ class SessionReader:
 
     def pairs(self) -> Iterator[dict[str, Any]]:
         """The pair records (same keys as ``PairRecord.as_json()``), ordered by pair_index."""
-        columns = PAIR_RECORD_KEYS + PAIR_RECORD_EXTRAS
         db = _connect_read_only(self.session_dir)
         try:
-            rows = db.execute(f"SELECT {', '.join(columns)} FROM pairs ORDER BY pair_index")
-            for row in rows:
-                yield dict(zip(columns, row, strict=True))
+            query = f"SELECT {', '.join(PAIR_RECORD_KEYS)} FROM pairs ORDER BY pair_index"
+            for row in db.execute(query):
+                yield dict(zip(PAIR_RECORD_KEYS, row, strict=True))
         finally:
             db.close()
 
@@ -173,10 +177,7 @@ class SessionReader:
 
     def drops(self) -> list[dict[str, Any]]:
         """Dropped triggers: rs_trigger_index, anchor_slot, reason, detail, host_time_ns."""
-        return self._rows(
-            "SELECT rs_trigger_index, anchor_slot, reason, detail, host_time_ns "
-            "FROM drops ORDER BY id"
-        )
+        return self._rows(f"SELECT {', '.join(data_columns('drops'))} FROM drops ORDER BY id")
 
     def events(self) -> list[dict[str, Any]]:
         """Session events: host_time_ns, kind and detail (decoded JSON), in order."""
@@ -314,7 +315,7 @@ def _check_pairs(
 ) -> tuple[int, list[str], set[str]]:
     """Check every manifest row's files; return (rows, problems, referenced paths)."""
     columns = ["pair_index", "session_id", "width", "height"] + [
-        f"{role}_{what}" for role in FILE_ROLES for what in ("path", "bytes", "crc32")
+        column(role) for role in FILE_ROLES for column in (path_key, size_column, crc32_column)
     ]
     problems: list[str] = []
     referenced: set[str] = set()
@@ -330,9 +331,9 @@ def _check_pairs(
         if row["session_id"] != session_id:
             problems.append(f"manifest: pair {index} belongs to session {row['session_id']!r}")
         for role in FILE_ROLES:
-            rel_path = row[f"{role}_path"]
+            rel_path = row[path_key(role)]
             if rel_path is None:
-                if role in ("rs", "gs"):
+                if role not in RAW_ROLES:
                     problems.append(f"manifest: pair {index} has no {role}_path")
                 continue
             referenced.add(rel_path)
@@ -344,18 +345,18 @@ def _check_pairs(
                 problems.append(f"missing: {rel_path} (pair {index} {role})")
                 continue
             size = path.stat().st_size
-            if size != row[f"{role}_bytes"]:
+            if size != row[size_column(role)]:
                 problems.append(
                     f"size: {rel_path} is {size} bytes, the manifest says "
-                    f"{row[f'{role}_bytes']} (truncated or overwritten)"
+                    f"{row[size_column(role)]} (truncated or overwritten)"
                 )
                 continue
-            if checksums and _file_crc32(path) != row[f"{role}_crc32"]:
+            if checksums and _file_crc32(path) != row[crc32_column(role)]:
                 problems.append(f"checksum: {rel_path} crc32 differs from the manifest")
                 continue
             expected = None
-            if role in ("rs", "gs"):
-                expected = (row["width"], row["height"], (3,) if role == "rs" else (1, 3))
+            if role not in RAW_ROLES:  # raw frames have their own size, not in the record
+                expected = (row["width"], row["height"], ROLE_CHANNELS[role])
             image_problem = _check_image(path, expected, decode)
             if image_problem:
                 problems.append(f"unreadable: {rel_path} {image_problem}")
@@ -466,7 +467,7 @@ def repair(session_dir: str | os.PathLike[str]) -> list[str]:
         schema_problems = _schema_problems(db)
         if schema_problems:
             raise SessionFormatError(f"nothing moved: {schema_problems[0]}")
-        columns = ", ".join(f"{role}_path" for role in FILE_ROLES)
+        columns = ", ".join(path_key(role) for role in FILE_ROLES)
         referenced = {p for row in db.execute(f"SELECT {columns} FROM pairs") for p in row if p}
     finally:
         db.close()

@@ -18,23 +18,19 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from capture_sessions.names import BadNameError
-from capture_sessions.recorder import (
+from capture_sessions import (
     PAIR_RECORD_KEYS,
+    BadNameError,
     DiskFullError,
     PairTiming,
     RecorderError,
     SessionRecorder,
-)
-from capture_sessions.store import (
-    CRASHED,
-    SessionInUseError,
-    SessionNotFoundError,
     list_sessions,
     open_session,
     repair,
     verify,
 )
+from capture_sessions.store import CRASHED, SessionInUseError, SessionNotFoundError
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -105,7 +101,7 @@ def test_round_trip_records_pixels_and_file_metadata(tmp_path: Path) -> None:
     read_back = list(session.pairs())
     assert read_back == [r.as_json() for r in records]
     assert [p["pair_index"] for p in read_back] == list(range(6))
-    assert set(PAIR_RECORD_KEYS) <= set(read_back[0])
+    assert tuple(read_back[0]) == PAIR_RECORD_KEYS
     assert read_back[0]["host_time_ns"] == 1_797_222_993_766_335_089
     assert session.record["tags"] == {"motion": "handheld", "light": "indoor lamp"}
     assert session.record["stop"]["end_reason"] == "pairs reached"
