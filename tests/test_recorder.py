@@ -119,6 +119,49 @@ def test_round_trip_records_pixels_and_file_metadata(tmp_path: Path) -> None:
     assert verify(rec.session_dir).ok
 
 
+def smooth_images(seed: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """A compressible RS (H, W, 3) and GS (H, W) pair: gradients plus a little noise."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:height, 0:width]
+    base = np.stack([x * 255 // width, y * 255 // height, (x + y) % 256], axis=2)
+    rs = (base + rng.integers(0, 4, base.shape)).clip(0, 255).astype(np.uint8)
+    return rs, np.ascontiguousarray(rs[:, :, 1])
+
+
+@pytest.mark.parametrize("gs_channels", [1, 3])
+def test_deflate_pairs_read_back_pixel_exact(tmp_path: Path, gs_channels: int) -> None:
+    rec = make_recorder(tmp_path, raw=True, compress_pairs=True)
+    sent = []
+    for i in range(3):
+        rs, gs = smooth_images(i, 60, 80)
+        gs = gs if gs_channels == 1 else np.ascontiguousarray(rs[:, :, ::-1])
+        raw_rs, raw_gs = smooth_images(10 + i, 90, 120)
+        sent.append((rec.append(timing(i), rs, gs, raw_rs, raw_gs), rs, gs, raw_gs))
+    rec.close("pairs reached", normal=True)
+    assert rec.session_dir.joinpath("session.json").read_text().count("deflate level 1") == 1
+
+    for record, rs, gs, raw_gs in sent:
+        for rel_path, image, compression in (
+            (record.rs_path, rs, "zip"),
+            (record.gs_path, gs, "zip"),
+            (record.raw_gs_path, raw_gs, "none"),  # raw frames stay uncompressed
+        ):
+            path = rec.session_dir / rel_path
+            image_in = oiio.ImageInput.open(str(path))
+            assert image_in is not None, oiio.geterror()
+            try:
+                assert image_in.spec().get_string_attribute("compression") == compression
+                pixels = image_in.read_image(oiio.UINT8)
+            finally:
+                image_in.close()
+            assert np.array_equal(pixels.reshape(image.shape), image), rel_path
+            from_cv2 = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)  # libtiff via OpenCV
+            assert np.array_equal(from_cv2[..., ::-1] if image.ndim == 3 else from_cv2, image)
+            if compression == "zip":  # the predictor makes the gradients compress
+                assert path.stat().st_size < image.nbytes, rel_path  # header included
+    assert verify(rec.session_dir, decode_images=True).ok
+
+
 def test_raw_frames_at_full_size(tmp_path: Path) -> None:
     rec = make_recorder(tmp_path, raw=True)
     rng = np.random.default_rng(7)

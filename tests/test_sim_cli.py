@@ -9,7 +9,10 @@ import numpy as np
 import OpenImageIO as oiio
 
 from calibration.model import RigCalibration
+from capture_sessions import PAIR_RECORD_FIELDS, open_session
+from rig.backends.sim.dataset import TRUTH_KEY
 from tests.support import REPO, run_rig
+from tests.test_recorder import images, make_recorder, timing
 
 PAN = [  # a steady pan starting at the first trigger: per-row displacement is linear
     "--set",
@@ -126,6 +129,26 @@ def test_render_writes_aligned_pairs_with_true_anchor(tmp_path) -> None:
         assert abs(zero_row - record["anchor_row_output"]) < 6.0, (zero_row, record)
         assert abs(slope) * record["height"] > 5  # the pan really skews the RS image
         # The mid-exposure of the anchor row equals the GS mid-exposure (the truth).
-        row_times = np.array(record["true_row_mid_exposure_us"])
+        row_times = np.array(record["truth"]["row_mid_exposure_us"])
         anchor_time = np.interp(record["anchor_row_output"], np.arange(len(row_times)), row_times)
-        assert abs(anchor_time - record["true_gs_mid_exposure_us"]) < 0.01
+        assert abs(anchor_time - record["truth"]["gs_mid_exposure_us"]) < 0.01
+
+
+def test_render_records_have_the_recorded_pair_record_keys(tmp_path) -> None:
+    out = tmp_path / "syn"
+    result = run_rig("sim", "render", "--out", str(out), "--anchors", "0,0.5", "--pairs", "2")
+    assert result.returncode == 0, result.stderr
+    rendered = [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
+    rec = make_recorder(tmp_path / "sessions", raw=True)
+    for i in range(2):
+        rs, gs = images(i)
+        rec.append(timing(i), rs, gs, rs, gs)
+    rec.close("pairs reached", normal=True)
+    recorded = list(open_session(rec.session_dir).pairs())
+
+    for sim_record, session_record in zip(rendered, recorded, strict=True):
+        assert list(sim_record) == [*session_record, TRUTH_KEY]
+        for f in PAIR_RECORD_FIELDS:  # same value types too (extras may be null)
+            for value in (sim_record[f.name], session_record[f.name]):
+                assert type(value) is f.value_type or (f.extra and value is None), (f, value)
+        assert (out / sim_record["raw_gs_path"]).is_file()

@@ -7,9 +7,10 @@ Anchor formula), using the simulator's true timing. Both frames are registered t
 geometry through the true calibration, so each pair is pixel-aligned like a dataset pair;
 the raw mirrored GS frame is written beside it.
 
-``pairs.jsonl`` holds one record per pair in the shape of the daemon's pair records (see
-docs/dataset.md), plus the truth only a simulator has: per output row the true
-mid-exposure time, and the true homography.
+``pairs.jsonl`` holds one record per pair: the recorded sessions' pair record
+(``capture_sessions.format``, docs/dataset.md; the raw GS frame under ``raw_gs_path``, no
+raw RS frame), then under ``truth`` what only a simulator knows: per output row the true
+mid-exposure time, the true GS mid-exposure and the true homography.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from calibration.geometry import output_crop, output_geometry
 from calibration.registration import build_maps
 from calibration.timing_model import gs_delay_for_row_us, output_row_to_sensor_row
+from capture_sessions import PairRecord
 from rig.backends.sim.cameras import SimWorld, render_config
 from rig.backends.sim.render import Camera, render_gs, render_rs
 from rig.backends.sim.rig import SimRigConfig, true_homography, truth_calibration
@@ -32,6 +34,7 @@ from rig.backends.sim.trajectory import trajectory_from_config
 from rig.config import RigConfig
 
 T0_US = 1_000_000.0  # scene time of the first RS trigger
+TRUTH_KEY = "truth"  # the simulator's ground truth, after the pair record's keys
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -102,32 +105,36 @@ def render_dataset(
             row_times = (
                 t_rs + sim.rs.trigger_latency_us + sensor_rows * sim.rs.line_time_us + e_rs / 2
             )
-            record = {
-                "session_id": f"sim-render-{out_dir.name}",
-                "pair_index": i,
-                "rs_path": names["rs"],
-                "gs_path": names["gs"],
-                "gs_raw_path": names["gs_raw"],
-                "width": crop.output_width_px,
-                "height": h_out,
-                "anchor_fraction": fraction,
-                "anchor_row_output": row_output,
-                "anchor_row_sensor": k,
-                "gs_delay_us_commanded": delay_us,
-                "gs_delay_us_achieved": delay_us,
-                "rs_trigger_time_us": t_rs,
-                "gs_trigger_time_us": t_gs,
-                "rs_exposure_us": e_rs,
-                "gs_exposure_us": e_gs,
-                "line_time_us": sim.rs.line_time_us,
-                "rs_frame_seq": i,
-                "gs_frame_seq": i,
-                "host_time_ns": 0,
-                "calibration_id": calibration.calibration_id,
-                "scene": f"sim-{sim.trajectory.get('kind', '')}",
-                "true_homography_gs_to_rs": homography,
-                "true_row_mid_exposure_us": row_times.tolist(),
-                "true_gs_mid_exposure_us": t_gs + sim.gs.trigger_latency_us + e_gs / 2,
+            record = PairRecord(
+                session_id=f"sim-render-{out_dir.name}",
+                pair_index=i,
+                rs_path=names["rs"],
+                gs_path=names["gs"],
+                width=crop.output_width_px,
+                height=h_out,
+                anchor_fraction=fraction,
+                anchor_row_output=row_output,
+                anchor_row_sensor=k,
+                gs_delay_us_commanded=delay_us,
+                gs_delay_us_achieved=delay_us,
+                rs_trigger_time_us=t_rs,
+                gs_trigger_time_us=t_gs,
+                rs_exposure_us=e_rs,
+                gs_exposure_us=e_gs,
+                line_time_us=sim.rs.line_time_us,
+                rs_frame_seq=i,
+                gs_frame_seq=i,
+                host_time_ns=0,
+                calibration_id=calibration.calibration_id,
+                scene=f"sim-{sim.trajectory.get('kind', '')}",
+                rs_trigger_index=i,
+                anchor_slot=i % len(anchors),
+                raw_gs_path=names["gs_raw"],
+            ).as_json()
+            record[TRUTH_KEY] = {
+                "homography_gs_to_rs": homography,
+                "row_mid_exposure_us": row_times.tolist(),
+                "gs_mid_exposure_us": t_gs + sim.gs.trigger_latency_us + e_gs / 2,
             }
             records.write(json.dumps(record) + "\n")
             progress(1)
