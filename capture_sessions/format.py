@@ -25,7 +25,7 @@ SESSION_SCHEMA_VERSION = 1
 MANIFEST_SCHEMA_VERSION = 1
 IMAGE_METADATA_VERSION = 1
 
-# --- the files of a session ------------------------------------------------------------------
+# --- the files of a session -------------------------------------------------------------------
 
 SESSION_FILE = "session.json"
 MANIFEST_FILE = "manifest.sqlite"
@@ -39,6 +39,11 @@ RAW_ROLES = ("raw_rs", "raw_gs")
 ROLE_CHANNELS = {"rs": (3,), "gs": (1, 3), "raw_rs": (3,), "raw_gs": (1, 3)}
 COMPRESSED_PAIR_DEFLATE_LEVEL = 1  # compress_pairs=True: deflate + predictor (0005: -27 %)
 RAW_DEFLATE_LEVEL = None  # raw frames: uncompressed (0005: deflate cannot keep 60 pairs/s)
+
+
+def session_dir_name(started: datetime, scene: str, token: str) -> str:
+    """A session id and directory name: ``<UTC start YYYYMMDDTHHMMSSZ>-<scene>-<token>``."""
+    return f"{started.astimezone(UTC):%Y%m%dT%H%M%SZ}-{scene}-{token}"
 
 
 def pair_file(role: str, pair_index: int) -> str:
@@ -228,6 +233,9 @@ class Column:
         return f"{self.name} {self.sql_type}{' NOT NULL' if self.not_null else ''}"
 
 
+PAIR_FILE_COLUMNS = tuple(
+    column(role) for role in FILE_ROLES for column in (size_column, crc32_column)
+)
 PAIR_COLUMNS: tuple[Column, ...] = (
     (Column("pair_index", "INTEGER", primary_key=True),)
     + tuple(
@@ -236,9 +244,8 @@ PAIR_COLUMNS: tuple[Column, ...] = (
         if f.name != "pair_index"
     )
     + tuple(
-        Column(column(role), "INTEGER", not_null=role not in RAW_ROLES)
-        for role in FILE_ROLES
-        for column in (size_column, crc32_column)
+        Column(name, "INTEGER", not_null=not name.startswith(RAW_ROLES))  # null without raw
+        for name in PAIR_FILE_COLUMNS
     )
 )
 DROP_COLUMNS: tuple[Column, ...] = (

@@ -45,6 +45,7 @@ from .format import (
     FILE_ROLES,
     MANIFEST_FILE,
     MANIFEST_SCHEMA,
+    PAIR_FILE_COLUMNS,
     PAIR_RECORD_KEYS,
     PAIRS_DIR,
     RAW_DIR,
@@ -54,15 +55,14 @@ from .format import (
     SESSION_FILE,
     PairRecord,
     PairTiming,
-    crc32_column,
     data_columns,
     deflate_level,
     image_description,
     insert_statement,
     pair_file,
     path_key,
+    session_dir_name,
     session_document,
-    size_column,
     stop_document,
 )
 from .names import validate_name, validate_tags, validate_text
@@ -84,10 +84,7 @@ class DiskFullError(RecorderError):
         self.free_bytes = free_bytes
 
 
-_PAIR_FILE_COLUMNS = tuple(
-    column(role) for role in FILE_ROLES for column in (size_column, crc32_column)
-)
-_INSERT_PAIR = insert_statement("pairs", PAIR_RECORD_KEYS + _PAIR_FILE_COLUMNS)
+_INSERT_PAIR = insert_statement("pairs", PAIR_RECORD_KEYS + PAIR_FILE_COLUMNS)
 _INSERT_DROP = insert_statement("drops", data_columns("drops"))
 _INSERT_EVENT = insert_statement("events", data_columns("events"))
 
@@ -608,16 +605,17 @@ def _as_recorder_error(exc: BaseException) -> RecorderError:
 
 
 def _make_session_dir(root: Path, scene: str) -> Path:
-    """Create a new ``<UTC time>-<scene>-<4 hex>`` directory; the id is sortable and unique."""
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    """Create a new session directory (4 random hex digits); the id is sortable and unique."""
+    started = datetime.now(UTC)
     for _ in range(100):
-        path = root / f"{stamp}-{scene}-{secrets.token_hex(2)}"
+        path = root / session_dir_name(started, scene, secrets.token_hex(2))
         try:
             path.mkdir()
         except FileExistsError:
             continue
         return path
-    raise RecorderError(f"could not find a free session id under {root} for {stamp}-{scene}")
+    taken = session_dir_name(started, scene, "XXXX")
+    raise RecorderError(f"could not find a free session id under {root} for {taken}")
 
 
 def _create_manifest(path: Path) -> None:
