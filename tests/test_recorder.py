@@ -232,6 +232,8 @@ def test_pair_timing_refuses_bad_values() -> None:
         PairTiming(**{**fields, "anchor_fraction": 1.5})
     with pytest.raises(TypeError, match="rs_frame_seq"):
         PairTiming(**{**fields, "rs_frame_seq": 1.0})
+    numpy = PairTiming(**{**fields, "line_time_us": np.float32(9.5), "anchor_slot": np.int64(2)})
+    assert type(numpy.line_time_us) is float and type(numpy.anchor_slot) is int  # JSON-safe
 
 
 def test_image_shapes_are_checked(tmp_path: Path) -> None:
@@ -249,7 +251,7 @@ def test_image_shapes_are_checked(tmp_path: Path) -> None:
 CRASH_CHILD = """
 import sys
 import numpy as np
-from capture_sessions.recorder import SessionRecorder
+from capture_sessions import SessionRecorder
 from tests.test_recorder import images, timing
 
 rec = SessionRecorder.create(
