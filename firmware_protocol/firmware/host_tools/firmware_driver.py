@@ -1,0 +1,70 @@
+"""Scripted runs of the firmware's pure modules, identical on CPython and MicroPython.
+
+``run(script)`` takes a JSON-able script and returns a JSON-able result, so a test can
+run the same script in both interpreters and compare. Steps (``[kind, now_ticks,
+...]``): ``rx`` hex bytes, ``poll``, ``strobe`` input rising, ``drain`` (collect the
+queued frames). ``codec(frames_hex)`` decodes and re-encodes frames.
+MicroPython-compatible on purpose: no typing, no dataclasses.
+"""
+
+import binascii
+
+import device
+import wire_codec
+import wire_framing
+
+
+def _hex(data):
+    return binascii.hexlify(data).decode()
+
+
+class RecordingHal:
+    """The outputs of a Device, recorded instead of driven."""
+
+    def __init__(self):
+        self.calls = []
+
+    def start(self, schedule, start_ticks):
+        """Record a start."""
+        self.calls.append(["start", start_ticks])
+
+    def stop(self):
+        """Record a stop."""
+        self.calls.append(["stop"])
+
+
+def run(script):
+    """Run a device script; return the drained frames per drain step and the HAL calls."""
+    hal = RecordingHal()
+    mcu = device.Device(hal, script["boot_id"], script["boot_ticks"])
+    drained = []
+    for step in script["steps"]:
+        kind, now = step[0], step[1]
+        if kind == "rx":
+            mcu.receive(binascii.unhexlify(step[2]), now)
+        elif kind == "poll":
+            mcu.poll(now)
+        elif kind == "strobe":
+            mcu.strobe_edge(step[2], step[3], now)
+        elif kind == "drain":
+            frames = []
+            frame = mcu.pop_frame()
+            while frame is not None:
+                frames.append(_hex(frame))
+                frame = mcu.pop_frame()
+            drained.append(frames)
+    return {"drained": drained, "hal": hal.calls, "events_lost": mcu.events_lost}
+
+
+def codec(frames_hex):
+    """Decode each frame and encode it again: ``[type, flags, seq, fields, frame_hex]``."""
+    out = []
+    for frame_hex in frames_hex:
+        frame = binascii.unhexlify(frame_hex)
+        payload = wire_framing.decode_frame(frame[:-1])
+        message_type, flags, seq, fields = wire_codec.decode_payload(payload)
+        again = wire_framing.encode_frame(
+            wire_codec.encode_payload(message_type, seq, fields, flags)
+        )
+        out.append([message_type, flags, seq, fields, _hex(again)])
+    return out

@@ -1,0 +1,28 @@
+"""Firmware entry point on the Pico: the main loop between USB serial, device and PIO."""
+
+import device
+import hal_rp2
+
+
+def run():
+    """Serve the sync protocol forever."""
+    hal = hal_rp2.Rp2Hal()
+    serial = hal_rp2.UsbSerial()
+    mcu = device.Device(hal, hal_rp2.boot_id(), hal_rp2.now_ticks())
+    while True:
+        data = serial.read()
+        if data:
+            mcu.receive(data, hal_rp2.now_ticks())
+        hal.service()
+        for input_index, rising, ticks in hal.strobe_edges():
+            mcu.strobe_edge(input_index, rising, ticks)
+        mcu.poll(hal_rp2.now_ticks())
+        frame = mcu.pop_frame()
+        while frame is not None:
+            serial.write(frame)
+            frame = mcu.pop_frame()
+        if not data:
+            hal_rp2.sleep_briefly()
+
+
+run()

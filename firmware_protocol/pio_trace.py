@@ -1,0 +1,164 @@
+"""Run the firmware's PIO programs in a PIO emulator and report every edge, cycle exact.
+
+The programs are the pioasm text of ``firmware/rp2040/pio_programs.py`` (the same text
+the firmware turns into ``rp2.asm_pio`` programs), assembled with ``adafruit_pioasm``
+and run instruction by instruction with ``pioemu`` (about 50 000 cycles per second:
+keep durations short). The FIFO words come from the firmware's ``pio_plan``; DMA is
+modelled by topping the TX FIFO up to its 4 words before every instruction.
+
+Each state machine runs alone from cycle 0 (the common start): the firmware's state
+machines only count from that start, so running them one by one is exact.
+"""
+
+import importlib
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+FIRMWARE_DIR = Path(__file__).resolve().parent / "firmware" / "rp2040"
+TX_FIFO_DEPTH = 4
+OUTPUT_PIN = 0
+STROBE_PIN = 0
+
+
+def firmware_module(name: str) -> ModuleType:
+    """Import a pure firmware module (they import each other by plain name)."""
+    if str(FIRMWARE_DIR) not in sys.path:
+        sys.path.insert(0, str(FIRMWARE_DIR))
+    return importlib.import_module(name)
+
+
+@dataclass(frozen=True)
+class AssembledProgram:
+    """Words and settings of one firmware PIO program, from a pioasm assembler."""
+
+    name: str
+    words: tuple[int, ...]
+    side_set_count: int
+    wrap_target: int
+    wrap_top: int
+
+
+def assemble(name: str) -> AssembledProgram:
+    """Assemble firmware PIO program ``name`` from its pioasm text."""
+    import adafruit_pioasm
+
+    text = firmware_module("pio_programs").PROGRAMS[name]
+    program = adafruit_pioasm.Program(text)
+    kwargs: dict[str, Any] = program.pio_kwargs
+    words = tuple(program.assembled)  # an array of 16-bit instruction words
+    return AssembledProgram(
+        name=name,
+        words=words,
+        side_set_count=int(kwargs.get("sideset_pin_count", 0)),
+        wrap_target=int(kwargs.get("wrap_target", 0)),
+        wrap_top=int(kwargs.get("wrap", len(words) - 1)),
+    )
+
+
+@dataclass(frozen=True)
+class Pulse:
+    """One high pulse on an output: rising and falling cycle from the common start."""
+
+    rising_cycle: int
+    falling_cycle: int
+
+
+def run_output(
+    program: AssembledProgram, prologue: list[int], ring: list[int], duration_cycles: int
+) -> list[Pulse]:
+    """Run an output program fed ``prologue`` then ``ring`` forever; its pulses so far."""
+    import pioemu
+
+    words = list(program.words)
+    feed = _Feed(prologue, ring)
+    state = pioemu.State(pin_directions=1 << OUTPUT_PIN)
+    feed.top_up(state.transmit_fifo)
+    pulses: list[Pulse] = []
+    rising: int | None = None
+
+    def stop_when(_opcode: int, s: pioemu.State) -> bool:
+        feed.top_up(s.transmit_fifo)
+        return s.clock >= duration_cycles
+
+    for before, after in pioemu.emulate(
+        words,
+        stop_when=stop_when,
+        initial_state=state,
+        side_set_base=OUTPUT_PIN,
+        side_set_count=program.side_set_count,
+        wrap_target=program.wrap_target,
+        wrap_top=program.wrap_top,
+    ):
+        was, now = (before.pin_values >> OUTPUT_PIN) & 1, (after.pin_values >> OUTPUT_PIN) & 1
+        if now and not was:
+            rising = before.clock
+        elif was and not now and rising is not None:
+            pulses.append(Pulse(rising, before.clock))
+            rising = None
+    return pulses
+
+
+class _Feed:
+    """The words DMA would write: the prologue once, then the ring again and again."""
+
+    def __init__(self, prologue: list[int], ring: list[int]) -> None:
+        self._prologue = list(prologue)
+        self._ring = list(ring)
+        self._index = 0
+
+    def _next(self) -> int | None:
+        if self._prologue:
+            return self._prologue.pop(0)
+        if not self._ring:
+            return None
+        word = self._ring[self._index % len(self._ring)]
+        self._index += 1
+        return word
+
+    def top_up(self, fifo) -> None:
+        while len(fifo) < TX_FIFO_DEPTH:
+            word = self._next()
+            if word is None:
+                return
+            fifo.append(word & 0xFFFFFFFF)
+
+
+def run_strobe(edge_cycles: list[int], duration_cycles: int, sync_cycles: int = 0) -> list[int]:
+    """Run the strobe timestamper on an input that toggles at ``edge_cycles`` (low first).
+
+    Returns the edge cycles the firmware computes from the pushed words (drained as they
+    come, as the MCU does), using ``ticks.unwrap_down_counter``.
+    """
+    import pioemu
+
+    program = assemble("strobe_timestamps")
+    programs = firmware_module("pio_programs")
+    ticks = firmware_module("ticks")
+    edges = sorted(edge_cycles)
+    pushed: list[tuple[int, int]] = []
+
+    def level(clock: int) -> int:
+        return (sum(1 for e in edges if e <= clock) & 1) << STROBE_PIN
+
+    def stop_when(_opcode: int, s: pioemu.State) -> bool:
+        while s.receive_fifo:
+            pushed.append((s.receive_fifo.popleft(), s.clock))
+        return s.clock >= duration_cycles
+
+    for _ in pioemu.emulate(
+        list(program.words),
+        stop_when=stop_when,
+        input_source=level,
+        jmp_pin=STROBE_PIN,
+        wrap_target=program.wrap_target,
+        wrap_top=program.wrap_top,
+    ):
+        pass
+    result = []
+    for raw, clock in pushed:
+        count = ticks.unwrap_down_counter(raw, clock // 2)
+        result.append(2 * count + programs.STROBE_SAMPLE_OFFSET_CYCLES - sync_cycles)
+    return result
