@@ -4,12 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint format vectors clean
+.PHONY: demo test bench lint format vectors clean micropython-vm firmware-build
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-deps 'adafruit-circuitpython-pioasm==1.3.*'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -19,7 +20,17 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-test: lint
+# The MicroPython VM the firmware tests run in (node + npm, project-local node_modules).
+MPY_VM := node_modules/@micropython/micropython-webassembly-pyscript/package.json
+$(MPY_VM):
+	npm install --no-save --no-package-lock --prefix . @micropython/micropython-webassembly-pyscript@1.27.0
+
+micropython-vm: $(MPY_VM)
+
+firmware-build: $(STAMP)
+	$(BIN)/rig firmware build --out build/firmware
+
+test: lint micropython-vm
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
@@ -33,4 +44,4 @@ vectors: $(STAMP)
 	$(BIN)/python -m firmware_protocol.vectors --write
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache node_modules

@@ -162,3 +162,72 @@ def run_strobe(edge_cycles: list[int], duration_cycles: int, sync_cycles: int = 
         count = ticks.unwrap_down_counter(raw, clock // 2)
         result.append(2 * count + programs.STROBE_SAMPLE_OFFSET_CYCLES - sync_cycles)
     return result
+
+
+@dataclass(frozen=True)
+class TracedPulse:
+    """A pulse on a trigger line, in cycles from the first RS rising edge."""
+
+    line: str  # "rs", "gs" or "led"
+    rising_cycle: int
+    falling_cycle: int
+
+
+def trace_schedule(schedule: dict[str, Any], duration_cycles: int) -> list[TracedPulse]:
+    """Every pulse the firmware's PIO programs produce for ``schedule`` (a SET_SCHEDULE
+    field dict) that rises within ``duration_cycles`` of the first RS edge, time-sorted."""
+    plan = firmware_module("pio_plan")
+    first = plan.min_first_rise_cycle(schedule)
+    ticks = firmware_module("ticks")
+    longest = max(
+        schedule["rs_pulse_ticks"], schedule["gs_pulse_ticks"], schedule["led_pulse_ticks"]
+    )
+    run_until = first + duration_cycles + ticks.ticks_to_cycles(longest) + 1
+    lines = (
+        ("rs", "rs_pulse_train", (plan.rs_words(schedule, first), [])),
+        ("gs", "pulse_sequence", plan.gs_words(schedule, first)),
+        ("led", "pulse_sequence", plan.led_words(schedule, first)),
+    )
+    pulses = []
+    for line, name, words in lines:
+        if words is None:
+            continue
+        prologue, ring = words
+        for pulse in run_output(assemble(name), prologue, ring, run_until):
+            if pulse.rising_cycle - first < duration_cycles:
+                pulses.append(
+                    TracedPulse(line, pulse.rising_cycle - first, pulse.falling_cycle - first)
+                )
+    return sorted(pulses, key=lambda p: (p.rising_cycle, p.line))
+
+
+def write_vcd(pulses: list[TracedPulse], path: Path, clock_hz: int) -> None:
+    """Write ``pulses`` as a VCD file (PulseView, GTKWave), 1 ns resolution.
+
+    VCD times cannot be negative, so time 0 is the earliest edge; a comment gives the
+    shift from the first RS rising edge.
+    """
+    ns_per_cycle = 1_000_000_000 // clock_hz
+    origin = min([0, *(p.rising_cycle for p in pulses)])
+    codes = {"rs": "r", "gs": "g", "led": "l"}
+    changes: dict[int, list[str]] = {}
+    for p in pulses:
+        changes.setdefault(p.rising_cycle - origin, []).append(f"1{codes[p.line]}")
+        changes.setdefault(p.falling_cycle - origin, []).append(f"0{codes[p.line]}")
+    lines = [
+        "$timescale 1 ns $end",
+        f"$comment time 0 is {-origin * ns_per_cycle} ns before the first RS rising edge $end",
+        "$scope module trigger $end",
+        *(f"$var wire 1 {code} {line} $end" for line, code in codes.items()),
+        "$upscope $end",
+        "$enddefinitions $end",
+        "#0",
+        "$dumpvars",
+        *(f"0{code}" for code in codes.values()),
+        "$end",
+    ]
+    for cycle in sorted(changes):
+        if cycle:
+            lines.append(f"#{cycle * ns_per_cycle}")
+        lines.extend(sorted(changes[cycle]))  # falling ("0...") before rising at one time
+    path.write_text("\n".join(lines) + "\n")

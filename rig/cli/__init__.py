@@ -6,6 +6,7 @@ from __future__ import annotations
 import click
 
 from rig.cli.calibrate import calibrate
+from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
 from rig.cli.session import daemon, session, status
@@ -26,6 +27,7 @@ def main() -> None:
 for command in (daemon, status, session, sim, mcu, preview):
     main.add_command(command)
 main.add_command(calibrate)
+main.add_command(firmware)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,161 @@
+"""``rig firmware``: the RP2040 reference firmware: PIO edge traces and the .mpy build."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import click
+
+HARDWARE_MODULES = ("main.py",)  # MicroPython runs main.py as source
+
+
+@click.group()
+def firmware() -> None:
+    """The RP2040 reference firmware (MicroPython + PIO): edge traces, build."""
+
+
+def _ticks(us: float, what: str) -> int:
+    from firmware_protocol.pio_trace import firmware_module
+
+    per_us = firmware_module("ticks").TICKS_PER_US
+    ticks = round(us * per_us)
+    if abs(ticks - us * per_us) > 1e-6:
+        raise click.BadParameter(f"{what}: {us} us is not a multiple of {1 / per_us} us")
+    return ticks
+
+
+def _offsets(text: str, what: str) -> list[int]:
+    if not text.strip():
+        return []
+    try:
+        return [_ticks(float(item), what) for item in text.split(",")]
+    except ValueError as error:
+        raise click.BadParameter(f"{what}: {text!r} is not a comma-separated list of us") from error
+
+
+@firmware.command("trace")
+@click.option("--period-us", type=float, required=True, help="RS trigger period.")
+@click.option("--width-us", type=float, required=True, help="RS pulse width.")
+@click.option("--gs-offsets-us", default="", help="GS offsets from the RS edge, e.g. -20,35.")
+@click.option("--gs-width-us", type=float, default=1.0, show_default=True, help="GS width.")
+@click.option(
+    "--gs-mode",
+    type=click.Choice(["per-frame", "round-robin"]),
+    default="per-frame",
+    show_default=True,
+    help="Every GS offset on every frame, or one per frame in turn.",
+)
+@click.option("--led-offset-us", default="", help="LED offset(s) from the RS edge (a sweep).")
+@click.option("--led-width-us", type=float, default=1.0, show_default=True, help="LED width.")
+@click.option("--duration-us", type=float, required=True, help="Trace this long.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--vcd", type=click.Path(dir_okay=False, path_type=Path), help="Write a VCD file.")
+def firmware_trace(
+    period_us: float,
+    width_us: float,
+    gs_offsets_us: str,
+    gs_width_us: float,
+    gs_mode: str,
+    led_offset_us: str,
+    led_width_us: float,
+    duration_us: float,
+    as_json: bool,
+    vcd: Path | None,
+) -> None:
+    """Run the firmware's PIO programs in a PIO emulator; print every trigger edge.
+
+    Times are exact PIO cycles at the 125 MHz system clock, from the first RS rising
+    edge (GS and LED edges before it are negative). The emulator runs about 50 000
+    cycles per second: keep --duration-us to a few ms.
+    """
+    from firmware_protocol.pio_trace import firmware_module, trace_schedule, write_vcd
+
+    gs = _offsets(gs_offsets_us, "--gs-offsets-us")
+    led = _offsets(led_offset_us, "--led-offset-us")
+    schedule = {
+        "rs_period_ticks": _ticks(period_us, "--period-us"),
+        "rs_pulse_ticks": _ticks(width_us, "--width-us"),
+        "gs_pulse_ticks": _ticks(gs_width_us, "--gs-width-us") if gs else 0,
+        "led_pulse_ticks": _ticks(led_width_us, "--led-width-us") if led else 0,
+        "gs_mode": 0 if gs_mode == "per-frame" else 1,
+        "gs_count": len(gs),
+        "led_count": len(led),
+        "reserved": 0,
+        "gs_offsets_ticks": gs,
+        "led_offsets_ticks": led,
+    }
+    device = firmware_module("device")
+    violation = firmware_module("schedule_rules").validate(
+        schedule, device.MIN_PULSE_TICKS, 8, 16, True
+    )
+    if violation is not None:
+        code, index, value, limit = violation
+        raise click.ClickException(
+            f"the firmware refuses this schedule: NACK code {code}, index {index}, "
+            f"value {value} ticks, limit {limit} ticks (ticks of 0.2 us)"
+        )
+    ticks = firmware_module("ticks")
+    clock_hz = ticks.SYS_CLOCK_HZ
+    per_us = ticks.CYCLES_PER_US
+    pulses = trace_schedule(schedule, _ticks(duration_us, "--duration-us") * ticks.CYCLES_PER_TICK)
+    if vcd is not None:
+        write_vcd(pulses, vcd, clock_hz)
+    edges = [
+        {
+            "line": p.line,
+            "rising_cycle": p.rising_cycle,
+            "falling_cycle": p.falling_cycle,
+            "rising_us": p.rising_cycle / per_us,
+            "falling_us": p.falling_cycle / per_us,
+        }
+        for p in pulses
+    ]
+    if as_json:
+        click.echo(json.dumps({"clock_hz": clock_hz, "edges": edges}))
+        return
+    click.echo(f"clock {clock_hz} Hz; cycles and us from the first RS rising edge")
+    click.echo(
+        f"{'line':<5}{'rising_cycle':>14}{'falling_cycle':>15}{'rising_us':>12}{'width_us':>10}"
+    )
+    for e in edges:
+        width = e["falling_us"] - e["rising_us"]
+        click.echo(
+            f"{e['line']:<5}{e['rising_cycle']:>14}{e['falling_cycle']:>15}"
+            f"{e['rising_us']:>12.3f}{width:>10.3f}"
+        )
+
+
+@firmware.command("build")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for the .mpy files (and main.py) to copy onto the Pico.",
+)
+def firmware_build(out_dir: Path) -> None:
+    """Compile the firmware modules with mpy-cross for the RP2040 (-march=armv6m)."""
+    from firmware_protocol.pio_trace import FIRMWARE_DIR
+
+    try:
+        import mpy_cross
+    except (ImportError, SystemExit) as error:
+        raise click.ClickException(f"mpy-cross is not installed: {error}") from None
+    mpy_cross.fix_perms()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for source in sorted(FIRMWARE_DIR.glob("*.py")):
+        if source.name in HARDWARE_MODULES:
+            shutil.copy(source, out_dir / source.name)
+            click.echo(f"{source.name}: copied")
+            continue
+        target = out_dir / (source.stem + ".mpy")
+        result = subprocess.run(
+            [mpy_cross.mpy_cross, "-march=armv6m", "-o", str(target), source.name],
+            cwd=FIRMWARE_DIR,
+            capture_output=True,
+            text=True,
+        )
+        if result.returncode != 0:
+            raise click.ClickException(f"mpy-cross failed on {source.name}:\n{result.stderr}")
+        click.echo(f"{target.name}: {target.stat().st_size} bytes")
