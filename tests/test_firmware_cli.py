@@ -30,8 +30,8 @@ TRACE = [
     "--duration-us",
     "48",
 ]
-# the same schedule in ticks of 0.2 us
-SCHEDULE = SetSchedule(80, 10, 6, 7, GsMode.PER_FRAME, 2, 2, 0, (-20, 32), (5, -15))
+# the same schedule in ticks (PIO cycles, 8 ns)
+SCHEDULE = SetSchedule(2_000, 250, 150, 175, GsMode.PER_FRAME, 2, 2, 0, (-500, 800), (125, -375))
 LINE = {Channel.RS: "rs", Channel.GS: "gs", Channel.LED: "led"}
 
 
@@ -53,7 +53,7 @@ def test_trace_json_has_every_edge_on_its_cycle(tmp_path):
         )
         for f in range(4)
         for e in frame_edges(SCHEDULE, 0, f)
-        if e.device_time_ticks < 240
+        if e.device_time_ticks < 48 * 125
     )
     got = sorted((e["line"], e["rising_cycle"], e["falling_cycle"]) for e in trace["edges"])
     assert got == expected
@@ -96,8 +96,8 @@ def test_trace_refuses_what_the_firmware_refuses():
     )
     assert result.exit_code != 0
     assert "NACK code 10" in result.output  # PERIOD_TOO_SHORT
-    result = CliRunner().invoke(main, [*TRACE[:4], "--width-us", "0.3", "--duration-us", "10"])
-    assert result.exit_code != 0 and "multiple of 0.2 us" in result.output
+    result = CliRunner().invoke(main, [*TRACE[:4], "--width-us", "1.003", "--duration-us", "10"])
+    assert result.exit_code != 0 and "multiple of 0.008 us" in result.output
 
 
 def test_build_compiles_every_module_for_armv6m(tmp_path):

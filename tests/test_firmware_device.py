@@ -63,16 +63,16 @@ CAPS = Capabilities(
     trigger_channels=3,
 )
 SCHEDULE = SetSchedule(
-    rs_period_ticks=1_000,
-    rs_pulse_ticks=50,
-    gs_pulse_ticks=20,
-    led_pulse_ticks=10,
+    rs_period_ticks=10_000,
+    rs_pulse_ticks=500,
+    gs_pulse_ticks=200,
+    led_pulse_ticks=150,
     gs_mode=GsMode.PER_FRAME,
     gs_count=2,
     led_count=2,
     reserved=0,
-    gs_offsets_ticks=(-100, 300),
-    led_offsets_ticks=(0, 500),
+    gs_offsets_ticks=(-1_000, 3_000),
+    led_offsets_ticks=(0, 5_000),
 )
 
 
@@ -138,7 +138,7 @@ def test_boot_event_then_handshake_and_ping(run_script):
         1,
         5_000,
     )
-    assert (i.tick_hz, i.min_pulse_ticks, i.protocol_version) == (5_000_000, 5, 1)
+    assert (i.tick_hz, i.min_pulse_ticks, i.protocol_version) == (125_000_000, 125, 1)
     assert (pong.seq, pong.message) == (2, Pong(BOOT_ID, 123456789, 9_000))
 
 
@@ -158,9 +158,9 @@ def test_schedule_arm_start_edges_stop(run_script):
             rx(now, SCHEDULE, 8),
             rx(now, ResetCounters(), 9),
             drain(),
-            ["poll", start_at + 2_600],
+            ["poll", start_at + 26_000],
             drain(),
-            rx(start_at + 2_700, Stop(), 10),
+            rx(start_at + 27_000, Stop(), 10),
             drain(),
         ]
     )
@@ -178,14 +178,15 @@ def test_schedule_arm_start_edges_stop(run_script):
     assert replies[2].message == ScheduleAck(BOOT_ID, zlib.crc32(encode_body(SCHEDULE)))
     assert replies[6].message == StartAck(BOOT_ID, start_at)
     past = replies[5].message
-    assert past.limit == now + 5_000 + 100 and past.value == now + 5_000  # 1 ms + the -100 lead
+    one_ms = fw_ticks.TICK_HZ // 1_000
+    assert past.limit == now + one_ms + 1_000 and past.value == now + 5_000  # 1 ms + the lead
     assert result["hal"] == [["start", start_at], ["stop"]]
     events = drained[2]
     expected = sorted(
         e
         for f in range(4)
         for e in frame_edges(SCHEDULE, start_at, f)
-        if e.device_time_ticks <= start_at + 2_600
+        if e.device_time_ticks <= start_at + 26_000
     )
     assert [
         (e.message.channel, e.message.slot, e.message.frame_index, e.message.device_time_ticks)
@@ -199,14 +200,14 @@ def test_schedule_arm_start_edges_stop(run_script):
     (stop_ack,) = drained[3]
     counts = {c: len(v) for c, v in counters.items()}
     assert stop_ack.message == StopAck(
-        BOOT_ID, counts[Channel.RS], counts[Channel.GS], counts[Channel.LED], start_at + 2_700
+        BOOT_ID, counts[Channel.RS], counts[Channel.GS], counts[Channel.LED], start_at + 27_000
     )
 
 
 def test_start_time_zero_is_20_ms_ahead_plus_the_lead(run_script):
     drained, _ = run_script([rx(0, SCHEDULE, 1), rx(0, Arm(), 2), rx(40_000, Start(0), 3), drain()])
     start_ack = drained[0][-1].message
-    assert start_ack == StartAck(BOOT_ID, 40_000 + 20_000 * 5 + 100)
+    assert start_ack == StartAck(BOOT_ID, 40_000 + 20 * fw_ticks.TICK_HZ // 1_000 + 1_000)
 
 
 def test_duplicates_are_answered_from_the_cache_not_applied(run_script):
@@ -274,15 +275,15 @@ def test_event_queue_overflow_is_counted_and_reported(run_script):
     "schedule",
     [
         SCHEDULE,
-        SetSchedule(100, 3, 20, 0, 0, 0, 0, 0, (), ()),
-        SetSchedule(100, 50, 20, 0, 0, 0, 0, 0, (), ()),
-        SetSchedule(1000, 50, 20, 0, 2, 0, 0, 0, (), ()),
-        SetSchedule(1000, 50, 20, 0, 0, 2, 0, 0, (0, 10), ()),
-        SetSchedule(1000, 50, 20, 0, 1, 2, 0, 0, (990, 0), ()),
-        SetSchedule(1000, 50, 20, 0, 0, 1, 0, 0, (1000,), ()),
-        SetSchedule(1000, 50, 20, 10, 0, 0, 2, 0, (), (0, 5)),
-        SetSchedule(1000, 50, 20, 10, 0, 0, 1, 0, (), (-1000,)),
-        SetSchedule(1000, 50, 2000, 10, 0, 1, 0, 0, (0,), ()),
+        SetSchedule(1_000, 30, 200, 0, 0, 0, 0, 0, (), ()),
+        SetSchedule(1_000, 950, 200, 0, 0, 0, 0, 0, (), ()),
+        SetSchedule(10_000, 500, 200, 0, 2, 0, 0, 0, (), ()),
+        SetSchedule(10_000, 500, 200, 0, 0, 2, 0, 0, (0, 100), ()),
+        SetSchedule(10_000, 500, 200, 0, 1, 2, 0, 0, (9_900, 0), ()),
+        SetSchedule(10_000, 500, 200, 0, 0, 1, 0, 0, (10_000,), ()),
+        SetSchedule(10_000, 500, 200, 150, 0, 0, 2, 0, (), (0, 50)),
+        SetSchedule(10_000, 500, 200, 150, 0, 0, 1, 0, (), (-10_000,)),
+        SetSchedule(10_000, 500, 20_000, 150, 0, 1, 0, 0, (0,), ()),
     ],
 )
 def test_schedule_validation_agrees_with_the_host(run_script, schedule):

@@ -41,12 +41,16 @@ def _fields(schedule: SetSchedule) -> dict:
 
 
 SCHEDULES = {
-    "rs-only": SetSchedule(80, 10, 0, 0, GsMode.PER_FRAME, 0, 0, 0, (), ()),
+    "rs-only": SetSchedule(2_000, 250, 0, 0, GsMode.PER_FRAME, 0, 0, 0, (), ()),
     "per-frame-negative-offset": SetSchedule(
-        80, 10, 6, 0, GsMode.PER_FRAME, 3, 0, 0, (-20, 0, 37), ()
+        2_000, 250, 150, 0, GsMode.PER_FRAME, 3, 0, 0, (-500, 0, 925), ()
     ),
-    "round-robin-negative": SetSchedule(60, 8, 5, 0, GsMode.ROUND_ROBIN, 3, 0, 0, (-7, 11, 30), ()),
-    "led-sweep-with-gs": SetSchedule(60, 8, 5, 5, GsMode.PER_FRAME, 1, 3, 0, (-12,), (0, 13, -30)),
+    "round-robin-negative": SetSchedule(
+        1_500, 200, 125, 0, GsMode.ROUND_ROBIN, 3, 0, 0, (-175, 275, 750), ()
+    ),
+    "led-sweep-with-gs": SetSchedule(
+        1_500, 200, 125, 125, GsMode.PER_FRAME, 1, 3, 0, (-300,), (0, 325, -750)
+    ),
 }
 
 

@@ -93,7 +93,7 @@ def firmware_trace(
         code, index, value, limit = violation
         raise click.ClickException(
             f"the firmware refuses this schedule: NACK code {code}, index {index}, "
-            f"value {value} ticks, limit {limit} ticks (ticks of 0.2 us)"
+            f"value {value} ticks, limit {limit} ticks (ticks of 8 ns)"
         )
     ticks = firmware_module("ticks")
     clock_hz = ticks.SYS_CLOCK_HZ

@@ -1,13 +1,13 @@
 """Device time units of the RP2040 firmware and their conversions (integers only).
 
-Device ticks run at ``TICK_HZ`` (5 MHz, 200 ns), derived from the 1 MHz hardware timer
-(``TICKS_PER_US``) and equal to ``CYCLES_PER_TICK`` PIO cycles at the 125 MHz system
-clock; both clocks come from the same crystal. Integers throughout: MicroPython floats
-are float32 on the RP2040. Pure MicroPython.
+A device tick is one PIO cycle at the 125 MHz system clock (8 ns, the grid the PIO
+places edges on; docs/decisions/0004-device-ticks.md). The 1 MHz hardware timer gives
+``TICKS_PER_US`` ticks per count; both clocks come from the same crystal. Integers
+throughout: MicroPython floats are float32 on the RP2040. Pure MicroPython.
 """
 
 SYS_CLOCK_HZ = 125_000_000
-TICK_HZ = 5_000_000
+TICK_HZ = SYS_CLOCK_HZ
 TICKS_PER_US = TICK_HZ // 1_000_000
 CYCLES_PER_TICK = SYS_CLOCK_HZ // TICK_HZ
 CYCLES_PER_US = SYS_CLOCK_HZ // 1_000_000
