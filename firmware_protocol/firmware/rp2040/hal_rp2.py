@@ -32,6 +32,7 @@ RS_PIN = 2
 GS_PIN = 3
 LED_PIN = 4
 STROBE_PINS = (6, 7)
+SAFE_MODE_PIN = 22  # tied to GND at reset: main.py leaves the REPL usable
 INPUT_SYNC_CYCLES = 2  # the GPIO input synchroniser delays every PIO input by 2 cycles
 
 _TIMER_RAWH = 0x40054024
@@ -52,6 +53,11 @@ def build_program(name):
     namespace = {"rp2": rp2}
     exec(pio_programs.asm_pio_source(name), namespace)
     return namespace[name]
+
+
+def safe_mode_requested():
+    """True if the safe-mode jumper ties SAFE_MODE_PIN to ground."""
+    return machine.Pin(SAFE_MODE_PIN, machine.Pin.IN, machine.Pin.PULL_UP).value() == 0
 
 
 def timer_us():

@@ -25,4 +25,5 @@ def run():
             hal_rp2.sleep_briefly()
 
 
-run()
+if not hal_rp2.safe_mode_requested():
+    run()
