@@ -14,6 +14,8 @@ from cobs import cobs as reference_cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_protocol.cobs import cobs_decode as host_cobs_decode
+from firmware_protocol.cobs import cobs_encode as host_cobs_encode
 from firmware_protocol.framing import encode_frame as host_encode_frame
 from firmware_protocol.messages import (
     MAX_GS_OFFSETS,
@@ -75,6 +77,9 @@ def test_cobs_at_the_254_byte_block_boundary(length, tail):
     assert encoded == reference_cobs.encode(data)
     assert fw_cobs.cobs_decode(encoded) == data
     assert reference_cobs.decode(encoded) == data
+    # the host's encoder ends a final full block with an empty one; both decoders agree
+    assert host_cobs_decode(encoded) == data
+    assert fw_cobs.cobs_decode(host_cobs_encode(data)) == data
 
 
 @pytest.mark.parametrize("bad", [b"", b"\x00", b"\x05\x01\x02", b"\x02\x00"])
