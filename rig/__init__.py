@@ -1,3 +1,5 @@
 """Rig daemon, devices and the command line."""
 
-__version__ = "0.1.0"
+from importlib.metadata import version
+
+__version__ = version("rsgs-rig")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import click
 
+from rig import __version__
 from rig.cli.calibrate import calibrate
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
@@ -13,7 +14,7 @@ from rig.cli.sim import sim
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(package_name="rsgs-rig")
+@click.version_option(version=__version__)
 def main() -> None:
     """Capture-rig controller for collocated rolling-shutter / global-shutter cameras.
 
@@ -23,9 +24,8 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview):
+for command in (daemon, status, session, sim, mcu, preview, calibrate):
     main.add_command(command)
-main.add_command(calibrate)
 
 
 if __name__ == "__main__":

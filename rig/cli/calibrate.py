@@ -13,55 +13,28 @@ from typing import Any
 
 import click
 
-from rig.cli.sim import CONFIG_OPTION, SET_OPTION, load_config
+from rig import __version__
+from rig.cli.options import (
+    LIVE_OPTION,
+    LIVE_TIMEOUT_OPTION,
+    REPORT_OPTION,
+    SET_OPTION,
+    STORE_OPTION,
+    board_options,
+    call_daemon,
+    config_option,
+    json_option,
+    load_config,
+    socket_option,
+)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-
-STORE_OPTION = click.option(
-    "--store",
-    "store_dir",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Calibration store directory (default: the directory of the config's rig.calibration).",
-)
-JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-REPORT_OPTION = click.option(
-    "--report",
-    "report_dir",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Report directory (default: STORE/reports/ID).",
-)
-LIVE_OPTION = click.option(
-    "--live",
-    "live_views",
-    type=click.IntRange(3),
-    default=None,
-    help="Capture N still board views on the rig through the running daemon instead of "
-    "reading folders (hold the board still in each pose, then move it).",
-)
-LIVE_TIMEOUT_OPTION = click.option(
-    "--live-timeout-s",
-    type=click.FloatRange(1.0),
-    default=120.0,
-    show_default=True,
-    help="With --live: give up when the views are not all captured by then.",
-)
-SOCKET_OPTION = click.option(
-    "--socket",
-    "socket_path",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Control socket of the daemon (with --live; as for rig status).",
-)
+LIVE_SOCKET_HELP = "Control socket of the daemon (with --live; as for rig status)."
 
 
 def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict:
     """Ask the daemon for ``views`` still views; returns the folders it wrote."""
-    from rig.cli.session import _call
-
     click.echo(f"capturing {views} still views on the rig...", err=True)
-    reply = _call(
+    reply = call_daemon(
         socket_path,
         "capture_views",
         timeout_s=timeout_s + 30.0,
@@ -70,40 +43,6 @@ def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict
     )
     click.echo(f"captured {reply['views']} views into {reply['directory']}", err=True)
     return reply
-
-
-def _board_options(command):
-    """The ChArUco board options shared by intrinsics and homography."""
-    options = [
-        click.option(
-            "--board",
-            "board_file",
-            type=click.Path(dir_okay=False),
-            default=None,
-            help="Board file (JSON/TOML: squares, square_mm, marker_mm, dictionary); "
-            "replaces the --board-* options.",
-        ),
-        click.option(
-            "--board-squares", default="11x8", show_default=True, help="Squares, COLUMNSxROWS."
-        ),
-        click.option(
-            "--square-mm", type=float, default=20.0, show_default=True, help="Square side, mm."
-        ),
-        click.option(
-            "--marker-mm", type=float, default=15.0, show_default=True, help="Marker side, mm."
-        ),
-        click.option(
-            "--dictionary", default="DICT_5X5_250", show_default=True, help="ArUco dictionary."
-        ),
-        click.option(
-            "--legacy-pattern",
-            is_flag=True,
-            help="Board made by OpenCV < 4.6 or calib.io (matters for an even row count).",
-        ),
-    ]
-    for option in reversed(options):
-        command = option(command)
-    return command
 
 
 class _Context:
@@ -142,51 +81,6 @@ def _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_p
     return _guard(BoardSpec, columns, rows, square_mm, marker_mm, dictionary, legacy_pattern)
 
 
-def image_files(directory: str | Path) -> list[Path]:
-    """The image files of ``directory`` sorted by name; ClickException if there are none."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise click.ClickException(f"image folder {directory} does not exist")
-    files = sorted(p for p in directory.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise click.ClickException(
-            f"no images ({', '.join(IMAGE_SUFFIXES)}) in {directory}: point --images at the "
-            "folder of board views"
-        )
-    return files
-
-
-def read_image(path: Path):
-    """An 8-bit grey image; ClickException if it cannot be read."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise click.ClickException(f"cannot read image {path}")
-    return image
-
-
-def paired_files(rs_dir: str, gs_dir: str) -> list[tuple[str, Path, Path]]:
-    """(name, RS file, GS file) for file names present in both folders; all must pair."""
-    rs_files = {p.name: p for p in image_files(rs_dir)}
-    gs_files = {p.name: p for p in image_files(gs_dir)}
-    only_rs = sorted(set(rs_files) - set(gs_files))
-    only_gs = sorted(set(gs_files) - set(rs_files))
-    if only_rs or only_gs:
-        parts = [
-            f"{len(names)} in {folder} without a same-named image in {other} "
-            f"({', '.join(names[:4])}{' ...' if len(names) > 4 else ''})"
-            for names, folder, other in ((only_rs, rs_dir, gs_dir), (only_gs, gs_dir, rs_dir))
-            if names
-        ]
-        raise click.ClickException(
-            "RS and GS images do not pair: "
-            + "; ".join(parts)
-            + ". Name the two images of each board pose the same in both folders"
-        )
-    return [(name, rs_files[name], gs_files[name]) for name in sorted(rs_files)]
-
-
 def _progress(total: int, description: str):
     from tqdm import tqdm
 
@@ -215,8 +109,8 @@ def calibrate() -> None:
 )
 @LIVE_OPTION
 @LIVE_TIMEOUT_OPTION
-@SOCKET_OPTION
-@_board_options
+@socket_option(LIVE_SOCKET_HELP)
+@board_options
 @click.option(
     "--serial", default=None, help="Camera serial (default: from the calibration in force)."
 )
@@ -229,10 +123,10 @@ def calibrate() -> None:
     "--free-k3", is_flag=True, help="Also fit k3 (wide-angle lenses); fixed at 0 otherwise."
 )
 @REPORT_OPTION
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def intrinsics_command(
     camera, images_dir, live_views, live_timeout_s, socket_path, board_file, board_squares,
     square_mm, marker_mm, dictionary, legacy_pattern, serial, sensor_mode, min_views, max_blur_px,
@@ -243,10 +137,11 @@ def intrinsics_command(
     Rejects blurred, moving-board and duplicate views, reports the per-view reprojection
     error and the board poses still missing, and stores a new intrinsics calibration.
     """
+    from calibration.assemble import camera_defaults, intrinsics_record
+    from calibration.image_folders import image_files, read_image
     from calibration.intrinsics import ScreeningLimits, calibrate_intrinsics
     from calibration.report import write_intrinsics_report
-    from calibration.store import IntrinsicsCalibration, utc_now
-    from rig import __version__
+    from calibration.store import utc_now
 
     context = _Context(config_path, overrides, store_dir)
     board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
@@ -254,10 +149,13 @@ def intrinsics_command(
         raise click.UsageError("give --images DIR or --live N (one of them)")
     if live_views is not None:
         images_dir = _live_capture(socket_path, live_views, live_timeout_s)[f"{camera}_dir"]
-    files = image_files(images_dir)
-    views = [(p.name, read_image(p)) for p in files]
+    files = _guard(image_files, images_dir)
+    views = [(p.name, _guard(read_image, p)) for p in files]
     height, width = views[0][1].shape
-    default_serial, default_mode = _camera_defaults(context, camera, width, height)
+    sensor = getattr(context.config.cameras, camera).sensor
+    default_serial, default_mode = camera_defaults(
+        context.in_force(), camera, sensor, width, height
+    )
     limits = ScreeningLimits(min_views=min_views, max_blur_px=max_blur_px)
     with _progress(len(views), f"detecting {camera.upper()}") as bar:
         result = _guard(
@@ -273,15 +171,13 @@ def intrinsics_command(
             progress=bar.update,
         )
     now = utc_now()
-    record = IntrinsicsCalibration(
-        calibration_id=context.store.new_id(f"{camera}-intrinsics", now),
-        created_utc=now.isoformat(timespec="milliseconds"),
-        camera=camera,
-        intrinsics=result.intrinsics,
-        board=board.as_dict(),
-        residuals=result.summary(),
+    record = intrinsics_record(
+        context.store,
+        result,
+        board,
         rig_name=context.config.rig.name,
         software_version=__version__,
+        now=now,
     )
     path = _guard(context.store.save, record)
     report = write_intrinsics_report(
@@ -318,17 +214,6 @@ def intrinsics_command(
     click.echo(f"report: {report}")
 
 
-def _camera_defaults(context: _Context, camera: str, width: int, height: int) -> tuple[str, str]:
-    """Serial and sensor mode for new intrinsics: as in force if the size matches."""
-    in_force = context.in_force()
-    if in_force is not None:
-        intr = getattr(in_force, camera)
-        if (intr.width_px, intr.height_px) == (width, height):
-            return intr.serial, intr.sensor_mode
-    sensor = getattr(context.config.cameras, camera).sensor
-    return "", f"{sensor} {width}x{height}".strip()
-
-
 def _echo_rejected(items) -> None:
     for name, reason in items:
         if reason:
@@ -348,8 +233,8 @@ def _echo_rejected(items) -> None:
 )
 @LIVE_OPTION
 @LIVE_TIMEOUT_OPTION
-@SOCKET_OPTION
-@_board_options
+@socket_option(LIVE_SOCKET_HELP)
+@board_options
 @click.option("--rs-intrinsics", default=None, help="RS intrinsics id (default: the newest).")
 @click.option("--gs-intrinsics", default=None, help="GS intrinsics id (default: the newest).")
 @click.option(
@@ -361,10 +246,10 @@ def _echo_rejected(items) -> None:
 )
 @click.option("--min-views", type=click.IntRange(1), default=3, show_default=True)
 @REPORT_OPTION
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def homography_command(
     rs_dir, gs_dir, live_views, live_timeout_s, socket_path, board_file, board_squares, square_mm,
     marker_mm, dictionary, legacy_pattern, rs_intrinsics, gs_intrinsics, ransac_px,
@@ -378,7 +263,9 @@ def homography_command(
     as a new rig calibration. Views at two board distances measure the parallax left by
     the camera position.
     """
+    from calibration.assemble import intrinsics_for, rig_calibration
     from calibration.homography import HomographyLimits, calibrate_homography
+    from calibration.image_folders import paired_files, read_image
     from calibration.report import write_homography_report
     from calibration.store import utc_now
 
@@ -397,10 +284,10 @@ def homography_command(
         rs_dir, gs_dir = captured["rs_dir"], captured["gs_dir"]
     elif not (rs_dir and gs_dir):
         raise click.UsageError("give --rs DIR and --gs DIR, or --live N")
-    files = paired_files(rs_dir, gs_dir)
-    pairs = [(name, read_image(rs), read_image(gs)) for name, rs, gs in files]
-    rs_record = _intrinsics_for(context, "rs", rs_intrinsics, in_force.rs)
-    gs_record = _intrinsics_for(context, "gs", gs_intrinsics, in_force.gs)
+    files = _guard(paired_files, rs_dir, gs_dir)
+    pairs = [(name, _guard(read_image, rs), _guard(read_image, gs)) for name, rs, gs in files]
+    rs_record = _guard(intrinsics_for, context.store, "rs", rs_intrinsics, in_force.rs)
+    gs_record = _guard(intrinsics_for, context.store, "gs", gs_intrinsics, in_force.gs)
     limits = HomographyLimits(ransac_px=ransac_px, min_pairs=min_views)
     with _progress(len(pairs), "detecting pairs") as bar:
         result = _guard(
@@ -414,8 +301,17 @@ def homography_command(
             progress=bar.update,
         )
     now = utc_now()
-    calibration = _rig_calibration(
-        context, in_force, result, board, rs_record, gs_record, pairs[0][1].shape, now
+    calibration = rig_calibration(
+        context.store,
+        in_force,
+        result,
+        board,
+        rs_record,
+        gs_record,
+        image_shape=pairs[0][1].shape,
+        rig_name=context.config.rig.name,
+        software_version=__version__,
+        now=now,
     )
     path = _guard(context.store.save, calibration)
     report = write_homography_report(
@@ -458,75 +354,6 @@ def homography_command(
     click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
 
 
-def _intrinsics_for(context: _Context, camera: str, calibration_id: str | None, expected):
-    """The intrinsics record to undistort ``camera`` with (None: none in the store)."""
-    from calibration.store import IntrinsicsCalibration, check_same_camera
-
-    store = context.store
-    if calibration_id is None:
-        record = _guard(store.newest_intrinsics, camera)
-        if record is None:
-            return None
-    else:
-        record = _guard(store.load, calibration_id)
-        if not isinstance(record, IntrinsicsCalibration) or record.camera != camera:
-            raise click.ClickException(
-                f"{calibration_id} is not a {camera.upper()} intrinsics calibration "
-                "(see rig calibrate list)"
-            )
-    _guard(
-        check_same_camera,
-        expected,
-        record.intrinsics,
-        f"{camera.upper()} intrinsics {record.calibration_id}",
-    )
-    return record
-
-
-def _rig_calibration(context, in_force, result, board, rs_record, gs_record, shape, now):
-    """The new rig calibration: intrinsics + homography + the timing in force."""
-    from calibration.model import CameraIntrinsics, RigCalibration
-    from rig import __version__
-
-    height, width = shape
-
-    def camera(record, force: CameraIntrinsics) -> CameraIntrinsics:
-        if record is not None:
-            return record.intrinsics
-        # No intrinsics: the homography was fitted on raw pixels; no distortion to undo.
-        focal = float(max(width, height))
-        return CameraIntrinsics(
-            width, height, focal, focal, (width - 1) / 2, (height - 1) / 2,
-            serial=force.serial, sensor_mode=force.sensor_mode,
-        )  # fmt: skip
-
-    summary = result.summary()
-    return RigCalibration(
-        calibration_id=context.store.new_id("rig", now),
-        created_utc=now.isoformat(timespec="milliseconds"),
-        method="charuco homography (RANSAC)",
-        rs=camera(rs_record, in_force.rs),
-        gs=camera(gs_record, in_force.gs),
-        homography_gs_to_rs=tuple(
-            tuple(float(v) for v in row) for row in summary.pop("homography_gs_to_rs")
-        ),
-        timing=in_force.timing,
-        software_version=__version__,
-        residuals={
-            "homography_rms_px": summary["rms_px"],
-            "homography_max_px": summary["max_px"],
-            **{k: v for k, v in summary.items() if k not in ("rms_px", "max_px", "pairs")},
-        },
-        rig_name=context.config.rig.name,
-        board=board.as_dict(),
-        sources={
-            "rs_intrinsics": rs_record.calibration_id if rs_record else None,
-            "gs_intrinsics": gs_record.calibration_id if gs_record else None,
-            "timing": in_force.calibration_id,
-        },
-    )
-
-
 @calibrate.command("timing")
 @click.option(
     "--live",
@@ -546,17 +373,11 @@ def _rig_calibration(context, in_force, result, board, rs_record, gs_record, sha
     is_flag=True,
     help="Put the new calibration in force (restart the daemon to load it).",
 )
-@click.option(
-    "--socket",
-    "socket_path",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Control socket of the daemon (as for rig status).",
-)
-@CONFIG_OPTION
+@socket_option("Control socket of the daemon (as for rig status).")
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def timing_command(
     live, pulse_us, put_in_force, socket_path, config_path, overrides, store_dir, as_json
 ) -> None:
@@ -567,13 +388,9 @@ def timing_command(
     fired at the GS mid-exposure of a commanded anchor lights the anchor row. The result is
     saved as a new calibration: the one the daemon runs with, with its timing replaced.
     """
-    import datetime
-    from dataclasses import replace
-
-    from calibration.model import TimingCalibration
-    from calibration.store import StoreError
+    from calibration.assemble import timing_calibration, verify_error_rows
+    from calibration.store import StoreError, utc_now
     from calibration.timing_report import write_timing_report
-    from rig.cli.session import _call
 
     if not live:
         raise click.UsageError(
@@ -581,7 +398,7 @@ def timing_command(
         )
     context = _Context(config_path, overrides, store_dir)
     click.echo("running the LED sweep in the daemon (about 20 s)...", err=True)
-    fit = _call(socket_path, "calibrate_timing", timeout_s=300.0, pulse_us=pulse_us)
+    fit = call_daemon(socket_path, "calibrate_timing", timeout_s=300.0, pulse_us=pulse_us)
     base_id = fit["calibration_id"]
     try:
         base = context.store.load(base_id)
@@ -592,30 +409,8 @@ def timing_command(
             f"the daemon runs calibration {base_id}, which is not in {context.store.root}; "
             "give --store with the store it came from"
         )
-    now = datetime.datetime.now(datetime.UTC)
-    timing = TimingCalibration(
-        line_time_us=fit["line_time_us"],
-        rs_latency_us=fit["rs_latency_us"],
-        gs_latency_us=fit["gs_latency_us"],
-        rows_read_out=fit["rows_read_out"],
-        line_time_uncertainty_us=fit["line_time_uncertainty_us"],
-        rs_latency_uncertainty_us=fit["rs_latency_uncertainty_us"],
-        gs_latency_uncertainty_us=fit["gs_latency_uncertainty_us"],
-    )
-    verify_error = fit["verify_measured_row"] - fit["verify_anchor_row"]
-    calibration = replace(
-        base,
-        calibration_id=context.store.new_id("timing", now),
-        created_utc=now.isoformat(timespec="seconds"),
-        method=f"{base.method}; timing: LED sweep",
-        timing=timing,
-        residuals={
-            **base.residuals,
-            "timing_rs_residual_rows": fit["rs_residual_rms_rows"],
-            "timing_gs_exposure_us": fit["gs_exposure_us"],
-            "timing_verify_error_rows": verify_error,
-        },
-    )
+    calibration = timing_calibration(context.store, base, fit, utc_now())
+    verify_error = verify_error_rows(fit)
     path = _guard(context.store.save, calibration)
     report = write_timing_report(
         context.store.report_dir(calibration.calibration_id), fit, calibration.calibration_id
@@ -669,10 +464,10 @@ def timing_command(
 
 @calibrate.command("show")
 @click.argument("calibration_id", required=False)
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def show_command(calibration_id, config_path, overrides, store_dir, as_json) -> None:
     """Show a calibration (default: the one in force)."""
     context = _Context(config_path, overrides, store_dir)
@@ -704,10 +499,10 @@ def _echo_tree(data: Any, depth: int) -> None:
 
 
 @calibrate.command("list")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def list_command(config_path, overrides, store_dir, as_json) -> None:
     """List the calibrations in the store, oldest first; * marks the one in force."""
     context = _Context(config_path, overrides, store_dir)
@@ -738,10 +533,10 @@ def list_command(config_path, overrides, store_dir, as_json) -> None:
     is_flag=True,
     help="Accept other camera serials than the calibration in force (cameras replaced).",
 )
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @STORE_OPTION
-@JSON_OPTION
+@json_option()
 def use_command(calibration_id, new_cameras, config_path, overrides, store_dir, as_json) -> None:
     """Put a rig calibration in force: point the store's current.json at it.
 

@@ -7,20 +7,7 @@ import sys
 
 import click
 
-PORT_OPTION = click.option(
-    "--port",
-    required=True,
-    help="Serial port or pyserial URL of the sync MCU "
-    "(/dev/ttyACM0, /dev/pts/N, socket://host:port).",
-)
-JSON_OPTION = click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-TIMEOUT_OPTION = click.option(
-    "--timeout-s",
-    type=click.FloatRange(0.01),
-    default=2.0,
-    show_default=True,
-    help="Give up on a command after this long (retransmitting).",
-)
+from rig.cli.options import PORT_OPTION, TIMEOUT_OPTION, json_option
 
 
 @click.group()
@@ -41,7 +28,7 @@ def _open(port: str, timeout_s: float):
 @mcu.command("info")
 @PORT_OPTION
 @TIMEOUT_OPTION
-@JSON_OPTION
+@json_option()
 def mcu_info(port: str, timeout_s: float, as_json: bool) -> None:
     """Handshake with the MCU and print its versions, capabilities and boot id."""
     link = _open(port, timeout_s)
@@ -73,7 +60,7 @@ def mcu_info(port: str, timeout_s: float, as_json: bool) -> None:
     help="Pause between pings, seconds.",
 )
 @TIMEOUT_OPTION
-@JSON_OPTION
+@json_option()
 def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json: bool) -> None:
     """Ping the MCU COUNT times: round-trip statistics and the fitted clock model.
 

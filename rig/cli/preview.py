@@ -16,7 +16,7 @@ from urllib.parse import quote
 
 import click
 
-from rig.cli.session import SOCKET_OPTION, _call
+from rig.cli.options import call_daemon, socket_option
 
 POLL_INTERVAL_S = 1.0
 WEB_PORT = 9090
@@ -52,7 +52,7 @@ def _metrics_line(latest: dict) -> str:
 
 
 @click.command("preview")
-@SOCKET_OPTION
+@socket_option()
 @click.option(
     "--web", is_flag=True, help="Serve the web viewer on localhost and print its address."
 )
@@ -120,7 +120,7 @@ def preview(
         raise click.ClickException(
             "no display for the native viewer: use --web (browser) or --save FILE.rrd"
         )
-    started = _call(
+    started = call_daemon(
         socket_path,
         "preview_start",
         save_path=str(Path(save_path).resolve()) if save_path else None,
@@ -148,7 +148,7 @@ def preview(
     except KeyboardInterrupt:
         pass
     finally:
-        stopped = _call(socket_path, "preview_stop", preview_id=preview_id)
+        stopped = call_daemon(socket_path, "preview_stop", preview_id=preview_id)
     click.echo(
         f"preview: {stopped['images']} images, {stopped['scalars']} scalars logged, "
         f"{stopped['queue_drops']} dropped by the preview queue"
@@ -169,7 +169,7 @@ def _wait(
     while deadline is None or time.monotonic() < deadline:
         if viewer is not None and viewer.poll() is not None:
             return
-        status = _call(socket_path, "preview_status", preview_id=preview_id)
+        status = call_daemon(socket_path, "preview_status", preview_id=preview_id)
         if status["error"]:
             return
         if align:

@@ -14,49 +14,23 @@ from pathlib import Path
 
 import click
 
-from rig.cli.sim import CONFIG_OPTION, SET_OPTION, load_config, parse_anchors
-
-SOCKET_OPTION = click.option(
-    "--socket",
-    "socket_path",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
-    "else /tmp/rig-$UID/rig.sock).",
+from rig.cli.options import (
+    DATA_ROOT_OPTION,
+    SET_OPTION,
+    anchor_fractions,
+    call_daemon,
+    config_option,
+    json_option,
+    load_config,
+    socket_option,
+    socket_path_or_default,
 )
-DATA_ROOT_OPTION = click.option(
-    "--data-root",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Where sessions live, to find a session by id (default: from --config).",
-)
-
-
-def _socket(socket_path: str | None) -> Path:
-    from rig.daemon.control import default_socket_path
-
-    return Path(socket_path) if socket_path else default_socket_path()
-
-
-def _call(socket_path: str | None, command: str, **args) -> dict:
-    from rig.daemon.control import ControlError, request
-
-    try:
-        return request(_socket(socket_path), command, **args)
-    except ControlError as error:
-        raise click.ClickException(str(error)) from None
 
 
 @click.command("daemon")
-@click.option(
-    "--config",
-    "config_path",
-    type=click.Path(dir_okay=False),
-    required=True,
-    help="Rig config file (configs/sim.toml runs the simulated rig).",
-)
+@config_option(required=True, help="Rig config file (configs/sim.toml runs the simulated rig).")
 @SET_OPTION
-@SOCKET_OPTION
+@socket_option()
 def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None) -> None:
     """Run the rig daemon in the foreground: owns the MCU and cameras, serves the socket.
 
@@ -74,7 +48,7 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
         raise click.ClickException(
             f"the rig daemon could not start: {error} (config {config_path})"
         ) from None
-    path = _socket(socket_path)
+    path = socket_path_or_default(socket_path)
     info = rig.sync.info
 
     def ready() -> None:
@@ -90,11 +64,11 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
 
 
 @click.command("status")
-@SOCKET_OPTION
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@socket_option()
+@json_option()
 def status(socket_path: str | None, as_json: bool) -> None:
     """Devices, clock model, frame rates, drops, disk free and the current session."""
-    reply = _call(socket_path, "status")
+    reply = call_daemon(socket_path, "status")
     reply.pop("ok", None)
     if as_json:
         click.echo(json.dumps(reply))
@@ -161,7 +135,7 @@ def session() -> None:
     is_flag=True,
     help="Block until the session ends; exit non-zero if it ended abnormally.",
 )
-@SOCKET_OPTION
+@socket_option()
 def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, socket_path) -> None:
     """Start recording a session; prints `session: <directory>` once recording has begun."""
     if duration_s is None and pairs is None:
@@ -180,17 +154,17 @@ def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, sock
         "mode": mode,
     }
     if anchors is not None:
-        args["anchors"] = list(parse_anchors(anchors))
+        args["anchors"] = list(anchor_fractions(anchors))
     if raw is not None:
         args["raw"] = raw
-    reply = _call(socket_path, "session_start", **args)
+    reply = call_daemon(socket_path, "session_start", **args)
     click.echo(f"session: {reply['session_dir']}")
     sys.stdout.flush()
     if not wait:
         return
     session_id = reply["session_id"]
     while True:
-        current = _call(socket_path, "status")["session"]
+        current = call_daemon(socket_path, "status")["session"]
         if not current or current["session_id"] != session_id:
             break
         time.sleep(0.3)
@@ -205,10 +179,10 @@ def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, sock
 
 
 @session.command("stop")
-@SOCKET_OPTION
+@socket_option()
 def session_stop(socket_path: str | None) -> None:
     """Stop the session being recorded (keeps everything recorded so far)."""
-    reply = _call(socket_path, "session_stop")
+    reply = call_daemon(socket_path, "session_stop")
     click.echo(f"stopping: {reply['session_dir']} ({reply['pairs']} pairs so far)")
 
 
@@ -230,10 +204,10 @@ def _open(ref: str, config_path, overrides, data_root):
 
 
 @session.command("list")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @DATA_ROOT_OPTION
-@click.option("--json", "as_json", is_flag=True, help="One JSON object per line.")
+@json_option("One JSON object per line.")
 def session_list(config_path, overrides, data_root, as_json) -> None:
     """List the sessions under the data root, oldest first, with how each ended."""
     from capture_sessions.store import SessionNotFoundError, list_sessions
@@ -254,10 +228,10 @@ def session_list(config_path, overrides, data_root, as_json) -> None:
 
 @session.command("pairs")
 @click.argument("session_ref")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @DATA_ROOT_OPTION
-@click.option("--json", "as_json", is_flag=True, help="One JSON object per pair (per line).")
+@json_option("One JSON object per pair (per line).")
 def session_pairs(session_ref, config_path, overrides, data_root, as_json) -> None:
     """Print the pair records of SESSION_REF (a session directory or id)."""
     reader = _open(session_ref, config_path, overrides, data_root)
@@ -273,7 +247,7 @@ def session_pairs(session_ref, config_path, overrides, data_root, as_json) -> No
 
 @session.command("verify")
 @click.argument("session_ref")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @DATA_ROOT_OPTION
 @click.option(

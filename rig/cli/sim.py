@@ -8,6 +8,8 @@ import threading
 
 import click
 
+from rig.cli.options import SET_OPTION, anchor_fractions, config_option, json_option, load_config
+
 
 @click.group()
 def sim() -> None:
@@ -131,39 +133,10 @@ def sim_mcu(
         )
 
 
-CONFIG_OPTION = click.option(
-    "--config",
-    "config_path",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults.",
-)
-SET_OPTION = click.option(
-    "--set",
-    "overrides",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help="Override a config key, e.g. --set sim.rs.line_time_us=18.7 (repeatable).",
-)
-
-
-def load_config(config_path: str | None, overrides: tuple[str, ...]):
-    """The rig config from a file or the defaults, with overrides; ClickException on errors."""
-    from rig.config import load_rig_config, rig_config_from_dict
-    from strictdata import ConfigError, apply_overrides
-
-    try:
-        if config_path is None:
-            return rig_config_from_dict(apply_overrides({}, list(overrides)))
-        return load_rig_config(config_path, overrides)
-    except (ConfigError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
-
-
 @sim.command("truth")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@json_option()
 def sim_truth(config_path: str | None, overrides: tuple[str, ...], as_json: bool) -> None:
     """Print the simulator's physical truth: timing, optics, homography, motion, MCU clock.
 
@@ -188,7 +161,7 @@ def sim_truth(config_path: str | None, overrides: tuple[str, ...], as_json: bool
 
 
 @sim.command("calibration")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @click.option(
     "--out",
@@ -240,7 +213,7 @@ def sim_calibration(
 
 
 @sim.command("render")
-@CONFIG_OPTION
+@config_option()
 @SET_OPTION
 @click.option(
     "--out",
@@ -278,23 +251,10 @@ def sim_render(
     from rig.backends.sim.dataset import render_dataset
 
     config = load_config(config_path, overrides)
-    fractions = parse_anchors(anchors)
+    fractions = anchor_fractions(anchors)
     with tqdm(total=n_pairs, unit="pair", desc="rendering", disable=None) as bar:
         try:
             jsonl = render_dataset(config, Path(out_dir), fractions, n_pairs, bar.update)
         except ValueError as error:
             raise click.ClickException(str(error)) from None
     click.echo(f"pairs: {jsonl}")
-
-
-def parse_anchors(text: str) -> tuple[float, ...]:
-    """Parse ``0,0.25,0.5`` into fractions; ClickException naming a bad item."""
-    try:
-        values = tuple(float(item) for item in text.split(",") if item.strip())
-    except ValueError:
-        raise click.ClickException(
-            f"--anchors {text!r}: expected numbers like 0,0.25,0.5"
-        ) from None
-    if not values:
-        raise click.ClickException("--anchors needs at least one fraction")
-    return values

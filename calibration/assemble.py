@@ -1,0 +1,183 @@
+"""Assembling calibration records from fits: intrinsics, the rig calibration, new timing.
+
+``rig calibrate`` fits and then stores; this module turns a fit into the record the store
+keeps. A rig calibration combines both cameras' intrinsics, the GS->RS homography and the
+timing of the calibration in force; a timing calibration replaces the timing of the one
+the daemon runs with. Ids are fresh ids of the store the record is meant for.
+"""
+
+from __future__ import annotations
+
+import datetime
+from dataclasses import replace
+from typing import Any
+
+from calibration.charuco import BoardSpec
+from calibration.homography import HomographyResult
+from calibration.intrinsics import IntrinsicsResult
+from calibration.model import CameraIntrinsics, RigCalibration, TimingCalibration
+from calibration.store import (
+    CalibrationStore,
+    IntrinsicsCalibration,
+    StoreError,
+    check_same_camera,
+)
+
+
+def camera_defaults(
+    in_force: RigCalibration | None, camera: str, sensor: str, width_px: int, height_px: int
+) -> tuple[str, str]:
+    """Serial and sensor mode for new intrinsics of ``camera`` ("rs" or "gs").
+
+    As in the calibration in force when its image size matches; otherwise no serial and
+    the mode named after ``sensor`` (the config's sensor name) and the image size.
+    """
+    if in_force is not None:
+        intr = getattr(in_force, camera)
+        if (intr.width_px, intr.height_px) == (width_px, height_px):
+            return intr.serial, intr.sensor_mode
+    return "", f"{sensor} {width_px}x{height_px}".strip()
+
+
+def intrinsics_record(
+    store: CalibrationStore,
+    result: IntrinsicsResult,
+    board: BoardSpec,
+    *,
+    rig_name: str,
+    software_version: str,
+    now: datetime.datetime,
+) -> IntrinsicsCalibration:
+    """The intrinsics calibration of a fit, with a fresh id of ``store``."""
+    return IntrinsicsCalibration(
+        calibration_id=store.new_id(f"{result.camera}-intrinsics", now),
+        created_utc=now.isoformat(timespec="milliseconds"),
+        camera=result.camera,
+        intrinsics=result.intrinsics,
+        board=board.as_dict(),
+        residuals=result.summary(),
+        rig_name=rig_name,
+        software_version=software_version,
+    )
+
+
+def intrinsics_for(
+    store: CalibrationStore,
+    camera: str,
+    calibration_id: str | None,
+    expected: CameraIntrinsics,
+) -> IntrinsicsCalibration | None:
+    """The intrinsics record to undistort ``camera`` with: ``calibration_id`` or the newest.
+
+    None if ``calibration_id`` is None and the store has no intrinsics of ``camera``.
+    StoreError if the record is of another kind or camera, or was made for other cameras
+    than ``expected`` (the intrinsics of the calibration in force).
+    """
+    if calibration_id is None:
+        record = store.newest_intrinsics(camera)
+        if record is None:
+            return None
+    else:
+        record = store.load(calibration_id)
+        if not isinstance(record, IntrinsicsCalibration) or record.camera != camera:
+            raise StoreError(
+                f"{calibration_id} is not a {camera.upper()} intrinsics calibration "
+                "(see rig calibrate list)"
+            )
+    check_same_camera(
+        expected, record.intrinsics, f"{camera.upper()} intrinsics {record.calibration_id}"
+    )
+    return record
+
+
+def rig_calibration(
+    store: CalibrationStore,
+    in_force: RigCalibration,
+    result: HomographyResult,
+    board: BoardSpec,
+    rs_record: IntrinsicsCalibration | None,
+    gs_record: IntrinsicsCalibration | None,
+    *,
+    image_shape: tuple[int, int],
+    rig_name: str,
+    software_version: str,
+    now: datetime.datetime,
+) -> RigCalibration:
+    """The new rig calibration: intrinsics + homography + the timing in force.
+
+    A camera without intrinsics record gets an undistorted pinhole of the image size
+    (``image_shape`` is (height, width)): its homography was fitted on raw pixels.
+    """
+    height, width = image_shape
+
+    def camera(record: IntrinsicsCalibration | None, force: CameraIntrinsics) -> CameraIntrinsics:
+        if record is not None:
+            return record.intrinsics
+        focal = float(max(width, height))
+        return CameraIntrinsics(
+            width, height, focal, focal, (width - 1) / 2, (height - 1) / 2,
+            serial=force.serial, sensor_mode=force.sensor_mode,
+        )  # fmt: skip
+
+    summary = result.summary()
+    return RigCalibration(
+        calibration_id=store.new_id("rig", now),
+        created_utc=now.isoformat(timespec="milliseconds"),
+        method="charuco homography (RANSAC)",
+        rs=camera(rs_record, in_force.rs),
+        gs=camera(gs_record, in_force.gs),
+        homography_gs_to_rs=tuple(
+            tuple(float(v) for v in row) for row in summary.pop("homography_gs_to_rs")
+        ),
+        timing=in_force.timing,
+        software_version=software_version,
+        residuals={
+            "homography_rms_px": summary["rms_px"],
+            "homography_max_px": summary["max_px"],
+            **{k: v for k, v in summary.items() if k not in ("rms_px", "max_px", "pairs")},
+        },
+        rig_name=rig_name,
+        board=board.as_dict(),
+        sources={
+            "rs_intrinsics": rs_record.calibration_id if rs_record else None,
+            "gs_intrinsics": gs_record.calibration_id if gs_record else None,
+            "timing": in_force.calibration_id,
+        },
+    )
+
+
+def timing_calibration(
+    store: CalibrationStore, base: RigCalibration, fit: dict[str, Any], now: datetime.datetime
+) -> RigCalibration:
+    """``base`` with the timing of an LED-sweep ``fit`` (the daemon's calibrate_timing reply).
+
+    The residuals keep the sweep's RS residual, the GS exposure it measured and the
+    verification error (LED lit row minus commanded anchor row).
+    """
+    timing = TimingCalibration(
+        line_time_us=fit["line_time_us"],
+        rs_latency_us=fit["rs_latency_us"],
+        gs_latency_us=fit["gs_latency_us"],
+        rows_read_out=fit["rows_read_out"],
+        line_time_uncertainty_us=fit["line_time_uncertainty_us"],
+        rs_latency_uncertainty_us=fit["rs_latency_uncertainty_us"],
+        gs_latency_uncertainty_us=fit["gs_latency_uncertainty_us"],
+    )
+    return replace(
+        base,
+        calibration_id=store.new_id("timing", now),
+        created_utc=now.isoformat(timespec="seconds"),
+        method=f"{base.method}; timing: LED sweep",
+        timing=timing,
+        residuals={
+            **base.residuals,
+            "timing_rs_residual_rows": fit["rs_residual_rms_rows"],
+            "timing_gs_exposure_us": fit["gs_exposure_us"],
+            "timing_verify_error_rows": verify_error_rows(fit),
+        },
+    )
+
+
+def verify_error_rows(fit: dict[str, Any]) -> float:
+    """LED lit row minus the commanded anchor row in an LED-sweep ``fit``, rows."""
+    return fit["verify_measured_row"] - fit["verify_anchor_row"]

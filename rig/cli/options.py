@@ -1,0 +1,175 @@
+"""Options shared by two or more ``rig`` commands, and the helpers every command uses.
+
+Each option is defined here once; where commands word the help differently, the option
+is a function taking that help. The helpers load the rig config and call the daemon,
+turning their errors into ClickExceptions. Nothing heavy is imported at module level.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+JSON_HELP = "Print one JSON object."
+SOCKET_HELP = (
+    "Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
+    "else /tmp/rig-$UID/rig.sock)."
+)
+CONFIG_HELP = "Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults."
+
+
+def config_option(required: bool = False, help: str = CONFIG_HELP):
+    """``--config FILE`` (as ``config_path``): the rig config file."""
+    return click.option(
+        "--config",
+        "config_path",
+        type=click.Path(dir_okay=False),
+        required=required,
+        default=None,
+        help=help,
+    )
+
+
+def socket_option(help: str = SOCKET_HELP):
+    """``--socket PATH`` (as ``socket_path``): the daemon's control socket."""
+    return click.option(
+        "--socket", "socket_path", type=click.Path(dir_okay=False), default=None, help=help
+    )
+
+
+def json_option(help: str = JSON_HELP):
+    """``--json`` (as ``as_json``): machine-readable output."""
+    return click.option("--json", "as_json", is_flag=True, help=help)
+
+
+SET_OPTION = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a config key, e.g. --set sim.rs.line_time_us=18.7 (repeatable).",
+)
+DATA_ROOT_OPTION = click.option(
+    "--data-root",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where sessions live, to find a session by id (default: from --config).",
+)
+STORE_OPTION = click.option(
+    "--store",
+    "store_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Calibration store directory (default: the directory of the config's rig.calibration).",
+)
+REPORT_OPTION = click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Report directory (default: STORE/reports/ID).",
+)
+LIVE_OPTION = click.option(
+    "--live",
+    "live_views",
+    type=click.IntRange(3),
+    default=None,
+    help="Capture N still board views on the rig through the running daemon instead of "
+    "reading folders (hold the board still in each pose, then move it).",
+)
+LIVE_TIMEOUT_OPTION = click.option(
+    "--live-timeout-s",
+    type=click.FloatRange(1.0),
+    default=120.0,
+    show_default=True,
+    help="With --live: give up when the views are not all captured by then.",
+)
+PORT_OPTION = click.option(
+    "--port",
+    required=True,
+    help="Serial port or pyserial URL of the sync MCU "
+    "(/dev/ttyACM0, /dev/pts/N, socket://host:port).",
+)
+TIMEOUT_OPTION = click.option(
+    "--timeout-s",
+    type=click.FloatRange(0.01),
+    default=2.0,
+    show_default=True,
+    help="Give up on a command after this long (retransmitting).",
+)
+BOARD_OPTIONS = (
+    click.option(
+        "--board",
+        "board_file",
+        type=click.Path(dir_okay=False),
+        default=None,
+        help="Board file (JSON/TOML: squares, square_mm, marker_mm, dictionary); "
+        "replaces the --board-* options.",
+    ),
+    click.option(
+        "--board-squares", default="11x8", show_default=True, help="Squares, COLUMNSxROWS."
+    ),
+    click.option(
+        "--square-mm", type=float, default=20.0, show_default=True, help="Square side, mm."
+    ),
+    click.option(
+        "--marker-mm", type=float, default=15.0, show_default=True, help="Marker side, mm."
+    ),
+    click.option(
+        "--dictionary", default="DICT_5X5_250", show_default=True, help="ArUco dictionary."
+    ),
+    click.option(
+        "--legacy-pattern",
+        is_flag=True,
+        help="Board made by OpenCV < 4.6 or calib.io (matters for an even row count).",
+    ),
+)
+
+
+def board_options(command):
+    """The ChArUco board options (``--board`` or the ``--board-*`` figures), in this order."""
+    for option in reversed(BOARD_OPTIONS):
+        command = option(command)
+    return command
+
+
+def load_config(config_path: str | None, overrides: tuple[str, ...]):
+    """The rig config from a file or the defaults, with overrides; ClickException on errors."""
+    from rig.config import load_rig_config, rig_config_from_dict
+    from strictdata import ConfigError, apply_overrides
+
+    try:
+        if config_path is None:
+            return rig_config_from_dict(apply_overrides({}, list(overrides)))
+        return load_rig_config(config_path, overrides)
+    except (ConfigError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+
+
+def socket_path_or_default(socket_path: str | None) -> Path:
+    """The control socket: ``--socket`` if given, else the default path."""
+    from rig.daemon.control import default_socket_path
+
+    return Path(socket_path) if socket_path else default_socket_path()
+
+
+def call_daemon(socket_path: str | None, command: str, **args: Any) -> dict:
+    """Send ``command`` to the daemon and return its reply; ClickException on errors."""
+    from rig.daemon.control import ControlError, request
+
+    try:
+        return request(socket_path_or_default(socket_path), command, **args)
+    except ControlError as error:
+        raise click.ClickException(str(error)) from None
+
+
+def anchor_fractions(text: str) -> tuple[float, ...]:
+    """The fractions of an ``--anchors`` value; ClickException naming a bad item."""
+    from capture_sessions.anchors import parse_anchor_fractions
+
+    try:
+        return parse_anchor_fractions(text, what="--anchors")
+    except ValueError as error:
+        raise click.ClickException(str(error)) from None

@@ -1,0 +1,86 @@
+"""``rig --help``: every command group listed, every command documented, nothing heavy loaded."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from importlib.metadata import version
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from rig.cli import main
+from tests.support import REPO, run_rig
+
+GROUPS = {"daemon", "status", "session", "sim", "mcu", "preview", "calibrate"}
+HEAVY_MODULES = ("depthai", "rerun", "cv2")
+
+
+def _commands(command: click.Command, path: tuple[str, ...] = ()) -> Iterator[tuple[str, ...]]:
+    """The path of ``command`` and of every command below it, depth first."""
+    yield path
+    if isinstance(command, click.Group):
+        for name, sub in command.commands.items():
+            yield from _commands(sub, (*path, name))
+
+
+def _listed_commands(help_text: str) -> set[str]:
+    """Names in the ``Commands:`` section of a help text."""
+    section = help_text.split("Commands:", 1)[1]
+    return {line.split()[0] for line in section.splitlines() if line.strip()}
+
+
+def _description(help_text: str) -> str:
+    """The text between the usage line and the options."""
+    body = help_text.split("\n", 1)[1]
+    return body.split("Options:", 1)[0].strip()
+
+
+def test_top_level_help_lists_every_command_group() -> None:
+    result = run_rig("--help")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("Usage: ")
+    assert _listed_commands(result.stdout) == GROUPS
+
+
+def test_the_tree_reaches_nested_commands() -> None:
+    paths = set(_commands(main))
+    assert {("calibrate", "intrinsics"), ("session", "start"), ("sim", "mcu")} <= paths
+    assert ("mcu", "ping") in paths
+
+
+@pytest.mark.parametrize("path", list(_commands(main)), ids=lambda p: " ".join(p) or "rig")
+def test_every_command_answers_help_with_a_description(path: tuple[str, ...]) -> None:
+    result = CliRunner().invoke(main, [*path, "--help"], prog_name="rig")
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith(f"Usage: {' '.join(('rig', *path))} ")
+    assert _description(result.output)
+    assert "Options:" in result.output and "--help" in result.output
+
+
+def test_version_is_the_package_version() -> None:
+    result = CliRunner().invoke(main, ["--version"], prog_name="rig")
+    assert result.exit_code == 0
+    assert result.output == f"rig, version {version('rsgs-rig')}\n"
+
+
+def test_help_does_not_import_the_heavy_libraries() -> None:
+    probe = (
+        "import json, sys\n"
+        "from rig.cli import main\n"
+        "try:\n"
+        "    main(['--help'], prog_name='rig')\n"
+        "except SystemExit as stop:\n"
+        "    code = stop.code\n"
+        f"loaded = sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY_MODULES!r})\n"
+        "print(json.dumps({'code': code, 'loaded': loaded}))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.splitlines()[-1])
+    assert report == {"code": 0, "loaded": []}
