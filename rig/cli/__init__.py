@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import click
 
+from rig import __version__
 from rig.cli.calibrate import calibrate
 from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
@@ -14,7 +15,7 @@ from rig.cli.sim import sim
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(package_name="rsgs-rig")
+@click.version_option(version=__version__)
 def main() -> None:
     """Capture-rig controller for collocated rolling-shutter / global-shutter cameras.
 
@@ -24,10 +25,8 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview):
+for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware):
     main.add_command(command)
-main.add_command(calibrate)
-main.add_command(firmware)
 
 
 if __name__ == "__main__":
