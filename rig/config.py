@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rig.backends.registry import backend_named
 from strictdata import ConfigError, apply_overrides, from_dict, load_toml
 
 
@@ -18,7 +19,7 @@ from strictdata import ConfigError, apply_overrides, from_dict, load_toml
 class RigSection:
     """``[rig]``: which devices, where data and calibration live."""
 
-    backend: str = "sim"  # "sim": the simulated rig; "oak": sync MCU + OAK cameras
+    backend: str = "sim"  # a key of rig.backends.registry.BACKENDS: "sim" or "oak"
     name: str = "rig"
     data_root: str = "data/sessions"
     calibration: str = "data/calibrations/current.json"
@@ -71,7 +72,7 @@ class RigConfig:
     rig: RigSection = RigSection()
     cameras: CamerasSection = CamerasSection()
     capture: CaptureSection = CaptureSection()
-    sim: dict = field(default_factory=dict)  # the simulator's truth: see rig.backends.sim.rig
+    sim: dict = field(default_factory=dict)  # the simulator's truth, validated by the sim backend
     base_dir: str = "."  # directory relative paths are resolved against
 
     def path(self, value: str) -> Path:
@@ -104,12 +105,7 @@ def rig_config_from_dict(raw: dict[str, Any], base_dir: Path | str = ".") -> Rig
     if "base_dir" in raw:
         raise ConfigError("base_dir is set from the config file's location, not in the file")
     config = from_dict(RigConfig, {**raw, "base_dir": str(base_dir)}, "config")
-    if config.rig.backend not in ("sim", "oak"):
-        raise ConfigError(f"rig.backend must be 'sim' or 'oak', got {config.rig.backend!r}")
-    if config.rig.backend == "sim":
-        from rig.backends.sim.rig import SimRigConfig
-
-        SimRigConfig.from_dict(config.sim)  # validate the simulator section now
+    backend_named(config.rig.backend).validate(config)
     if config.capture.crop and len(config.capture.crop) != 4:
         raise ConfigError(f"capture.crop must be [x, y, width, height], got {config.capture.crop}")
     return config

@@ -1,13 +1,20 @@
-"""Config loading: TOML, dotted overrides, strict conversion with named errors."""
+"""Config loading: TOML, dotted overrides, strict conversion with named errors, backends."""
 
 from __future__ import annotations
 
 import enum
+import subprocess
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 
+from rig.backends.registry import BACKENDS, backend_named
+from rig.config import load_rig_config, rig_config_from_dict
 from strictdata import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 class Direction(enum.Enum):
@@ -84,3 +91,37 @@ def test_load_toml_errors(tmp_path) -> None:
     good = tmp_path / "good.toml"
     good.write_text("[sim.rs]\nline_time_us = 14.8\n")
     assert load_toml(good) == {"sim": {"rs": {"line_time_us": 14.8}}}
+
+
+# --- the rig config and the backend registry --------------------------------------------------
+
+
+def test_rig_config_refuses_a_backend_the_registry_does_not_know() -> None:
+    with pytest.raises(ConfigError, match=r"rig.backend must be 'sim' or 'oak', got 'usb'"):
+        rig_config_from_dict({"rig": {"backend": "usb"}})
+
+
+def test_sim_backend_validates_its_own_table_at_load() -> None:
+    with pytest.raises(ConfigError, match="no_such_key"):
+        rig_config_from_dict({"rig": {"backend": "sim"}, "sim": {"no_such_key": 1}})
+    # The table is the simulator's: another backend does not read it.
+    config = rig_config_from_dict({"rig": {"backend": "oak"}, "sim": {"no_such_key": 1}})
+    assert config.rig.backend == "oak"
+
+
+@pytest.mark.parametrize("name", sorted(BACKENDS))
+def test_every_registered_backend_accepts_the_shipped_configs(name: str) -> None:
+    config = load_rig_config(REPO / "configs" / f"{name}.toml")
+    assert backend_named(config.rig.backend) is BACKENDS[name]
+
+
+def test_loading_a_config_imports_neither_the_simulator_nor_depthai() -> None:
+    code = (
+        "import sys; from rig.config import rig_config_from_dict; "
+        "rig_config_from_dict({'rig': {'backend': 'oak'}}); "
+        "print(sorted(m for m in ('depthai', 'rig.backends.sim.rig') if m in sys.modules))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert result.stdout.strip() == "[]"

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import rig.backends.oak
+from calibration.timing_model import ReadoutDirection
 from rig.backends.base import (
     CameraConfig,
     CameraError,
@@ -21,12 +23,27 @@ from rig.backends.base import (
     ConfigurationRefusedError,
     DisconnectedError,
     NoFramesError,
-    ReadoutDirection,
     ShutterType,
     TriggerMode,
 )
-from rig.backends.oak import backend
-from rig.backends.oak.backend import ExposurePoint
+from rig.backends.oak.camera import DepthaiCameraBackend
+from rig.backends.oak.depthai_api import DEPTHAI_ATTRIBUTES_USED
+from rig.backends.oak.device import DepthaiDevice
+from rig.backends.oak.errors import map_depthai_error, no_frames_message
+from rig.backends.oak.frames import (
+    ExposurePoint,
+    frame_from_imgframe,
+    shift_exposure_point_ns,
+    timedelta_to_ns,
+)
+from rig.backends.oak.fsin import (
+    check_fsin_wiring,
+    fsin_group,
+    fsin_split_gpio,
+    parse_board_revision,
+)
+from rig.backends.oak.planning import apply_plan_to_control, plan_camera
+from rig.backends.oak.sensors import SENSORS, SensorMode, sensor_info
 
 dai = pytest.importorskip("depthai")
 
@@ -54,15 +71,16 @@ def _resolve(path: str) -> object:
     return value
 
 
-@pytest.mark.parametrize("path", backend.DEPTHAI_ATTRIBUTES_USED)
+@pytest.mark.parametrize("path", DEPTHAI_ATTRIBUTES_USED)
 def test_every_used_depthai_attribute_exists(path: str) -> None:
     assert _resolve(path) is not None
 
 
 def test_attribute_list_covers_every_dai_reference_in_the_source() -> None:
-    source = Path(backend.__file__).read_text()
+    oak_dir = Path(rig.backends.oak.__file__).parent
+    source = "".join(path.read_text() for path in sorted(oak_dir.glob("*.py")))
     referenced = set(re.findall(r"\b(?:dai|depthai)\.([A-Za-z_][\w.]*[A-Za-z_0-9])", source))
-    declared = backend.DEPTHAI_ATTRIBUTES_USED
+    declared = DEPTHAI_ATTRIBUTES_USED
     missing = {
         ref for ref in referenced if not any(d == ref or d.startswith(ref + ".") for d in declared)
     }
@@ -70,18 +88,33 @@ def test_attribute_list_covers_every_dai_reference_in_the_source() -> None:
 
 
 def test_module_import_does_not_import_depthai() -> None:
-    code = "import sys, rig.backends.oak.backend; print('depthai' in sys.modules)"
+    code = (
+        "import sys, rig.backends.oak, rig.backends.registry, rig.config; "
+        "print('depthai' in sys.modules)"
+    )
     result = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert result.stdout.strip() == "False"
 
 
+def test_rig_help_does_not_import_depthai() -> None:
+    code = (
+        "import sys; from rig.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print('depthai' in sys.modules)"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert result.stdout.strip().splitlines()[-1] == "False"
+
+
 # --- configuration mapping -----------------------------------------------------------------
 
 
 def test_rs_continuous_plan() -> None:
-    plan = backend.plan_camera(_config(RS_CONTINUOUS, frames_to_discard=2), "imx378", "CAM_A")
+    plan = plan_camera(_config(RS_CONTINUOUS, frames_to_discard=2), "imx378", "CAM_A")
     assert (plan.sensor, plan.socket, plan.width, plan.height, plan.fps) == (
         "IMX378", "CAM_A", 1920, 1080, 30.0,
     )  # fmt: skip
@@ -93,7 +126,7 @@ def test_rs_continuous_plan() -> None:
 
 
 def test_gs_snapshot_plan_bursts_discard_plus_one_frame() -> None:
-    plan = backend.plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B")
+    plan = plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B")
     assert not plan.frame_sync_input
     assert (plan.trigger_burst_frames, plan.trigger_discard_frames) == (2, 1)
     assert plan.host_discard_frames == 0
@@ -101,7 +134,7 @@ def test_gs_snapshot_plan_bursts_discard_plus_one_frame() -> None:
 
 def test_free_run_with_zero_exposure_is_auto_exposure() -> None:
     config = CameraConfig(width=1920, height=1200, fps=30, exposure_us=0)
-    plan = backend.plan_camera(config, "AR0234", "CAM_B")
+    plan = plan_camera(config, "AR0234", "CAM_B")
     assert (plan.manual_exposure_us, plan.iso, plan.frame_sync_input) == (0, 0, False)
 
 
@@ -140,25 +173,25 @@ def test_impossible_configurations_are_refused_with_value_and_fix(
     sensor: str, config: CameraConfig, socket: str, expected: str
 ) -> None:
     with pytest.raises(ConfigurationRefusedError, match=expected):
-        backend.plan_camera(config, sensor, socket)
+        plan_camera(config, sensor, socket)
 
 
 def test_device_reported_modes_take_precedence() -> None:
-    modes = (backend.SensorMode(1920, 1080, 1.4, 25.0),)
+    modes = (SensorMode(1920, 1080, 1.4, 25.0),)
     with pytest.raises(ConfigurationRefusedError, match=r"use 1.4..25 fps"):
-        backend.plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A", device_modes=modes)
+        plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A", device_modes=modes)
 
 
 def test_plan_is_written_into_a_real_camera_control() -> None:
     control = dai.CameraControl()
-    backend.apply_plan_to_control(control, backend.plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B"))
+    apply_plan_to_control(control, plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B"))
     assert (control.lowPowerNumFramesBurst, control.lowPowerNumFramesDiscard) == (2, 1)
     assert control.expManual.exposureTimeUs == 2000
     assert control.expManual.sensitivityIso == 200
     assert control.frameSyncMode == dai.CameraControl.FrameSyncMode.AUTO  # untouched
 
     control = dai.CameraControl()
-    backend.apply_plan_to_control(control, backend.plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A"))
+    apply_plan_to_control(control, plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A"))
     assert control.frameSyncMode == dai.CameraControl.FrameSyncMode.INPUT
     assert control.lowPowerNumFramesBurst == 0
 
@@ -168,30 +201,30 @@ def test_plan_is_written_into_a_real_camera_control() -> None:
 
 def _rs_gs_plans(rs_socket: str = "CAM_A", gs_socket: str = "CAM_B"):
     return [
-        backend.plan_camera(RS_CONTINUOUS, "IMX378", rs_socket),
-        backend.plan_camera(GS_SNAPSHOT, "OV9282", gs_socket),
+        plan_camera(RS_CONTINUOUS, "IMX378", rs_socket),
+        plan_camera(GS_SNAPSHOT, "OV9282", gs_socket),
     ]
 
 
 def test_triggered_cameras_on_one_fsin_net_are_refused() -> None:
     with pytest.raises(ConfigurationRefusedError, match=r"CAM_A and CAM_D share .*FSIN_4LANE"):
-        backend.check_fsin_wiring(_rs_gs_plans(gs_socket="CAM_D"), "", None, split=False)
+        check_fsin_wiring(_rs_gs_plans(gs_socket="CAM_D"), "", None, split=False)
 
 
 def test_ffc4p_needs_the_fsin_nets_split() -> None:
     with pytest.raises(ConfigurationRefusedError, match=r"ffc4p_board_revision=7"):
-        backend.check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=False)
-    backend.check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=True)
-    backend.check_fsin_wiring(_rs_gs_plans(), "OTHER", None, split=False)
-    backend.check_fsin_wiring(_rs_gs_plans()[:1], "DD2090", 7, split=False)
+        check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=False)
+    check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=True)
+    check_fsin_wiring(_rs_gs_plans(), "OTHER", None, split=False)
+    check_fsin_wiring(_rs_gs_plans()[:1], "DD2090", 7, split=False)
 
 
 def test_board_revision_and_split_gpio() -> None:
-    assert backend.parse_board_revision("R7M1E7") == 7
-    assert backend.parse_board_revision("") is None
-    assert [backend.fsin_split_gpio(rev) for rev in (3, 5, 6, 7)] == [6, 6, 38, 38]
-    assert backend.fsin_group("CAM_C") == "FSIN_2LANE"
-    assert backend.fsin_group("CAM_E") == "CAM_E"
+    assert parse_board_revision("R7M1E7") == 7
+    assert parse_board_revision("") is None
+    assert [fsin_split_gpio(rev) for rev in (3, 5, 6, 7)] == [6, 6, 38, 38]
+    assert fsin_group("CAM_C") == "FSIN_2LANE"
+    assert fsin_group("CAM_E") == "CAM_E"
 
 
 # --- timestamps ----------------------------------------------------------------------------
@@ -199,8 +232,8 @@ def test_board_revision_and_split_gpio() -> None:
 
 def test_timedelta_to_ns_is_exact_for_large_values() -> None:
     value = datetime.timedelta(days=400, seconds=12, microseconds=345_678)
-    assert backend.timedelta_to_ns(value) == ((400 * 86_400 + 12) * 10**6 + 345_678) * 1000
-    assert backend.timedelta_to_ns(datetime.timedelta(microseconds=-1)) == -1000
+    assert timedelta_to_ns(value) == ((400 * 86_400 + 12) * 10**6 + 345_678) * 1000
+    assert timedelta_to_ns(datetime.timedelta(microseconds=-1)) == -1000
 
 
 @pytest.mark.parametrize(
@@ -209,9 +242,9 @@ def test_timedelta_to_ns_is_exact_for_large_values() -> None:
      (ExposurePoint.END, 1_000_000_000)],
 )  # fmt: skip
 def test_shift_exposure_point(point: ExposurePoint, expected_ns: int) -> None:
-    shifted = backend.shift_exposure_point_ns(10**9, 10_000, ExposurePoint.END, point)
+    shifted = shift_exposure_point_ns(10**9, 10_000, ExposurePoint.END, point)
     assert shifted == expected_ns
-    back = backend.shift_exposure_point_ns(shifted, 10_000, point, ExposurePoint.END)
+    back = shift_exposure_point_ns(shifted, 10_000, point, ExposurePoint.END)
     assert back == 10**9
 
 
@@ -234,14 +267,14 @@ def _imgframe(
 def test_shift_matches_depthai_exposure_offset(point: ExposurePoint) -> None:
     img = _imgframe(np.zeros((4, 8, 3), np.uint8))
     offset = getattr(dai.CameraExposureOffset, point.name)
-    end_ns = backend.timedelta_to_ns(img.getTimestamp(dai.CameraExposureOffset.END))
-    ours = backend.shift_exposure_point_ns(end_ns, 8000, ExposurePoint.END, point)
-    assert ours == backend.timedelta_to_ns(img.getTimestamp(offset))
+    end_ns = timedelta_to_ns(img.getTimestamp(dai.CameraExposureOffset.END))
+    ours = shift_exposure_point_ns(end_ns, 8000, ExposurePoint.END, point)
+    assert ours == timedelta_to_ns(img.getTimestamp(offset))
 
 
 def test_depthai_host_clock_is_the_host_monotonic_clock() -> None:
     before = time.monotonic_ns()
-    now = backend.timedelta_to_ns(dai.Clock.now())
+    now = timedelta_to_ns(dai.Clock.now())
     after = time.monotonic_ns()
     assert before - 1000 <= now <= after + 1000  # 1 us: timedelta resolution
 
@@ -249,8 +282,8 @@ def test_depthai_host_clock_is_the_host_monotonic_clock() -> None:
 def test_frame_from_mono_imgframe() -> None:
     grey = np.arange(6 * 8, dtype=np.uint8).reshape(6, 8)
     img = _imgframe(np.dstack([grey] * 3))
-    info = backend.sensor_info("OV9282", 8, 6)
-    frame = backend.frame_from_imgframe(img, info, ExposurePoint.START, discarded_per_trigger=1)
+    info = sensor_info("OV9282", 8, 6)
+    frame = frame_from_imgframe(img, info, ExposurePoint.START, discarded_per_trigger=1)
     y_plane = img.getFrame()[:6, :8]
     assert frame.image.shape == (6, 8)
     assert np.array_equal(frame.image, y_plane)  # the NV12 luma plane, not a colour conversion
@@ -269,8 +302,8 @@ def test_frame_from_mono_imgframe() -> None:
 
 def test_frame_from_colour_imgframe_is_bgr() -> None:
     img = _imgframe(np.full((6, 8, 3), (10, 120, 240), np.uint8))
-    info = backend.sensor_info("IMX378", 8, 6)
-    frame = backend.frame_from_imgframe(img, info, ExposurePoint.MIDDLE, discarded_per_trigger=0)
+    info = sensor_info("IMX378", 8, 6)
+    frame = frame_from_imgframe(img, info, ExposurePoint.MIDDLE, discarded_per_trigger=0)
     assert frame.image.shape == (6, 8, 3)
     assert frame.timestamp_reference == "exposure_middle"
     assert frame.host_time_ns == 100_000_250_000 - 4_000_000
@@ -293,18 +326,18 @@ def test_frame_from_colour_imgframe_is_bgr() -> None:
     ],
 )  # fmt: skip
 def test_depthai_errors_map_to_rig_errors(message: str, expected: type) -> None:
-    error = backend.map_depthai_error(RuntimeError(message), "reading CAM_A")
+    error = map_depthai_error(RuntimeError(message), "reading CAM_A")
     assert type(error) is expected
     assert str(error).startswith("reading CAM_A: ")
     assert message in str(error)
 
 
 def test_error_hints_and_fallback() -> None:
-    in_use = backend.map_depthai_error(RuntimeError("X_LINK_DEVICE_ALREADY_IN_USE"), "x")
+    in_use = map_depthai_error(RuntimeError("X_LINK_DEVICE_ALREADY_IN_USE"), "x")
     assert "another process" in str(in_use)
-    perms = backend.map_depthai_error(RuntimeError("X_LINK_INSUFFICIENT_PERMISSIONS"), "x")
+    perms = map_depthai_error(RuntimeError("X_LINK_INSUFFICIENT_PERMISSIONS"), "x")
     assert "udev" in str(perms)
-    other = backend.map_depthai_error(ValueError("odd"), "x")
+    other = map_depthai_error(ValueError("odd"), "x")
     assert type(other) is CameraError
 
 
@@ -313,7 +346,7 @@ def test_closed_depthai_queue_maps_to_disconnected() -> None:
     queue.close()
     with pytest.raises(dai.MessageQueue.QueueException) as caught:
         queue.get(datetime.timedelta(milliseconds=1))
-    assert isinstance(backend.map_depthai_error(caught.value, "x"), DisconnectedError)
+    assert isinstance(map_depthai_error(caught.value, "x"), DisconnectedError)
 
 
 # --- sensor info and messages --------------------------------------------------------------
@@ -325,19 +358,19 @@ def test_closed_depthai_queue_maps_to_disconnected() -> None:
      ("OV9282", ShutterType.GLOBAL, False), ("AR0234", ShutterType.GLOBAL, True)],
 )  # fmt: skip
 def test_sensor_info(name: str, shutter: ShutterType, color: bool) -> None:
-    mode = backend.SENSORS[name].modes[0]
-    info = backend.sensor_info(name.lower(), mode.width, mode.height, ReadoutDirection.BOTTOM_UP)
+    mode = SENSORS[name].modes[0]
+    info = sensor_info(name.lower(), mode.width, mode.height, ReadoutDirection.BOTTOM_UP)
     assert (info.name, info.shutter, info.color) == (name, shutter, color)
     assert info.rows_read_out == mode.height
     assert info.readout_direction is ReadoutDirection.BOTTOM_UP
 
 
 def test_no_frames_message_points_at_wiring_voltage_and_mode() -> None:
-    gs = backend.no_frames_message(backend.plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B"), 1.5)
+    gs = no_frames_message(plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B"), 1.5)
     for needle in ("CAM_B", "FSIN", "FSIN_2LANE", "COM_AUX_IO2", "1.8 V", "level shifter",
                    "common ground", "OV9282 or AR0234", "1.5 s"):  # fmt: skip
         assert needle in gs
-    rs = backend.no_frames_message(backend.plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A"), 2.0)
+    rs = no_frames_message(plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A"), 2.0)
     assert "exactly 30 Hz" in rs and "FSIN_4LANE" in rs
 
 
@@ -351,9 +384,9 @@ class _RunningDevice:
 
 
 def _armed_backend(config: CameraConfig, sensor: str, armed_s_ago: float):
-    camera = backend.DepthaiCameraBackend("CAM_B", sensor, device=_RunningDevice())
-    camera.plan = backend.plan_camera(config, sensor, "CAM_B")
-    camera._info = backend.sensor_info(sensor, config.width, config.height)
+    camera = DepthaiCameraBackend("CAM_B", sensor, device=_RunningDevice())
+    camera.plan = plan_camera(config, sensor, "CAM_B")
+    camera._info = sensor_info(sensor, config.width, config.height)
     camera._queue = dai.MessageQueue("frames", 4, False)
     camera._armed_at_s = time.monotonic() - armed_s_ago
     return camera
@@ -394,7 +427,7 @@ def test_closed_queue_raises_disconnected() -> None:
 
 
 def test_get_frame_before_start_is_an_error() -> None:
-    camera = backend.DepthaiCameraBackend("CAM_B", "OV9282", device=_RunningDevice())
+    camera = DepthaiCameraBackend("CAM_B", "OV9282", device=_RunningDevice())
     with pytest.raises(CameraError, match=r"start\(\) before get_frame"):
         camera.get_frame(0.01)
 
@@ -406,11 +439,9 @@ def test_get_frame_before_start_is_an_error() -> None:
 
 def _lab_cameras():
     revision = os.environ.get("RIG_OAK_FFC4P_REV")
-    device = backend.DepthaiDevice(
-        os.environ.get("RIG_OAK_DEVICE_ID"), int(revision) if revision else None
-    )
-    rs = backend.DepthaiCameraBackend("CAM_A", "IMX378", device)
-    gs = backend.DepthaiCameraBackend("CAM_B", "OV9282", device)
+    device = DepthaiDevice(os.environ.get("RIG_OAK_DEVICE_ID"), int(revision) if revision else None)
+    rs = DepthaiCameraBackend("CAM_A", "IMX378", device)
+    gs = DepthaiCameraBackend("CAM_B", "OV9282", device)
     return rs, gs
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -223,3 +225,23 @@ def test_first_gs_frames_are_degraded_and_delayed_frames_keep_timestamps() -> No
     for frame in gs:
         exposed_ns = mcu.host_ns_at(truth[frame.sequence].exposure_start_us)
         assert abs(frame.host_time_ns - exposed_ns) <= 21_000
+
+
+def test_sim_backend_opens_through_the_registry_without_depthai() -> None:
+    code = (
+        "import sys\n"
+        "from rig.backends.base import CameraBackend\n"
+        "from rig.backends.registry import open_devices\n"
+        "from rig.config import rig_config_from_dict\n"
+        "devices = open_devices(rig_config_from_dict({'rig': {'backend': 'sim'}}))\n"
+        "try:\n"
+        "    info = devices.rs_camera.open()\n"
+        "    ok = isinstance(devices.gs_camera, CameraBackend) and devices.mcu_port != ''\n"
+        "finally:\n"
+        "    devices.close()\n"
+        "print(devices.backend, info.shutter.value, ok, 'depthai' in sys.modules)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert result.stdout.split() == ["sim", "rolling", "True", "False"]

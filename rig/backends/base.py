@@ -1,7 +1,13 @@
 """The camera backend protocol the daemon uses for any camera (simulated or depthai).
 
-A backend is opened, configured, started, read frame by frame, stopped and closed.
+Start here: :class:`CameraBackend` is what every backend implements; :class:`CameraConfig`
+is what the daemon asks of a camera, :class:`Frame` what it gets back (with the
+:class:`SensorInfo` of the sensor that took it); :class:`TriggerMode` says how frames are
+started. A backend is opened, configured, started, read frame by frame, stopped and closed.
 Errors are typed so the daemon can tell "no such camera" from "armed but silent".
+
+The backends: ``rig.backends.sim`` (the simulated rig) and ``rig.backends.oak`` (depthai),
+named in a config through ``rig.backends.registry``.
 """
 
 from __future__ import annotations
@@ -14,25 +20,52 @@ import numpy as np
 
 from calibration.timing_model import ReadoutDirection
 
-
-class CameraError(Exception):
-    """Base class of every camera error."""
-
-
-class CameraNotFoundError(CameraError):
-    """The requested camera (serial, socket, sensor) is not connected."""
-
-
-class ConfigurationRefusedError(CameraError):
-    """The camera refused a configuration; the message names the value and the fix."""
-
-
-class NoFramesError(CameraError):
-    """The camera is armed for external triggering but delivers no frames."""
+__all__ = [
+    "CameraBackend",
+    "CameraConfig",
+    "CameraError",
+    "CameraNotFoundError",
+    "ConfigurationRefusedError",
+    "DisconnectedError",
+    "Frame",
+    "NoFramesError",
+    "SensorInfo",
+    "ShutterType",
+    "TriggerMode",
+]
 
 
-class DisconnectedError(CameraError):
-    """The camera went away while in use."""
+@runtime_checkable
+class CameraBackend(Protocol):
+    """Protocol every camera backend implements.
+
+    ``get_frame`` raises NoFramesError when armed for triggers but nothing has arrived for
+    the backend's no-frames limit, and DisconnectedError when the camera went away.
+    """
+
+    def open(self) -> SensorInfo:
+        """Connect to the camera and return its sensor info; raises CameraNotFoundError."""
+        ...
+
+    def configure(self, config: CameraConfig) -> None:
+        """Apply a configuration; raises ConfigurationRefusedError naming the bad value."""
+        ...
+
+    def start(self) -> None:
+        """Start streaming (or wait for triggers in a triggered mode)."""
+        ...
+
+    def get_frame(self, timeout_s: float) -> Frame | None:
+        """Next frame or None after ``timeout_s``; NoFramesError if armed but silent too long."""
+        ...
+
+    def stop(self) -> None:
+        """Stop streaming; frames already delivered stay valid."""
+        ...
+
+    def close(self) -> None:
+        """Release the camera. Safe to call twice."""
+        ...
 
 
 class ShutterType(enum.Enum):
@@ -98,34 +131,21 @@ class Frame:
     extra: dict = field(default_factory=dict)
 
 
-@runtime_checkable
-class CameraBackend(Protocol):
-    """Protocol every camera backend implements."""
+class CameraError(Exception):
+    """Base class of every camera error."""
 
-    def open(self) -> SensorInfo:
-        """Connect to the camera and return its sensor info; raises CameraNotFoundError."""
-        ...
 
-    def configure(self, config: CameraConfig) -> None:
-        """Apply a configuration; raises ConfigurationRefusedError naming the bad value."""
-        ...
+class CameraNotFoundError(CameraError):
+    """The requested camera (serial, socket, sensor) is not connected."""
 
-    def start(self) -> None:
-        """Start streaming (or wait for triggers in a triggered mode)."""
-        ...
 
-    def get_frame(self, timeout_s: float) -> Frame | None:
-        """Return the next frame, or None if none arrived within ``timeout_s``.
+class ConfigurationRefusedError(CameraError):
+    """The camera refused a configuration; the message names the value and the fix."""
 
-        Raises NoFramesError when armed for triggers but nothing has arrived for the
-        backend's no-frames limit, and DisconnectedError when the camera went away.
-        """
-        ...
 
-    def stop(self) -> None:
-        """Stop streaming; frames already delivered stay valid."""
-        ...
+class NoFramesError(CameraError):
+    """The camera is armed for external triggering but delivers no frames."""
 
-    def close(self) -> None:
-        """Release the camera. Safe to call twice."""
-        ...
+
+class DisconnectedError(CameraError):
+    """The camera went away while in use."""

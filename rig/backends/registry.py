@@ -1,16 +1,24 @@
-"""Opening the rig's devices for a config: the sync MCU's port and the two cameras.
+"""The camera backends a rig config can name, and opening the devices of the named one.
 
-The simulated rig is a backend like any other: its MCU is reached through its pty with
-the same serial code as a real board, its cameras through the camera protocol.
+``BACKENDS`` maps each ``rig.backend`` value to a :class:`Backend`: how it checks its own
+part of the config and how it opens the sync MCU's port and the two cameras. A backend's
+modules are imported only when it validates or opens, so the registry imports neither the
+simulator nor ``depthai``. The simulated rig is a backend like any other: its MCU is reached
+through its pty with the same serial code as a real board, its cameras through the camera
+protocol.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from rig.backends.base import CameraBackend
-from rig.config import RigConfig
+from strictdata import ConfigError
+
+if TYPE_CHECKING:
+    from rig.config import RigConfig
 
 
 @dataclass
@@ -24,14 +32,42 @@ class Devices:
     backend: str
 
 
-def open_devices(config: RigConfig) -> Devices:
-    """Open the backend named by ``config.rig.backend``."""
-    if config.rig.backend == "sim":
-        from rig.backends.sim.rig import SimRig, SimRigConfig
+@dataclass(frozen=True)
+class Backend:
+    """One backend: its name, its config check and its device factory (both import lazily)."""
 
-        sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
-        return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim")
-    from rig.backends.oak.backend import DepthaiCameraBackend, DepthaiDevice
+    name: str
+    summary: str
+    validate: Callable[[RigConfig], None]  # raises ConfigError naming the bad key
+    open_devices: Callable[[RigConfig], Devices]
+
+
+def _validate_sim(config: RigConfig) -> None:
+    """The simulator's truth is its ``[sim]`` table: parse it now, so errors show at load."""
+    from rig.backends.sim.rig import SimRigConfig
+
+    SimRigConfig.from_dict(config.sim)
+
+
+def _open_sim(config: RigConfig) -> Devices:
+    """Start the simulated rig (MCU on a pty, cameras rendering its triggers)."""
+    from rig.backends.sim.rig import SimRig, SimRigConfig
+
+    sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
+    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim")
+
+
+def _validate_oak(config: RigConfig) -> None:
+    """The OAK rig has no table of its own: ``[rig]`` and ``[cameras]`` are checked by schema.
+
+    The MCU port and the sensors are checked when the devices open (a config may be loaded
+    on a machine without the rig).
+    """
+
+
+def _open_oak(config: RigConfig) -> Devices:
+    """Open the OAK device and a camera backend on each of its RS and GS sockets."""
+    from rig.backends.oak import DepthaiCameraBackend, DepthaiDevice
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")
@@ -45,3 +81,26 @@ def open_devices(config: RigConfig) -> Devices:
         device.close()
 
     return Devices(config.rig.mcu_port, rs, gs, close, "oak")
+
+
+BACKENDS: dict[str, Backend] = {
+    backend.name: backend
+    for backend in (
+        Backend("sim", "the simulated rig", _validate_sim, _open_sim),
+        Backend("oak", "sync MCU + OAK cameras (depthai)", _validate_oak, _open_oak),
+    )
+}
+
+
+def backend_named(name: str) -> Backend:
+    """The registered backend called ``name``; ConfigError listing the known ones."""
+    try:
+        return BACKENDS[name]
+    except KeyError:
+        known = " or ".join(repr(n) for n in BACKENDS)
+        raise ConfigError(f"rig.backend must be {known}, got {name!r}") from None
+
+
+def open_devices(config: RigConfig) -> Devices:
+    """Open the backend named by ``config.rig.backend``."""
+    return backend_named(config.rig.backend).open_devices(config)

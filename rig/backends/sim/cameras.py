@@ -30,13 +30,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.timing_model import ReadoutDirection
 from rig.backends.base import (
     CameraConfig,
     ConfigurationRefusedError,
     DisconnectedError,
     Frame,
     NoFramesError,
-    ReadoutDirection,
     SensorInfo,
     ShutterType,
     TriggerMode,

@@ -1,0 +1,72 @@
+"""depthai exceptions mapped onto the rig's camera errors, and the no-frames explanation."""
+
+from __future__ import annotations
+
+from rig.backends.base import (
+    CameraError,
+    CameraNotFoundError,
+    DisconnectedError,
+    TriggerMode,
+)
+from rig.backends.oak.fsin import FSIN_GROUPS, FSIN_NET_NOTES, fsin_group
+from rig.backends.oak.planning import DepthaiCameraPlan
+
+_NOT_FOUND_MARKERS = (
+    "no available devices",
+    "cannot find any device",
+    "x_link_device_not_found",
+    "not detected on socket",
+    "x_link_device_already_in_use",
+    "x_link_insufficient_permissions",
+)
+_DISCONNECT_MARKERS = (
+    "x_link_error",
+    "x_link_communication",
+    "x_link_timeout",
+    "communication exception",
+    "couldn't read data from stream",
+    "couldn't write data to stream",
+    "messagequeue was closed",
+    "device was disconnected",
+    "device already closed",
+)
+
+
+def map_depthai_error(error: BaseException, context: str) -> CameraError:
+    """Translate a depthai exception into the rig's error types, keeping the original text."""
+    text = str(error)
+    lowered = text.lower()
+    if any(marker in lowered for marker in _NOT_FOUND_MARKERS):
+        hint = ""
+        if "permission" in lowered:
+            hint = " (install the Luxonis udev rules)"
+        elif "already_in_use" in lowered:
+            hint = " (another process holds the device)"
+        return CameraNotFoundError(f"{context}: {text}{hint}")
+    if any(marker in lowered for marker in _DISCONNECT_MARKERS):
+        return DisconnectedError(
+            f"{context}: device connection lost ({text}); check the USB3 cable, hub and power"
+        )
+    return CameraError(f"{context}: depthai error: {text}")
+
+
+def no_frames_message(plan: DepthaiCameraPlan, waited_s: float) -> str:
+    """Explain an armed camera that delivers no frames: wiring, voltage, sensor mode."""
+    pin = f"FSIN pin of the {plan.socket} camera module"
+    if plan.socket in FSIN_GROUPS:
+        pin += f" ({FSIN_NET_NOTES[fsin_group(plan.socket)]} on the OAK-FFC-4P)"
+    if plan.trigger_mode is TriggerMode.CONTINUOUS_SYNC:
+        mode = (
+            f"continuous FSIN sync needs pulses at exactly {plan.fps:g} Hz "
+            "(irregular pulses give bad or no frames)"
+        )
+    else:
+        mode = "snapshot needs a rising edge per frame"
+    return (
+        f"{plan.socket} ({plan.sensor}, {plan.trigger_mode.value}) armed but no frame for "
+        f"{waited_s:.1f} s. Check: (1) wiring: the MCU trigger line must reach the {pin}, "
+        "with a common ground to the OAK; (2) voltage: FSIN is 1.8 V logic, a 3.3 V MCU "
+        "(e.g. RP2040) needs a level shifter, probe FSIN at the camera connector; (3) sensor "
+        f"mode: {mode}; IMX378/IMX477 support only continuous sync, snapshot needs "
+        "OV9282 or AR0234; (4) the MCU is armed and firing."
+    )
