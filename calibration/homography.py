@@ -41,8 +41,8 @@ from calibration.charuco import (
     Detection,
     explain_missing_board,
 )
+from calibration.distortion import undistort_pixels
 from calibration.model import CameraIntrinsics
-from calibration.registration import undistort_pixels
 
 MIN_PAIRS = 3
 MIN_DEPTH_RATIO = 1.25  # views this much nearer/farther than others form a new distance group
@@ -225,9 +225,9 @@ def calibrate_homography(
         else:
             rs_px, gs_px = rs_det.corners_px[i_rs], gs_det.corners_px[i_gs]
             if rs_intrinsics is not None:
-                rs_px = undistort_pixels(rs_intrinsics, rs_px)
+                rs_px = undistort_pixels(rs_intrinsics.camera_matrix, rs_intrinsics.dist, rs_px)
             if gs_intrinsics is not None:
-                gs_px = undistort_pixels(gs_intrinsics, gs_px)
+                gs_px = undistort_pixels(gs_intrinsics.camera_matrix, gs_intrinsics.dist, gs_px)
             points[name] = (gs_px, rs_px, common)
             reports[name] = PairReport(name, len(common))
         if progress is not None:

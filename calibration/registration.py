@@ -1,5 +1,7 @@
 """Registration maps: undistortion, GS->RS homography, crop and resize folded into one remap.
 
+The lens model (distort / undistort) is :mod:`calibration.distortion`.
+
 The dataset image is the *undistorted* RS view, cropped to ``crop`` (undistorted RS pixel
 coordinates) and resized to the output size. For each output pixel the RS map gives the
 raw RS pixel to sample; the GS map goes output -> undistorted RS -> homography inverse ->
@@ -16,7 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .model import CameraIntrinsics, RigCalibration
+from calibration.distortion import distort_pixels, undistort_pixels
+from calibration.model import CameraIntrinsics, RigCalibration
 
 
 @dataclass(frozen=True)
@@ -53,31 +56,6 @@ def centred_square_crop(width_px: int, height_px: int, output_px: int) -> Output
     )
 
 
-def distort_pixels(cam: CameraIntrinsics, xy_undistorted: np.ndarray) -> np.ndarray:
-    """Undistorted pixel coordinates (N, 2) -> distorted (raw) pixel coordinates."""
-    k = cam.camera_matrix
-    xy = np.asarray(xy_undistorted, dtype=np.float64)
-    x = (xy[:, 0] - k[0, 2]) / k[0, 0]
-    y = (xy[:, 1] - k[1, 2]) / k[1, 1]
-    k1, k2, p1, p2, k3 = (tuple(cam.dist) + (0.0,) * 5)[:5]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=1)
-
-
-def undistort_pixels(cam: CameraIntrinsics, xy_raw: np.ndarray) -> np.ndarray:
-    """Distorted (raw) pixel coordinates (N, 2) -> undistorted pixel coordinates."""
-    k = cam.camera_matrix
-    points = np.asarray(xy_raw, dtype=np.float64).reshape(-1, 1, 2)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    out = cv2.undistortPoints(
-        points, k, np.asarray(cam.dist, dtype=np.float64), None, None, k, criteria
-    )
-    return out.reshape(-1, 2)
-
-
 @dataclass(frozen=True)
 class RegistrationMaps:
     """One remap per camera, from a calibration and an output crop."""
@@ -100,11 +78,11 @@ def build_maps(calibration: RigCalibration, crop: OutputCrop) -> RegistrationMap
     w, h = crop.output_width_px, crop.output_height_px
     grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).reshape(-1, 2)
     rs_undistorted = crop.output_to_rs(grid)
-    rs_raw = distort_pixels(calibration.rs, rs_undistorted)
+    rs_raw = distort_pixels(calibration.rs.camera_matrix, calibration.rs.dist, rs_undistorted)
     h_inv = np.linalg.inv(calibration.homography)
     homogeneous = np.column_stack([rs_undistorted, np.ones(len(grid))]) @ h_inv.T
     gs_undistorted = homogeneous[:, :2] / homogeneous[:, 2:3]
-    gs_raw = distort_pixels(calibration.gs, gs_undistorted)
+    gs_raw = distort_pixels(calibration.gs.camera_matrix, calibration.gs.dist, gs_undistorted)
     return RegistrationMaps(
         calibration_id=calibration.calibration_id,
         crop=crop,
@@ -117,22 +95,27 @@ def build_maps(calibration: RigCalibration, crop: OutputCrop) -> RegistrationMap
 class RsLensRows:
     """Undistorted <-> raw RS rows on the principal column (lens distortion bends rows).
 
-    Implements ``capture_sessions.timing.LensRows`` so the timing solver maps output rows
+    Implements ``calibration.timing_model.LensRows`` so the timing solver maps output rows
     through the same undistortion as the registration maps.
     """
 
     rs: CameraIntrinsics
 
+    def _raw_rows(self, rows_undistorted: list[float]) -> np.ndarray:
+        """Raw rows seen on the principal column at undistorted rows."""
+        points = np.array([[self.rs.cx_px, row] for row in rows_undistorted])
+        return distort_pixels(self.rs.camera_matrix, self.rs.dist, points)[:, 1]
+
     def to_raw_row(self, row_undistorted: float) -> float:
         """Raw RS image row seen at undistorted row ``row_undistorted``."""
-        return float(distort_pixels(self.rs, np.array([[self.rs.cx_px, row_undistorted]]))[0, 1])
+        return float(self._raw_rows([row_undistorted])[0])
 
     def to_undistorted_row(self, row_raw: float) -> float:
         """Inverse of :meth:`to_raw_row`, by Newton steps along the principal column."""
-        cx = self.rs.cx_px
-        y = float(undistort_pixels(self.rs, np.array([[cx, row_raw]]))[0, 1])
+        raw = np.array([[self.rs.cx_px, row_raw]])
+        y = float(undistort_pixels(self.rs.camera_matrix, self.rs.dist, raw)[0, 1])
         for _ in range(20):
-            here, ahead = distort_pixels(self.rs, np.array([[cx, y], [cx, y + 1e-3]]))[:, 1]
+            here, ahead = self._raw_rows([y, y + 1e-3])
             step = (row_raw - here) / ((ahead - here) / 1e-3)
             y += step
             if abs(step) < 1e-10:

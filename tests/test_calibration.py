@@ -17,10 +17,10 @@ import pytest
 from click.testing import CliRunner
 
 from calibration.charuco import BoardDetector, BoardSpec, CalibrationInputError
+from calibration.distortion import distort_pixels, undistort_pixels
 from calibration.homography import calibrate_homography, map_points
 from calibration.intrinsics import ScreeningLimits, calibrate_intrinsics
 from calibration.model import RigCalibration
-from calibration.registration import distort_pixels, undistort_pixels
 from calibration.store import (
     CalibrationStore,
     IntrinsicsCalibration,
@@ -167,7 +167,9 @@ def true_mapping_error_px(calibration: RigCalibration, config: SimRigConfig) -> 
     gs_raw = np.column_stack([u.ravel(), v.ravel()])
 
     def to_rs(cal: RigCalibration) -> np.ndarray:
-        return distort_pixels(cal.rs, map_points(cal.homography, undistort_pixels(cal.gs, gs_raw)))
+        gs_undistorted = undistort_pixels(cal.gs.camera_matrix, cal.gs.dist, gs_raw)
+        rs_undistorted = map_points(cal.homography, gs_undistorted)
+        return distort_pixels(cal.rs.camera_matrix, cal.rs.dist, rs_undistorted)
 
     expected = to_rs(truth)
     inside = np.all((expected > 0) & (expected < [639, 399]), axis=1)
@@ -212,7 +214,10 @@ def test_intrinsics_recover_the_simulated_lens(config, pairs, camera) -> None:
     # The lens model as a whole: where it puts raw pixels once undistorted.
     u, v = np.meshgrid(np.arange(0.0, 640.0, 20.0), np.arange(0.0, 400.0, 20.0))
     raw = np.column_stack([u.ravel(), v.ravel()])
-    error_px = np.linalg.norm(undistort_pixels(found, raw) - undistort_pixels(truth, raw), axis=1)
+    found_px = undistort_pixels(found.camera_matrix, found.dist, raw)
+    error_px = np.linalg.norm(
+        found_px - undistort_pixels(truth.camera_matrix, truth.dist, raw), axis=1
+    )
     assert error_px.max() < 0.6 and np.sqrt(np.mean(error_px**2)) < 0.2
     assert result.missing_poses == ()
     assert all(v.blur_px < 1.2 for v in result.views)

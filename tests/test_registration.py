@@ -8,15 +8,16 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.model import RigCalibration
-from calibration.registration import (
-    OutputCrop,
-    RsLensRows,
-    build_maps,
-    centred_square_crop,
+from calibration.distortion import (
+    distort_normalised,
     distort_pixels,
+    normalised_to_pixels,
+    pixels_to_normalised,
     undistort_pixels,
+    undistort_to_normalised,
 )
+from calibration.model import RigCalibration
+from calibration.registration import OutputCrop, RsLensRows, build_maps, centred_square_crop
 from rig.backends.sim.render import render_gs, render_rs
 from rig.backends.sim.rig import SimRig, SimRigConfig, truth_calibration
 from strictdata import ConfigError
@@ -38,8 +39,8 @@ def test_distortion_matches_opencv(static_rig: SimRig) -> None:
     cal = truth_calibration(static_rig.config)
     rng = np.random.default_rng(0)
     points = rng.uniform([0, 0], [640, 400], size=(200, 2))
-    raw = distort_pixels(cal.rs, points)
     k, dist = cal.rs.camera_matrix, np.array(cal.rs.dist)
+    raw = distort_pixels(k, dist, points)
     homogeneous = cv2.undistortPoints(points.reshape(-1, 1, 2), k, None)  # to normalised
     projected, _ = cv2.projectPoints(
         np.column_stack([homogeneous.reshape(-1, 2), np.ones(200)]),
@@ -49,7 +50,31 @@ def test_distortion_matches_opencv(static_rig: SimRig) -> None:
         dist,
     )
     np.testing.assert_allclose(raw, projected.reshape(-1, 2), atol=1e-9)
-    np.testing.assert_allclose(undistort_pixels(cal.rs, raw), points, atol=1e-6)
+    # The inversion converges: exact to 1e-8 px, and where OpenCV's iteration agrees with it.
+    np.testing.assert_allclose(undistort_pixels(k, dist, raw), points, atol=1e-8)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    by_opencv = cv2.undistortPoints(raw.reshape(-1, 1, 2), k, dist, None, None, k, criteria)
+    np.testing.assert_allclose(undistort_pixels(k, dist, raw), by_opencv.reshape(-1, 2), atol=1e-6)
+
+
+def test_distortion_coordinate_kinds(static_rig: SimRig) -> None:
+    gs = truth_calibration(static_rig.config).gs
+    k = gs.camera_matrix
+    raw = np.array([[0.0, 0.0], [639.0, 399.0], [100.0, 300.0]])
+    normalised = undistort_to_normalised(k, gs.dist, raw)
+    np.testing.assert_allclose(
+        normalised_to_pixels(k, normalised), undistort_pixels(k, gs.dist, raw)
+    )
+    np.testing.assert_allclose(
+        distort_normalised(gs.dist, normalised), pixels_to_normalised(k, raw)
+    )
+    # Fewer coefficients are zeros; more than the model has are refused.
+    np.testing.assert_array_equal(
+        distort_normalised(gs.dist[:2], normalised),
+        distort_normalised((*gs.dist[:2], 0.0, 0.0, 0.0), normalised),
+    )
+    with pytest.raises(ValueError, match="5 coefficients"):
+        distort_normalised((*gs.dist, 0.1), normalised)
 
 
 def test_crop_mapping_round_trip() -> None:

@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
+from calibration.distortion import undistort_pixels
 from rig.backends.sim.optics import (
     BeamSplitter,
     Intrinsics,
     pixel_rays,
     project,
     true_homography_gs_to_rs,
-    undistort_pixels,
 )
 from rig.backends.sim.render import (
     GS_CAMERA_DEFAULT,
@@ -179,8 +179,7 @@ def test_rendered_gs_registers_onto_rs_through_the_homography(scene, rs_cam, gs_
         true_homography_gs_to_rs(rs_cam.K, gs_cam.K, GS_CAMERA_DEFAULT.beam_splitter)
     )
     u, v = np.meshgrid(np.arange(640.0), np.arange(400.0))
-    rs_und = undistort_pixels(rs_cam.K, rs_cam.dist, np.stack([u, v], axis=-1)) @ rs_cam.K[:2, :2].T
-    rs_und += rs_cam.K[:2, 2]
+    rs_und = undistort_pixels(rs_cam.K, rs_cam.dist, np.stack([u, v], axis=-1))
     gs_und = cv2.perspectiveTransform(rs_und.reshape(-1, 1, 2), h_rs_to_gs).reshape(400, 640, 2)
     gs_norm = (gs_und - gs_cam.K[:2, 2]) / np.diag(gs_cam.K)[:2]
     gs_px = project(gs_cam.K, gs_cam.dist, np.concatenate([gs_norm, np.ones((400, 640, 1))], -1))

@@ -1,7 +1,7 @@
-"""Camera optics: pinhole + OpenCV radial-tangential distortion, and the beam splitter.
+"""Camera optics of the simulator: intrinsics, pixel rays, projection, and the beam splitter.
 
-Pixel convention: OpenCV's, pixel (u, v) = (column, row) has its centre at integer
-coordinates. Distortion coefficients are ``(k1, k2, p1, p2, k3)`` in OpenCV's order, so
+The lens model (pinhole + OpenCV radial-tangential distortion, pixel convention, the exact
+inversion) is :mod:`calibration.distortion`, the one the registration maps use; so
 ``cv2.undistortPoints`` / ``cv2.initUndistortRectifyMap`` with the same K and coefficients
 invert :func:`project`.
 
@@ -25,11 +25,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from calibration.distortion import distort_normalised, normalised_to_pixels, undistort_to_normalised
 from strictdata import from_dict as config_from_dict
 
 MIRROR_X = np.diag([-1.0, 1.0, 1.0])
-UNDISTORT_TOL = 1e-12  # normalized units: below 1e-8 px for any focal length < 1e4 px
-UNDISTORT_MAX_ITER = 50
 
 
 @dataclass(frozen=True)
@@ -100,53 +99,6 @@ def true_homography_gs_to_rs(
     return h / h[2, 2]
 
 
-def distort_normalized(dist: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Apply OpenCV radial-tangential distortion to normalized coordinates (..., 2)."""
-    k1, k2, p1, p2, k3 = np.asarray(dist, dtype=np.float64)
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return np.stack([xd, yd], axis=-1)
-
-
-def undistort_normalized(dist: np.ndarray, xy_distorted: np.ndarray) -> np.ndarray:
-    """Invert :func:`distort_normalized` by Newton iteration (..., 2) to convergence.
-
-    Raises ``ValueError`` if some point does not converge (distortion not invertible there).
-    """
-    k1, k2, p1, p2, k3 = np.asarray(dist, dtype=np.float64)
-    target = np.asarray(xy_distorted, dtype=np.float64)
-    xy = target.copy()
-    for _ in range(UNDISTORT_MAX_ITER):
-        residual = distort_normalized(dist, xy) - target
-        if np.max(np.abs(residual), initial=0.0) < UNDISTORT_TOL:
-            return xy
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
-        j_xx = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
-        j_xy = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
-        j_yy = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
-        det = j_xx * j_yy - j_xy * j_xy
-        step_x = (j_yy * residual[..., 0] - j_xy * residual[..., 1]) / det
-        step_y = (j_xx * residual[..., 1] - j_xy * residual[..., 0]) / det
-        xy = xy - np.stack([step_x, step_y], axis=-1)
-    worst = np.max(np.abs(distort_normalized(dist, xy) - target))
-    raise ValueError(f"distortion inversion did not converge (residual {worst:.3g})")
-
-
-def undistort_pixels(k: np.ndarray, dist: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """Normalized undistorted coordinates (..., 2) of distorted pixels (..., 2)."""
-    k = np.asarray(k, dtype=np.float64)
-    pixels = np.asarray(pixels, dtype=np.float64)
-    xd = (pixels[..., 0] - k[0, 2]) / k[0, 0]
-    yd = (pixels[..., 1] - k[1, 2]) / k[1, 1]
-    return undistort_normalized(dist, np.stack([xd, yd], axis=-1))
-
-
 def pixel_rays(
     k: np.ndarray,
     dist: np.ndarray,
@@ -160,15 +112,13 @@ def pixel_rays(
     """
     rows = np.arange(height) if rows is None else np.asarray(rows)
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), rows.astype(np.float64))
-    xy = undistort_pixels(k, dist, np.stack([u, v], axis=-1))
+    xy = undistort_to_normalised(k, dist, np.stack([u, v], axis=-1))
     rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
 
 def project(k: np.ndarray, dist: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
     """Distorted pixels (..., 2) of camera-frame points (..., 3) (same as cv2.projectPoints)."""
-    k = np.asarray(k, dtype=np.float64)
     points_cam = np.asarray(points_cam, dtype=np.float64)
     xy = points_cam[..., :2] / points_cam[..., 2:3]
-    xyd = distort_normalized(dist, xy)
-    return np.stack([k[0, 0] * xyd[..., 0] + k[0, 2], k[1, 1] * xyd[..., 1] + k[1, 2]], axis=-1)
+    return normalised_to_pixels(k, distort_normalised(dist, xy))
