@@ -27,10 +27,11 @@ from calibration.store import (
     StoreError,
     load_calibration,
 )
+from rig.backends.sim.charuco_board import CharucoConfig
 from rig.backends.sim.optics import project
 from rig.backends.sim.render import Camera, CameraConfig, render_gs, render_rs
 from rig.backends.sim.rig import SimRigConfig, truth_calibration
-from rig.backends.sim.scene import CharucoConfig, SceneConfig, build_scene
+from rig.backends.sim.scene import SceneConfig, build_scene
 from rig.backends.sim.trajectory import trajectory_from_config
 from rig.cli.calibrate import calibrate
 from tests.support import run_rig

@@ -29,7 +29,8 @@ import numpy as np
 
 from calibration.timing_model import ReadoutDirection
 from rig.backends.sim.optics import BeamSplitter, Intrinsics, pixel_rays
-from rig.backends.sim.scene import RayGrid, Scene
+from rig.backends.sim.rays import RayGrid
+from rig.backends.sim.scene import Scene
 from rig.backends.sim.trajectory import Trajectory
 from strictdata import from_dict as config_from_dict
 
