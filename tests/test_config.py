@@ -97,7 +97,7 @@ def test_load_toml_errors(tmp_path) -> None:
 
 
 def test_rig_config_refuses_a_backend_the_registry_does_not_know() -> None:
-    with pytest.raises(ConfigError, match=r"rig.backend must be 'sim' or 'oak', got 'usb'"):
+    with pytest.raises(ConfigError, match=r"must be 'sim' \(the simulated rig\) or 'oak' .*'usb'"):
         rig_config_from_dict({"rig": {"backend": "usb"}})
 
 

@@ -87,7 +87,7 @@ BACKENDS: dict[str, Backend] = {
     backend.name: backend
     for backend in (
         Backend("sim", "the simulated rig", _validate_sim, _open_sim),
-        Backend("oak", "sync MCU + OAK cameras (depthai)", _validate_oak, _open_oak),
+        Backend("oak", "sync MCU + OAK cameras through depthai", _validate_oak, _open_oak),
     )
 }
 
@@ -97,7 +97,7 @@ def backend_named(name: str) -> Backend:
     try:
         return BACKENDS[name]
     except KeyError:
-        known = " or ".join(repr(n) for n in BACKENDS)
+        known = " or ".join(f"{n!r} ({b.summary})" for n, b in BACKENDS.items())
         raise ConfigError(f"rig.backend must be {known}, got {name!r}") from None
 
 
