@@ -15,6 +15,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from rig.backends.sim.led import LedConfig
 from rig.backends.sim.optics import Intrinsics
 from rig.backends.sim.render import (
     GS_CAMERA_DEFAULT,
@@ -23,7 +24,7 @@ from rig.backends.sim.render import (
     render_gs,
     render_rs,
 )
-from rig.backends.sim.scene import LedConfig, SceneConfig, build_scene
+from rig.backends.sim.scene import SceneConfig, build_scene
 from rig.backends.sim.trajectory import trajectory_from_config
 
 WARMUP = 3

@@ -9,10 +9,6 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-from rig.backends.registry import backend_named
-from strictdata import ConfigError, apply_overrides, from_dict, load_toml
 
 
 @dataclass(frozen=True)
@@ -90,22 +86,3 @@ class RigConfig:
     def calibration_path(self) -> Path:
         """The calibration file in force."""
         return self.path(self.rig.calibration)
-
-
-def load_rig_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RigConfig:
-    """Read a rig config and apply ``--set`` overrides; ConfigError naming any bad key."""
-    path = Path(path)
-    raw = apply_overrides(load_toml(path), list(overrides))
-    return rig_config_from_dict(raw, base_dir=path.resolve().parent)
-
-
-def rig_config_from_dict(raw: dict[str, Any], base_dir: Path | str = ".") -> RigConfig:
-    """Validate a config dict (as parsed from TOML)."""
-    raw = dict(raw)
-    if "base_dir" in raw:
-        raise ConfigError("base_dir is set from the config file's location, not in the file")
-    config = from_dict(RigConfig, {**raw, "base_dir": str(base_dir)}, "config")
-    backend_named(config.rig.backend).validate(config)
-    if config.capture.crop and len(config.capture.crop) != 4:
-        raise ConfigError(f"capture.crop must be [x, y, width, height], got {config.capture.crop}")
-    return config

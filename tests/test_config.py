@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from rig.backends.registry import BACKENDS, backend_named
-from rig.config import load_rig_config, rig_config_from_dict
+from rig.config_file import load_rig_config, rig_config_from_dict
 from strictdata import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,7 +117,7 @@ def test_every_registered_backend_accepts_the_shipped_configs(name: str) -> None
 
 def test_loading_a_config_imports_neither_the_simulator_nor_depthai() -> None:
     code = (
-        "import sys; from rig.config import rig_config_from_dict; "
+        "import sys; from rig.config_file import rig_config_from_dict; "
         "rig_config_from_dict({'rig': {'backend': 'oak'}}); "
         "print(sorted(m for m in ('depthai', 'rig.backends.sim.rig') if m in sys.modules))"
     )

@@ -13,6 +13,7 @@ from calibration.led_timing import (
     plan_sweep,
 )
 from firmware_protocol.schedule import Capabilities, validate_schedule
+from rig.backends.sim.led import LedConfig
 from rig.backends.sim.render import (
     GS_CAMERA_DEFAULT,
     RS_CAMERA_DEFAULT,
@@ -20,7 +21,7 @@ from rig.backends.sim.render import (
     render_gs,
     render_rs,
 )
-from rig.backends.sim.scene import LedConfig, SceneConfig, build_scene
+from rig.backends.sim.scene import SceneConfig, build_scene
 from rig.backends.sim.trajectory import trajectory_from_config
 
 TRUE_TAU_US, TRUE_L_RS_US, TRUE_L_GS_US = 37.3, 83.0, 41.0  # not the simulator defaults

@@ -232,7 +232,7 @@ def test_sim_backend_opens_through_the_registry_without_depthai() -> None:
         "import sys\n"
         "from rig.backends.base import CameraBackend\n"
         "from rig.backends.registry import open_devices\n"
-        "from rig.config import rig_config_from_dict\n"
+        "from rig.config_file import rig_config_from_dict\n"
         "devices = open_devices(rig_config_from_dict({'rig': {'backend': 'sim'}}))\n"
         "try:\n"
         "    info = devices.rs_camera.open()\n"

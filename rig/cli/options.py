@@ -137,7 +137,7 @@ def board_options(command):
 
 def load_config(config_path: str | None, overrides: tuple[str, ...]):
     """The rig config from a file or the defaults, with overrides; ClickException on errors."""
-    from rig.config import load_rig_config, rig_config_from_dict
+    from rig.config_file import load_rig_config, rig_config_from_dict
     from strictdata import ConfigError, apply_overrides
 
     try:

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import contextlib
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from rig.backends.base import CameraError, CameraNotFoundError, ConfigurationRefusedError
 from rig.backends.oak.errors import map_depthai_error
 from rig.backends.oak.fsin import check_fsin_wiring, fsin_split_gpio, parse_board_revision
 from rig.backends.oak.planning import DepthaiCameraPlan
-
-if TYPE_CHECKING:
-    from rig.backends.oak.camera import DepthaiCameraBackend
 
 
 def list_devices() -> list[str]:
@@ -21,6 +18,13 @@ def list_devices() -> list[str]:
     return [
         f"{info.getDeviceId()} ({info.state.name})" for info in dai.Device.getAllConnectedDevices()
     ]
+
+
+class DeviceUser(Protocol):
+    """What the device needs of a camera on one of its sockets (a DepthaiCameraBackend)."""
+
+    socket: str
+    plan: DepthaiCameraPlan | None  # None until the camera is configured
 
 
 class DepthaiDevice:
@@ -40,7 +44,7 @@ class DepthaiDevice:
         self.board_revision: int | None = None
         self._device: Any = None
         self._pipeline: Any = None
-        self._users: list[DepthaiCameraBackend] = []
+        self._users: list[DeviceUser] = []
         self._stopped: set[int] = set()
 
     @property
@@ -55,7 +59,7 @@ class DepthaiDevice:
         """True while the pipeline runs."""
         return self._pipeline is not None and self._pipeline.isRunning()
 
-    def attach(self, backend: DepthaiCameraBackend) -> Any:
+    def attach(self, backend: DeviceUser) -> Any:
         """Open the device if needed, register a backend and return the dai.Device."""
         if self._device is None:
             self._open()
@@ -106,11 +110,11 @@ class DepthaiDevice:
         split = self.ffc4p_board_revision is not None
         check_fsin_wiring(plans, self.board_name, self.board_revision, split)
 
-    def plans(self, excluding: DepthaiCameraBackend) -> list[DepthaiCameraPlan]:
+    def plans(self, excluding: DeviceUser) -> list[DepthaiCameraPlan]:
         """Plans of the other configured backends on this device."""
         return [u.plan for u in self._users if u is not excluding and u.plan is not None]
 
-    def start(self, backend: DepthaiCameraBackend) -> None:
+    def start(self, backend: DeviceUser) -> None:
         """Start the pipeline (once) when every attached backend is configured."""
         if self.running:
             self._stopped.discard(id(backend))
@@ -130,13 +134,13 @@ class DepthaiDevice:
         except RuntimeError as error:
             raise map_depthai_error(error, "starting the pipeline") from error
 
-    def stop(self, backend: DepthaiCameraBackend) -> None:
+    def stop(self, backend: DeviceUser) -> None:
         """Stop the pipeline once every attached backend has asked to stop."""
         self._stopped.add(id(backend))
         if self.running and all(id(u) in self._stopped for u in self._users):
             self.pipeline.stop()
 
-    def detach(self, backend: DepthaiCameraBackend) -> None:
+    def detach(self, backend: DeviceUser) -> None:
         """Unregister a backend; close the device when none is left."""
         if backend in self._users:
             self._users.remove(backend)
