@@ -1,8 +1,14 @@
-"""Shared pytest set-up: tests marked ``hardware`` run only with ``--hardware``."""
+"""Shared pytest set-up: the rig's pytest plugin, and ``hardware`` tests only with ``--hardware``.
+
+Installed, the package registers ``rig.testing.plugin`` through its ``pytest11`` entry
+point; from a source tree (or with ``-p no:rig``) this conftest registers it instead.
+"""
 
 from __future__ import annotations
 
 import pytest
+
+import rig.testing.plugin
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -13,6 +19,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=False,
         help="run tests marked 'hardware' (need a real sync MCU or OAK cameras)",
     )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Register the rig plugin unless pytest already did (through the entry point)."""
+    if not config.pluginmanager.is_registered(rig.testing.plugin):
+        config.pluginmanager.register(rig.testing.plugin, "rig.testing.plugin")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -33,7 +33,7 @@ from rig.backends.sim.rig import SimRigConfig, truth_calibration
 from rig.backends.sim.scene import CharucoConfig, SceneConfig, build_scene
 from rig.backends.sim.trajectory import trajectory_from_config
 from rig.cli.calibrate import calibrate
-from tests.support import run_rig
+from rig.testing.cli import run_rig
 
 BOARD_CONFIG = CharucoConfig(dictionary="DICT_5X5_250", centre_m=(0.0, 0.0, 2.0))
 BOARD = BoardSpec(11, 8, 60.0, 45.0, "DICT_5X5_250")

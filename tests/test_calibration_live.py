@@ -8,7 +8,8 @@ import numpy as np
 
 from calibration.store import load_calibration
 from rig.backends.sim.rig import SimRigConfig
-from tests.support import REPO, rig_daemon, run_rig
+from rig.testing.cli import run_rig
+from rig.testing.sim_rig import SimRig
 from tests.test_calibration import (
     BOARD_ARGS,
     POSES,
@@ -44,30 +45,14 @@ def _poses_overrides(config: SimRigConfig) -> list[str]:
     ]
 
 
-def test_live_views_calibrate_the_rig_to_the_true_mapping(tmp_path) -> None:
+def test_live_views_calibrate_the_rig_to_the_true_mapping(sim_rig_factory) -> None:
     config = rig_config()
-    overrides = _poses_overrides(config)
-    common = [
-        "--config",
-        str(REPO / "configs/sim.toml"),
-        "--set",
-        f'rig.calibration="{tmp_path / "calibration.json"}"',
-        *BOARD_ARGS,
-        "--json",
-    ]
-    with rig_daemon(tmp_path, *overrides) as (socket, _, _):
-        rs = run_rig(
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "rs",
-            "--live",
-            str(len(POSES)),
-            "--socket",
-            str(socket),
-            *common,
-            timeout=300,
-        )
+    sim_rig: SimRig = sim_rig_factory(*_poses_overrides(config))
+    common = [*sim_rig.config_options, *BOARD_ARGS, "--json"]
+    rs = sim_rig.rig(
+        "calibrate", "intrinsics", "--camera", "rs", "--live", str(len(POSES)), *common,
+        timeout=300,
+    )  # fmt: skip
     assert rs.returncode == 0, rs.stdout + rs.stderr
     captured = rs.stderr.split("captured ", 1)[1].split(" views into ")
     assert int(captured[0]) == len(POSES)
@@ -86,24 +71,10 @@ def test_live_views_calibrate_the_rig_to_the_true_mapping(tmp_path) -> None:
     assert np.sqrt(np.mean(error**2)) < 0.3, np.sqrt(np.mean(error**2))
 
 
-def test_live_capture_without_a_still_board_gives_advice(tmp_path) -> None:
-    with rig_daemon(tmp_path) as (socket, _, _):  # hand-held motion: never still
-        result = run_rig(
-            "calibrate",
-            "intrinsics",
-            "--camera",
-            "rs",
-            "--live",
-            "5",
-            "--live-timeout-s",
-            "4",
-            "--socket",
-            str(socket),
-            "--config",
-            str(REPO / "configs/sim.toml"),
-            "--set",
-            f'rig.calibration="{tmp_path / "calibration.json"}"',
-            *BOARD_ARGS,
-            timeout=300,
-        )
+def test_live_capture_without_a_still_board_gives_advice(sim_rig: SimRig) -> None:
+    result = sim_rig.rig(  # hand-held motion: never still
+        "calibrate", "intrinsics", "--camera", "rs", "--live", "5", "--live-timeout-s", "4",
+        *sim_rig.config_options, *BOARD_ARGS,
+        timeout=300,
+    )  # fmt: skip
     assert result.returncode != 0 and "hold the board still" in result.stderr

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from tests.support import rig_sim_mcu, run_rig
+from rig.testing.cli import rig_sim_mcu, run_rig
 
 
 def test_help_is_fast_and_lists_commands() -> None:

@@ -1,70 +1,112 @@
 """The daemon end to end on the simulated rig, through the real CLI and real files.
 
 Raw frames carry the simulator's truth stamp (the trigger edge that exposed them, see
-rig.backends.sim.cameras.stamp_truth), so every recorded pair can be checked against the trigger
-it claims, and its anchor row against the one the true physics gives.
+rig.backends.sim.cameras.stamp_truth), so every recorded pair can be checked against the
+trigger it claims, and its anchor row against the one the simulator's physics gives: the
+output row whose rendered RS mid-exposure equals the GS mid-exposure, found through the
+simulator's own renderer timing and optics, not through the production row systems.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from calibration.model import CameraIntrinsics
-from calibration.registration import RsLensRows, centred_square_crop
+from calibration.geometry import output_crop, output_geometry
+from calibration.model import RigCalibration
+from calibration.timing_model import ReadoutDirection, sensor_row_to_output_row
 from rig.backends.sim.cameras import read_truth_stamp
-from tests.support import REPO, rig_daemon, run_rig, session_dir_of
+from rig.backends.sim.optics import Intrinsics, project
+from rig.backends.sim.render import rs_row_exposure_start_us
+from rig.testing.cli import run_rig, session_dir_of
+from rig.testing.plugin import RECORDED_OVERRIDES
+from rig.testing.sim_rig import SIM_CONFIG, SimRig
 
-STAMPS = ["sim.rs.stamp_truth=true", "sim.gs.stamp_truth=true", "capture.raw=true"]
+STAMPS = ("sim.rs.stamp_truth=true", "sim.gs.stamp_truth=true", "capture.raw=true")
+ANCHOR_TOLERANCE_ROWS = 0.01  # the truth uses the achieved trigger edges: no rounding left
+OUTPUT_ROW_GRID = 40_001  # samples of the output-row -> raw-row curve per frame height
 
 
-def _pairs(session_dir: str) -> list[dict]:
-    result = run_rig("session", "pairs", session_dir, "--json")
+def _pairs(session_dir: Path) -> list[dict]:
+    result = run_rig("session", "pairs", str(session_dir), "--json")
     assert result.returncode == 0, result.stderr
     return [json.loads(line) for line in result.stdout.splitlines()]
 
 
 def _truth(*overrides: str) -> dict:
     sets = [item for o in overrides for item in ("--set", o)]
-    result = run_rig("sim", "truth", "--config", str(REPO / "configs/sim.toml"), *sets, "--json")
+    result = run_rig("sim", "truth", "--config", str(SIM_CONFIG), *sets, "--json")
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout)
 
 
-def _true_output_row(truth: dict, record: dict) -> float:
-    """The output row whose RS mid-exposure equals the GS mid-exposure, from the truth."""
+def _stamps(session_dir: Path, record: dict) -> tuple[tuple[float, int, int], ...]:
+    """The truth stamps (edge time us, frame index, slot) of a pair's raw RS and GS frames."""
+    rs = oiio.ImageBuf(str(session_dir / record["raw_rs_path"])).get_pixels(oiio.UINT8)
+    gs = oiio.ImageBuf(str(session_dir / record["raw_gs_path"])).get_pixels(oiio.UINT8)
+    return read_truth_stamp(rs), read_truth_stamp(gs[..., 0])
+
+
+def _true_output_row(truth: dict, record: dict, t_rs_us: float, t_gs_us: float) -> float:
+    """The output row whose rendered RS mid-exposure equals the GS mid-exposure.
+
+    Physics of the simulator only: the renderer's per-row exposure starts for the true
+    line time, latency and readout direction; the GS exposure window the simulated GS
+    camera renders; and the output rows taken through the simulator's optics (the dataset
+    image is the centred square of the undistorted RS view, on the principal column).
+    """
     rs, gs = truth["rs"], truth["gs"]
-    m_gs = record["gs_trigger_time_us"] + gs["trigger_latency_us"] + record["gs_exposure_us"] / 2
-    m_rs0 = record["rs_trigger_time_us"] + rs["trigger_latency_us"] + record["rs_exposure_us"] / 2
-    k = (m_gs - m_rs0) / rs["line_time_us"]  # sensor row (top-down readout: raw image row)
-    intr = CameraIntrinsics(
-        **{
-            key: rs["intrinsics"][key]
-            for key in ("width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px")
-        },
-        dist=tuple(rs["intrinsics"]["dist"]),
+    intr = Intrinsics.from_dict(rs["intrinsics"])
+    starts_us = rs_row_exposure_start_us(
+        intr.height_px,
+        t_rs_us + rs["trigger_latency_us"],
+        rs["line_time_us"],
+        rs["readout_direction"],
     )
-    undistorted = RsLensRows(intr).to_undistorted_row(k)
-    crop = centred_square_crop(intr.width_px, intr.height_px, record["height"])
-    return float(crop.rs_to_output(np.array([[intr.cx_px, undistorted]]))[0, 1])
+    mid_rs_us = starts_us + record["rs_exposure_us"] / 2
+    mid_gs_us = t_gs_us + gs["trigger_latency_us"] + record["gs_exposure_us"] / 2
+    slope, intercept = np.polyfit(mid_rs_us - mid_gs_us, np.arange(intr.height_px), 1)
+    raw_row = intercept  # the raw image row exposed at the GS mid-exposure
+    side = min(intr.width_px, intr.height_px)
+    out_rows = np.linspace(-1.0, record["height"], OUTPUT_ROW_GRID)
+    undistorted = (intr.height_px - side) / 2 + (out_rows + 0.5) * side / record["height"] - 0.5
+    rays = np.stack(
+        [np.zeros_like(out_rows), (undistorted - intr.cy_px) / intr.fy_px, np.ones_like(out_rows)],
+        axis=-1,
+    )
+    raw_rows = project(intr.K, intr.dist_coeffs, rays)[:, 1]
+    return float(np.interp(raw_row, raw_rows, out_rows))
+
+
+def _anchor_errors_rows(
+    session_dir: Path,
+    records: list[dict],
+    truth: dict,
+    claimed_row: Callable[[dict], float] = lambda record: record["anchor_row_output"],
+) -> np.ndarray:
+    """Claimed minus true output anchor row of every pair (rows), truth from the stamps."""
+    errors = []
+    for record in records:
+        (t_rs_us, _, _), (t_gs_us, _, _) = _stamps(session_dir, record)
+        errors.append(claimed_row(record) - _true_output_row(truth, record, t_rs_us, t_gs_us))
+    return np.array(errors)
 
 
 def _check_against_stamps(session_dir: Path, records: list[dict]) -> None:
     """Every pair's raw frames were exposed by exactly the triggers its record names."""
     for record in records:
-        rs = oiio.ImageBuf(str(session_dir / record["raw_rs_path"])).get_pixels(oiio.UINT8)
-        gs = oiio.ImageBuf(str(session_dir / record["raw_gs_path"])).get_pixels(oiio.UINT8)
-        rs_time, rs_frame, _ = read_truth_stamp(rs)
-        gs_time, gs_frame, gs_slot = read_truth_stamp(gs[..., 0])
+        (rs_time, rs_frame, _), (gs_time, gs_frame, gs_slot) = _stamps(session_dir, record)
         assert rs_time == pytest.approx(record["rs_trigger_time_us"], abs=1e-3), record
         assert gs_time == pytest.approx(record["gs_trigger_time_us"], abs=1e-3), record
         assert gs_frame == rs_frame and gs_slot == record["anchor_slot"], record
@@ -78,34 +120,20 @@ def _events(session_dir: Path) -> list[dict]:
     return [{"kind": kind, **json.loads(detail)} for kind, detail in rows]
 
 
-def test_session_records_pairs_that_match_the_truth(tmp_path) -> None:
-    with rig_daemon(tmp_path, *STAMPS) as (socket, _, _):
-        status = json.loads(run_rig("status", "--socket", str(socket), "--json").stdout)
-        assert status["backend"] == "sim" and status["session"] is None
-        result = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "kitchen",
-            "--tag",
-            "motion=handheld",
-            "--anchors",
-            "0,0.25,0.5",
-            "--pairs",
-            "45",
-            "--wait",
-            "--socket",
-            str(socket),
-            timeout=120,
-        )
-    assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = session_dir_of(result)
-    records = _pairs(str(session_dir))
+@pytest.mark.sim_rig(*STAMPS)
+def test_session_records_pairs_that_match_the_truth(sim_rig: SimRig) -> None:
+    status = json.loads(sim_rig.rig("status", "--json").stdout)
+    assert status["backend"] == "sim" and status["session"] is None
+    session_dir = sim_rig.record(
+        "--scene", "kitchen", "--tag", "motion=handheld", "--anchors", "0,0.25,0.5",
+        "--pairs", "45",
+    )  # fmt: skip
+    records = _pairs(session_dir)
     assert len(records) >= 45
     assert {r["anchor_fraction"] for r in records} == {0.0, 0.25, 0.5}
-    truth = _truth(*STAMPS)
+    errors = _anchor_errors_rows(session_dir, records, _truth(*STAMPS))
+    assert np.max(np.abs(errors)) < ANCHOR_TOLERANCE_ROWS, errors
     for record in records:
-        assert abs(record["anchor_row_output"] - _true_output_row(truth, record)) < 0.5
         expected_row = record["anchor_fraction"] * (record["height"] - 1)
         assert abs(record["anchor_row_output"] - expected_row) < 0.1  # commanded = achieved
     _check_against_stamps(session_dir, records)
@@ -115,7 +143,49 @@ def test_session_records_pairs_that_match_the_truth(tmp_path) -> None:
     assert session["tags"] == {"motion": "handheld"} and session["stop"]["ended_normally"]
 
 
-def test_faults_leave_every_trigger_accounted_for(tmp_path) -> None:
+def test_anchor_check_catches_a_calibration_with_the_wrong_rs_latency(sim_rig_factory) -> None:
+    # The rig's RS latency is 60 us; the calibration in force says 100 us (one line time).
+    sim_rig = sim_rig_factory(*STAMPS, calibration_overrides=("sim.rs.trigger_latency_us=100.0",))
+    session_dir = sim_rig.record("--scene", "latency", "--anchors", "0,0.25,0.5", "--pairs", "6")
+    records = _pairs(session_dir)
+    errors = _anchor_errors_rows(session_dir, records, _truth(*STAMPS))
+    # 40 us late on a 40 us line time: one raw row, 0.75 output rows (400 rows -> 300)
+    assert np.all(np.abs(errors) > 50 * ANCHOR_TOLERANCE_ROWS), errors
+
+
+def _without_lens_rows(session_dir: Path) -> Callable[[dict], float]:
+    """Each record's anchor row as a geometry without lens rows would state it."""
+    session = json.loads((session_dir / "session.json").read_text())
+    calibration_path = session_dir.parent / "calibration-of-the-session.json"
+    calibration_path.write_text(json.dumps(session["calibration"]))
+    calibration = RigCalibration.load(calibration_path)
+    output_size = session["rig_config"]["capture"]["output_size"]
+    geometry = output_geometry(
+        calibration, output_crop(calibration, output_size), ReadoutDirection.TOP_DOWN
+    )
+    without_lens = dataclasses.replace(geometry, lens=None)
+    return lambda record: sensor_row_to_output_row(record["anchor_row_sensor"], without_lens)
+
+
+def test_anchor_check_catches_a_geometry_without_lens_rows(recorded_session: Path) -> None:
+    records = _pairs(recorded_session)
+    truth = _truth(*RECORDED_OVERRIDES)
+    assert np.max(np.abs(_anchor_errors_rows(recorded_session, records, truth))) < (
+        ANCHOR_TOLERANCE_ROWS
+    )
+    errors = _anchor_errors_rows(
+        recorded_session, records, truth, _without_lens_rows(recorded_session)
+    )
+    by_anchor = {
+        fraction: np.abs(errors[[r["anchor_fraction"] == fraction for r in records]])
+        for fraction in (0.0, 0.25, 0.5)
+    }
+    # barrel distortion bends the rows most at the top of the view, not at its centre
+    assert np.all(by_anchor[0.0] > 1.0) and np.all(by_anchor[0.25] > 10 * ANCHOR_TOLERANCE_ROWS)
+    assert np.all(by_anchor[0.5] < ANCHOR_TOLERANCE_ROWS)
+
+
+def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
     faults = [
         *STAMPS,
         "sim.mcu.corrupt_rate=0.01",
@@ -125,22 +195,8 @@ def test_faults_leave_every_trigger_accounted_for(tmp_path) -> None:
         "sim.gs.faults.drop_rate=0.1",
         "sim.gs.faults.seed=4",
     ]
-    with rig_daemon(tmp_path, *faults) as (socket, _, _):
-        result = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "faults",
-            "--duration",
-            "6",
-            "--wait",
-            "--socket",
-            str(socket),
-            timeout=120,
-        )
-    assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = session_dir_of(result)
-    records = _pairs(str(session_dir))
+    session_dir = sim_rig_factory(*faults).record("--scene", "faults", "--duration", "6")
+    records = _pairs(session_dir)
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
     assert "pause" in kinds and "resume" in kinds, kinds  # the MCU reset paused the session
@@ -157,25 +213,44 @@ def test_faults_leave_every_trigger_accounted_for(tmp_path) -> None:
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
 
 
-def test_kill_9_mid_session_leaves_a_verifiable_session(tmp_path) -> None:
+def test_kill_9_mid_session_leaves_a_verifiable_session(sim_rig_factory) -> None:
     rng = random.Random(7)
-    for attempt in range(3):
-        run_dir = tmp_path / f"run{attempt}"
-        run_dir.mkdir()
-        with rig_daemon(run_dir) as (socket, data_root, proc):
-            started = run_rig(
-                "session", "start", "--scene", "crash", "--duration", "60", "--socket", str(socket)
-            )
-            assert started.returncode == 0, started.stderr
-            time.sleep(rng.uniform(0.5, 2.5))
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
+    for _ in range(3):
+        sim_rig = sim_rig_factory()
+        started = sim_rig.rig("session", "start", "--scene", "crash", "--duration", "60")
+        assert started.returncode == 0, started.stderr
+        time.sleep(rng.uniform(0.5, 2.5))
+        os.kill(sim_rig.process.pid, signal.SIGKILL)
+        sim_rig.process.wait()
         session_dir = session_dir_of(started)
         verify = run_rig("session", "verify", str(session_dir))
         assert verify.returncode == 0, verify.stdout
         assert "no stop record" in verify.stdout  # reported, but the pairs are intact
-        listed = run_rig("session", "list", "--data-root", str(data_root))
+        listed = run_rig("session", "list", "--data-root", str(sim_rig.data_root))
         assert "crashed" in listed.stdout
+
+
+def test_sigterm_mid_session_ends_it_cleanly(sim_rig: SimRig) -> None:
+    started = sim_rig.rig("session", "start", "--scene", "term", "--duration", "60")
+    assert started.returncode == 0, started.stderr
+    time.sleep(2.0)
+    sim_rig.process.send_signal(signal.SIGTERM)
+    sim_rig.process.wait(timeout=60)
+    # The exit status is not checked: after a session the interpreter sometimes aborts at
+    # exit ("terminate called without an active exception", a native thread), after this line.
+    assert "rig daemon: stopped" in sim_rig.log()
+    session_dir = session_dir_of(started)
+    stop = json.loads((session_dir / "session.json").read_text())["stop"]
+    assert stop is not None and stop["end_reason"] == "daemon shut down", stop
+    records = _pairs(session_dir)
+    assert stop["pairs_recorded"] == len(records) > 10  # 30 fps for 2 s, less the arming
+    stop_events = [e for e in _events(session_dir) if e["kind"] == "stop"]
+    assert len(stop_events) == 1 and stop_events[0]["end_reason"] == "daemon shut down"
+    verify = run_rig("session", "verify", str(session_dir))
+    assert verify.returncode == 0 and "no stop record" not in verify.stdout, verify.stdout
+    listed = run_rig("session", "list", "--data-root", str(sim_rig.data_root))
+    assert listed.returncode == 0, listed.stderr
+    assert "daemon shut down" in listed.stdout and "crashed" not in listed.stdout, listed.stdout
 
 
 def _mount_tmpfs(path: Path, size: str) -> bool:
@@ -186,81 +261,48 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
     return result.returncode == 0
 
 
-def test_full_disk_stops_cleanly(tmp_path) -> None:
-    small = tmp_path / "sessions"
+def test_full_disk_stops_cleanly(sim_rig_factory, tmp_path) -> None:
+    small = tmp_path / "sim_rig0" / "sessions"  # the first daemon's data root
     if os.geteuid() != 0 or not _mount_tmpfs(small, "3M"):
         pytest.skip("needs root to mount a small tmpfs for a real ENOSPC")
     try:
-        with rig_daemon(tmp_path) as (socket, _, _):
-            result = run_rig(
-                "session",
-                "start",
-                "--scene",
-                "full",
-                "--pairs",
-                "100000",
-                "--wait",
-                "--socket",
-                str(socket),
-                timeout=120,
-            )
-            status = json.loads(run_rig("status", "--socket", str(socket), "--json").stdout)
+        sim_rig = sim_rig_factory()
+        assert sim_rig.data_root == small
+        result = sim_rig.rig(
+            "session", "start", "--scene", "full", "--pairs", "100000", "--wait", timeout=120
+        )
+        status = json.loads(sim_rig.rig("status", "--json").stdout)
         assert result.returncode == 1, result.stdout + result.stderr
         assert "disk full" in result.stdout
         assert status["session"] is None  # the daemon is idle again, not wedged
         session_dir = session_dir_of(result)
-        records = _pairs(str(session_dir))
+        records = _pairs(session_dir)
         assert len(records) > 3
         assert run_rig("session", "verify", str(session_dir)).returncode == 0
     finally:
         subprocess.run(["umount", "-l", str(small)], capture_output=True)
 
 
-def test_bad_requests_are_refused_and_change_nothing(tmp_path) -> None:
-    with rig_daemon(tmp_path) as (socket, data_root, _):
-        bad_name = run_rig(
-            "session", "start", "--scene", "../etc", "--pairs", "5", "--socket", str(socket)
-        )
-        assert bad_name.returncode != 0 and "bad scene name '../etc'" in bad_name.stderr
-        infeasible = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "x",
-            "--pairs",
-            "5",
-            "--anchors",
-            "0,0.1",
-            "--mode",
-            "per_frame",
-            "--socket",
-            str(socket),
-        )
-        assert infeasible.returncode != 0 and "GS" in infeasible.stderr
-        out_of_range = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "x",
-            "--pairs",
-            "5",
-            "--anchors",
-            "1.5",
-            "--socket",
-            str(socket),
-        )
-        assert out_of_range.returncode != 0 and "1.5" in out_of_range.stderr
-        assert not data_root.exists() or not any(data_root.iterdir())
-        first = run_rig(
-            "session", "start", "--scene", "one", "--duration", "30", "--socket", str(socket)
-        )
-        assert first.returncode == 0
-        second = run_rig(
-            "session", "start", "--scene", "two", "--pairs", "5", "--socket", str(socket)
-        )
-        assert second.returncode != 0 and "is recording; stop it first" in second.stderr
-        stopped = run_rig("session", "stop", "--socket", str(socket))
-        assert stopped.returncode == 0
+def test_bad_requests_are_refused_and_change_nothing(sim_rig: SimRig) -> None:
+    bad_name = sim_rig.rig("session", "start", "--scene", "../etc", "--pairs", "5")
+    assert bad_name.returncode != 0 and "bad scene name '../etc'" in bad_name.stderr
+    infeasible = sim_rig.rig(
+        "session", "start", "--scene", "x", "--pairs", "5", "--anchors", "0,0.1",
+        "--mode", "per_frame",
+    )  # fmt: skip
+    assert infeasible.returncode != 0 and "GS" in infeasible.stderr
+    out_of_range = sim_rig.rig(
+        "session", "start", "--scene", "x", "--pairs", "5", "--anchors", "1.5"
+    )
+    assert out_of_range.returncode != 0 and "1.5" in out_of_range.stderr
+    data_root = sim_rig.data_root
+    assert not data_root.exists() or not any(data_root.iterdir())
+    first = sim_rig.rig("session", "start", "--scene", "one", "--duration", "30")
+    assert first.returncode == 0
+    second = sim_rig.rig("session", "start", "--scene", "two", "--pairs", "5")
+    assert second.returncode != 0 and "is recording; stop it first" in second.stderr
+    stopped = sim_rig.rig("session", "stop")
+    assert stopped.returncode == 0
 
 
 def test_daemon_refuses_a_calibration_for_other_cameras(tmp_path) -> None:
@@ -279,7 +321,7 @@ def test_daemon_refuses_a_calibration_for_other_cameras(tmp_path) -> None:
     result = run_rig(
         "daemon",
         "--config",
-        str(REPO / "configs/sim.toml"),
+        str(SIM_CONFIG),
         "--set",
         f'rig.calibration="{calibration}"',
         "--socket",
@@ -295,29 +337,17 @@ def test_clients_without_a_daemon_say_how_to_start_one(tmp_path) -> None:
     assert result.returncode != 0 and "start one with `rig daemon --config FILE`" in result.stderr
 
 
-def test_camera_disconnect_pauses_and_resumes(tmp_path) -> None:
-    lost = ["sim.gs.faults.disconnect_after_frames=40", "sim.gs.faults.reconnect_after_s=1.0"]
-    with rig_daemon(tmp_path, *lost) as (socket, _, _):
-        result = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "unplug",
-            "--duration",
-            "5",
-            "--wait",
-            "--socket",
-            str(socket),
-            timeout=120,
-        )
-    assert result.returncode == 0, result.stdout + result.stderr
-    session_dir = session_dir_of(result)
+@pytest.mark.sim_rig(
+    "sim.gs.faults.disconnect_after_frames=40", "sim.gs.faults.reconnect_after_s=1.0"
+)
+def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
+    session_dir = sim_rig.record("--scene", "unplug", "--duration", "5")
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
     assert kinds.index("pause") < kinds.index("resume"), kinds
     pause = next(e for e in events if e["kind"] == "pause")
     assert "gs camera lost" in pause["reason"]
-    records = _pairs(str(session_dir))
+    records = _pairs(session_dir)
     resumed_at = [e for e in events if e["kind"] == "schedule_started"][1]
     assert len(records) > 40 and resumed_at  # pairs on both sides of the outage
     segments = [e for e in events if e["kind"] == "segment_end"]
@@ -326,25 +356,15 @@ def test_camera_disconnect_pauses_and_resumes(tmp_path) -> None:
     assert sum(s["slot_results"] for s in segments) == len(records) + drops
 
 
-def test_camera_that_never_comes_back_ends_the_session(tmp_path) -> None:
-    lost = ["sim.rs.faults.disconnect_after_frames=20", "capture.device_timeout_s=1.5"]
-    with rig_daemon(tmp_path, *lost) as (socket, _, _):
-        result = run_rig(
-            "session",
-            "start",
-            "--scene",
-            "gone",
-            "--duration",
-            "30",
-            "--wait",
-            "--socket",
-            str(socket),
-            timeout=120,
-        )
+@pytest.mark.sim_rig("sim.rs.faults.disconnect_after_frames=20", "capture.device_timeout_s=1.5")
+def test_camera_that_never_comes_back_ends_the_session(sim_rig: SimRig) -> None:
+    result = sim_rig.rig(
+        "session", "start", "--scene", "gone", "--duration", "30", "--wait", timeout=120
+    )
     assert result.returncode == 1, result.stdout + result.stderr
     assert "device lost: rs camera lost" in result.stdout
     session_dir = session_dir_of(result)
-    assert len(_pairs(str(session_dir))) > 5
+    assert len(_pairs(session_dir)) > 5
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
 
 
@@ -364,7 +384,7 @@ def test_real_rig_config_without_hardware_fails_clearly(tmp_path) -> None:
     result = run_rig(
         "daemon",
         "--config",
-        str(REPO / "configs/oak.toml"),
+        str(SIM_CONFIG.parent / "oak.toml"),
         "--set",
         f'rig.calibration="{calibration}"',
         "--set",

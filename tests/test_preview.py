@@ -6,11 +6,9 @@ few seconds and read the recording back with the `rerun` CLI (`rrd verify`, `rrd
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -19,10 +17,10 @@ import pytest
 
 from rig.preview import metrics as preview_metrics
 from rig.preview import paths
-from tests.support import REPO, rig_daemon, run_rig
+from rig.testing.cli import RIG, rig_env
+from rig.testing.sim_rig import SimRig
 
 RERUN = str(Path(sys.executable).parent / "rerun")
-CONFIG = REPO / "configs" / "sim.toml"
 STILL_WITH_BOARD = ("sim.trajectory.kind=static", "sim.scene.charuco.squares=[11,8]")
 CHUNK_LINE = re.compile(r"^Chunk\(\w+\) with (\d+) rows .* - (/\S+) - data columns: \[(.*)\]$")
 
@@ -102,12 +100,11 @@ def test_trigger_jitter_is_the_spread_of_the_period() -> None:
 
 
 def test_preview_without_a_display_says_what_to_do() -> None:
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env = {k: v for k, v in rig_env().items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     result = subprocess.run(
-        [sys.executable, "-m", "rig.cli", "preview", "--socket", "/nonexistent.sock"],
+        [*RIG, "preview", "--socket", "/nonexistent.sock"],
         capture_output=True,
         text=True,
-        cwd=REPO,
         env=env,
         timeout=30,
     )
@@ -138,31 +135,27 @@ def _last_metrics(stdout: str) -> dict[str, float]:
     return {name: float(value) for name, value in re.findall(r"(\w+) (-?[\d.]+)", lines[-1])}
 
 
-def _record_alignment(socket_path: Path, rrd: Path, seconds: float = 3.5):
-    result = run_rig(
-        "preview", "--socket", str(socket_path), "--save", str(rrd),
-        "--duration", str(seconds), "--align",
-    )  # fmt: skip
+def _record_alignment(sim_rig: SimRig, rrd: Path, seconds: float = 3.5):
+    result = sim_rig.rig("preview", "--save", str(rrd), "--duration", str(seconds), "--align")
     assert result.returncode == 0, result.stderr
     summary = re.search(r"preview: (\d+) images, (\d+) scalars", result.stdout)
     assert summary, result.stdout
     return result.stdout, int(summary.group(1)), int(summary.group(2))
 
 
-def test_headless_alignment_recording_has_every_view_and_metric(tmp_path: Path) -> None:
-    with rig_daemon(tmp_path, *STILL_WITH_BOARD) as (socket_path, data_root, _):
-        stdout, images, scalars = _record_alignment(socket_path, tmp_path / "align.rrd")
-        # during a session, without --align: the session's pairs, nothing armed by preview
-        session = subprocess.Popen(
-            [sys.executable, "-m", "rig.cli", "session", "start", "--socket", str(socket_path),
-             "--scene", "preview", "--duration", "2.5", "--wait"],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        during = run_rig(
-            "preview", "--socket", str(socket_path), "--save", str(tmp_path / "session.rrd"),
-            "--duration", "2",
-        )  # fmt: skip
-        session_out, session_err = session.communicate(timeout=30)
+@pytest.mark.sim_rig(*STILL_WITH_BOARD)
+def test_headless_alignment_recording_has_every_view_and_metric(
+    sim_rig: SimRig, tmp_path: Path
+) -> None:
+    stdout, images, scalars = _record_alignment(sim_rig, tmp_path / "align.rrd")
+    # during a session, without --align: the session's pairs, nothing armed by preview
+    session = subprocess.Popen(
+        [*RIG, "session", "start", "--socket", str(sim_rig.socket_path),
+         "--scene", "preview", "--duration", "2.5", "--wait"],
+        env=rig_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    during = sim_rig.rig("preview", "--save", str(tmp_path / "session.rrd"), "--duration", "2")
+    session_out, session_err = session.communicate(timeout=30)
     assert session.returncode == 0, session_err
     assert "session: " in session_out
     assert during.returncode == 0, during.stderr
@@ -189,44 +182,27 @@ def test_headless_alignment_recording_has_every_view_and_metric(tmp_path: Path) 
 
     session_rows = _rows_per_entity(tmp_path / "session.rrd")
     assert session_rows[(paths.RS_IMAGE, "EncodedImage")] >= 3
-    assert len([d for d in data_root.iterdir() if d.is_dir()]) == 1  # aligning records nothing
+    sessions = [d for d in sim_rig.data_root.iterdir() if d.is_dir()]
+    assert len(sessions) == 1  # aligning records nothing
 
 
-def test_alignment_metrics_respond_to_a_baseline(tmp_path: Path) -> None:
+@pytest.mark.sim_rig(*STILL_WITH_BOARD, "sim.gs.beam_splitter.baseline_m=[0.02,0,0]")
+def test_alignment_metrics_respond_to_a_baseline(sim_rig: SimRig, tmp_path: Path) -> None:
     """A 2 cm baseline between the optical centres: parallax between board and wall."""
-    baseline = "sim.gs.beam_splitter.baseline_m=[0.02,0,0]"
-    with rig_daemon(tmp_path, *STILL_WITH_BOARD, baseline) as (socket_path, _, _):
-        stdout, _, _ = _record_alignment(socket_path, tmp_path / "baseline.rrd", seconds=2.5)
+    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "baseline.rrd", seconds=2.5)
     metrics = _last_metrics(stdout)
     assert metrics["parallax"] > 2.0
     assert metrics["board"] > 4.0 and metrics["residual"] > 1.0
 
 
-@contextmanager
-def _daemon_calibrated_nominal(tmp_path: Path, *overrides: str):
-    """`rig daemon` with ``overrides``, but the calibration of the nominal simulated rig."""
-    calibration, socket_path = tmp_path / "nominal.json", tmp_path / "rig.sock"
-    made = run_rig("sim", "calibration", "--config", str(CONFIG), "--out", str(calibration))
-    assert made.returncode == 0, made.stderr
-    sets = [*overrides, f'rig.data_root="{tmp_path}"', f'rig.calibration="{calibration}"']
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "rig.cli", "daemon", "--config", str(CONFIG),
-         "--socket", str(socket_path), *(arg for item in sets for arg in ("--set", item))],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert any(line.startswith("socket: ") for line in daemon.stdout), daemon.stderr.read()
-        yield socket_path
-    finally:
-        daemon.terminate()
-        daemon.wait(timeout=30)
-
-
-def test_alignment_metrics_respond_to_a_rotation_since_calibration(tmp_path: Path) -> None:
-    """The GS rolled by 0.9 degrees after calibration: residual, but hardly any parallax."""
-    rotation = "sim.gs.beam_splitter.rotation_deg=[0.3,-0.4,1.5]"
-    with _daemon_calibrated_nominal(tmp_path, *STILL_WITH_BOARD, rotation) as socket_path:
-        stdout, _, _ = _record_alignment(socket_path, tmp_path / "rotation.rrd", seconds=2.5)
+@pytest.mark.sim_rig(
+    *STILL_WITH_BOARD, "sim.gs.beam_splitter.rotation_deg=[0.3,-0.4,1.5]", calibration_overrides=()
+)
+def test_alignment_metrics_respond_to_a_rotation_since_calibration(
+    sim_rig: SimRig, tmp_path: Path
+) -> None:
+    """The GS rolled by 0.9 degrees after calibration (of the nominal rig): hardly any parallax."""
+    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "rotation.rrd", seconds=2.5)
     metrics = _last_metrics(stdout)
     assert metrics["residual"] > 1.0 and metrics["board"] > 0.8
     assert metrics["parallax"] < 0.6

@@ -9,7 +9,8 @@ import numpy as np
 import OpenImageIO as oiio
 
 from calibration.model import RigCalibration
-from tests.support import REPO, run_rig
+from rig.testing.cli import run_rig
+from rig.testing.sim_rig import SIM_CONFIG
 
 PAN = [  # a steady pan starting at the first trigger: per-row displacement is linear
     "--set",
@@ -26,7 +27,7 @@ def test_truth_json_reflects_overrides() -> None:
         "sim",
         "truth",
         "--config",
-        str(REPO / "configs/sim.toml"),
+        str(SIM_CONFIG),
         "--set",
         "sim.rs.line_time_us=18.7",
         "--set",

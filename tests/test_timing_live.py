@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from calibration.model import RigCalibration
-from tests.support import REPO, rig_daemon, run_rig
+from rig.testing.sim_rig import SimRig
 
 PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
     "sim.trajectory.kind=static",
@@ -19,26 +21,15 @@ TRUTH = [
 ]
 
 
-def _calibrate(tmp_path, socket) -> object:
-    return run_rig(
-        "calibrate",
-        "timing",
-        "--live",
-        "--json",
-        "--socket",
-        str(socket),
-        "--config",
-        str(REPO / "configs/sim.toml"),
-        "--set",
-        f'rig.calibration="{tmp_path / "calibration.json"}"',
-        timeout=300,
-    )
+def _calibrate(sim_rig: SimRig) -> object:
+    options = sim_rig.config_options
+    return sim_rig.rig("calibrate", "timing", "--live", "--json", *options, timeout=300)
 
 
-def test_timing_recovers_values_the_calibration_did_not_have(tmp_path) -> None:
+def test_timing_recovers_values_the_calibration_did_not_have(sim_rig_factory) -> None:
     # The calibration in force has the default timing (40 us, 60 us, 25 us); the rig has other.
-    with rig_daemon(tmp_path, *PANEL, *TRUTH, calibration_overrides=tuple(PANEL)) as (sock, _, _):
-        result = _calibrate(tmp_path, sock)
+    sim_rig = sim_rig_factory(*PANEL, *TRUTH, calibration_overrides=tuple(PANEL))
+    result = _calibrate(sim_rig)
     assert result.returncode == 0, result.stdout + result.stderr
     fit = json.loads(result.stdout)
     assert abs(fit["line_time_us"] - 37.3) / 37.3 < 0.002
@@ -49,14 +40,14 @@ def test_timing_recovers_values_the_calibration_did_not_have(tmp_path) -> None:
     saved = RigCalibration.load(fit["path"])
     assert saved.timing.line_time_us == fit["line_time_us"]
     assert saved.homography_gs_to_rs  # the rest of the calibration carried over
-    report = tmp_path / "reports" / fit["calibration_id"]
+    report = sim_rig.calibration_path.parent / "reports" / fit["calibration_id"]
     assert (report / "rs_fit.png").stat().st_size > 0 and (report / "gs_trapezoid.png").exists()
 
 
-def test_led_never_seen_writes_no_calibration(tmp_path) -> None:
-    hidden = ["sim.trajectory.kind=static", "sim.scene.led.centre_m=[0.0, 0.0, -5.0]"]
-    with rig_daemon(tmp_path, *hidden) as (sock, _, _):
-        result = _calibrate(tmp_path, sock)
+@pytest.mark.sim_rig("sim.trajectory.kind=static", "sim.scene.led.centre_m=[0.0, 0.0, -5.0]")
+def test_led_never_seen_writes_no_calibration(sim_rig) -> None:
+    result = _calibrate(sim_rig)
     assert result.returncode != 0
     assert "LED" in result.stderr and "in view" in result.stderr
-    assert sorted(p.name for p in tmp_path.glob("*.json")) == ["calibration.json"]
+    store = sim_rig.calibration_path.parent
+    assert sorted(p.name for p in store.glob("*.json")) == ["calibration.json"]
