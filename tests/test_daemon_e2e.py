@@ -153,10 +153,10 @@ def test_anchor_check_catches_a_calibration_with_the_wrong_rs_latency(sim_rig_fa
     assert np.all(np.abs(errors) > 50 * ANCHOR_TOLERANCE_ROWS), errors
 
 
-def _without_lens_rows(session_dir: Path) -> Callable[[dict], float]:
+def _without_lens_rows(session_dir: Path, scratch: Path) -> Callable[[dict], float]:
     """Each record's anchor row as a geometry without lens rows would state it."""
     session = json.loads((session_dir / "session.json").read_text())
-    calibration_path = session_dir.parent / "calibration-of-the-session.json"
+    calibration_path = scratch / "calibration-of-the-session.json"
     calibration_path.write_text(json.dumps(session["calibration"]))
     calibration = RigCalibration.load(calibration_path)
     output_size = session["rig_config"]["capture"]["output_size"]
@@ -167,14 +167,16 @@ def _without_lens_rows(session_dir: Path) -> Callable[[dict], float]:
     return lambda record: sensor_row_to_output_row(record["anchor_row_sensor"], without_lens)
 
 
-def test_anchor_check_catches_a_geometry_without_lens_rows(recorded_session: Path) -> None:
+def test_anchor_check_catches_a_geometry_without_lens_rows(
+    recorded_session: Path, tmp_path: Path
+) -> None:
     records = _pairs(recorded_session)
     truth = _truth(*RECORDED_OVERRIDES)
     assert np.max(np.abs(_anchor_errors_rows(recorded_session, records, truth))) < (
         ANCHOR_TOLERANCE_ROWS
     )
     errors = _anchor_errors_rows(
-        recorded_session, records, truth, _without_lens_rows(recorded_session)
+        recorded_session, records, truth, _without_lens_rows(recorded_session, tmp_path)
     )
     by_anchor = {
         fraction: np.abs(errors[[r["anchor_fraction"] == fraction for r in records]])
