@@ -34,8 +34,9 @@ def test_pyproject_declares_the_plugin_entry_point(pytestconfig: pytest.Config) 
     assert pytestconfig.pluginmanager.is_registered(rig.testing.plugin)
 
 
-def test_the_plugin_is_registered_once(pytestconfig: pytest.Config) -> None:
+def test_the_plugin_is_registered_once(pytestconfig: pytest.Config, sim_rig_factory) -> None:
     """Run by the test below in a fresh pytest: prints the name pytest registered it under."""
+    assert callable(sim_rig_factory)  # its fixtures are there (none started: no daemon)
     manager = pytestconfig.pluginmanager
     names = [name for name, plugin in manager.list_name_plugin() if plugin is rig.testing.plugin]
     print(f"rig plugin registered as {names}")
