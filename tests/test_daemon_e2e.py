@@ -76,8 +76,8 @@ def _true_output_row(truth: dict, record: dict, t_rs_us: float, t_gs_us: float) 
     )
     mid_rs_us = starts_us + record["rs_exposure_us"] / 2
     mid_gs_us = t_gs_us + gs["trigger_latency_us"] + record["gs_exposure_us"] / 2
-    slope, intercept = np.polyfit(mid_rs_us - mid_gs_us, np.arange(intr.height_px), 1)
-    raw_row = intercept  # the raw image row exposed at the GS mid-exposure
+    # the raw image row whose mid-exposure is the GS mid-exposure (rows are evenly spaced)
+    _, raw_row = np.polyfit(mid_rs_us - mid_gs_us, np.arange(intr.height_px), 1)
     side = min(intr.width_px, intr.height_px)
     out_rows = np.linspace(-1.0, record["height"], OUTPUT_ROW_GRID)
     undistorted = (intr.height_px - side) / 2 + (out_rows + 0.5) * side / record["height"] - 0.5
