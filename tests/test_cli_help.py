@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from rig.cli import main
-from tests.support import REPO, run_rig
+from rig.testing.cli import PACKAGE_ROOT, run_rig
 
 GROUPS = {"daemon", "status", "session", "sim", "mcu", "preview", "calibrate", "firmware"}
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
@@ -79,7 +79,7 @@ def test_help_does_not_import_the_heavy_libraries() -> None:
         "print(json.dumps({'code': code, 'loaded': loaded}))\n"
     )
     result = subprocess.run(
-        [sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=60
+        [sys.executable, "-c", probe], capture_output=True, text=True, cwd=PACKAGE_ROOT, timeout=60
     )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.splitlines()[-1])

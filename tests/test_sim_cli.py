@@ -11,7 +11,8 @@ import OpenImageIO as oiio
 from calibration.model import RigCalibration
 from capture_sessions import PAIR_RECORD_FIELDS, open_session
 from rig.backends.sim.dataset import TRUTH_KEY
-from tests.support import REPO, run_rig
+from rig.testing.cli import run_rig
+from rig.testing.sim_rig import SIM_CONFIG
 from tests.test_recorder import images, make_recorder, timing
 
 PAN = [  # a steady pan starting at the first trigger: per-row displacement is linear
@@ -29,7 +30,7 @@ def test_truth_json_reflects_overrides() -> None:
         "sim",
         "truth",
         "--config",
-        str(REPO / "configs/sim.toml"),
+        str(SIM_CONFIG),
         "--set",
         "sim.rs.line_time_us=18.7",
         "--set",
