@@ -1,14 +1,52 @@
 """The output geometry of a session: crop and size of the dataset image, and its rows.
 
 One place decides how the dataset image is cut from the undistorted RS view, so that the
-registration maps, the timing solver and the recorded metadata agree on every row.
+registration maps, the timing solver and the recorded metadata agree on every row:
+:func:`session_geometry` builds the crop, the solver's geometry and the registration maps
+of a session from the calibration and the capture settings.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cached_property
+
 from calibration.model import RigCalibration
-from calibration.registration import OutputCrop, RsLensRows, centred_square_crop
+from calibration.registration import (
+    OutputCrop,
+    RegistrationMaps,
+    RsLensRows,
+    build_maps,
+    centred_square_crop,
+)
 from calibration.timing_model import OutputGeometry, ReadoutDirection
+
+
+@dataclass(frozen=True)
+class SessionGeometry:
+    """The crop, the timing solver's geometry and (built on first use) the registration."""
+
+    calibration: RigCalibration
+    crop: OutputCrop
+    geometry: OutputGeometry
+
+    @cached_property
+    def maps(self) -> RegistrationMaps:
+        """The RS and GS remaps onto the output image (built once, on first use)."""
+        return build_maps(self.calibration, self.crop)
+
+
+def session_geometry(
+    calibration: RigCalibration,
+    output_size: int,
+    crop: tuple[float, ...],
+    readout_direction: ReadoutDirection,
+) -> SessionGeometry:
+    """Crop and geometry of the session image; ValueError if the crop does not fit."""
+    output = output_crop(calibration, output_size, crop)
+    return SessionGeometry(
+        calibration, output, output_geometry(calibration, output, readout_direction)
+    )
 
 
 def output_crop(

@@ -22,7 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_protocol.messages import MAX_LED_PULSES, GsMode, SetSchedule
+from firmware_protocol.messages import MAX_LED_PULSES, SetSchedule
+from firmware_protocol.schedule import build_schedule
+
+TRIGGER_PULSE_US = 100.0  # RS and GS trigger pulse width of the sweep's schedules
 
 
 class TimingCalibrationError(ValueError):
@@ -113,22 +116,18 @@ def plan_sweep(
     steps = []
     for start in range(0, len(delays), MAX_LED_PULSES):
         chunk = tuple(delays[start : start + MAX_LED_PULSES])
-        offsets = tuple(round(d * ticks_per_us) for d in chunk)
-        schedule = SetSchedule(
-            round(period_us * ticks_per_us),
-            round(100 * ticks_per_us),
-            round(100 * ticks_per_us),
-            round(pulse_us * ticks_per_us),
-            GsMode.PER_FRAME,
-            1,
-            len(offsets),
-            0,
-            (round(gs_offset_us * ticks_per_us),),
-            offsets,
+        schedule = build_schedule(
+            tick_hz=tick_hz,
+            period_us=period_us,
+            rs_pulse_us=TRIGGER_PULSE_US,
+            gs_pulse_us=TRIGGER_PULSE_US,
+            gs_offsets_us=(gs_offset_us,),
+            led_pulse_us=pulse_us,
+            led_offsets_us=chunk,
         )
-        achieved = tuple(o / ticks_per_us for o in offsets)
+        achieved = tuple(o / ticks_per_us for o in schedule.led_offsets_ticks)
         step_roles = tuple(roles[start : start + len(chunk)])
-        gs_offset_achieved_us = round(gs_offset_us * ticks_per_us) / ticks_per_us
+        gs_offset_achieved_us = schedule.gs_offsets_ticks[0] / ticks_per_us
         steps.append(SweepStep(schedule, achieved, step_roles, gs_offset_achieved_us))
     return steps
 

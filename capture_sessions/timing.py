@@ -22,7 +22,7 @@ from calibration.timing_model import (
     output_row_to_sensor_row,
 )
 from firmware_protocol.messages import MAX_GS_OFFSETS, GsMode, SetSchedule
-from firmware_protocol.schedule import Capabilities, validate_schedule
+from firmware_protocol.schedule import Capabilities, build_schedule, validate_schedule
 
 US_PER_S = 1_000_000.0
 MODES = ("auto", "per_frame", "round_robin")
@@ -141,18 +141,13 @@ def plan_timing(
     if mode == "per_frame":
         solved.sort(key=lambda a: a.gs_offset_ticks)
     anchors = tuple(replace(a, slot=i) for i, a in enumerate(solved))
-    offsets = tuple(a.gs_offset_ticks for a in anchors)
-    schedule = SetSchedule(
-        rs_period_ticks=period_ticks,
-        rs_pulse_ticks=rs_pulse_ticks,
-        gs_pulse_ticks=gs_pulse_ticks,
-        led_pulse_ticks=0,
+    schedule = build_schedule(
+        tick_hz=tick_hz,
+        period_us=_ticks_to_us(period_ticks, tick_hz),
+        rs_pulse_us=_ticks_to_us(rs_pulse_ticks, tick_hz),
+        gs_pulse_us=_ticks_to_us(gs_pulse_ticks, tick_hz),
+        gs_offsets_us=tuple(_ticks_to_us(a.gs_offset_ticks, tick_hz) for a in anchors),
         gs_mode=GsMode.PER_FRAME if mode == "per_frame" else GsMode.ROUND_ROBIN,
-        gs_count=len(offsets),
-        led_count=0,
-        reserved=0,
-        gs_offsets_ticks=offsets,
-        led_offsets_ticks=(),
     )
     violation = validate_schedule(schedule, caps)
     if violation is not None:

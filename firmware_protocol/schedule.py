@@ -1,8 +1,8 @@
-"""Trigger-schedule semantics: validation rules and the edge times a schedule produces.
+"""Trigger-schedule semantics: building, validation rules and the edge times it produces.
 
 Both sides use this module: the MCU (and the simulated MCU) to refuse a schedule with a
-specific NACK code, the host to check a schedule before sending it. docs/protocol.md
-states the same rules.
+specific NACK code, the host to build (:func:`build_schedule`) and check a schedule before
+sending it. docs/protocol.md states the same rules.
 """
 
 from __future__ import annotations
@@ -64,6 +64,43 @@ _DESCRIPTIONS = {
     NackCode.BAD_LENGTH: "payload length does not match the message type",
     NackCode.UNKNOWN_TYPE: "the MCU does not know this message type",
 }
+
+
+def build_schedule(
+    *,
+    tick_hz: int,
+    period_us: float,
+    rs_pulse_us: float,
+    gs_pulse_us: float,
+    gs_offsets_us: tuple[float, ...],
+    gs_mode: GsMode = GsMode.PER_FRAME,
+    led_pulse_us: float = 0.0,
+    led_offsets_us: tuple[float, ...] = (),
+) -> SetSchedule:
+    """The ``SetSchedule`` of a period, pulse widths and edge offsets given in microseconds.
+
+    Every time is rounded to the nearest tick of a ``tick_hz`` clock; offsets are relative
+    to the RS rising edge of their frame. ``led_pulse_us`` only counts with LED offsets.
+    """
+    ticks_per_us = tick_hz / 1e6
+
+    def ticks(us: float) -> int:
+        return round(us * ticks_per_us)
+
+    gs_offsets = tuple(ticks(o) for o in gs_offsets_us)
+    led_offsets = tuple(ticks(o) for o in led_offsets_us)
+    return SetSchedule(
+        rs_period_ticks=ticks(period_us),
+        rs_pulse_ticks=ticks(rs_pulse_us),
+        gs_pulse_ticks=ticks(gs_pulse_us),
+        led_pulse_ticks=ticks(led_pulse_us) if led_offsets else 0,
+        gs_mode=gs_mode,
+        gs_count=len(gs_offsets),
+        led_count=len(led_offsets),
+        reserved=0,
+        gs_offsets_ticks=gs_offsets,
+        led_offsets_ticks=led_offsets,
+    )
 
 
 def _round_robin_gap(offsets: tuple[int, ...], period: int) -> tuple[int, int]:

@@ -2,12 +2,15 @@
 
 Start it with ``rig daemon --config FILE``. It opens the devices of the config's
 backend, checks that the calibration in force belongs to these cameras, keeps the clock
-model converged, reads both cameras continuously and hands frames and trigger events to
-the session being recorded (one at a time).
+model converged, and reads both cameras continuously, publishing frames and trigger
+events to the frame bus. It builds the ports the runs are given (rig context, sync port,
+bus, fault monitor, MCU lease) and starts the runs the control commands ask for
+(:mod:`rig.daemon.commands`); one run drives the MCU at a time.
 """
 
 from __future__ import annotations
 
+import datetime
 import shutil
 import signal
 import threading
@@ -15,7 +18,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from calibration.model import RigCalibration
 from capture_sessions.store import list_sessions
@@ -26,17 +28,25 @@ from rig.backends.base import (
     CameraConfig,
     CameraError,
     DisconnectedError,
-    Frame,
     NoFramesError,
     SensorInfo,
     TriggerMode,
 )
 from rig.backends.registry import Devices, open_devices
 from rig.config import RigConfig
+from rig.daemon import commands as cmd
 from rig.daemon.control import ControlServer
 from rig.daemon.sync import SyncController
-from rig.engine.session import SessionRequest, SessionRun
-from rig.preview.hub import PreviewHub
+from rig.engine.bus import FrameBus
+from rig.engine.context import RigContext
+from rig.engine.faults import FaultMonitor
+from rig.engine.lease import Lease, McuLease
+from rig.engine.led_sweep import run_led_sweep, verify_timing
+from rig.engine.schedule_run import RunPorts
+from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionSummary
+from rig.engine.view_capture import capture_views
+from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
+from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY
 from strictdata import ConfigError
 
 
@@ -57,12 +67,21 @@ def check_calibration(calibration: RigCalibration, rs: SensorInfo, gs: SensorInf
 
 
 class _CameraReader:
-    """Reads one camera continuously; frames go to the session's pairer."""
+    """Reads one camera continuously; frames go to the frame bus, losses to the fault monitor."""
 
-    def __init__(self, name: str, camera: CameraBackend, daemon: RigDaemon) -> None:
+    def __init__(
+        self,
+        name: str,
+        camera: CameraBackend,
+        bus: FrameBus,
+        faults: FaultMonitor,
+        closing: threading.Event,
+    ) -> None:
         self.name = name
         self.camera = camera
-        self.daemon = daemon
+        self._bus = bus
+        self._faults = faults
+        self._closing = closing
         self.frame_times: deque[float] = deque(maxlen=600)
         self.lost: str = ""
         self.last_error: str = ""
@@ -75,17 +94,17 @@ class _CameraReader:
         return sum(1 for t in self.frame_times if now - t < 2.0) / 2.0
 
     def _run(self) -> None:
-        while not self.daemon.closing.is_set():
+        while not self._closing.is_set():
             try:
                 frame = self.camera.get_frame(0.05)
             except DisconnectedError as error:
                 if not self.lost:
                     self.lost = str(error)
-                    self.daemon.report_fault(f"{self.name} camera lost: {error}")
+                    self._faults.report(f"{self.name} camera lost: {error}")
                 time.sleep(0.05)
                 continue
             except NoFramesError as error:
-                self.last_error = str(error)  # armed with no session triggering: expected
+                self.last_error = str(error)  # armed with no run triggering: expected
                 time.sleep(0.1)
                 continue
             except CameraError as error:
@@ -96,45 +115,71 @@ class _CameraReader:
             if frame is None:
                 continue
             self.frame_times.append(time.monotonic())
-            session = self.daemon.session
-            pairer = session.pairer if session is not None else None
-            if pairer is not None:
-                pairer.add_frame(self.name, frame)
-            self.daemon.preview.offer_frame(self.name, frame)
-            for tap in self.daemon.frame_taps:
-                tap(self.name, frame)
+            self._bus.publish_frame(self.name, frame)
 
 
 class RigDaemon:
-    """The running daemon; :meth:`serve` blocks until shutdown."""
+    """The running daemon; :meth:`serve` blocks until shutdown.
+
+    ``sync`` (the MCU driver), ``devices`` (with ``devices.backend``) and ``calibration``
+    are the daemon's own; runs get :attr:`ports` instead.
+    """
 
     def __init__(self, config: RigConfig) -> None:
         self.config = config
         self.calibration = RigCalibration.load(config.calibration_path)
         self.closing = threading.Event()
         self.session: SessionRun | None = None
-        self.last_session: dict[str, Any] | None = None
-        self.fault = ""
-        self.fault_device_us: float | None = None
+        self.last_session: SessionSummary | None = None
+        self._session_lease: Lease | None = None
         self._lock = threading.Lock()
-        self._mcu_reset_pending = False
-        self.preview = PreviewHub(self)
-        self.frame_taps: list[Callable[[str, Frame], None]] = []  # calibration runs
-        self.mcu_busy = ""  # what holds the MCU outside sessions ("timing calibration")
+        self._mcu_reset_pending = threading.Event()
+        self.bus = FrameBus()
+        self.faults = FaultMonitor(self._recover_devices)
+        self.mcu = McuLease()
         self.devices: Devices = open_devices(config)
         try:
-            self.rs_sensor = self.devices.rs_camera.open()
-            self.gs_sensor = self.devices.gs_camera.open()
-            check_calibration(self.calibration, self.rs_sensor, self.gs_sensor)
+            rs_sensor = self.devices.rs_camera.open()
+            gs_sensor = self.devices.gs_camera.open()
+            check_calibration(self.calibration, rs_sensor, gs_sensor)
             self._configure_cameras()
             self.sync = SyncController(self.devices.mcu_port, self._on_event, self._on_reset)
         except BaseException:
             self.devices.close()
             raise
+        self.faults.attach_clock(self.sync.device_us_at)
+        self.ports = RunPorts(
+            RigContext(config, self.calibration, rs_sensor, gs_sensor),
+            self.sync,
+            self.bus,
+            self.faults,
+        )
         self.readers = [
-            _CameraReader("rs", self.devices.rs_camera, self),
-            _CameraReader("gs", self.devices.gs_camera, self),
+            _CameraReader("rs", self.devices.rs_camera, self.bus, self.faults, self.closing),
+            _CameraReader("gs", self.devices.gs_camera, self.bus, self.faults, self.closing),
         ]
+        self.preview = PreviewHub(
+            self.ports,
+            self.mcu,
+            lambda: {reader.name: reader.fps() for reader in self.readers},
+            self._session_drops,
+        )
+        self._commands = cmd.CommandTable(
+            {
+                cmd.Ping: lambda _: cmd.Empty(),
+                cmd.Status: lambda _: self.status(),
+                cmd.SessionStart: self._session_start,
+                cmd.SessionStop: lambda _: self.stop_session(),
+                cmd.Sessions: self._sessions,
+                cmd.PreviewStart: self._preview_start,
+                cmd.PreviewStatusRequest: lambda r: self.preview.client_status(r.preview_id),
+                cmd.PreviewStop: lambda r: self.preview.stop_client(r.preview_id),
+                cmd.CalibrateTiming: lambda r: self.calibrate_timing(r.pulse_us),
+                cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
+                cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
+                cmd.Shutdown: self._shutdown_request,
+            }
+        )
 
     def _configure_cameras(self) -> None:
         cams = self.config.cameras
@@ -159,69 +204,56 @@ class RigDaemon:
     # -- device callbacks --------------------------------------------------------------
 
     def _on_event(self, event: EventRecord) -> None:
-        message = event.message
-        session = self.session
-        pairer = session.pairer if session is not None else None
-        if pairer is not None and isinstance(message, TriggerEdge):
+        if isinstance(event.message, TriggerEdge):
             # Counters are reset at every schedule start, so MCU frame indices are the run's.
-            pairer.add_edge(
-                message.channel, message.frame_index, message.slot, message.device_time_ticks
-            )
-        if isinstance(message, TriggerEdge):
-            self.preview.offer_edge(message)
+            self.bus.publish_edge(event.message)
 
     def _on_reset(self, reason: str) -> None:
-        with self._lock:
-            self._mcu_reset_pending = True
-        self.report_fault(f"mcu reset ({reason})")
+        self._mcu_reset_pending.set()
+        self.faults.report(f"mcu reset ({reason})")
 
-    def report_fault(self, fault: str) -> None:
-        """Record a device fault; a running session pauses on it."""
-        with self._lock:
-            if not self.fault:
-                self.fault = fault
-                sync = getattr(self, "sync", None)
-                self.fault_device_us = sync.device_us_at(time.monotonic_ns()) if sync else None
-
-    def recover_fault(self) -> bool:
-        """Try to clear the current fault; True once the devices work again."""
-        with self._lock:
-            reset_pending = self._mcu_reset_pending
-        if reset_pending:
+    def _recover_devices(self) -> bool:
+        """Handshake again after an MCU reset; True once no device is missing."""
+        if self._mcu_reset_pending.is_set():
             try:
                 self.sync.rehandshake()
             except Exception:  # not back yet
                 return False
-            with self._lock:
-                self._mcu_reset_pending = False
-        if any(reader.lost for reader in self.readers):
-            return False
-        with self._lock:
-            self.fault = ""
-            self.fault_device_us = None
-        return True
+            self._mcu_reset_pending.clear()
+        return not any(reader.lost for reader in self.readers)
 
     # -- sessions ------------------------------------------------------------------------
 
-    def start_session(self, request: SessionRequest) -> dict[str, Any]:
-        """Start recording; refuse if one is running or the plan is infeasible."""
+    def _session_start(self, request: cmd.SessionStart) -> SessionSummary:
+        capture = self.config.capture
+        return self.start_session(
+            SessionRequest(
+                scene=request.scene,
+                anchors=tuple(request.anchors or capture.anchors),
+                tags=dict(request.tags or {}),
+                duration_s=request.duration_s,
+                pairs=request.pairs,
+                raw=capture.raw if request.raw is None else request.raw,
+                mode=SessionMode(request.mode) if request.mode else None,
+            )
+        )
+
+    def start_session(self, request: SessionRequest) -> SessionSummary:
+        """Start recording; refuse if the MCU is busy, a fault is set or the plan infeasible."""
         with self._lock:
-            if self.session is not None:
-                raise RuntimeError(
-                    f"session {self.session.session_id} is recording; stop it first "
-                    "(rig session stop)"
-                )
-            if self.fault:
-                raise RuntimeError(f"the rig has a device fault: {self.fault}")
-            if self.mcu_busy:
-                raise RuntimeError(f"the MCU is busy ({self.mcu_busy}); wait for it to finish")
-            session = SessionRun(self, request)
-            self.session = session
-        self.preview.pause_alignment()  # an aligning preview hands the MCU over
+            self.faults.check_clear()
+            lease = self.mcu.acquire("a session is starting", "stop it first (rig session stop)")
+            try:
+                session = SessionRun(self.ports, request, self._session_ended)
+            except BaseException:
+                lease.release()
+                raise
+            lease.holder = f"session {session.session_id} is recording"
+            self.session, self._session_lease = session, lease
         session.start()
         return session.summary()
 
-    def stop_session(self) -> dict[str, Any]:
+    def stop_session(self) -> SessionSummary:
         """Ask the running session to stop; returns at once."""
         session = self.session
         if session is None:
@@ -229,82 +261,112 @@ class RigDaemon:
         session.stop()
         return session.summary()
 
-    def session_ended(self, session: SessionRun) -> None:
+    def _session_ended(self, session: SessionRun) -> None:
         """Called by a session when it has closed its files."""
         with self._lock:
             if self.session is session:
                 self.session = None
+                if self._session_lease is not None:
+                    self._session_lease.release()
+                    self._session_lease = None
             self.last_session = session.summary()
 
-    def _with_mcu(self, what: str, run: Callable[[object], dict[str, Any]]) -> dict[str, Any]:
-        """Run a calibration capture that needs the MCU and the frames (no session)."""
-        from rig.engine.led_sweep import FrameTap
+    def _session_drops(self) -> int | None:
+        session = self.session
+        return session.drops if session is not None else None
 
-        with self._lock:
-            if self.session is not None or self.mcu_busy:
-                raise RuntimeError(
-                    f"the MCU is busy ({self.mcu_busy or 'a session is recording'}); "
-                    f"stop that before {what}"
-                )
-            if self.fault:
-                raise RuntimeError(f"the rig has a device fault: {self.fault}")
-            self.mcu_busy = what
-        self.preview.pause_alignment()
-        tap = FrameTap()
-        self.frame_taps.append(tap)
-        try:
-            return run(tap)
-        finally:
-            self.frame_taps.remove(tap)
-            self.mcu_busy = ""
+    def _sessions(self, _: cmd.Sessions) -> cmd.SessionList:
+        return cmd.SessionList([s.__dict__ for s in list_sessions(self.config.data_root)])
 
-    def calibrate_timing(self, pulse_us: float) -> dict[str, Any]:
+    # -- runs that need the MCU outside sessions -------------------------------------------
+
+    def _mcu_run(self, what: str) -> Lease:
+        """The MCU for a calibration capture (no session, no fault)."""
+        self.faults.check_clear()
+        return self.mcu.acquire(f"{what} is running")
+
+    def calibrate_timing(self, pulse_us: float) -> cmd.TimingCalibrated:
         """Run the LED timing sweep (no session may be recording); return the fit."""
-        from dataclasses import asdict
-
-        from rig.engine.led_sweep import run_led_sweep
-
-        outcome = self._with_mcu(
-            "timing calibration", lambda tap: run_led_sweep(self, tap, pulse_us=pulse_us)
+        with self._mcu_run("timing calibration"):
+            outcome = run_led_sweep(self.ports, pulse_us=pulse_us)
+        result, verification = outcome.result, outcome.verification
+        return cmd.TimingCalibrated(
+            line_time_us=result.line_time_us,
+            line_time_uncertainty_us=result.line_time_uncertainty_us,
+            rs_latency_us=result.rs_latency_us,
+            rs_latency_uncertainty_us=result.rs_latency_uncertainty_us,
+            gs_latency_us=result.gs_latency_us,
+            gs_latency_uncertainty_us=result.gs_latency_uncertainty_us,
+            gs_exposure_us=result.gs_exposure_us,
+            gs_exposure_uncertainty_us=result.gs_exposure_uncertainty_us,
+            rs_residual_rms_rows=result.rs_residual_rms_rows,
+            pulse_us=pulse_us,
+            rs_exposure_us=self.config.cameras.rs.exposure_us,
+            verify_anchor_row=verification.anchor_row,
+            verify_measured_row=verification.measured_row,
+            verify_gs_latency_error_us=verification.gs_latency_error_us,
+            verify_gs_exposure_error_us=verification.gs_exposure_error_us,
+            rs_samples=outcome.rs_samples,
+            gs_samples=outcome.gs_samples,
+            rows_read_out=self.ports.context.rs_sensor.rows_read_out,
+            calibration_id=self.calibration.calibration_id,
         )
-        return {
-            **asdict(outcome.result),
-            "pulse_us": pulse_us,
-            "rs_exposure_us": self.config.cameras.rs.exposure_us,
-            "verify_anchor_row": outcome.verify_anchor_row,
-            "verify_measured_row": outcome.verify_measured_row,
-            "rs_samples": outcome.rs_samples,
-            "gs_samples": outcome.gs_samples,
-            "rows_read_out": self.rs_sensor.rows_read_out,
-            "calibration_id": self.calibration.calibration_id,
-        }
 
-    def capture_views(self, views: int, timeout_s: float) -> dict[str, Any]:
+    def verify_timing(self, pulse_us: float) -> cmd.TimingVerified:
+        """Verify the calibration in force with the LED: RS band row and GS window."""
+        with self._mcu_run("timing verification"):
+            verification = verify_timing(
+                self.ports,
+                self.calibration.timing,
+                self.config.cameras.gs.exposure_us,
+                pulse_us,
+            )
+        return cmd.TimingVerified(
+            verify_anchor_row=verification.anchor_row,
+            verify_measured_row=verification.measured_row,
+            verify_gs_plateau_dn=verification.gs_plateau_dn,
+            verify_gs_start_fraction=verification.gs_start_fraction,
+            verify_gs_end_fraction=verification.gs_end_fraction,
+            verify_gs_latency_error_us=verification.gs_latency_error_us,
+            verify_gs_exposure_error_us=verification.gs_exposure_error_us,
+            verify_gs_ok=not verification.gs_failure(),
+            pulse_us=pulse_us,
+            calibration_id=self.calibration.calibration_id,
+        )
+
+    def capture_views(self, views: int, timeout_s: float) -> cmd.ViewsCaptured:
         """Capture still board views for intrinsics / homography calibration."""
-        import datetime
-
-        from rig.engine.view_capture import capture_views
-
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
         out_dir = self.config.calibration_path.parent / "captures" / stamp
-        return self._with_mcu(
-            "view capture", lambda tap: capture_views(self, tap, views, out_dir, timeout_s)
+        with self._mcu_run("view capture"):
+            return cmd.ViewsCaptured(**capture_views(self.ports, views, out_dir, timeout_s))
+
+    # -- preview -------------------------------------------------------------------------
+
+    def _preview_start(self, request: cmd.PreviewStart):
+        return self.preview.start_client(
+            save_path=request.save_path,
+            align=request.align,
+            rate_hz=request.rate_hz or DEFAULT_RATE_HZ,
+            grpc_port=request.grpc_port,
+            marker_dictionary=request.marker_dictionary or DEFAULT_MARKER_DICTIONARY,
         )
 
     # -- status and control --------------------------------------------------------------
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> cmd.StatusReply:
         """Everything `rig status` shows."""
         info = self.sync.info
         data_root = self.config.data_root
         data_root.mkdir(parents=True, exist_ok=True)
         usage = shutil.disk_usage(data_root)
         session = self.session
-        return {
-            "backend": self.devices.backend,
-            "mcu": {**info.as_dict(), "link": dict(self.sync.link.stats.__dict__)},
-            "clock": self.sync.estimate().as_dict(),
-            "cameras": {
+        context = self.ports.context
+        return cmd.StatusReply(
+            backend=self.devices.backend,
+            mcu={**info.as_dict(), "link": dict(self.sync.link.stats.__dict__)},
+            clock=self.sync.estimate().as_dict(),
+            cameras={
                 reader.name: {
                     "sensor": sensor.name,
                     "size": f"{sensor.width}x{sensor.height}",
@@ -313,50 +375,26 @@ class RigDaemon:
                     "last_error": reader.last_error,
                 }
                 for reader, sensor in zip(
-                    self.readers, (self.rs_sensor, self.gs_sensor), strict=True
+                    self.readers, (context.rs_sensor, context.gs_sensor), strict=True
                 )
             },
-            "calibration_id": self.calibration.calibration_id,
-            "fault": self.fault,
-            "data_root": str(data_root),
-            "disk_free_gb": round(usage.free / 1e9, 2),
-            "session": session.summary() if session else None,
-            "last_session": self.last_session,
-        }
+            calibration_id=self.calibration.calibration_id,
+            fault=self.faults.current,
+            data_root=str(data_root),
+            disk_free_gb=round(usage.free / 1e9, 2),
+            session=session.summary() if session else None,
+            last_session=self.last_session,
+        )
 
     def handle(self, command: str, args: dict) -> dict:
-        """Dispatch one control request."""
-        if command == "ping":
-            return {}
-        if command == "status":
-            return self.status()
-        if command == "session_start":
-            request = SessionRequest(
-                scene=args["scene"],
-                anchors=tuple(float(a) for a in args.get("anchors") or self.config.capture.anchors),
-                tags=dict(args.get("tags") or {}),
-                duration_s=args.get("duration_s"),
-                pairs=args.get("pairs"),
-                raw=bool(args.get("raw", self.config.capture.raw)),
-                mode=args.get("mode") or "",
-            )
-            return self.start_session(request)
-        if command == "session_stop":
-            return self.stop_session()
-        if command == "sessions":
-            return {"sessions": [s.__dict__ for s in list_sessions(self.config.data_root)]}
-        if command.startswith("preview_"):
-            return self.preview.handle(command, args)
-        if command == "calibrate_timing":
-            return self.calibrate_timing(float(args.get("pulse_us", 200.0)))
-        if command == "capture_views":
-            return self.capture_views(int(args["views"]), float(args.get("capture_timeout_s", 120)))
-        if command == "shutdown":
-            threading.Thread(target=self.shutdown, daemon=True).start()
-            return {}
-        raise ValueError(f"unknown command {command!r}")
+        """Serve one control request (see :mod:`rig.daemon.commands`)."""
+        return self._commands.handle(command, args)
 
-    def serve(self, socket_path: Path, on_ready=None) -> None:
+    def _shutdown_request(self, _: cmd.Shutdown) -> cmd.Empty:
+        threading.Thread(target=self.shutdown, daemon=True).start()
+        return cmd.Empty()
+
+    def serve(self, socket_path: Path, on_ready: Callable[[], None] | None = None) -> None:
         """Serve the control socket until shutdown (SIGTERM/SIGINT or a shutdown request)."""
         server = ControlServer(socket_path, self.handle)
         self._server = server

@@ -1,23 +1,33 @@
 """Running the LED timing sweep on the rig (``rig calibrate timing --live``).
 
-The daemon drives the MCU through the schedules of :func:`calibration.led_timing.plan_sweep`,
-collects both cameras' frames through a frame tap, attributes each frame to the LED
-delay of its RS frame, fits the timing, and then verifies it: an anchor is commanded with
-the fitted timing and an LED pulse fired at the GS mid-exposure must light the anchor row.
+The daemon drives the MCU through the schedules of :func:`calibration.led_timing.plan_sweep`
+in the schedule-run loop, collects both cameras' frames, attributes each frame to the LED
+delay of its RS frame, fits the timing, and then verifies it (:func:`verify_timing`).
+
+The verification commands the middle anchor with the timing under test and cycles three
+LED pulses over the frames:
+
+- at the GS mid-exposure: the RS band must be centred on the anchor row, and the GS frame
+  sees the whole pulse (its plateau brightness);
+- centred on the predicted start and on the predicted end of the GS exposure window: each
+  GS frame must see half the plateau. A GS latency that is off by ``e`` moves the window
+  by ``e`` under the pulse and changes that fraction by ``e / w`` (pulse width ``w``), which
+  the RS check cannot see: the anchor delay subtracts exactly the latency that the mid
+  pulse adds back.
+
+A GS window that disagrees with the timing by more than ``GS_TOLERANCE_US`` fails it.
 """
 
 from __future__ import annotations
 
-import contextlib
-import queue
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from calibration.led_timing import (
+    TRIGGER_PULSE_US,
     TimingCalibrationError,
     TimingResult,
     band_centroid_row,
@@ -27,34 +37,45 @@ from calibration.led_timing import (
 )
 from calibration.model import TimingCalibration
 from calibration.timing_model import gs_delay_for_row_us, image_row_to_readout_row
-from firmware_protocol.messages import GsMode, SetSchedule
+from firmware_protocol.messages import SetSchedule
+from firmware_protocol.schedule import build_schedule
 from rig.backends.base import Frame
-
-if TYPE_CHECKING:
-    from rig.daemon.daemon import RigDaemon
+from rig.engine.pairing import Pairer
+from rig.engine.schedule_run import ClientBase, RunPorts, SegmentOutcome, run_schedule
 
 SETTLE_FRAMES = 2  # frames after a START before the LED delays are trusted
+DARK_FRAMES = 8
+VERIFY_CYCLES = 4  # frames of each verification pulse
+GS_TOLERANCE_US = 8.0  # largest disagreement of the GS window edges with the timing
+START_LEAD_S = 0.1  # the schedule starts this long after it is sent
+SETTLE_S = 0.1  # after the stop, for the last frames to arrive
+
+# The verification's LED pulses, in the order they cycle over the frames.
+MID, WINDOW_START, WINDOW_END = 0, 1, 2
 
 
-class FrameTap:
-    """A bounded queue the daemon's camera readers feed while a calibration runs."""
+@dataclass(frozen=True)
+class Verification:
+    """What the verification measured, against what the timing under test predicts."""
 
-    def __init__(self, size: int = 4096) -> None:
-        self._queue: queue.Queue[tuple[str, Frame]] = queue.Queue(size)
+    anchor_row: float  # commanded (readout rows)
+    measured_row: float  # centre of the RS band lit at the GS mid-exposure
+    gs_plateau_dn: float  # GS brightness of the whole pulse
+    gs_start_fraction: float  # of the pulse centred on the predicted window start (0.5)
+    gs_end_fraction: float  # of the pulse centred on the predicted window end (0.5)
+    gs_latency_error_us: float  # predicted minus measured window start
+    gs_exposure_error_us: float  # predicted minus measured window length
 
-    def __call__(self, camera: str, frame: Frame) -> None:
-        """Called by a camera reader for every frame; drops when full."""
-        with contextlib.suppress(queue.Full):
-            self._queue.put_nowait((camera, frame))
-
-    def drain(self) -> list[tuple[str, Frame]]:
-        """Everything queued so far."""
-        items = []
-        while True:
-            try:
-                items.append(self._queue.get_nowait())
-            except queue.Empty:
-                return items
+    def gs_failure(self) -> str:
+        """Why the GS window disagrees with the timing ("" if it agrees)."""
+        if max(abs(self.gs_latency_error_us), abs(self.gs_exposure_error_us)) <= GS_TOLERANCE_US:
+            return ""
+        return (
+            f"verification: the GS exposure window is not where the timing puts it (GS "
+            f"latency off by {self.gs_latency_error_us:+.1f} us, exposure off by "
+            f"{self.gs_exposure_error_us:+.1f} us; tolerance {GS_TOLERANCE_US:g} us): the GS "
+            "fit is wrong; check the GS trigger and run the sweep again"
+        )
 
 
 @dataclass(frozen=True)
@@ -62,42 +83,72 @@ class SweepOutcome:
     """The fit, the verification and the raw samples (for the report)."""
 
     result: TimingResult
-    verify_anchor_row: float
-    verify_measured_row: float | None
+    verification: Verification
     rs_samples: list[tuple[float, float]]
     gs_samples: list[tuple[float, float]]
 
 
-def _run_schedule(
-    daemon: RigDaemon, tap: FrameTap, schedule: SetSchedule, frames: int
+class _FrameCollector(ClientBase):
+    """Collects every frame of a schedule run that lasts ``frames`` RS periods."""
+
+    def __init__(self, frames: int, period_s: float) -> None:
+        self.duration_s = START_LEAD_S + (frames + 2) * period_s + 0.15
+        self.frames: list[tuple[str, Frame]] = []
+        self.start_ticks = 0
+        self._started_s = 0.0
+
+    def started(self, start_ticks: int, pairer: Pairer) -> None:
+        """Time the run from here."""
+        self.start_ticks = start_ticks
+        self._started_s = time.monotonic()
+
+    def on_frame(self, camera: str, frame: Frame) -> None:
+        """Keep the frame."""
+        self.frames.append((camera, frame))
+
+    def check(self, pairer: Pairer) -> SegmentOutcome | None:
+        """Done after the run's frames were triggered."""
+        if time.monotonic() - self._started_s >= self.duration_s:
+            return SegmentOutcome.DONE
+        return None
+
+
+def _collect(
+    ports: RunPorts, schedule: SetSchedule, frames: int
 ) -> tuple[int, list[tuple[str, Frame]]]:
     """Run ``schedule`` for ``frames`` RS periods; return its start ticks and the frames."""
-    sync = daemon.sync
-    tap.drain()
-    start = sync.run_schedule(schedule)
-    period_s = schedule.rs_period_ticks / sync.info.capabilities.tick_hz
-    time.sleep(0.1 + (frames + 2) * period_s + 0.15)
-    sync.stop()
-    time.sleep(0.1)
-    return start, tap.drain()
+    period_s = schedule.rs_period_ticks / ports.sync.info.capabilities.tick_hz
+    collector = _FrameCollector(frames, period_s)
+    result = run_schedule(
+        ports,
+        schedule,
+        collector,
+        deadline_us=ports.context.pair_deadline_us,
+        settle_s=SETTLE_S,
+    )
+    if result.outcome is SegmentOutcome.PAUSED:
+        raise TimingCalibrationError(f"a device fault stopped the sweep: {ports.faults.current}")
+    if result.stop_error:
+        raise TimingCalibrationError(f"the MCU did not stop: {result.stop_error}")
+    return collector.start_ticks, collector.frames
 
 
 def _frame_index(
-    daemon: RigDaemon, frame: Frame, start_ticks: int, schedule: SetSchedule, latency_us: float
+    ports: RunPorts, frame: Frame, start_ticks: int, schedule: SetSchedule, latency_us: float
 ) -> int | None:
-    tick_us = 1e6 / daemon.sync.info.capabilities.tick_hz
-    device_us = daemon.sync.device_us_at(frame.host_time_ns)
+    tick_us = 1e6 / ports.sync.info.capabilities.tick_hz
+    device_us = ports.sync.device_us_at(frame.host_time_ns)
     if device_us is None:
         return None
     period_us = schedule.rs_period_ticks * tick_us
     return round((device_us - latency_us - start_ticks * tick_us) / period_us)
 
 
-def _sensor_row(daemon: RigDaemon, image_row: float | None) -> float | None:
+def _sensor_row(ports: RunPorts, image_row: float | None) -> float | None:
     """Readout-order row of an image row (a bottom-up sensor reads the last image row first)."""
     if image_row is None:
         return None
-    sensor = daemon.rs_sensor
+    sensor = ports.context.rs_sensor
     return image_row_to_readout_row(image_row, sensor.height, sensor.readout_direction)
 
 
@@ -105,23 +156,41 @@ def _mean_frames(frames: list[Frame]) -> np.ndarray:
     return np.mean([f.image.astype(np.float64) for f in frames], axis=0)
 
 
+def _period_us(ports: RunPorts) -> float:
+    return 1e6 / ports.context.config.capture.fps
+
+
+def dark_frames(ports: RunPorts, gs_offset_us: float) -> dict[str, np.ndarray]:
+    """Mean RS and GS frames with the LED off."""
+    schedule = build_schedule(
+        tick_hz=ports.sync.info.capabilities.tick_hz,
+        period_us=_period_us(ports),
+        rs_pulse_us=TRIGGER_PULSE_US,
+        gs_pulse_us=TRIGGER_PULSE_US,
+        gs_offsets_us=(gs_offset_us,),
+    )
+    _, frames = _collect(ports, schedule, DARK_FRAMES)
+    return {name: _mean_frames([f for n, f in frames if n == name]) for name in ("rs", "gs")}
+
+
 def run_led_sweep(
-    daemon: RigDaemon,
-    tap: FrameTap,
+    ports: RunPorts,
     *,
     pulse_us: float = 200.0,
     progress: Callable[[str], None] = lambda _: None,
 ) -> SweepOutcome:
-    """Sweep, fit and verify; TimingCalibrationError when the LED is not seen."""
-    sync = daemon.sync
-    caps = sync.info.capabilities
-    guess: TimingCalibration = daemon.calibration.timing
-    cams = daemon.config.cameras
-    fps = daemon.config.capture.fps
+    """Sweep, fit and verify; TimingCalibrationError when the LED is not seen or the fit fails.
+
+    The calibration in force only provides the guesses the sweep is planned around.
+    """
+    context = ports.context
+    caps = ports.sync.info.capabilities
+    guess: TimingCalibration = context.calibration.timing
+    cams = context.config.cameras
     e_rs, e_gs = cams.rs.exposure_us, cams.gs.exposure_us
-    rows = daemon.rs_sensor.rows_read_out
+    rows = context.rs_sensor.rows_read_out
     steps = plan_sweep(
-        fps=fps,
+        fps=context.config.capture.fps,
         tick_hz=caps.tick_hz,
         rows=rows,
         line_time_guess_us=guess.line_time_us,
@@ -131,41 +200,25 @@ def run_led_sweep(
         gs_exposure_us=e_gs,
         pulse_us=pulse_us,
     )
-    ticks_per_us = caps.tick_hz / 1e6
-    period_ticks = round(1e6 / fps * ticks_per_us)
-    gs_offset_ticks = steps[0].schedule.gs_offsets_ticks[0]
-    dark_schedule = SetSchedule(
-        period_ticks,
-        round(100 * ticks_per_us),
-        round(100 * ticks_per_us),
-        0,
-        GsMode.PER_FRAME,
-        1,
-        0,
-        0,
-        (gs_offset_ticks,),
-        (),
-    )
     progress("dark frames")
-    _, dark_frames = _run_schedule(daemon, tap, dark_schedule, 8)
-    dark = {name: _mean_frames([f for n, f in dark_frames if n == name]) for name in ("rs", "gs")}
+    dark = dark_frames(ports, steps[0].gs_offset_us)
     rs_samples: list[tuple[float, float]] = []
     gs_samples: list[tuple[float, float]] = []
     for number, step in enumerate(steps, 1):
         progress(f"sweep step {number}/{len(steps)}")
         n = step.schedule.led_count
-        start, frames = _run_schedule(daemon, tap, step.schedule, SETTLE_FRAMES + n)
+        start, frames = _collect(ports, step.schedule, SETTLE_FRAMES + n)
         for name, frame in frames:
             # Exposure start after the RS edge: the GS also waits for its own offset.
             latency = (
                 guess.rs_latency_us if name == "rs" else step.gs_offset_us + guess.gs_latency_us
             )
-            f = _frame_index(daemon, frame, start, step.schedule, latency)
+            f = _frame_index(ports, frame, start, step.schedule, latency)
             if f is None or f < SETTLE_FRAMES:
                 continue
             delay = step.led_delays_us[f % n]
             if name == "rs":
-                row = _sensor_row(daemon, band_centroid_row(frame.image, dark["rs"]))
+                row = _sensor_row(ports, band_centroid_row(frame.image, dark["rs"]))
                 if row is not None:
                     rs_samples.append((delay, row))
             else:
@@ -174,50 +227,85 @@ def run_led_sweep(
                 )
     result = fit_timing(rs_samples, gs_samples, pulse_us, e_rs)
     progress("verifying")
-    anchor_row, measured = _verify(daemon, tap, result, pulse_us, dark["rs"], rows)
-    return SweepOutcome(result, anchor_row, measured, rs_samples, gs_samples)
-
-
-def _verify(
-    daemon: RigDaemon,
-    tap: FrameTap,
-    result: TimingResult,
-    pulse_us: float,
-    dark_rs: np.ndarray,
-    rows: int,
-) -> tuple[float, float | None]:
-    """Command the middle anchor with the fitted timing; fire the LED at the GS mid-exposure."""
-    caps = daemon.sync.info.capabilities
-    ticks_per_us = caps.tick_hz / 1e6
-    e_rs = daemon.config.cameras.rs.exposure_us
-    e_gs = result.gs_exposure_us
     fitted = TimingCalibration(
         result.line_time_us, result.rs_latency_us, result.gs_latency_us, rows
     )
+    verification = verify_timing(ports, fitted, result.gs_exposure_us, pulse_us, dark)
+    failure = verification.gs_failure()
+    if failure:
+        raise TimingCalibrationError(failure)
+    return SweepOutcome(result, verification, rs_samples, gs_samples)
+
+
+def verify_timing(
+    ports: RunPorts,
+    timing: TimingCalibration,
+    gs_exposure_us: float,
+    pulse_us: float,
+    dark: dict[str, np.ndarray] | None = None,
+) -> Verification:
+    """Command the middle anchor with ``timing``; measure the RS band and the GS window.
+
+    ``dark`` (mean LED-off frames) is measured first when not given.
+    """
+    caps = ports.sync.info.capabilities
+    e_rs = ports.context.config.cameras.rs.exposure_us
+    rows = timing.rows_read_out
     anchor_row = (rows - 1) / 2
-    delay_us = gs_delay_for_row_us(anchor_row, fitted, e_rs, e_gs)
-    gs_mid_us = delay_us + result.gs_latency_us + e_gs / 2
-    led_us = gs_mid_us - pulse_us / 2  # pulse centred on the GS mid-exposure
-    period_ticks = round(1e6 / daemon.config.capture.fps * ticks_per_us)
-    schedule = SetSchedule(
-        period_ticks,
-        round(100 * ticks_per_us),
-        round(100 * ticks_per_us),
-        round(pulse_us * ticks_per_us),
-        GsMode.PER_FRAME,
-        1,
-        1,
-        0,
-        (round(delay_us * ticks_per_us),),
-        (round(led_us * ticks_per_us),),
+    delay_us = gs_delay_for_row_us(anchor_row, timing, e_rs, gs_exposure_us)
+    window_start_us = delay_us + timing.gs_latency_us
+    window_end_us = window_start_us + gs_exposure_us
+    gs_mid_us = window_start_us + gs_exposure_us / 2
+    if dark is None:
+        dark = dark_frames(ports, delay_us)
+    led_us = {  # pulse starts; each pulse is centred on its instant
+        MID: gs_mid_us - pulse_us / 2,
+        WINDOW_START: window_start_us - pulse_us / 2,
+        WINDOW_END: window_end_us - pulse_us / 2,
+    }
+    schedule = build_schedule(
+        tick_hz=caps.tick_hz,
+        period_us=_period_us(ports),
+        rs_pulse_us=TRIGGER_PULSE_US,
+        gs_pulse_us=TRIGGER_PULSE_US,
+        gs_offsets_us=(delay_us,),
+        led_pulse_us=pulse_us,
+        led_offsets_us=tuple(led_us[k] for k in (MID, WINDOW_START, WINDOW_END)),
     )
-    _, frames = _run_schedule(daemon, tap, schedule, 6)
-    measured = [
-        _sensor_row(daemon, band_centroid_row(f.image, dark_rs))
-        for name, f in frames
-        if name == "rs"
-    ]
-    measured = [m for m in measured if m is not None]
-    if not measured:
+    gs_delay_us = schedule.gs_offsets_ticks[0] * 1e6 / caps.tick_hz
+    start, frames = _collect(ports, schedule, SETTLE_FRAMES + len(led_us) * VERIFY_CYCLES)
+    rs_rows: list[float] = []
+    gs_dn: dict[int, list[float]] = {MID: [], WINDOW_START: [], WINDOW_END: []}
+    for name, frame in frames:
+        latency = timing.rs_latency_us if name == "rs" else gs_delay_us + timing.gs_latency_us
+        f = _frame_index(ports, frame, start, schedule, latency)
+        if f is None or f < SETTLE_FRAMES:
+            continue
+        pulse = f % len(led_us)
+        if name == "gs":
+            gs_dn[pulse].append(frame_brightness(frame.image, dark["gs"]))
+        elif pulse == MID:
+            row = _sensor_row(ports, band_centroid_row(frame.image, dark["rs"]))
+            if row is not None:
+                rs_rows.append(row)
+    if not rs_rows:
         raise TimingCalibrationError("verification: the LED band was not seen on the RS camera")
-    return anchor_row, float(np.median(measured))
+    if not all(gs_dn.values()):
+        raise TimingCalibrationError("verification: the GS camera delivered no LED frames")
+    plateau = float(np.median(gs_dn[MID]))
+    if plateau <= 0:
+        raise TimingCalibrationError("verification: the GS camera did not see the LED pulse")
+    start_fraction = float(np.median(gs_dn[WINDOW_START])) / plateau
+    end_fraction = float(np.median(gs_dn[WINDOW_END])) / plateau
+    # The window starts earlier than predicted by e: the start pulse is (0.5 + e/w) inside.
+    latency_error_us = (start_fraction - 0.5) * pulse_us
+    end_error_us = (0.5 - end_fraction) * pulse_us
+    return Verification(
+        anchor_row=anchor_row,
+        measured_row=float(np.median(rs_rows)),
+        gs_plateau_dn=plateau,
+        gs_start_fraction=start_fraction,
+        gs_end_fraction=end_fraction,
+        gs_latency_error_us=latency_error_us,
+        gs_exposure_error_us=end_error_us - latency_error_us,
+    )

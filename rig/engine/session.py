@@ -13,29 +13,34 @@ from __future__ import annotations
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from enum import Enum
 
-from calibration.geometry import output_crop, output_geometry
-from calibration.model import RigCalibration
-from calibration.registration import RegistrationMaps, build_maps
 from calibration.timing_model import anchor_from_trigger_times
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
-from capture_sessions.timing import SessionTiming, TimingPlan, plan_timing
+from capture_sessions.timing import TimingPlan, plan_timing
+from rig.backends.base import Frame
+from rig.engine.bus import PairEvent
 from rig.engine.pairing import Drop, Pair, Pairer
+from rig.engine.schedule_run import RunPorts, SegmentOutcome, run_schedule
 from strictdata import to_dict
 
-if TYPE_CHECKING:
-    from rig.daemon.daemon import RigDaemon
-
-POLL_INTERVAL_S = 0.02
 CLOCK_WAIT_S = 5.0
 FIRST_FRAMES_TIMEOUT_S = 3.0
 
 
+class SessionMode(Enum):
+    """How a session's anchors are spread over the RS frames (see the timing solver)."""
+
+    AUTO = "auto"
+    PER_FRAME = "per_frame"
+    ROUND_ROBIN = "round_robin"
+
+
 @dataclass(frozen=True)
 class SessionRequest:
-    """What `rig session start` asks for."""
+    """What `rig session start` asks for (``mode`` None: the config's capture.mode)."""
 
     scene: str
     anchors: tuple[float, ...]
@@ -43,33 +48,56 @@ class SessionRequest:
     duration_s: float | None = None
     pairs: int | None = None
     raw: bool = False
-    mode: str = ""  # "" = the config's capture.mode
+    mode: SessionMode | None = None
+
+
+@dataclass(frozen=True)
+class SessionSummary:
+    """What `rig status` and the session commands report about a session."""
+
+    session_id: str
+    session_dir: str
+    scene: str
+    pairs: int
+    drops: int
+    triggers: int
+    elapsed_s: float
+    mode: str
+    running: bool
+    end_reason: str
 
 
 class SessionRun:
-    """A session being recorded; :meth:`start` returns once recording has begun."""
+    """A session being recorded; :meth:`start` returns once recording has begun.
 
-    def __init__(self, daemon: RigDaemon, request: SessionRequest) -> None:
-        self.daemon = daemon
+    ``on_ended`` is called once the session has closed its files.
+    """
+
+    def __init__(
+        self,
+        ports: RunPorts,
+        request: SessionRequest,
+        on_ended: Callable[[SessionRun], None] = lambda _: None,
+    ) -> None:
+        self.ports = ports
         self.request = request
-        config = daemon.config
-        calibration: RigCalibration = daemon.calibration
-        caps = daemon.sync.info.capabilities
-        self.crop = output_crop(calibration, config.capture.output_size, config.capture.crop)
-        self.geometry = output_geometry(calibration, self.crop, daemon.rs_sensor.readout_direction)
-        self.timing = SessionTiming(
-            anchor_fractions=tuple(request.anchors),
-            fps=config.capture.fps,
-            rs_exposure_us=config.cameras.rs.exposure_us,
-            gs_exposure_us=config.cameras.gs.exposure_us,
-            gs_min_trigger_interval_us=config.cameras.gs.min_trigger_interval_us,
-            mode=request.mode or config.capture.mode,
-        )
+        self._on_ended = on_ended
+        context = ports.context
+        config = context.config
+        calibration = context.calibration
+        caps = ports.sync.info.capabilities
+        self.geometry = context.session_geometry()
+        mode = request.mode.value if request.mode is not None else config.capture.mode
+        self.timing = context.session_timing(request.anchors, mode)
         # Refusals (infeasible plan, bad names) happen here, before anything is armed.
         self.plan: TimingPlan = plan_timing(
-            self.timing, calibration.timing, self.geometry, caps, calibration.calibration_id
+            self.timing,
+            calibration.timing,
+            self.geometry.geometry,
+            caps,
+            calibration.calibration_id,
         )
-        self.maps: RegistrationMaps = build_maps(calibration, self.crop)
+        self.maps = self.geometry.maps
         from rig import __version__
 
         self.recorder = SessionRecorder.create(
@@ -81,7 +109,7 @@ class SessionRun:
             rig_config=to_dict(config),
             calibration=calibration.as_dict(),
             plan={
-                "request": to_dict(request),
+                "request": {**to_dict(request), "mode": request.mode.value if request.mode else ""},
                 "timing": to_dict(self.timing),
                 "schedule": self.plan.schedule.fields_dict(),
                 "mode": self.plan.mode,
@@ -103,6 +131,7 @@ class SessionRun:
         self._trigger_base = 0
         self._segment_results = 0
         self._pairer: Pairer | None = None
+        self._segment_started_s = 0.0
         self._thread = threading.Thread(target=self._run, name="session", daemon=True)
 
     # -- control ---------------------------------------------------------------------------
@@ -116,25 +145,20 @@ class SessionRun:
         self.end_reason = self.end_reason or reason
         self._stop_requested.set()
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> SessionSummary:
         """Status of the session for `rig status`."""
-        return {
-            "session_id": self.session_id,
-            "session_dir": str(self.session_dir),
-            "scene": self.request.scene,
-            "pairs": self.pairs_recorded,
-            "drops": self.drops,
-            "triggers": self.triggers,
-            "elapsed_s": round(time.monotonic() - self.started_s, 2),
-            "mode": self.plan.mode,
-            "running": not self.ended.is_set(),
-            "end_reason": self.end_reason,
-        }
-
-    @property
-    def pairer(self) -> Pairer | None:
-        """The pairer of the schedule run in progress (the daemon feeds it frames)."""
-        return self._pairer
+        return SessionSummary(
+            session_id=self.session_id,
+            session_dir=str(self.session_dir),
+            scene=self.request.scene,
+            pairs=self.pairs_recorded,
+            drops=self.drops,
+            triggers=self.triggers,
+            elapsed_s=round(time.monotonic() - self.started_s, 2),
+            mode=self.plan.mode,
+            running=not self.ended.is_set(),
+            end_reason=self.end_reason,
+        )
 
     # -- the session thread ----------------------------------------------------------------
 
@@ -154,90 +178,31 @@ class SessionRun:
         """Run schedule segments until the session ends; True if it ended normally."""
         while True:
             outcome = self._segment()
-            if outcome == "done":
+            if outcome is SegmentOutcome.DONE:
                 return True
-            if outcome == "failed":
+            if outcome is SegmentOutcome.FAILED:
                 return False
-            # "paused": a device fault; wait for it to clear, then run another segment.
+            # PAUSED: a device fault; wait for it to clear, then run another segment.
             if not self._wait_devices():
                 return False
 
-    def _segment(self) -> str:
-        daemon = self.daemon
-        sync = daemon.sync
+    def _segment(self) -> SegmentOutcome:
+        sync = self.ports.sync
         estimate = sync.wait_converged(CLOCK_WAIT_S)
         if not estimate.converged:
             self.end_reason = f"clock not converged: {estimate.reason}"
-            return "failed"
-        daemon.fault = ""
-        start_ticks = sync.run_schedule(self.plan.schedule)
-        cal = daemon.calibration.timing
-        pairer = Pairer(
-            self.plan.schedule,
-            start_ticks,
-            sync.info.capabilities.tick_hz,
-            cal.rs_latency_us,
-            cal.gs_latency_us,
-            sync.device_us_at,
-            deadline_us=daemon.config.capture.pair_timeout_ms * 1000,
+            return SegmentOutcome.FAILED
+        self.ports.faults.clear()
+        result = run_schedule(
+            self.ports, self.plan.schedule, self, deadline_us=self.ports.context.pair_deadline_us
         )
-        self.recorder.log_event(
-            "schedule_started",
-            {"start_time_ticks": str(start_ticks), "boot_id": f"{sync.info.boot_id:08x}"},
-        )
-        self._pairer = pairer
-        self._segment_results = 0
-        segment_started = time.monotonic()
-        outcome = "done"
-        try:
-            while True:
-                now_us = sync.device_us_at(time.monotonic_ns())
-                if now_us is not None:
-                    self._consume(pairer.poll(now_us))
-                if self.recorder.failure is not None:
-                    self.end_reason = str(self.recorder.failure)
-                    outcome = "failed"
-                    break
-                if daemon.fault:
-                    self.recorder.log_event("pause", {"reason": daemon.fault})
-                    outcome = "paused"
-                    break
-                if self._target_reached() or self._stop_requested.is_set():
-                    break
-                if (
-                    pairer.stats.rs_frames == 0
-                    and time.monotonic() - segment_started > FIRST_FRAMES_TIMEOUT_S
-                ):
-                    self.end_reason = (
-                        f"armed but no RS frames for {FIRST_FRAMES_TIMEOUT_S:.0f} s: check the "
-                        "RS trigger wiring (FSIN, 1.8 V logic), the sensor mode, and that the "
-                        "camera is in external-sync mode"
-                    )
-                    outcome = "failed"
-                    break
-                time.sleep(POLL_INTERVAL_S)
-        finally:
-            self._end_segment(pairer, outcome)
-        return outcome
-
-    def _end_segment(self, pairer: Pairer, outcome: str) -> None:
-        daemon = self.daemon
-        stop_us = daemon.fault_device_us if outcome == "paused" else None
-        if stop_us is None:
-            stop_us = daemon.sync.device_us_at(time.monotonic_ns())
-        try:
-            daemon.sync.stop()
-        except Exception as error:  # the MCU may be the device that failed
-            self.recorder.log_event("stop_failed", {"error": str(error)})
-        # Let the frames of the last triggers arrive, then account for every trigger.
-        time.sleep(pairer.deadline_us / 1e6 + 0.1)
-        if stop_us is None:
-            stop_us = pairer.last_poll_us
-        self._consume(pairer.finish(stop_us))
+        if result.stop_error:
+            self.recorder.log_event("stop_failed", {"error": result.stop_error})
+        pairer = result.pairer
         self.recorder.log_event(
             "segment_end",
             {
-                "outcome": outcome,
+                "outcome": result.outcome.value,
                 "rs_triggers": pairer.triggers_finalised,
                 "slot_results": self._segment_results,
                 "frames": {
@@ -251,8 +216,51 @@ class SessionRun:
         )
         self._trigger_base += pairer.triggers_finalised
         self._pairer = None
+        return result.outcome
 
-    def _consume(self, results: list[Pair | Drop]) -> None:
+    # -- the schedule client (called by the loop) ---------------------------------------------
+
+    def started(self, start_ticks: int, pairer: Pairer) -> None:
+        """A segment's schedule runs: log it and count its results from here."""
+        self.recorder.log_event(
+            "schedule_started",
+            {
+                "start_time_ticks": str(start_ticks),
+                "boot_id": f"{self.ports.sync.info.boot_id:08x}",
+            },
+        )
+        self._pairer = pairer
+        self._segment_results = 0
+        self._segment_started_s = time.monotonic()
+
+    def on_frame(self, camera: str, frame: Frame) -> None:
+        """Frames are recorded as pairs only."""
+
+    def on_pause(self, fault: str) -> None:
+        """A device fault pauses the segment."""
+        self.recorder.log_event("pause", {"reason": fault})
+
+    def check(self, pairer: Pairer) -> SegmentOutcome | None:
+        """End on a recorder failure, the target, a stop, or an RS camera that sends nothing."""
+        if self.recorder.failure is not None:
+            self.end_reason = str(self.recorder.failure)
+            return SegmentOutcome.FAILED
+        if self._target_reached() or self._stop_requested.is_set():
+            return SegmentOutcome.DONE
+        if (
+            pairer.stats.rs_frames == 0
+            and time.monotonic() - self._segment_started_s > FIRST_FRAMES_TIMEOUT_S
+        ):
+            self.end_reason = (
+                f"armed but no RS frames for {FIRST_FRAMES_TIMEOUT_S:.0f} s: check the "
+                "RS trigger wiring (FSIN, 1.8 V logic), the sensor mode, and that the "
+                "camera is in external-sync mode"
+            )
+            return SegmentOutcome.FAILED
+        return None
+
+    def on_results(self, results: list[Pair | Drop]) -> None:
+        """Record the pairs, note the drops."""
         self._segment_results += len(results)
         for result in results:
             if isinstance(result, Drop):
@@ -267,10 +275,15 @@ class SessionRun:
 
     def _record_pair(self, pair: Pair) -> None:
         anchor = next(a for a in self.plan.anchors if a.slot == pair.slot)
-        cal = self.daemon.calibration.timing
+        cal = self.ports.context.calibration.timing
         e_rs, e_gs = pair.rs_frame.exposure_us, pair.gs_frame.exposure_us
         k, row_out = anchor_from_trigger_times(
-            pair.rs_trigger_time_us, pair.gs_trigger_time_us, cal, e_rs, e_gs, self.geometry
+            pair.rs_trigger_time_us,
+            pair.gs_trigger_time_us,
+            cal,
+            e_rs,
+            e_gs,
+            self.geometry.geometry,
         )
         rs_out, gs_out = self.maps.register(pair.rs_frame.image, pair.gs_frame.image)
         wall_offset_ns = time.time_ns() - time.monotonic_ns()
@@ -293,7 +306,9 @@ class SessionRun:
         )
         raw = (pair.rs_frame.image, pair.gs_frame.image) if self.request.raw else (None, None)
         future = self.recorder.submit(timing, rs_out, gs_out, *raw)
-        self.daemon.preview.offer_pair(pair, timing.rs_trigger_index, row_out, (rs_out, gs_out))
+        self.ports.bus.publish_pair(
+            PairEvent(pair, timing.rs_trigger_index, row_out, (rs_out, gs_out))
+        )
         self.pairs_submitted += 1
         future.add_done_callback(self._on_committed)
 
@@ -315,12 +330,12 @@ class SessionRun:
 
     def _wait_devices(self) -> bool:
         """After a pause: wait until the fault clears; False if it outlasts the timeout."""
-        daemon = self.daemon
-        fault = daemon.fault
-        limit = daemon.config.capture.device_timeout_s
+        faults = self.ports.faults
+        fault = faults.current
+        limit = self.ports.context.config.capture.device_timeout_s
         deadline = time.monotonic() + limit
         while time.monotonic() < deadline and not self._stop_requested.is_set():
-            if daemon.recover_fault():
+            if faults.recover():
                 self.recorder.log_event("resume", {"after": fault})
                 return True
             time.sleep(0.1)
@@ -337,4 +352,4 @@ class SessionRun:
         except Exception as error:  # report, but never leave the session marked running
             self.end_reason = f"{self.end_reason}; closing failed: {error}"
         self.ended.set()
-        self.daemon.session_ended(self)
+        self._on_ended(self)

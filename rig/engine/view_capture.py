@@ -1,8 +1,9 @@
 """Capturing still calibration views on the rig (``rig calibrate ... --live N``).
 
-The daemon triggers both cameras with a plain schedule (one GS trigger at the middle
-anchor), pairs the frames by trigger, and keeps a pair as a view when the board was
-still (the RS frame matches the previous one within the sensor noise) and has moved
+The daemon triggers both cameras through the schedule-run loop with a plain schedule (one
+GS trigger at the middle anchor), pairs the frames by trigger, and keeps a pair as a view
+when the board was still (the RS frame matches the previous one within the sensor noise)
+and has moved
 since the last view kept (a new pose). Views are written as PNG folders that the
 offline calibration commands read.
 """
@@ -11,21 +12,18 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from calibration.geometry import output_crop, output_geometry
-from capture_sessions.timing import SessionTiming, plan_timing
-from rig.engine.pairing import Pair, Pairer
-
-if TYPE_CHECKING:
-    from rig.daemon.daemon import RigDaemon
-    from rig.engine.led_sweep import FrameTap
+from capture_sessions.timing import plan_timing
+from rig.engine.pairing import Drop, Pair, Pairer
+from rig.engine.schedule_run import ClientBase, RunPorts, SegmentOutcome, run_schedule
 
 STILL_DN = 3.5  # mean |difference| of two still frames: noise only (2 DN sensor noise)
 NEW_POSE_DN = 8.0  # mean |difference| from the last view kept: the board moved
+PAIR_DEADLINE_US = 500_000.0
+SETTLE_S = 0.1
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -33,69 +31,68 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return data.astype(np.float32)
 
 
-def capture_views(
-    daemon: RigDaemon, tap: FrameTap, n_views: int, out_dir: Path, timeout_s: float = 120.0
-) -> dict:
+class _ViewKeeper(ClientBase):
+    """Keeps still, new views from the pairs until it has enough or time is up."""
+
+    def __init__(self, n_views: int, rs_dir: Path, gs_dir: Path, timeout_s: float) -> None:
+        self.n_views = n_views
+        self.rs_dir, self.gs_dir = rs_dir, gs_dir
+        self.deadline_s = time.monotonic() + timeout_s
+        self.kept = 0
+        self.pairs_seen = 0
+        self._previous: np.ndarray | None = None
+        self._last_kept: np.ndarray | None = None
+
+    def on_results(self, results: list[Pair | Drop]) -> None:
+        """Keep a pair when the board was still and has moved since the last view."""
+        for pair in (r for r in results if isinstance(r, Pair)):
+            self.pairs_seen += 1
+            rs = _gray(pair.rs_frame.image)
+            previous, last_kept = self._previous, self._last_kept
+            still = previous is not None and float(np.abs(rs - previous).mean()) < STILL_DN
+            new = last_kept is None or float(np.abs(rs - last_kept).mean()) > NEW_POSE_DN
+            self._previous = rs
+            if still and new and self.kept < self.n_views:
+                name = f"view{self.kept:03d}.png"
+                cv2.imwrite(str(self.rs_dir / name), rs.astype(np.uint8))
+                cv2.imwrite(str(self.gs_dir / name), _gray(pair.gs_frame.image).astype(np.uint8))
+                self._last_kept = rs
+                self.kept += 1
+
+    def check(self, pairer: Pairer) -> SegmentOutcome | None:
+        """Done with enough views or at the deadline."""
+        if self.kept >= self.n_views or time.monotonic() >= self.deadline_s:
+            return SegmentOutcome.DONE
+        return None
+
+
+def capture_views(ports: RunPorts, n_views: int, out_dir: Path, timeout_s: float = 120.0) -> dict:
     """Trigger, pair and keep ``n_views`` still, distinct views; write rs/ and gs/ PNGs."""
-    sync = daemon.sync
-    config = daemon.config
-    cal = daemon.calibration
-    timing = SessionTiming(
-        anchor_fractions=(0.5,),
-        fps=config.capture.fps,
-        rs_exposure_us=config.cameras.rs.exposure_us,
-        gs_exposure_us=config.cameras.gs.exposure_us,
-        gs_min_trigger_interval_us=config.cameras.gs.min_trigger_interval_us,
-    )
-    crop = output_crop(cal, config.capture.output_size, config.capture.crop)
-    geometry = output_geometry(cal, crop, daemon.rs_sensor.readout_direction)
-    schedule = plan_timing(timing, cal.timing, geometry, sync.info.capabilities).schedule
+    context = ports.context
+    cal = context.calibration
+    timing = context.session_timing((0.5,), "auto")
+    geometry = context.session_geometry().geometry
+    schedule = plan_timing(timing, cal.timing, geometry, ports.sync.info.capabilities).schedule
     rs_dir, gs_dir = out_dir / "rs", out_dir / "gs"
     rs_dir.mkdir(parents=True, exist_ok=True)
     gs_dir.mkdir(parents=True, exist_ok=True)
-    tap.drain()
-    start = sync.run_schedule(schedule)
-    pairer = Pairer(
-        schedule,
-        start,
-        sync.info.capabilities.tick_hz,
-        cal.timing.rs_latency_us,
-        cal.timing.gs_latency_us,
-        sync.device_us_at,
-    )
-    kept, previous, last_kept, pairs_seen = 0, None, None, 0
-    deadline = time.monotonic() + timeout_s
-    try:
-        while kept < n_views and time.monotonic() < deadline:
-            for camera, frame in tap.drain():
-                pairer.add_frame(camera, frame)
-            now_us = sync.device_us_at(time.monotonic_ns())
-            results = pairer.poll(now_us) if now_us is not None else []
-            for pair in (r for r in results if isinstance(r, Pair)):
-                pairs_seen += 1
-                rs = _gray(pair.rs_frame.image)
-                still = previous is not None and float(np.abs(rs - previous).mean()) < STILL_DN
-                new = last_kept is None or float(np.abs(rs - last_kept).mean()) > NEW_POSE_DN
-                previous = rs
-                if still and new and kept < n_views:
-                    name = f"view{kept:03d}.png"
-                    cv2.imwrite(str(rs_dir / name), rs.astype(np.uint8))
-                    cv2.imwrite(str(gs_dir / name), _gray(pair.gs_frame.image).astype(np.uint8))
-                    last_kept = rs
-                    kept += 1
-            time.sleep(0.02)
-    finally:
-        sync.stop()
-    if kept < n_views:
+    keeper = _ViewKeeper(n_views, rs_dir, gs_dir, timeout_s)
+    result = run_schedule(ports, schedule, keeper, deadline_us=PAIR_DEADLINE_US, settle_s=SETTLE_S)
+    if result.outcome is SegmentOutcome.PAUSED:
         raise RuntimeError(
-            f"captured {kept} of {n_views} still views in {timeout_s:.0f} s ({pairs_seen} "
-            "pairs seen): hold the board still for half a second in each pose, and move it "
-            "to a clearly different pose between views"
+            f"view capture stopped by a device fault: {ports.faults.current} "
+            f"({keeper.kept} of {n_views} views kept)"
+        )
+    if keeper.kept < n_views:
+        raise RuntimeError(
+            f"captured {keeper.kept} of {n_views} still views in {timeout_s:.0f} s "
+            f"({keeper.pairs_seen} pairs seen): hold the board still for half a second in "
+            "each pose, and move it to a clearly different pose between views"
         )
     return {
         "directory": str(out_dir),
         "rs_dir": str(rs_dir),
         "gs_dir": str(gs_dir),
-        "views": kept,
-        "pairs_seen": pairs_seen,
+        "views": keeper.kept,
+        "pairs_seen": keeper.pairs_seen,
     }

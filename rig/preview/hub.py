@@ -1,9 +1,10 @@
 """Live preview in rerun: the daemon's frames, pairs and health streamed to viewers or files.
 
-Capture never waits for the preview. Camera readers, the MCU event thread and sessions only
-*offer* data: the hub drops it at once when no client is attached, decimates pairs to
-``rate_hz`` and puts the rest in a bounded queue that drops its oldest item when full
-(docs/hardware.md: the gRPC sink applies back-pressure). One worker thread registers,
+Capture never waits for the preview. The hub is a *lossy* consumer of the frame bus: its
+subscription holds at most ``QUEUE_LENGTH`` pairs (and ``EDGE_QUEUE_LENGTH`` trigger edges)
+and drops the oldest when full, so a publisher never blocks on it (docs/hardware.md: the
+gRPC sink applies back-pressure). One worker thread drains it, takes the newest pair at
+most ``rate_hz`` times a second, and registers,
 measures (:mod:`rig.preview.metrics`), JPEG-compresses and logs to the rerun recording
 stream of each client (a file sink for ``rig preview --save``, a gRPC server a viewer
 connects to otherwise), in the layout of :mod:`rig.preview.paths`.
@@ -20,18 +21,20 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
 
-from calibration.geometry import output_crop
+from calibration.registration import RegistrationMaps
 from firmware_protocol.messages import Channel, TriggerEdge
-from rig.backends.base import Frame
 from rig.engine.alignment import AlignmentRun
-from rig.engine.pairing import Pair
+from rig.engine.bus import PairEvent, Topic
+from rig.engine.lease import McuLease
+from rig.engine.schedule_run import RunPorts
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY, luma, measure_pair, trigger_jitter_us
 from rig.preview.overlays import checkerboard, edge_overlay, false_colour
 from rig.preview.paths import (
@@ -67,11 +70,8 @@ from rig.preview.paths import (
     blueprint,
 )
 
-if TYPE_CHECKING:
-    from calibration.registration import RegistrationMaps
-    from rig.daemon.daemon import RigDaemon
-
 QUEUE_LENGTH = 4
+EDGE_QUEUE_LENGTH = 256
 DEFAULT_RATE_HZ = 5.0
 STATUS_INTERVAL_S = 0.5
 LEASE_S = 15.0  # a client that has not called preview_status for this long is stopped
@@ -84,12 +84,40 @@ GRPC_MEMORY_LIMIT = "512MiB"
 # -- the hub ------------------------------------------------------------------------------------
 
 
-@dataclass
-class _PairItem:
-    pair: Pair
-    trigger_index: int
-    anchor_row_output: float
-    registered: tuple[np.ndarray, np.ndarray] | None
+@dataclass(frozen=True)
+class PreviewStarted:
+    """Reply to ``preview_start``."""
+
+    preview_id: str
+    kind: str  # "save" | "serve"
+    target: str  # file path or gRPC URL
+
+
+@dataclass(frozen=True)
+class PreviewStatus:
+    """Reply to ``preview_status``."""
+
+    preview_id: str
+    images: int
+    scalars: int
+    queue_drops: int
+    error: str
+    aligning: bool
+    session: bool
+    latest: dict[str, float]
+
+
+@dataclass(frozen=True)
+class PreviewStopped:
+    """Reply to ``preview_stop``."""
+
+    preview_id: str
+    kind: str
+    target: str
+    images: int
+    scalars: int
+    queue_drops: int
+    error: str
 
 
 @dataclass
@@ -115,95 +143,53 @@ def _free_port() -> int:
 
 
 class PreviewHub:
-    """Owns the preview clients, the drop-oldest queue and the worker that logs to rerun."""
+    """Owns the preview clients, the lossy bus subscription and the worker that logs to rerun.
 
-    def __init__(self, daemon: RigDaemon) -> None:
-        self._daemon = daemon
+    ``camera_rates`` gives each camera's frame rate; ``session_drops`` the running
+    session's drop count (None: no session).
+    """
+
+    def __init__(
+        self,
+        ports: RunPorts,
+        lease: McuLease,
+        camera_rates: Callable[[], dict[str, float]],
+        session_drops: Callable[[], int | None],
+    ) -> None:
+        self._ports = ports
+        self._lease = lease
+        self._camera_rates = camera_rates
+        self._session_drops = session_drops
         self._clients: dict[str, _Client] = {}
         self._clients_lock = threading.Lock()
         self._log_lock = threading.Lock()  # held by the worker while it logs
-        self._queue: deque[_PairItem] = deque(maxlen=QUEUE_LENGTH)
-        self._queue_ready = threading.Condition()
+        self._subscription = ports.bus.subscribe(
+            {Topic.PAIR, Topic.EDGE}, {Topic.PAIR: QUEUE_LENGTH, Topic.EDGE: EDGE_QUEUE_LENGTH}
+        )
         self._closing = threading.Event()
         self._worker: threading.Thread | None = None
         self._alignment: AlignmentRun | None = None
         self._maps: RegistrationMaps | None = None
         self.rate_hz = DEFAULT_RATE_HZ
         self.marker_dictionary = DEFAULT_MARKER_DICTIONARY
-        self.queue_drops = 0
         self._last_accept_s = 0.0
+        self._pairs_counted = 0
         self._pair_times: deque[float] = deque(maxlen=1000)
         self._rs_edges: deque[tuple[int, float, float]] = deque(maxlen=JITTER_EDGES)
         self._last_trigger_index = 0
         self._latest: dict[str, float] = {}
-
-    # -- offered by capture threads (cheap, never block) ----------------------------------------
 
     @property
     def active(self) -> bool:
         """True while at least one client is attached."""
         return bool(self._clients)
 
-    def offer_frame(self, camera: str, frame: Frame) -> None:
-        """A camera frame (reader thread); only an alignment run needs it, for pairing."""
-        alignment = self._alignment
-        if alignment is not None:
-            alignment.add_frame(camera, frame)
-
-    def offer_edge(self, edge: TriggerEdge) -> None:
-        """An MCU trigger edge event (event thread): trigger rate and jitter, alignment pairing."""
-        alignment = self._alignment
-        if alignment is not None:
-            alignment.add_edge(edge)
-        if self.active and edge.channel == Channel.RS:
-            tick_hz = self._daemon.sync.info.capabilities.tick_hz
-            self._rs_edges.append(
-                (edge.frame_index, edge.device_time_ticks * 1e6 / tick_hz, time.monotonic())
-            )
-
-    def offer_pair(
-        self,
-        pair: Pair,
-        trigger_index: int,
-        anchor_row_output: float,
-        registered: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> None:
-        """A matched pair (session or alignment thread): decimated, then queued drop-oldest.
-
-        ``registered`` is (RS output, GS registered) when the caller has them already;
-        otherwise the worker registers the raw frames.
-        """
-        if not self.active:
-            return
-        now = time.monotonic()
-        self._pair_times.append(now)
-        self._last_trigger_index = trigger_index
-        if now - self._last_accept_s < 1.0 / self.rate_hz:
-            return
-        self._last_accept_s = now
-        with self._queue_ready:
-            if len(self._queue) == self._queue.maxlen:
-                self.queue_drops += 1
-            self._queue.append(_PairItem(pair, trigger_index, anchor_row_output, registered))
-            self._queue_ready.notify()
+    @property
+    def queue_drops(self) -> int:
+        """Pairs the bus dropped because the worker was busy."""
+        return self._subscription.dropped[Topic.PAIR]
 
     # -- control ----------------------------------------------------------------------------
-
-    def handle(self, command: str, args: dict) -> dict:
-        """Serve ``preview_start``, ``preview_status`` and ``preview_stop``."""
-        if command == "preview_start":
-            return self.start_client(
-                save_path=args.get("save_path"),
-                align=bool(args.get("align", False)),
-                rate_hz=float(args.get("rate_hz") or DEFAULT_RATE_HZ),
-                grpc_port=args.get("grpc_port"),
-                marker_dictionary=args.get("marker_dictionary") or DEFAULT_MARKER_DICTIONARY,
-            )
-        if command == "preview_status":
-            return self.client_status(args["preview_id"])
-        if command == "preview_stop":
-            return self.stop_client(args["preview_id"])
-        raise ValueError(f"unknown command {command!r}")
 
     def start_client(
         self,
@@ -212,7 +198,7 @@ class PreviewHub:
         rate_hz: float = DEFAULT_RATE_HZ,
         grpc_port: int | None = None,
         marker_dictionary: str = DEFAULT_MARKER_DICTIONARY,
-    ) -> dict:
+    ) -> PreviewStarted:
         """Attach a client: a file sink at ``save_path``, else a gRPC server; returns its id."""
         import rerun as rr
 
@@ -248,25 +234,25 @@ class PreviewHub:
         except Exception:  # e.g. a schedule the rig cannot run: detach before reporting
             self.stop_client(preview_id)
             raise
-        return {"preview_id": preview_id, "kind": kind, "target": target}
+        return PreviewStarted(preview_id, kind, target)
 
-    def client_status(self, preview_id: str) -> dict:
+    def client_status(self, preview_id: str) -> PreviewStatus:
         """What a client received so far and the latest metrics; renews its lease."""
         client = self._client(preview_id)
         client.last_seen_s = time.monotonic()
         alignment = self._alignment
-        return {
-            "preview_id": preview_id,
-            "images": client.images,
-            "scalars": client.scalars,
-            "queue_drops": self.queue_drops,
-            "error": client.error,
-            "aligning": alignment is not None and alignment.armed,
-            "session": self._daemon.session is not None,
-            "latest": dict(self._latest),
-        }
+        return PreviewStatus(
+            preview_id=preview_id,
+            images=client.images,
+            scalars=client.scalars,
+            queue_drops=self.queue_drops,
+            error=client.error,
+            aligning=alignment is not None and alignment.armed,
+            session=self._session_drops() is not None,
+            latest=dict(self._latest),
+        )
 
-    def stop_client(self, preview_id: str) -> dict:
+    def stop_client(self, preview_id: str) -> PreviewStopped:
         """Detach a client, flush and close its sink; returns what it received."""
         client = self._client(preview_id)
         with self._log_lock, self._clients_lock:
@@ -274,27 +260,20 @@ class PreviewHub:
             self.rate_hz = max((c.rate_hz for c in self._clients.values()), default=DEFAULT_RATE_HZ)
         self._update_alignment()
         self._close_client(client)
-        return {
-            "preview_id": preview_id,
-            "kind": client.kind,
-            "target": client.target,
-            "images": client.images,
-            "scalars": client.scalars,
-            "queue_drops": self.queue_drops,
-            "error": client.error,
-        }
-
-    def pause_alignment(self) -> None:
-        """A session is taking the MCU over: wait until the alignment run has stopped arming."""
-        alignment = self._alignment
-        if alignment is not None:
-            alignment.wait_idle()
+        return PreviewStopped(
+            preview_id=preview_id,
+            kind=client.kind,
+            target=client.target,
+            images=client.images,
+            scalars=client.scalars,
+            queue_drops=self.queue_drops,
+            error=client.error,
+        )
 
     def close(self) -> None:
         """Stop the alignment run, the worker, and every client's sink."""
         self._closing.set()
-        with self._queue_ready:
-            self._queue_ready.notify_all()
+        self._subscription.wake()
         alignment, self._alignment = self._alignment, None
         if alignment is not None:
             alignment.stop()
@@ -304,6 +283,7 @@ class PreviewHub:
             clients, self._clients = list(self._clients.values()), {}
         for client in clients:
             self._close_client(client)
+        self._subscription.close()
 
     # -- internals --------------------------------------------------------------------------
 
@@ -329,7 +309,7 @@ class PreviewHub:
         """Run an alignment run while an aligning client is attached."""
         wanted = any(client.align for client in list(self._clients.values()))
         if wanted and self._alignment is None:
-            self._alignment = AlignmentRun(self._daemon, self)
+            self._alignment = AlignmentRun(self._ports, self._lease)
         elif not wanted and self._alignment is not None:
             alignment, self._alignment = self._alignment, None
             alignment.stop()
@@ -337,20 +317,31 @@ class PreviewHub:
     def registration_maps(self) -> RegistrationMaps:
         """The session's registration (the config's crop and output size), built once."""
         if self._maps is None:
-            from calibration.registration import build_maps
-
-            config = self._daemon.config
-            crop = output_crop(
-                self._daemon.calibration, config.capture.output_size, config.capture.crop
-            )
-            self._maps = build_maps(self._daemon.calibration, crop)
+            self._maps = self._ports.context.session_geometry().maps
         return self._maps
 
-    def _take(self, timeout_s: float) -> _PairItem | None:
-        with self._queue_ready:
-            if not self._queue and not self._closing.is_set():
-                self._queue_ready.wait(timeout_s)
-            return self._queue.popleft() if self._queue else None
+    def _take(self, timeout_s: float) -> PairEvent | None:
+        """Drain the bus: note the edges and pair counts; the newest pair due, if any."""
+        items = self._subscription.drain(timeout_s)
+        now = time.monotonic()
+        offered = self._subscription.offered[Topic.PAIR]
+        self._pair_times.extend([now] * (offered - self._pairs_counted))
+        self._pairs_counted = offered
+        tick_hz = self._ports.sync.info.capabilities.tick_hz
+        newest: PairEvent | None = None
+        for topic, item in items:
+            if topic is Topic.PAIR:
+                newest = item
+            elif isinstance(item, TriggerEdge) and item.channel == Channel.RS:
+                edge_us = item.device_time_ticks * 1e6 / tick_hz
+                self._rs_edges.append((item.frame_index, edge_us, now))
+        if newest is None:
+            return None
+        self._last_trigger_index = newest.trigger_index
+        if now - self._last_accept_s < 1.0 / self.rate_hz:
+            return None
+        self._last_accept_s = now
+        return newest
 
     def _work(self) -> None:
         next_status_s = 0.0
@@ -417,7 +408,7 @@ class PreviewHub:
         for path, name in names.items():
             recording.log(path, rr.SeriesLines(names=name), static=True)
 
-    def _pair_logs(self, item: _PairItem) -> list[tuple[dict, str, Any]]:
+    def _pair_logs(self, item: PairEvent) -> list[tuple[dict, str, Any]]:
         """Register (if needed), measure and encode one pair."""
         import rerun as rr
 
@@ -489,10 +480,10 @@ class PreviewHub:
         """Rates, drops, clock and trigger jitter, sampled now."""
         import rerun as rr
 
-        daemon = self._daemon
+        sync = self._ports.sync
         now = time.monotonic()
-        estimate = daemon.sync.estimate()
-        rates = {reader.name: reader.fps() for reader in daemon.readers}
+        estimate = sync.estimate()
+        rates = self._camera_rates()
         edges = list(self._rs_edges)
         values = {
             RS_FPS: rates.get("rs", 0.0),
@@ -510,15 +501,15 @@ class PreviewHub:
             values[TRIGGER_JITTER] = jitter
         self._latest.update(values)
         times: dict[str, int | float] = {TRIGGER_INDEX_TIMELINE: self._last_trigger_index}
-        device_us = daemon.sync.device_us_at(time.monotonic_ns())
+        device_us = sync.device_us_at(time.monotonic_ns())
         if device_us is not None:
             times[MCU_TIME_TIMELINE] = device_us / 1e6
         return [(times, path, rr.Scalars(value)) for path, value in values.items()]
 
     def _pair_drops(self) -> int:
-        session = self._daemon.session
-        if session is not None:
-            return session.drops
+        drops = self._session_drops()
+        if drops is not None:
+            return drops
         alignment = self._alignment
         return alignment.drops if alignment is not None else 0
 

@@ -1,0 +1,245 @@
+"""The control commands: a typed request and reply per command, and the table that serves them.
+
+The wire format is one JSON object per request (``command`` plus its arguments) and per
+reply (the reply's fields); :mod:`rig.daemon.control` carries it. Arguments are checked
+against the request type (unknown arguments and wrong types are refused with a message).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from rig.engine.session import SessionSummary
+from rig.preview.hub import PreviewStarted, PreviewStatus, PreviewStopped
+from strictdata import ConfigError, from_dict
+
+# -- requests ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ping:
+    """Is the daemon there?"""
+
+
+@dataclass(frozen=True)
+class Status:
+    """Everything `rig status` shows."""
+
+
+@dataclass(frozen=True)
+class SessionStart:
+    """Start recording (None: the config's default)."""
+
+    scene: str
+    anchors: tuple[float, ...] | None = None
+    tags: dict | None = None
+    duration_s: float | None = None
+    pairs: int | None = None
+    raw: bool | None = None
+    mode: str | None = None
+
+
+@dataclass(frozen=True)
+class SessionStop:
+    """Stop the running session."""
+
+
+@dataclass(frozen=True)
+class Sessions:
+    """List the recorded sessions."""
+
+
+@dataclass(frozen=True)
+class PreviewStart:
+    """Attach a preview client: a file sink at ``save_path``, else a gRPC server."""
+
+    save_path: str | None = None
+    align: bool = False
+    rate_hz: float | None = None
+    grpc_port: int | None = None
+    marker_dictionary: str | None = None
+
+
+@dataclass(frozen=True)
+class PreviewStatusRequest:
+    """A preview client's counters and metrics; renews its lease."""
+
+    preview_id: str
+
+
+@dataclass(frozen=True)
+class PreviewStop:
+    """Detach a preview client."""
+
+    preview_id: str
+
+
+@dataclass(frozen=True)
+class CalibrateTiming:
+    """Run the LED timing sweep, fit and verify."""
+
+    pulse_us: float = 200.0
+
+
+@dataclass(frozen=True)
+class VerifyTiming:
+    """Verify the timing of the calibration in force with the LED (no sweep)."""
+
+    pulse_us: float = 200.0
+
+
+@dataclass(frozen=True)
+class CaptureViews:
+    """Capture still board views for intrinsics / homography calibration."""
+
+    views: int
+    capture_timeout_s: float = 120.0
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """Stop a running session, then stop serving."""
+
+
+REQUESTS: dict[str, type] = {
+    "ping": Ping,
+    "status": Status,
+    "session_start": SessionStart,
+    "session_stop": SessionStop,
+    "sessions": Sessions,
+    "preview_start": PreviewStart,
+    "preview_status": PreviewStatusRequest,
+    "preview_stop": PreviewStop,
+    "calibrate_timing": CalibrateTiming,
+    "verify_timing": VerifyTiming,
+    "capture_views": CaptureViews,
+    "shutdown": Shutdown,
+}
+
+# -- replies ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Empty:
+    """A reply with nothing but ``ok``."""
+
+
+@dataclass(frozen=True)
+class StatusReply:
+    """Devices, clock, cameras, calibration, fault, disk and sessions."""
+
+    backend: str
+    mcu: dict
+    clock: dict
+    cameras: dict
+    calibration_id: str
+    fault: str
+    data_root: str
+    disk_free_gb: float
+    session: SessionSummary | None
+    last_session: SessionSummary | None
+
+
+@dataclass(frozen=True)
+class SessionList:
+    """The sessions under the data root."""
+
+    sessions: list[dict] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TimingVerified:
+    """The LED verification of a timing: RS band row and GS window (see rig.engine.led_sweep)."""
+
+    verify_anchor_row: float
+    verify_measured_row: float
+    verify_gs_plateau_dn: float
+    verify_gs_start_fraction: float
+    verify_gs_end_fraction: float
+    verify_gs_latency_error_us: float
+    verify_gs_exposure_error_us: float
+    verify_gs_ok: bool
+    pulse_us: float
+    calibration_id: str
+
+
+@dataclass(frozen=True)
+class TimingCalibrated:
+    """The LED sweep's fit, its verification and the raw samples."""
+
+    line_time_us: float
+    line_time_uncertainty_us: float
+    rs_latency_us: float
+    rs_latency_uncertainty_us: float
+    gs_latency_us: float
+    gs_latency_uncertainty_us: float
+    gs_exposure_us: float
+    gs_exposure_uncertainty_us: float
+    rs_residual_rms_rows: float
+    pulse_us: float
+    rs_exposure_us: float
+    verify_anchor_row: float
+    verify_measured_row: float
+    verify_gs_latency_error_us: float
+    verify_gs_exposure_error_us: float
+    rs_samples: list[tuple[float, float]]
+    gs_samples: list[tuple[float, float]]
+    rows_read_out: int
+    calibration_id: str
+
+
+@dataclass(frozen=True)
+class ViewsCaptured:
+    """Where the still views were written."""
+
+    directory: str
+    rs_dir: str
+    gs_dir: str
+    views: int
+    pairs_seen: int
+
+
+Reply = (
+    Empty
+    | StatusReply
+    | SessionSummary
+    | SessionList
+    | PreviewStarted
+    | PreviewStatus
+    | PreviewStopped
+    | TimingVerified
+    | TimingCalibrated
+    | ViewsCaptured
+)
+
+# -- the table --------------------------------------------------------------------------------
+
+
+def parse_request(command: str, args: dict[str, Any]) -> object:
+    """The typed request of ``command``; ValueError for an unknown command or bad arguments."""
+    request_type = REQUESTS.get(command)
+    if request_type is None:
+        raise ValueError(f"unknown command {command!r}")
+    try:
+        return from_dict(request_type, args, command)
+    except ConfigError as error:
+        raise ValueError(f"bad request: {error}") from None
+
+
+class CommandTable:
+    """Serves each command by the handler of its request type."""
+
+    def __init__(self, handlers: Mapping[type, Callable[[Any], Reply]]) -> None:
+        missing = [name for name, kind in REQUESTS.items() if kind not in handlers]
+        if missing:
+            raise TypeError(f"no handler for {', '.join(missing)}")
+        self._handlers = dict(handlers)
+
+    def handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
+        """Parse, run and encode one request (the reply's fields as a JSON-ready dict)."""
+        request = parse_request(command, args)
+        reply = self._handlers[type(request)](request)
+        return dataclasses.asdict(reply)

@@ -1,0 +1,171 @@
+"""The schedule-run loop every run uses: arm, pair, poll, stop, finish.
+
+A run (a session segment, the preview's alignment run, the board-view capture, an LED
+sweep step) supplies the schedule and a :class:`ScheduleClient`: what it does with the
+frames and the pairing results, and when it is done. The loop starts the schedule, feeds
+the run's frames and edges from a critical bus subscription to a :class:`Pairer`, polls it,
+pauses on a device fault, and at the end stops the MCU, waits for the last frames and
+accounts for every trigger the MCU produced (:meth:`Pairer.finish`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol
+
+from firmware_protocol.messages import SetSchedule, TriggerEdge
+from rig.backends.base import Frame
+from rig.engine.bus import CameraFrame, FrameBus, Subscription, Topic
+from rig.engine.context import RigContext
+from rig.engine.faults import FaultMonitor
+from rig.engine.pairing import Drop, Pair, Pairer
+from rig.engine.ports import SyncPort
+
+POLL_INTERVAL_S = 0.02
+
+
+class SegmentOutcome(Enum):
+    """How one schedule run ended."""
+
+    DONE = "done"  # the run's target, or a stop
+    PAUSED = "paused"  # a device fault
+    FAILED = "failed"  # the run cannot go on
+
+
+@dataclass(frozen=True)
+class RunPorts:
+    """What a run is given instead of the daemon."""
+
+    context: RigContext
+    sync: SyncPort
+    bus: FrameBus
+    faults: FaultMonitor
+
+
+class ScheduleClient(Protocol):
+    """What a run does inside the loop (all called in the loop's thread)."""
+
+    def started(self, start_ticks: int, pairer: Pairer) -> None:
+        """The schedule runs from ``start_ticks``; ``pairer`` pairs its frames."""
+        ...
+
+    def on_frame(self, camera: str, frame: Frame) -> None:
+        """A camera frame of this run (also given to the pairer)."""
+        ...
+
+    def on_results(self, results: list[Pair | Drop]) -> None:
+        """Pairs and drops of finalised triggers."""
+        ...
+
+    def check(self, pairer: Pairer) -> SegmentOutcome | None:
+        """After each poll: None to go on, else how the run ends."""
+        ...
+
+    def on_pause(self, fault: str) -> None:
+        """A device fault ends the run as PAUSED (called before the MCU is stopped)."""
+        ...
+
+
+@dataclass(frozen=True)
+class SegmentResult:
+    """How a schedule run ended and what its pairer saw."""
+
+    outcome: SegmentOutcome
+    start_ticks: int
+    pairer: Pairer
+    stop_error: str  # "" unless stopping the MCU failed
+
+
+def run_schedule(
+    ports: RunPorts,
+    schedule: SetSchedule,
+    client: ScheduleClient,
+    *,
+    deadline_us: float,
+    settle_s: float | None = None,
+) -> SegmentResult:
+    """Run ``schedule`` until ``client.check`` ends it or a fault pauses it; account for it.
+
+    After the stop the loop waits ``settle_s`` (default: the pairing deadline plus 0.1 s)
+    for the frames of the last triggers, then finalises every trigger fired before the stop
+    (before the fault, for a pause) and hands the results to the client.
+    """
+    sync, faults = ports.sync, ports.faults
+    cal = ports.context.calibration.timing
+    start_ticks = sync.run_schedule(schedule)
+    subscription = ports.bus.subscribe({Topic.FRAME, Topic.EDGE})
+    pairer = Pairer(
+        schedule,
+        start_ticks,
+        sync.info.capabilities.tick_hz,
+        cal.rs_latency_us,
+        cal.gs_latency_us,
+        sync.device_us_at,
+        deadline_us=deadline_us,
+    )
+    outcome = SegmentOutcome.DONE
+    stop_error = ""
+    try:
+        client.started(start_ticks, pairer)
+        while True:
+            _feed(subscription, pairer, client)
+            now_us = sync.device_us_at(time.monotonic_ns())
+            if now_us is not None:
+                client.on_results(pairer.poll(now_us))
+            fault = faults.current
+            if fault:
+                client.on_pause(fault)
+                outcome = SegmentOutcome.PAUSED
+                break
+            ended = client.check(pairer)
+            if ended is not None:
+                outcome = ended
+                break
+            time.sleep(POLL_INTERVAL_S)
+    finally:
+        stop_us = faults.device_us if outcome is SegmentOutcome.PAUSED else None
+        if stop_us is None:
+            stop_us = sync.device_us_at(time.monotonic_ns())
+        try:
+            sync.stop()
+        except Exception as error:  # the MCU may be the device that failed
+            stop_error = str(error) or type(error).__name__
+        time.sleep(deadline_us / 1e6 + 0.1 if settle_s is None else settle_s)
+        if stop_us is None:
+            stop_us = pairer.last_poll_us
+        _feed(subscription, pairer, client)
+        subscription.close()
+        client.on_results(pairer.finish(stop_us))
+    return SegmentResult(outcome, start_ticks, pairer, stop_error)
+
+
+def _feed(subscription: Subscription, pairer: Pairer, client: ScheduleClient) -> None:
+    for topic, item in subscription.drain():
+        if topic is Topic.FRAME:
+            assert isinstance(item, CameraFrame)
+            pairer.add_frame(item.camera, item.frame)
+            client.on_frame(item.camera, item.frame)
+        elif isinstance(item, TriggerEdge):
+            pairer.add_edge(item.channel, item.frame_index, item.slot, item.device_time_ticks)
+
+
+class ClientBase:
+    """Defaults of a :class:`ScheduleClient` that ignores what it does not need."""
+
+    def started(self, start_ticks: int, pairer: Pairer) -> None:
+        """Nothing to do at the start."""
+
+    def on_frame(self, camera: str, frame: Frame) -> None:
+        """Frames only matter through the pairer."""
+
+    def on_results(self, results: list[Pair | Drop]) -> None:
+        """Results are not used."""
+
+    def check(self, pairer: Pairer) -> SegmentOutcome | None:
+        """Never ends by itself."""
+        return None
+
+    def on_pause(self, fault: str) -> None:
+        """A pause needs no bookkeeping."""
