@@ -1,4 +1,4 @@
-"""Schedule validation rules and the edges a schedule produces."""
+"""Building schedules from microseconds, the validation rules and the edges a schedule produces."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from firmware_protocol.messages import Channel, GsMode, NackCode, SetSchedule
 from firmware_protocol.schedule import (
     NO_INDEX,
     Capabilities,
+    build_schedule,
     earliest_offset_ticks,
     frame_edges,
     validate_schedule,
@@ -118,3 +119,55 @@ def test_round_robin_edges_cycle_through_offsets() -> None:
         assert gs_edges[0].device_time_ticks == f * PERIOD + s.gs_offsets_ticks[f % 3]
         slots.append(gs_edges[0].slot)
     assert slots == [0, 1, 2, 0, 1, 2, 0]
+
+
+def test_build_schedule_rounds_microseconds_to_ticks() -> None:
+    s = build_schedule(
+        tick_hz=CAPS.tick_hz,
+        period_us=1e6 / 30,
+        rs_pulse_us=100.0,
+        gs_pulse_us=100.0,
+        gs_offsets_us=(-200.04, 5_000.06),
+        gs_mode=GsMode.ROUND_ROBIN,
+        led_pulse_us=200.0,
+        led_offsets_us=(1_000.0, 2_000.0, 3_000.0),
+    )
+    assert s == SetSchedule(
+        333_333,
+        1_000,
+        1_000,
+        2_000,
+        GsMode.ROUND_ROBIN,
+        2,
+        3,
+        0,
+        (-2_000, 50_001),
+        (10_000, 20_000, 30_000),
+    )
+    assert validate_schedule(s, CAPS) is None
+
+
+def test_build_schedule_without_led_has_no_led_pulse() -> None:
+    s = build_schedule(
+        tick_hz=CAPS.tick_hz,
+        period_us=20_000.0,
+        rs_pulse_us=100.0,
+        gs_pulse_us=100.0,
+        gs_offsets_us=(),
+        led_pulse_us=200.0,
+    )
+    assert (s.led_pulse_ticks, s.led_count, s.gs_count) == (0, 0, 0)
+
+
+@pytest.mark.parametrize("ticks", [1, 333_333, 123_456_789, -98_765])
+def test_build_schedule_keeps_whole_ticks_given_in_microseconds(ticks: int) -> None:
+    # The solver hands whole ticks over as microseconds: they must come back unchanged.
+    tick_hz = 24_000_000
+    s = build_schedule(
+        tick_hz=tick_hz,
+        period_us=abs(ticks) * 1e6 / tick_hz,
+        rs_pulse_us=0.0,
+        gs_pulse_us=0.0,
+        gs_offsets_us=(ticks * 1e6 / tick_hz,),
+    )
+    assert s.rs_period_ticks == abs(ticks) and s.gs_offsets_ticks == (ticks,)

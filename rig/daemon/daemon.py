@@ -226,6 +226,9 @@ class RigDaemon:
 
     def _session_start(self, request: cmd.SessionStart) -> SessionSummary:
         capture = self.config.capture
+        modes = [m.value for m in SessionMode]
+        if request.mode and request.mode not in modes:
+            raise ValueError(f"mode must be one of {', '.join(modes)}, got {request.mode!r}")
         return self.start_session(
             SessionRequest(
                 scene=request.scene,

@@ -1,8 +1,10 @@
 """One capture session inside the daemon: plan, trigger, pair, register, record, end.
 
 The plan is solved and checked before anything is armed, so an infeasible request is
-refused with the solver's message and nothing changes. While recording, every RS
-trigger ends as pairs or counted drops (see :mod:`rig.engine.pairing`). Faults pause the
+refused with the solver's message and nothing changes. The session runs schedule segments
+through the schedule-run loop (:mod:`rig.engine.schedule_run`) as its client: every RS
+trigger ends as pairs or counted drops (see :mod:`rig.engine.pairing`), and each
+registered pair is also published on the frame bus (for the preview). Faults pause the
 session: an MCU reset (re-handshake, reload the schedule, go on) or a lost camera (stop
 triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
 once with every committed pair kept.
