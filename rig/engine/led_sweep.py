@@ -48,7 +48,6 @@ DARK_FRAMES = 8
 VERIFY_CYCLES = 4  # frames of each verification pulse
 GS_TOLERANCE_US = 8.0  # largest disagreement of the GS window edges with the timing
 START_LEAD_S = 0.1  # the schedule starts this long after it is sent
-SETTLE_S = 0.1  # after the stop, for the last frames to arrive
 
 # The verification's LED pulses, in the order they cycle over the frames.
 MID, WINDOW_START, WINDOW_END = 0, 1, 2
@@ -89,28 +88,44 @@ class SweepOutcome:
 
 
 class _FrameCollector(ClientBase):
-    """Collects every frame of a schedule run that lasts ``frames`` RS periods."""
+    """Collects the frames of a schedule run that triggers ``frames`` RS periods.
 
-    def __init__(self, frames: int, period_s: float) -> None:
+    After the stop it waits until both cameras delivered that many frames of this run
+    (:meth:`delivered`): a camera that delivers late (a loaded host) only makes it longer.
+    """
+
+    def __init__(self, ports: RunPorts, frames: int, period_s: float) -> None:
+        self._ports = ports
+        self.wanted = frames
         self.duration_s = START_LEAD_S + (frames + 2) * period_s + 0.15
         self.frames: list[tuple[str, Frame]] = []
         self.start_ticks = 0
+        self._start_us = 0.0
         self._started_s = 0.0
+        self._counts = {"rs": 0, "gs": 0}
 
     def started(self, start_ticks: int, pairer: Pairer) -> None:
         """Time the run from here."""
         self.start_ticks = start_ticks
+        self._start_us = start_ticks * 1e6 / self._ports.sync.info.capabilities.tick_hz
         self._started_s = time.monotonic()
 
     def on_frame(self, camera: str, frame: Frame) -> None:
-        """Keep the frame."""
+        """Keep the frame; count it when it belongs to this run."""
         self.frames.append((camera, frame))
+        device_us = self._ports.sync.device_us_at(frame.host_time_ns)
+        if device_us is not None and device_us >= self._start_us:
+            self._counts[camera] += 1
 
     def check(self, pairer: Pairer) -> SegmentOutcome | None:
-        """Done after the run's frames were triggered."""
+        """Done once the run's frames were triggered."""
         if time.monotonic() - self._started_s >= self.duration_s:
             return SegmentOutcome.DONE
         return None
+
+    def delivered(self) -> bool:
+        """True once both cameras delivered the run's frames."""
+        return min(self._counts.values()) >= self.wanted
 
 
 def _collect(
@@ -118,13 +133,13 @@ def _collect(
 ) -> tuple[int, list[tuple[str, Frame]]]:
     """Run ``schedule`` for ``frames`` RS periods; return its start ticks and the frames."""
     period_s = schedule.rs_period_ticks / ports.sync.info.capabilities.tick_hz
-    collector = _FrameCollector(frames, period_s)
+    collector = _FrameCollector(ports, frames, period_s)
     result = run_schedule(
         ports,
         schedule,
         collector,
         deadline_us=ports.context.pair_deadline_us,
-        settle_s=SETTLE_S,
+        settled=collector.delivered,
     )
     if result.outcome is SegmentOutcome.PAUSED:
         raise TimingCalibrationError(f"a device fault stopped the sweep: {ports.faults.current}")

@@ -11,6 +11,7 @@ accounts for every trigger the MCU produced (:meth:`Pairer.finish`).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import Protocol
@@ -24,6 +25,7 @@ from rig.engine.pairing import Drop, Pair, Pairer
 from rig.engine.ports import SyncPort
 
 POLL_INTERVAL_S = 0.02
+SETTLE_TIMEOUT_S = 10.0  # longest wait for a client's late frames after the stop
 
 
 class SegmentOutcome(Enum):
@@ -85,12 +87,14 @@ def run_schedule(
     *,
     deadline_us: float,
     settle_s: float | None = None,
+    settled: Callable[[], bool] | None = None,
 ) -> SegmentResult:
     """Run ``schedule`` until ``client.check`` ends it or a fault pauses it; account for it.
 
     After the stop the loop waits ``settle_s`` (default: the pairing deadline plus 0.1 s)
-    for the frames of the last triggers, then finalises every trigger fired before the stop
-    (before the fault, for a pause) and hands the results to the client.
+    for the frames of the last triggers, or, with ``settled``, until it returns True (the
+    client has its frames; at most ``SETTLE_TIMEOUT_S``). Then it finalises every trigger
+    fired before the stop (before the fault, for a pause) and hands the results to the client.
     """
     sync, faults = ports.sync, ports.faults
     cal = ports.context.calibration.timing
@@ -132,13 +136,30 @@ def run_schedule(
             sync.stop()
         except Exception as error:  # the MCU may be the device that failed
             stop_error = str(error) or type(error).__name__
-        time.sleep(deadline_us / 1e6 + 0.1 if settle_s is None else settle_s)
+        if settled is None:
+            time.sleep(deadline_us / 1e6 + 0.1 if settle_s is None else settle_s)
+        else:
+            _settle(subscription, pairer, client, settled)
         if stop_us is None:
             stop_us = pairer.last_poll_us
         _feed(subscription, pairer, client)
         subscription.close()
         client.on_results(pairer.finish(stop_us))
     return SegmentResult(outcome, start_ticks, pairer, stop_error)
+
+
+def _settle(
+    subscription: Subscription,
+    pairer: Pairer,
+    client: ScheduleClient,
+    settled: Callable[[], bool],
+) -> None:
+    deadline_s = time.monotonic() + SETTLE_TIMEOUT_S
+    while time.monotonic() < deadline_s:
+        _feed(subscription, pairer, client)
+        if settled():
+            return
+        time.sleep(POLL_INTERVAL_S)
 
 
 def _feed(subscription: Subscription, pairer: Pairer, client: ScheduleClient) -> None:
