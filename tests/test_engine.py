@@ -195,6 +195,19 @@ def test_lossy_subscription_drops_oldest_and_critical_keeps_all() -> None:
     assert lossy.drain() == [] and [i for _, i in critical.drain()] == [10]
 
 
+def test_lossy_subscription_filter_runs_before_the_queue() -> None:
+    bus = FrameBus()
+    kept = bus.subscribe({Topic.PAIR}, {Topic.PAIR: 2}, lambda _, item: item % 3 == 0)
+    for i in range(10):
+        bus.publish(Topic.PAIR, i)
+    # 0, 3, 6, 9 pass the filter; the queue of 2 keeps the newest two, oldest first.
+    assert kept.take(0.0) == (Topic.PAIR, 6) and kept.take(0.0) == (Topic.PAIR, 9)
+    assert kept.take(0.01) is None
+    assert kept.offered[Topic.PAIR] == 10 and kept.dropped[Topic.PAIR] == 2
+    with pytest.raises(ValueError, match="only a lossy subscription"):
+        bus.subscribe({Topic.PAIR}, admit=lambda *_: True)
+
+
 def test_lease_refuses_a_second_holder_and_takes_over_from_a_yielding_one() -> None:
     lease = McuLease()
     aligning = lease.try_acquire_yielding("alignment")

@@ -4,14 +4,15 @@ Publishers (the camera readers, the MCU event thread, runs with pairs) never blo
 subscription is a queue the subscriber drains in its own thread. A *critical* subscription
 (a run's pairer) never drops anything; a *lossy* one (the preview) holds at most
 ``capacity[topic]`` items of each topic and drops the oldest when full, counting what it
-offered and dropped.
+was offered and what it dropped; it may filter what it queues (decimation) with a quick,
+non-blocking ``admit`` check run in the publisher's thread.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import Counter, deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -56,9 +57,14 @@ class Subscription:
     """One subscriber's queue; drained by the subscriber, fed by the bus."""
 
     def __init__(
-        self, bus: FrameBus, topics: frozenset[Topic], capacity: Mapping[Topic, int] | None
+        self,
+        bus: FrameBus,
+        topics: frozenset[Topic],
+        capacity: Mapping[Topic, int] | None,
+        admit: Callable[[Topic, Any], bool] | None,
     ) -> None:
         self._bus = bus
+        self._admit = admit
         self.topics = topics
         self.capacity = dict(capacity) if capacity is not None else None
         self._items: deque[tuple[Topic, Any]] = deque()
@@ -71,6 +77,8 @@ class Subscription:
         """Queue ``item`` (publisher thread); a full lossy queue drops its oldest of ``topic``."""
         with self._ready:
             self.offered[topic] += 1
+            if self._admit is not None and not self._admit(topic, item):
+                return
             if self.capacity is not None and self._counts[topic] >= self.capacity[topic]:
                 for index, (queued, _) in enumerate(self._items):
                     if queued is topic:
@@ -92,6 +100,17 @@ class Subscription:
             self._counts.clear()
             return items
 
+    def take(self, timeout_s: float) -> tuple[Topic, Any] | None:
+        """The oldest queued item, waiting up to ``timeout_s`` for one; None if there is none."""
+        with self._ready:
+            if not self._items and timeout_s > 0:
+                self._ready.wait(timeout_s)
+            if not self._items:
+                return None
+            topic, item = self._items.popleft()
+            self._counts[topic] -= 1
+            return topic, item
+
     def wake(self) -> None:
         """Wake a subscriber waiting in :meth:`drain` (e.g. to shut down)."""
         with self._ready:
@@ -110,15 +129,22 @@ class FrameBus:
         self._subscriptions: tuple[Subscription, ...] = ()
 
     def subscribe(
-        self, topics: set[Topic], capacity: Mapping[Topic, int] | None = None
+        self,
+        topics: set[Topic],
+        capacity: Mapping[Topic, int] | None = None,
+        admit: Callable[[Topic, Any], bool] | None = None,
     ) -> Subscription:
         """A new subscription: critical (never drops) without ``capacity``, else lossy.
 
-        A lossy subscription gives each of its topics a capacity.
+        A lossy subscription gives each of its topics a capacity. ``admit`` (lossy only) is
+        called in the publisher's thread for every item and queues it only if it returns
+        True (e.g. decimation); it must be quick and never block.
         """
         if capacity is not None and set(capacity) != set(topics):
             raise ValueError("a lossy subscription needs a capacity for each of its topics")
-        subscription = Subscription(self, frozenset(topics), capacity)
+        if admit is not None and capacity is None:
+            raise ValueError("only a lossy subscription may filter what it queues")
+        subscription = Subscription(self, frozenset(topics), capacity, admit)
         with self._lock:
             self._subscriptions = (*self._subscriptions, subscription)
         return subscription

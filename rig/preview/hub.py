@@ -1,10 +1,10 @@
 """Live preview in rerun: the daemon's frames, pairs and health streamed to viewers or files.
 
-Capture never waits for the preview. The hub is a *lossy* consumer of the frame bus: its
-subscription holds at most ``QUEUE_LENGTH`` pairs (and ``EDGE_QUEUE_LENGTH`` trigger edges)
-and drops the oldest when full, so a publisher never blocks on it (docs/hardware.md: the
-gRPC sink applies back-pressure). One worker thread drains it, takes the newest pair at
-most ``rate_hz`` times a second, and registers,
+Capture never waits for the preview. The hub is a *lossy* consumer of the frame bus: with
+no client attached it takes nothing; with one, its quick bus filter notes trigger edges
+and decimates pairs to ``rate_hz``, and its subscription holds at most ``QUEUE_LENGTH``
+pairs, dropping the oldest when full, so a publisher never blocks on it
+(docs/hardware.md: the gRPC sink applies back-pressure). One worker thread registers,
 measures (:mod:`rig.preview.metrics`), JPEG-compresses and logs to the rerun recording
 stream of each client (a file sink for ``rig preview --save``, a gRPC server a viewer
 connects to otherwise), in the layout of :mod:`rig.preview.paths`.
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from calibration.registration import RegistrationMaps
-from firmware_protocol.messages import Channel, TriggerEdge
+from firmware_protocol.messages import Channel
 from rig.engine.alignment import AlignmentRun
 from rig.engine.bus import PairEvent, Topic
 from rig.engine.lease import McuLease
@@ -71,7 +71,6 @@ from rig.preview.paths import (
 )
 
 QUEUE_LENGTH = 4
-EDGE_QUEUE_LENGTH = 256
 DEFAULT_RATE_HZ = 5.0
 STATUS_INTERVAL_S = 0.5
 LEASE_S = 15.0  # a client that has not called preview_status for this long is stopped
@@ -164,7 +163,7 @@ class PreviewHub:
         self._clients_lock = threading.Lock()
         self._log_lock = threading.Lock()  # held by the worker while it logs
         self._subscription = ports.bus.subscribe(
-            {Topic.PAIR, Topic.EDGE}, {Topic.PAIR: QUEUE_LENGTH, Topic.EDGE: EDGE_QUEUE_LENGTH}
+            {Topic.PAIR, Topic.EDGE}, {Topic.PAIR: QUEUE_LENGTH, Topic.EDGE: 1}, self._admit
         )
         self._closing = threading.Event()
         self._worker: threading.Thread | None = None
@@ -173,7 +172,6 @@ class PreviewHub:
         self.rate_hz = DEFAULT_RATE_HZ
         self.marker_dictionary = DEFAULT_MARKER_DICTIONARY
         self._last_accept_s = 0.0
-        self._pairs_counted = 0
         self._pair_times: deque[float] = deque(maxlen=1000)
         self._rs_edges: deque[tuple[int, float, float]] = deque(maxlen=JITTER_EDGES)
         self._last_trigger_index = 0
@@ -320,28 +318,28 @@ class PreviewHub:
             self._maps = self._ports.context.session_geometry().maps
         return self._maps
 
-    def _take(self, timeout_s: float) -> PairEvent | None:
-        """Drain the bus: note the edges and pair counts; the newest pair due, if any."""
-        items = self._subscription.drain(timeout_s)
+    def _admit(self, topic: Topic, item: Any) -> bool:
+        """Bus filter (publisher threads, never blocks): note edges, decimate pairs."""
+        if not self.active:
+            return False
         now = time.monotonic()
-        offered = self._subscription.offered[Topic.PAIR]
-        self._pair_times.extend([now] * (offered - self._pairs_counted))
-        self._pairs_counted = offered
-        tick_hz = self._ports.sync.info.capabilities.tick_hz
-        newest: PairEvent | None = None
-        for topic, item in items:
-            if topic is Topic.PAIR:
-                newest = item
-            elif isinstance(item, TriggerEdge) and item.channel == Channel.RS:
-                edge_us = item.device_time_ticks * 1e6 / tick_hz
-                self._rs_edges.append((item.frame_index, edge_us, now))
-        if newest is None:
-            return None
-        self._last_trigger_index = newest.trigger_index
+        if topic is Topic.EDGE:
+            if item.channel == Channel.RS:
+                tick_hz = self._ports.sync.info.capabilities.tick_hz
+                self._rs_edges.append(
+                    (item.frame_index, item.device_time_ticks * 1e6 / tick_hz, now)
+                )
+            return False  # edges are measured here, never queued
+        self._pair_times.append(now)
+        self._last_trigger_index = item.trigger_index
         if now - self._last_accept_s < 1.0 / self.rate_hz:
-            return None
+            return False
         self._last_accept_s = now
-        return newest
+        return True
+
+    def _take(self, timeout_s: float) -> PairEvent | None:
+        taken = self._subscription.take(timeout_s)
+        return taken[1] if taken is not None else None
 
     def _work(self) -> None:
         next_status_s = 0.0
