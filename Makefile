@@ -19,6 +19,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 # The MicroPython VM the firmware tests run in (node + npm, project-local node_modules).
 MPY_VM := node_modules/@micropython/micropython-webassembly-pyscript/package.json

@@ -10,7 +10,6 @@ subtracts exactly the GS latency that the mid-exposure pulse adds back.
 from __future__ import annotations
 
 from rig.daemon.control import request
-from tests.support import rig_daemon
 
 PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
     "sim.trajectory.kind=static",
@@ -20,15 +19,15 @@ PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
 TRUE_GS_LATENCY_US = 41.0
 
 
-def _verify(tmp_path, calibration_gs_latency_us: float) -> dict:
+def _verify(sim_rig_factory, calibration_gs_latency_us: float) -> dict:
     truth = [*PANEL, f"sim.gs.trigger_latency_us={TRUE_GS_LATENCY_US}"]
     calibration = [*PANEL, f"sim.gs.trigger_latency_us={calibration_gs_latency_us}"]
-    with rig_daemon(tmp_path, *truth, calibration_overrides=tuple(calibration)) as (sock, _, _):
-        return request(sock, "verify_timing", timeout_s=120.0, pulse_us=200.0)
+    rig = sim_rig_factory(*truth, calibration_overrides=tuple(calibration))
+    return request(rig.socket_path, "verify_timing", timeout_s=120.0, pulse_us=200.0)
 
 
-def test_right_gs_latency_passes(tmp_path) -> None:
-    reply = _verify(tmp_path, TRUE_GS_LATENCY_US)
+def test_right_gs_latency_passes(sim_rig_factory) -> None:
+    reply = _verify(sim_rig_factory, TRUE_GS_LATENCY_US)
     assert reply["verify_gs_ok"] is True
     assert abs(reply["verify_gs_latency_error_us"]) < 4.0
     assert abs(reply["verify_gs_exposure_error_us"]) < 4.0
@@ -36,8 +35,8 @@ def test_right_gs_latency_passes(tmp_path) -> None:
     assert reply["verify_gs_plateau_dn"] > 10.0
 
 
-def test_gs_latency_wrong_by_20_us_fails(tmp_path) -> None:
-    reply = _verify(tmp_path, TRUE_GS_LATENCY_US + 20.0)
+def test_gs_latency_wrong_by_20_us_fails(sim_rig_factory) -> None:
+    reply = _verify(sim_rig_factory, TRUE_GS_LATENCY_US + 20.0)
     assert reply["verify_gs_ok"] is False
     # The calibration puts the window 20 us later than it is: the start pulse sees 60 %.
     assert abs(reply["verify_gs_latency_error_us"] - 20.0) < 4.0
