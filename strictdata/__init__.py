@@ -14,6 +14,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+__all__ = ["ConfigError", "apply_overrides", "from_dict", "load_toml", "parse_override", "to_dict"]
+
 
 class ConfigError(ValueError):
     """A config file or override is malformed; the message names the key and the fix."""
