@@ -8,6 +8,7 @@ import click
 from rig.cli.calibrate import calibrate
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
+from rig.cli.qa import qa
 from rig.cli.session import daemon, session, status
 from rig.cli.sim import sim
 
@@ -26,6 +27,7 @@ def main() -> None:
 for command in (daemon, status, session, sim, mcu, preview):
     main.add_command(command)
 main.add_command(calibrate)
+main.add_command(qa)
 
 
 if __name__ == "__main__":

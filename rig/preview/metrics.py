@@ -4,8 +4,9 @@ All in output pixels (the dataset image):
 
 - the per-row displacement between RS and the registered GS: texture-masked dense flow,
   median per row, projected on the direction it varies along. Under motion it crosses zero
-  at the anchor row (docs/timing-model.md, "Checking an anchor from the pixels"); the row of
-  least displacement estimates it;
+  at the anchor row (docs/timing-model.md, "Checking an anchor from the pixels"). The anchor
+  row itself comes from the one estimator of the project, ``capture_sessions.qa.anchor``
+  (the same as ``rig qa``);
 - the alignment residual: median flow magnitude over textured pixels. With the rig still
   it is what the calibration fails to register (stale homography, parallax);
 - with ArUco markers in view (a ChArUco board), the marker-corner residual and the parallax:
@@ -22,10 +23,10 @@ from itertools import pairwise
 import cv2
 import numpy as np
 
-MIN_MOTION_PX = 1.0  # displacement spread over the image needed to estimate the anchor row
+from capture_sessions.qa.anchor import WORK_LONG_SIDE_PX, estimate_anchor, flow_px
+
 MIN_ROW_SAMPLES = 8
 PARALLAX_SAMPLES = 4000  # background pixels the affine background model is fitted to
-ANCHOR_SMOOTHING_ROWS = 15
 DEFAULT_MARKER_DICTIONARY = "DICT_5X5_100"
 
 
@@ -34,12 +35,6 @@ def luma(image: np.ndarray) -> np.ndarray:
     if image.ndim == 2:
         return image
     return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-
-
-def dense_flow_px(rs_luma: np.ndarray, gs_luma: np.ndarray) -> np.ndarray:
-    """(H, W, 2) displacement in pixels from each RS pixel to the same content in GS."""
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
-    return dis.calc(rs_luma, gs_luma, None)
 
 
 def texture_mask(rs_luma: np.ndarray, gs_luma: np.ndarray) -> np.ndarray:
@@ -86,41 +81,6 @@ def signed_row_displacement_px(rows_xy_px: np.ndarray) -> np.ndarray:
     if np.polyfit(np.flatnonzero(valid), projected[valid], 1)[0] < 0:
         projected = -projected
     return projected
-
-
-def estimate_anchor_row(rows_xy_px: np.ndarray) -> float | None:
-    """Output row of least displacement: the anchor row estimated from the pixels alone.
-
-    The per-row displacement vectors are interpolated over rows without texture and
-    smoothed over ``ANCHOR_SMOOTHING_ROWS``; the minimum of their length is refined by a
-    parabola. None when too few rows have texture or the displacement hardly changes over
-    the image (no motion to measure: the rig is still).
-    """
-    height = len(rows_xy_px)
-    valid = np.isfinite(rows_xy_px).all(axis=1)
-    if valid.sum() < height // 4:
-        return None
-    rows = np.arange(height)
-    kernel = np.ones(ANCHOR_SMOOTHING_ROWS) / ANCHOR_SMOOTHING_ROWS
-    half = ANCHOR_SMOOTHING_ROWS // 2
-    smooth = [
-        np.convolve(
-            np.pad(np.interp(rows, rows[valid], rows_xy_px[valid, axis]), half, mode="edge"),
-            kernel,
-            mode="valid",
-        )
-        for axis in (0, 1)
-    ]
-    length = np.hypot(*smooth)
-    if length.max() - length.min() < MIN_MOTION_PX:
-        return None
-    best = int(np.argmin(length))
-    if 0 < best < height - 1:
-        before, here, after = length[best - 1 : best + 2]
-        curvature = before - 2 * here + after
-        if curvature > 0:
-            return best + 0.5 * (before - after) / curvature
-    return float(best)
 
 
 @dataclass(frozen=True)
@@ -214,7 +174,7 @@ def measure_pair(
 ) -> PairMetrics:
     """Per-row displacement, anchor estimate, residual and (with markers) parallax."""
     rs_luma, gs_luma = luma(rs_out), luma(gs_out)
-    flow = dense_flow_px(rs_luma, gs_luma)
+    flow = flow_px(rs_luma, gs_luma)
     mask = texture_mask(rs_luma, gs_luma)
     rows_xy = row_displacement_px(flow, mask)
     magnitude = np.hypot(flow[..., 0], flow[..., 1])
@@ -223,9 +183,9 @@ def measure_pair(
     parallax = None
     if board is not None:
         parallax = parallax_px(flow, mask & ~board.hull_mask, board)
-    return PairMetrics(
-        signed_row_displacement_px(rows_xy), estimate_anchor_row(rows_xy), residual, board, parallax
-    )
+    own_flow = flow if max(flow.shape[:2]) <= WORK_LONG_SIDE_PX else None  # else reduced first
+    anchor_row = estimate_anchor(rs_luma, gs_luma, own_flow).anchor_row
+    return PairMetrics(signed_row_displacement_px(rows_xy), anchor_row, residual, board, parallax)
 
 
 # -- preview images -----------------------------------------------------------------------------

@@ -1,0 +1,1 @@
+"""Export of recorded sessions to the layouts RS-correction training code reads."""

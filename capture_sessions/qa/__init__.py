@@ -1,0 +1,1 @@
+"""Quality checks of recorded pairs from their pixels: the anchor row, motion, exposure."""

@@ -1,0 +1,289 @@
+"""The anchor row of a pixel-aligned RS/GS pair, estimated from the pixels alone.
+
+Under motion, RS row ``y`` was exposed ``(y - k)`` line times away from the GS frame, so
+the displacement from RS to GS content is ``v(x, y) * (k - y)``: zero at the anchor row
+``k`` and changing sign across it (docs/timing-model.md, "Checking an anchor from the
+pixels"). The image velocity ``v`` varies over the image (depth, forward motion around
+the focus of expansion, rotation), so a single per-row curve can cancel or cross zero
+elsewhere (at the horizon under forward motion). The estimator therefore:
+
+1. measures dense flow (DIS, coarse to fine) on a copy reduced to ``WORK_LONG_SIDE_PX``,
+   which also keeps strong motion (a tenth of the width) within the flow's search range;
+2. takes texture-masked medians of each flow component in cells of ``STRIPS`` column
+   strips by row bins;
+3. fits, for every candidate ``k`` on a grid, each strip's and component's curve with
+   ``(y - k) * (a + b * y)``: the zero at ``k`` shared by all curves, a velocity that may
+   change linearly down the image (the ground plane nears, the horizon flips the vertical
+   component) per curve; with Huber weights against cells where the flow failed;
+4. the ``k`` of least weighted residual, refined by a parabola, is the anchor row.
+
+Rows are in the pair's own pixels (the dataset image): 0 is the top row, the anchor
+fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+WORK_LONG_SIDE_PX = 320  # the flow is measured on a copy this long at most
+STRIPS = 6  # column strips; each has its own velocity profile
+ROW_BIN_PX = 5  # rows per bin on the reduced copy
+MIN_CELL_SAMPLES = 8  # textured pixels a cell needs for its median
+MIN_TEXTURE_GRADIENT = 30.0  # Sobel magnitude (uint8 grey levels) of a textured pixel
+MIN_TEXTURED_SHARE = 0.03  # share of textured pixels below which there is no estimate
+MIN_VALID_BIN_SHARE = 0.5  # share of row bins with texture needed (no extrapolation)
+MIN_MOTION_PX = 1.0  # modelled displacement spread over the image (pair pixels) needed
+CANDIDATE_MARGIN = 0.1  # candidate rows extend this share of the height beyond the image
+CANDIDATES = 121
+HUBER_SCALE = 1.5  # residuals beyond this many robust sigmas are down-weighted
+ROBUST_ITERATIONS = 4
+STRONG_MOTION_SHARE = 0.08  # modelled displacement (of the width) that is strong motion
+DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST
+STRONG_MOTION_DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM  # finer, slower: strong motion only
+
+TOO_LITTLE_TEXTURE = "too little texture"
+TOO_LITTLE_MOTION = "too little motion"
+
+
+@dataclass(frozen=True)
+class AnchorEstimate:
+    """What the pixels say about a pair's anchor row (pair pixels, subpixel)."""
+
+    anchor_row: float | None
+    anchor_fraction: float | None
+    confidence: float  # 0..1: fit quality times how sharply the fit picks its row
+    motion_px: float  # 95th percentile of the RS-to-GS displacement over textured pixels
+    reason: str | None  # why there is no estimate (``TOO_LITTLE_*``), None with one
+
+    def as_json(self) -> dict[str, float | str | None]:
+        """JSON-ready dict; ``reason`` only when there is no estimate."""
+        out: dict[str, float | str | None] = {
+            "anchor_fraction": self.anchor_fraction,
+            "anchor_row": self.anchor_row,
+            "confidence": self.confidence,
+            "motion_px": self.motion_px,
+        }
+        if self.reason is not None:
+            out["reason"] = self.reason
+        return out
+
+
+def to_luma(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) luma of a mono, RGB or RGBA image (alpha dropped; 16 bit scaled)."""
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 or uint16 image, got {image.dtype}")
+    if image.ndim == 2:
+        return image
+    if image.shape[2] == 1:
+        return image[..., 0]
+    return cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
+
+
+def reduce_for_flow(luma: np.ndarray) -> tuple[np.ndarray, float]:
+    """The copy the flow is measured on, and its scale (reduced px per pair px)."""
+    height, width = luma.shape
+    scale = min(1.0, WORK_LONG_SIDE_PX / max(height, width))
+    if scale == 1.0:
+        return luma, 1.0
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    return cv2.resize(luma, size, interpolation=cv2.INTER_AREA), size[1] / height
+
+
+def flow_px(rs_luma: np.ndarray, gs_luma: np.ndarray, preset: int = DIS_PRESET) -> np.ndarray:
+    """(H, W, 2) displacement from each RS pixel to the same content in GS (DIS flow)."""
+    return cv2.DISOpticalFlow_create(preset).calc(rs_luma, gs_luma, None)
+
+
+def textured(rs_luma: np.ndarray) -> np.ndarray:
+    """Pixels whose neighbourhood has texture enough for flow (bool, H x W)."""
+    gx = cv2.Sobel(rs_luma, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(rs_luma, cv2.CV_32F, 0, 1)
+    return cv2.blur(cv2.magnitude(gx, gy), (5, 5)) > MIN_TEXTURE_GRADIENT
+
+
+def _cell_shape(mask: np.ndarray) -> tuple[int, int, int]:
+    """(row bins, rows per bin, columns per strip) of the cell grid over ``mask``."""
+    rows_per_bin = min(ROW_BIN_PX, mask.shape[0])
+    return mask.shape[0] // rows_per_bin, rows_per_bin, mask.shape[1] // STRIPS
+
+
+def cell_counts(mask: np.ndarray) -> np.ndarray:
+    """Textured pixels per (row bin, strip)."""
+    bins, rows_per_bin, cols = _cell_shape(mask)
+    cropped = mask[: bins * rows_per_bin, : STRIPS * cols]
+    return cropped.reshape(bins, rows_per_bin, STRIPS, cols).sum(axis=(1, 3))
+
+
+def textured_bin_share(mask: np.ndarray) -> float:
+    """Share of row bins with at least one cell of enough texture."""
+    return float((cell_counts(mask) >= MIN_CELL_SAMPLES).any(axis=1).mean())
+
+
+def cell_medians(flow: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median flow per (row bin, strip, component), sample counts, and bin centre rows.
+
+    Returns ``medians`` (bins, strips, 2) with NaN in cells under ``MIN_CELL_SAMPLES``,
+    ``counts`` (bins, strips) and ``centres`` (bins,) in rows of ``flow``.
+    """
+    bins, rows_per_bin, cols = _cell_shape(mask)
+    cropped = flow[: bins * rows_per_bin, : STRIPS * cols]
+    valid = mask[: bins * rows_per_bin, : STRIPS * cols]
+    values = np.where(valid[..., None], cropped, np.inf)
+    values = values.reshape(bins, rows_per_bin, STRIPS, cols, 2).transpose(0, 2, 4, 1, 3)
+    values = values.reshape(bins, STRIPS, 2, rows_per_bin * cols)
+    ordered = np.sort(values, axis=-1)  # the masked-out (inf) samples sort last
+    counts = cell_counts(mask)
+    n = np.repeat(counts[..., None], 2, axis=-1)[..., None]
+    low = np.take_along_axis(ordered, np.maximum(n - 1, 0) // 2, axis=-1)[..., 0]
+    high = np.take_along_axis(ordered, np.minimum(n // 2, ordered.shape[-1] - 1), axis=-1)[..., 0]
+    enough = (counts >= MIN_CELL_SAMPLES)[..., None]
+    medians = np.where(enough, 0.5 * (low + high), np.nan).astype(np.float32)
+    centres = np.arange(bins) * rows_per_bin + (rows_per_bin - 1) / 2
+    return medians, counts, centres
+
+
+def _residuals(
+    candidates: np.ndarray, centres: np.ndarray, d: np.ndarray, w: np.ndarray, height: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted residual per candidate row of the fit ``(y - k)(a + b y)`` of every curve.
+
+    ``d`` and ``w`` are (curves, bins). Returns residuals (K,) and the coefficients
+    (K, curves, 2).
+    """
+    u = centres[None, :] - candidates[:, None]  # (K, bins)
+    x1 = u
+    x2 = u * (centres[None, :] / height - 0.5)
+    s11 = np.einsum("kb,cb->kc", x1 * x1, w)
+    s12 = np.einsum("kb,cb->kc", x1 * x2, w)
+    s22 = np.einsum("kb,cb->kc", x2 * x2, w)
+    wd = w * d
+    r1 = np.einsum("kb,cb->kc", x1, wd)
+    r2 = np.einsum("kb,cb->kc", x2, wd)
+    det = s11 * s22 - s12 * s12
+    det = np.where(np.abs(det) > 1e-12, det, np.inf)
+    a = (s22 * r1 - s12 * r2) / det
+    b = (s11 * r2 - s12 * r1) / det
+    rss = (wd * d).sum(axis=1)[None, :] - a * r1 - b * r2
+    return rss.sum(axis=1), np.stack([a, b], axis=-1)
+
+
+def _model(k: float, coefficients: np.ndarray, centres: np.ndarray, height: float) -> np.ndarray:
+    """(curves, bins) displacement the fit at row ``k`` predicts."""
+    u = centres - k
+    return coefficients[:, :1] * u + coefficients[:, 1:] * (u * (centres / height - 0.5))
+
+
+@dataclass(frozen=True)
+class AnchorFit:
+    """The fit of the cell medians (rows and pixels of the reduced copy)."""
+
+    row: float
+    confidence: float
+    spread_px: float  # largest modelled displacement over the textured bins
+
+
+def fit_anchor_row(
+    medians: np.ndarray, counts: np.ndarray, centres: np.ndarray, height: float
+) -> AnchorFit:
+    """Fit every strip's and component's curve with a zero shared at one row.
+
+    See the module docstring; Huber re-weighting over ``ROBUST_ITERATIONS``. The confidence
+    is the share of the displacement the model explains times how much worse the fit is a
+    tenth of the height away.
+    """
+    bins, strips, _ = medians.shape
+    d = np.nan_to_num(medians.reshape(bins, strips * 2).T.astype(np.float64))
+    base = np.sqrt(np.repeat(counts.T, 2, axis=0)) * np.isfinite(medians.reshape(bins, -1).T)
+    margin = CANDIDATE_MARGIN * height
+    candidates = np.linspace(-margin, height - 1 + margin, CANDIDATES)
+    weights = base
+    for iteration in range(ROBUST_ITERATIONS + 1):
+        rss, coefficients = _residuals(candidates, centres, d, weights, height)
+        best = int(np.argmin(rss))
+        if iteration == ROBUST_ITERATIONS:
+            break
+        residual = d - _model(candidates[best], coefficients[best], centres, height)
+        sigma = 1.4826 * np.median(np.abs(residual[base > 0])) + 0.05
+        weights = base * np.minimum(1.0, HUBER_SCALE * sigma / np.maximum(np.abs(residual), 1e-9))
+    k = float(candidates[best])
+    if 0 < best < len(candidates) - 1:
+        before, here, after = rss[best - 1 : best + 2]
+        curvature = before - 2 * here + after
+        if curvature > 0:
+            k += 0.5 * (before - after) / curvature * (candidates[1] - candidates[0])
+    total = float((weights * d * d).sum())
+    fit_quality = 1.0 - rss[best] / total if total > 0 else 0.0
+    step = max(1, round(0.1 * height / (candidates[1] - candidates[0])))
+    neighbours = [rss[i] for i in (best - step, best + step) if 0 <= i < len(rss)]
+    sharpness = 1.0 - rss[best] / min(neighbours) if neighbours else 0.0
+    confidence = float(np.clip(fit_quality, 0, 1) * np.clip(sharpness, 0, 1))
+    seen = _model(k, coefficients[best], centres, height)[base.any(axis=1)]
+    spread = float(np.abs(seen).max()) if seen.size else 0.0
+    return AnchorFit(k, confidence, spread)
+
+
+def _measure(flow: np.ndarray, mask: np.ndarray) -> AnchorFit:
+    """The fit of the cell medians of ``flow``."""
+    medians, counts, centres = cell_medians(flow, mask)
+    return fit_anchor_row(medians, counts, centres, mask.shape[0])
+
+
+@dataclass(frozen=True)
+class PairAnalysis:
+    """The estimate with what it was measured on: the reduced copy's flow and texture."""
+
+    estimate: AnchorEstimate
+    flow_px: np.ndarray | None  # (h, w, 2) in reduced pixels; None when not measured
+    textured: np.ndarray  # (h, w) bool
+    scale: float  # reduced pixels per pair pixel
+
+
+def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None) -> PairAnalysis:
+    """Estimate the anchor row of a pixel-aligned RS/GS pair (mono, RGB or RGBA, same size).
+
+    ``flow`` is the caller's ``flow_px`` of the same luma images, if it has it (images no
+    longer than ``WORK_LONG_SIDE_PX``, which are measured unreduced); the preview passes
+    its own so that a pair's flow is measured once. Under strong motion (modelled
+    displacement beyond ``STRONG_MOTION_SHARE`` of the width) the flow is measured again
+    with the finer ``STRONG_MOTION_DIS_PRESET``. No estimate (``anchor_row`` None, with the
+    reason) when texture covers too little of the image or of its rows (no extrapolation
+    over a textureless half), or when the displacement hardly changes over the image.
+    """
+    if rs.shape[:2] != gs.shape[:2]:
+        raise ValueError(f"RS is {rs.shape[:2]} but GS is {gs.shape[:2]}: not a registered pair")
+    height = rs.shape[0]
+    rs_small, scale = reduce_for_flow(to_luma(rs))
+    gs_small, _ = reduce_for_flow(to_luma(gs))
+    mask = textured(rs_small) & textured(gs_small)
+    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(mask) < MIN_VALID_BIN_SHARE:
+        return PairAnalysis(
+            AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE), None, mask, scale
+        )
+    if flow is None:
+        flow = flow_px(rs_small, gs_small)
+    elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
+        raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
+    fit = _measure(flow, mask)
+    if fit.spread_px > STRONG_MOTION_SHARE * rs_small.shape[1]:
+        flow = flow_px(rs_small, gs_small, STRONG_MOTION_DIS_PRESET)
+        fit = _measure(flow, mask)
+    magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
+    motion_px = float(np.percentile(magnitude, 95)) / scale if magnitude.size else 0.0
+    if fit.spread_px / scale < MIN_MOTION_PX:
+        estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
+    else:
+        row = float(np.clip((fit.row + 0.5) / scale - 0.5, 0.0, height - 1))
+        estimate = AnchorEstimate(row, row / (height - 1), fit.confidence, motion_px, None)
+    return PairAnalysis(estimate, flow, mask, scale)
+
+
+def estimate_anchor(
+    rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None
+) -> AnchorEstimate:
+    """The anchor row of a pixel-aligned RS/GS pair (see ``analyse_pair``)."""
+    return analyse_pair(rs, gs, flow).estimate

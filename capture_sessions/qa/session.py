@@ -1,0 +1,220 @@
+"""QA of recorded sessions: every pair measured from its pixels, flagged, and summarised.
+
+Per pair (``measure_pair``): the anchor row from the pixels (``capture_sessions.qa.anchor``)
+against the recorded ``anchor_row_output``, the motion statistics RS-correction papers
+report (share of textured pixels whose RS-to-GS displacement exceeds 2 %, 6 % and 10 % of
+the width), and exposure and focus measures. Flags:
+
+- ``anchor_mismatch``: the pixels put the anchor more than ``ANCHOR_TOLERANCE`` of the
+  height from the recorded row, with confidence at least ``MIN_CONFIDENCE``;
+- ``anchor_uncertain``: an estimate below that confidence (not compared);
+- ``still``: too little motion to see the anchor (nothing wrong with the pair itself);
+- ``textureless``: too little texture to measure flow;
+- ``saturated`` / ``underexposed``: more than ``CLIPPED_SHARE`` of RS or GS pixels at the
+  top / bottom of the range;
+- ``blurred``: the RS or GS sharpness (variance of the Laplacian) below ``MIN_SHARPNESS``.
+
+``run_qa`` measures a session's pairs in a local process pool and writes the ``qa`` table
+(``capture_sessions.qa.results``); the recorded records are only read, through the store.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from capture_sessions.qa.anchor import TOO_LITTLE_MOTION, TOO_LITTLE_TEXTURE, analyse_pair, to_luma
+from capture_sessions.qa.images import read_image
+from capture_sessions.qa.results import QA_VERSION, write_qa
+from capture_sessions.store import SessionInUseError, is_running, open_session
+
+ANCHOR_TOLERANCE = 0.03  # of the height
+MIN_CONFIDENCE = 0.25  # estimates below are reported, not compared (see docs/qa-and-export.md)
+MOTION_THRESHOLDS = (0.02, 0.06, 0.10)  # of the width
+SATURATED_LEVEL = 250
+DARK_LEVEL = 5
+CLIPPED_SHARE = 0.05
+MIN_SHARPNESS = 10.0  # variance of the Laplacian of the luma (grey levels squared)
+FLAGS = (
+    "anchor_mismatch",
+    "anchor_uncertain",
+    "still",
+    "textureless",
+    "saturated",
+    "underexposed",
+    "blurred",
+)
+
+
+def sharpness(luma: np.ndarray) -> float:
+    """Variance of the Laplacian of a uint8 luma image (higher is sharper)."""
+    return float(cv2.Laplacian(luma, cv2.CV_32F).var())
+
+
+def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> dict[str, Any]:
+    """QA measurements and flags of one registered pair (keys of the ``qa`` table)."""
+    analysis = analyse_pair(rs, gs)
+    estimate = analysis.estimate
+    height, width = rs.shape[:2]
+    flags = []
+    error = None
+    if estimate.anchor_row is not None:
+        error = estimate.anchor_row - recorded_anchor_row
+        if estimate.confidence < MIN_CONFIDENCE:
+            flags.append("anchor_uncertain")
+        elif abs(error) > ANCHOR_TOLERANCE * height:
+            flags.append("anchor_mismatch")
+    elif estimate.reason == TOO_LITTLE_MOTION:
+        flags.append("still")
+    elif estimate.reason == TOO_LITTLE_TEXTURE:
+        flags.append("textureless")
+    shares: list[float | None] = [None] * len(MOTION_THRESHOLDS)
+    if analysis.flow_px is not None and analysis.textured.any():
+        flow = analysis.flow_px[analysis.textured] / analysis.scale
+        magnitude = np.hypot(flow[:, 0], flow[:, 1])
+        shares = [float((magnitude > t * width).mean()) for t in MOTION_THRESHOLDS]
+    lumas = [to_luma(rs), to_luma(gs)]
+    saturated = max(float((y >= SATURATED_LEVEL).mean()) for y in lumas)
+    dark = max(float((y <= DARK_LEVEL).mean()) for y in lumas)
+    sharp_rs, sharp_gs = (sharpness(y) for y in lumas)
+    if saturated > CLIPPED_SHARE:
+        flags.append("saturated")
+    if dark > CLIPPED_SHARE:
+        flags.append("underexposed")
+    if min(sharp_rs, sharp_gs) < MIN_SHARPNESS:
+        flags.append("blurred")
+    return {
+        "anchor_row_pixels": estimate.anchor_row,
+        "anchor_fraction_pixels": estimate.anchor_fraction,
+        "anchor_confidence": estimate.confidence,
+        "anchor_reason": estimate.reason,
+        "anchor_error_rows": error,
+        "motion_px": estimate.motion_px,
+        "motion_share_2pct": shares[0],
+        "motion_share_6pct": shares[1],
+        "motion_share_10pct": shares[2],
+        "saturated_share": saturated,
+        "dark_share": dark,
+        "sharpness_rs": sharp_rs,
+        "sharpness_gs": sharp_gs,
+        "flags": flags,
+    }
+
+
+def _measure_files(job: tuple[int, str, str, float]) -> dict[str, Any]:
+    """Worker: read one pair's files and measure it."""
+    pair_index, rs_path, gs_path, recorded_anchor_row = job
+    row = measure_pair(read_image(Path(rs_path)), read_image(Path(gs_path)), recorded_anchor_row)
+    row["pair_index"] = pair_index
+    return row
+
+
+def _single_threaded_cv() -> None:
+    """Pool initializer: one OpenCV thread per worker process (the pool is the parallelism)."""
+    cv2.setNumThreads(1)
+
+
+@dataclass(frozen=True)
+class SessionQA:
+    """One session's QA: its rows (as written to the ``qa`` table) and their summary."""
+
+    session_dir: Path
+    session_id: str
+    height_px: int | None
+    rows: list[dict[str, Any]]
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and statistics over the session's pairs (see ``summarise``)."""
+        return {"session_id": self.session_id, **summarise(self.rows, self.height_px)}
+
+
+def summarise(rows: list[dict[str, Any]], height_px: int | None) -> dict[str, Any]:
+    """Pairs, estimates, mismatches, anchor error (rows, share of height), motion, flags."""
+    errors = [abs(r["anchor_error_rows"]) for r in rows if r["anchor_error_rows"] is not None]
+    compared = [
+        r
+        for r in rows
+        if r["anchor_error_rows"] is not None and "anchor_uncertain" not in r["flags"]
+    ]
+    flags = Counter(flag for r in rows for flag in r["flags"])
+    out: dict[str, Any] = {
+        "pairs": len(rows),
+        "anchor_estimated": len(errors),
+        "anchor_compared": len(compared),
+        "anchor_mismatches": flags.get("anchor_mismatch", 0),
+        "anchor_error_rows_median": float(np.median(errors)) if errors else None,
+        "flags": {flag: flags.get(flag, 0) for flag in FLAGS},
+        "qa_version": QA_VERSION,
+    }
+    if height_px:
+        out["anchor_error_median_share_of_height"] = (
+            out["anchor_error_rows_median"] / height_px if errors else None
+        )
+    for key in ("motion_share_2pct", "motion_share_6pct", "motion_share_10pct"):
+        values = [r[key] for r in rows if r[key] is not None]
+        out[f"{key}_mean"] = float(np.mean(values)) if values else None
+    return out
+
+
+def run_qa(
+    session_refs: Iterable[str | os.PathLike[str]],
+    workers: int,
+    data_root: str | os.PathLike[str] | None = None,
+    progress: Callable[[int], None] = lambda _: None,
+    on_total: Callable[[int], None] = lambda _: None,
+) -> list[SessionQA]:
+    """Measure every pair of every session, write each session's ``qa`` table, return all.
+
+    Sessions are directories, or ids under ``data_root``.
+    ``workers`` processes (1: in this process). ``on_total`` learns the number of pairs
+    before the work starts; ``progress`` is called with 1 per pair measured. A session a
+    recorder is still writing raises ``SessionInUseError`` before anything is measured.
+    """
+    readers = [open_session(ref, data_root) for ref in session_refs]
+    for reader in readers:
+        if is_running(reader.session_dir):
+            raise SessionInUseError(f"{reader.session_dir} is still being recorded")
+    plans = []
+    for reader in readers:
+        records = list(reader.pairs())
+        jobs = [
+            (
+                r["pair_index"],
+                str(reader.session_dir / r["rs_path"]),
+                str(reader.session_dir / r["gs_path"]),
+                r["anchor_row_output"],
+            )
+            for r in records
+        ]
+        plans.append((reader, records, jobs))
+    on_total(sum(len(jobs) for _, _, jobs in plans))
+    results = []
+    pool = ProcessPoolExecutor(workers, initializer=_single_threaded_cv) if workers > 1 else None
+    try:
+        for reader, records, jobs in plans:
+            rows = []
+            mapped = (
+                pool.map(_measure_files, jobs, chunksize=16) if pool else map(_measure_files, jobs)
+            )
+            measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
+            for row in mapped:
+                row["qa_version"] = QA_VERSION
+                row["measured_utc"] = measured_utc
+                rows.append(row)
+                progress(1)
+            write_qa(reader.session_dir, rows)
+            height = records[0]["height"] if records else None
+            results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return results

@@ -1,0 +1,112 @@
+"""``rig qa``: the anchor row from the pixels of a pair, and QA of recorded sessions.
+
+Two subcommands rather than a group that also runs by itself: ``rig qa anchor RS GS`` for
+one pair of image files, ``rig qa session SESSION...`` for recorded sessions.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+
+@click.group()
+def qa() -> None:
+    """Check pairs from their pixels: the anchor row, motion, exposure, focus."""
+
+
+@qa.command("anchor")
+@click.argument("rs_path", type=click.Path(exists=True, dir_okay=False))
+@click.argument("gs_path", type=click.Path(exists=True, dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def qa_anchor(rs_path: str, gs_path: str, as_json: bool) -> None:
+    """Estimate the anchor row of a pixel-aligned RS/GS pair (PNG or TIFF) from its pixels.
+
+    Prints the anchor row (0 = top row, subpixel) and fraction (row / (H - 1)), a confidence
+    in 0..1 and the motion (95th percentile of the RS-to-GS displacement, px); no estimate,
+    with the reason, when the pair has too little motion or texture.
+    """
+    from capture_sessions.qa.anchor import estimate_anchor
+    from capture_sessions.qa.images import read_image
+
+    try:
+        estimate = estimate_anchor(read_image(Path(rs_path)), read_image(Path(gs_path)))
+    except (OSError, ValueError) as error:
+        raise click.ClickException(str(error)) from None
+    if as_json:
+        click.echo(json.dumps(estimate.as_json()))
+    elif estimate.anchor_row is None:
+        click.echo(f"no estimate: {estimate.reason} (motion {estimate.motion_px:.1f} px)")
+    else:
+        click.echo(
+            f"anchor row {estimate.anchor_row:.1f} (fraction {estimate.anchor_fraction:.3f}), "
+            f"confidence {estimate.confidence:.2f}, motion {estimate.motion_px:.1f} px"
+        )
+
+
+@qa.command("session")
+@click.argument("session_refs", nargs=-1, required=True)
+@click.option(
+    "--data-root",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where session ids (instead of directories) are looked up.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(1),
+    default=None,
+    help="Worker processes (default: one per CPU; 1 measures in this process).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object: sessions + total.")
+def qa_session(
+    session_refs: tuple[str, ...], data_root: str | None, workers: int | None, as_json: bool
+) -> None:
+    """Measure every pair of the sessions and store the results in each manifest's qa table.
+
+    Per pair: the anchor row from the pixels against the recorded one (flagged beyond 3 %
+    of the height), the share of pixels moving more than 2/6/10 % of the width, and flags
+    for saturation, underexposure, blur and missing texture. A second run replaces the
+    first; the recorded records are never changed. Prints a summary per session and over
+    all of them. Exit status 1 if a pair's anchor disagrees with its record.
+    """
+    import os
+
+    from tqdm import tqdm
+
+    from capture_sessions.qa.session import run_qa, summarise
+    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
+
+    with tqdm(unit="pair", desc="qa", disable=None, file=sys.stderr) as bar:
+        try:
+            results = run_qa(
+                session_refs,
+                workers or os.cpu_count() or 1,
+                data_root,
+                progress=bar.update,
+                on_total=lambda n: bar.reset(total=n),
+            )
+        except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
+            raise click.ClickException(str(error)) from None
+    sessions = [{"session_dir": str(r.session_dir), **r.summary()} for r in results]
+    heights = {r.height_px for r in results}
+    total = summarise(
+        [row for r in results for row in r.rows], heights.pop() if len(heights) == 1 else None
+    )
+    if as_json:
+        click.echo(json.dumps({"sessions": sessions, "total": total}))
+    else:
+        for summary in [*sessions, {"session_id": "all sessions", **total}]:
+            flags = ", ".join(f"{k} {v}" for k, v in summary["flags"].items() if v) or "none"
+            median = summary["anchor_error_rows_median"]
+            click.echo(
+                f"{summary['session_id']}: {summary['pairs']} pairs, anchor estimated "
+                f"{summary['anchor_estimated']}, compared {summary['anchor_compared']}, "
+                f"mismatches {summary['anchor_mismatches']}, median |error| "
+                f"{'-' if median is None else f'{median:.1f}'} rows; flags: {flags}"
+            )
+    if total["anchor_mismatches"]:
+        sys.exit(1)
