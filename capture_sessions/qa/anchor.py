@@ -7,8 +7,10 @@ pixels"). The image velocity ``v`` varies over the image (depth, forward motion 
 the focus of expansion, rotation), so a single per-row curve can cancel or cross zero
 elsewhere (at the horizon under forward motion). The estimator therefore:
 
-1. measures dense flow (DIS, coarse to fine) on a copy reduced to ``WORK_LONG_SIDE_PX``,
-   which also keeps strong motion (a tenth of the width) within the flow's search range;
+1. measures dense flow (DIS) on a copy reduced to ``WORK_LONG_SIDE_PX``; under strong
+   motion DIS loses the far rows (fine texture, displacements of a tenth of the width), so
+   the flow is measured again, ``STRONG_MOTION_PASSES`` times, each starting from the
+   displacement field the previous fit predicts, and the most confident fit is kept;
 2. takes texture-masked medians of each flow component in cells of ``STRIPS`` column
    strips by row bins;
 3. fits, for every candidate ``k`` on a grid, each strip's and component's curve with
@@ -40,9 +42,9 @@ CANDIDATE_MARGIN = 0.1  # candidate rows extend this share of the height beyond 
 CANDIDATES = 121
 HUBER_SCALE = 1.5  # residuals beyond this many robust sigmas are down-weighted
 ROBUST_ITERATIONS = 4
-STRONG_MOTION_SHARE = 0.08  # modelled displacement (of the width) that is strong motion
+STRONG_MOTION_SHARE = 0.03  # modelled displacement (of the width) refined coarse to fine
+STRONG_MOTION_PASSES = 3  # refinements, each DIS started from the previous fit
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST
-STRONG_MOTION_DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM  # finer, slower: strong motion only
 
 TOO_LITTLE_TEXTURE = "too little texture"
 TOO_LITTLE_MOTION = "too little motion"
@@ -94,9 +96,18 @@ def reduce_for_flow(luma: np.ndarray) -> tuple[np.ndarray, float]:
     return cv2.resize(luma, size, interpolation=cv2.INTER_AREA), size[1] / height
 
 
-def flow_px(rs_luma: np.ndarray, gs_luma: np.ndarray, preset: int = DIS_PRESET) -> np.ndarray:
-    """(H, W, 2) displacement from each RS pixel to the same content in GS (DIS flow)."""
-    return cv2.DISOpticalFlow_create(preset).calc(rs_luma, gs_luma, None)
+def flow_px(
+    rs_luma: np.ndarray,
+    gs_luma: np.ndarray,
+    preset: int = DIS_PRESET,
+    initial: np.ndarray | None = None,
+) -> np.ndarray:
+    """(H, W, 2) displacement from each RS pixel to the same content in GS (DIS flow).
+
+    ``initial`` (H, W, 2) is the flow DIS starts from (default: zero).
+    """
+    flow = None if initial is None else np.ascontiguousarray(initial, np.float32)
+    return cv2.DISOpticalFlow_create(preset).calc(rs_luma, gs_luma, flow)
 
 
 def textured(rs_luma: np.ndarray) -> np.ndarray:
@@ -185,6 +196,7 @@ class AnchorFit:
     row: float
     confidence: float
     spread_px: float  # largest modelled displacement over the textured bins
+    predicted_px: np.ndarray  # (bins, strips, 2) modelled displacement per cell
 
 
 def fit_anchor_row(
@@ -222,9 +234,10 @@ def fit_anchor_row(
     neighbours = [rss[i] for i in (best - step, best + step) if 0 <= i < len(rss)]
     sharpness = 1.0 - rss[best] / min(neighbours) if neighbours else 0.0
     confidence = float(np.clip(fit_quality, 0, 1) * np.clip(sharpness, 0, 1))
-    seen = _model(k, coefficients[best], centres, height)[base.any(axis=1)]
+    predicted = _model(k, coefficients[best], centres, height)  # (curves, bins)
+    seen = predicted[base.any(axis=1)]
     spread = float(np.abs(seen).max()) if seen.size else 0.0
-    return AnchorFit(k, confidence, spread)
+    return AnchorFit(k, confidence, spread, predicted.T.reshape(bins, strips, 2).astype(np.float32))
 
 
 def _measure(flow: np.ndarray, mask: np.ndarray) -> AnchorFit:
@@ -250,9 +263,10 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
     longer than ``WORK_LONG_SIDE_PX``, which are measured unreduced); the preview passes
     its own so that a pair's flow is measured once. Under strong motion (modelled
     displacement beyond ``STRONG_MOTION_SHARE`` of the width) the flow is measured again
-    with the finer ``STRONG_MOTION_DIS_PRESET``. No estimate (``anchor_row`` None, with the
-    reason) when texture covers too little of the image or of its rows (no extrapolation
-    over a textureless half), or when the displacement hardly changes over the image.
+    from the fit's displacement field (module docstring, step 1). No estimate
+    (``anchor_row`` None, with the reason) when texture covers too little of the image or
+    of its rows (no extrapolation over a textureless half), or when the displacement hardly
+    changes over the image.
     """
     if rs.shape[:2] != gs.shape[:2]:
         raise ValueError(f"RS is {rs.shape[:2]} but GS is {gs.shape[:2]}: not a registered pair")
@@ -270,8 +284,15 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
     fit = _measure(flow, mask)
     if fit.spread_px > STRONG_MOTION_SHARE * rs_small.shape[1]:
-        flow = flow_px(rs_small, gs_small, STRONG_MOTION_DIS_PRESET)
-        fit = _measure(flow, mask)
+        best_flow, best_fit = flow, fit
+        for _ in range(STRONG_MOTION_PASSES):
+            h, w = rs_small.shape
+            initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
+            flow = flow_px(rs_small, gs_small, DIS_PRESET, initial)
+            fit = _measure(flow, mask)
+            if fit.confidence > best_fit.confidence:
+                best_flow, best_fit = flow, fit
+        flow, fit = best_flow, best_fit
     magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
     motion_px = float(np.percentile(magnitude, 95)) / scale if magnitude.size else 0.0
     if fit.spread_px / scale < MIN_MOTION_PX:

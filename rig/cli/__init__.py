@@ -6,6 +6,7 @@ from __future__ import annotations
 import click
 
 from rig.cli.calibrate import calibrate
+from rig.cli.export import export
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
 from rig.cli.qa import qa
@@ -28,6 +29,7 @@ for command in (daemon, status, session, sim, mcu, preview):
     main.add_command(command)
 main.add_command(calibrate)
 main.add_command(qa)
+main.add_command(export)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,220 @@
+"""`rig qa`: the anchor row from the pixels, and session QA on a session the daemon recorded.
+
+The public RS/GS pairs with known anchors (Fastec-RS, Carla-RS samples) live outside the
+repository; the tests that use them skip when the folder is absent (``RIG_RS_GS_PAIRS``
+overrides where it is looked for).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sqlite3
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from capture_sessions.qa.session import measure_pair
+from capture_sessions.store import open_session, verify
+from rig.cli import main
+from tests.support import REPO, rig_daemon, run_rig, session_dir_of
+
+PUBLIC_PAIRS = Path(os.environ.get("RIG_RS_GS_PAIRS", REPO.parent / "shared/data/rs-gs-pairs"))
+TOLERANCE = 0.03  # of the height
+
+
+def _texture(height: int, width: int, seed: int = 0) -> np.ndarray:
+    """Band-limited noise with strong gradients everywhere (uint8)."""
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (height, width)).astype(np.float32), (0, 0), 2.0)
+    return cv2.normalize(noise, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def _rs_of(gs: np.ndarray, anchor_row: float, px_per_row: tuple[float, float]) -> np.ndarray:
+    """The RS view of ``gs`` under constant motion: row y sees ``gs`` at ``v * (y - k)``.
+
+    The GS content at RS pixel (x, y) sits at (x, y) + v * (k - y) in GS, which is the
+    displacement the estimator measures (zero at the anchor row ``k``).
+    """
+    ys, xs = np.indices(gs.shape[:2], dtype=np.float32)
+    shift = (anchor_row - ys)[..., None] * np.asarray(px_per_row, np.float32)
+    return cv2.remap(
+        gs, xs + shift[..., 0], ys + shift[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
+
+
+def _qa_anchor(rs: Path, gs: Path) -> dict:
+    result = CliRunner().invoke(main, ["qa", "anchor", str(rs), str(gs), "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.output)
+
+
+@pytest.mark.parametrize(
+    ("height", "width", "channels", "ext", "motion_share"),
+    [
+        (300, 300, 1, "png", 0.02),  # small motion: 6 px over the image
+        (480, 640, 3, "png", 0.10),  # strong motion: a tenth of the width
+        (1080, 1920, 4, "tif", 0.05),
+    ],
+)
+def test_qa_anchor_finds_the_anchor_row_of_a_synthetic_pan(
+    tmp_path: Path, height: int, width: int, channels: int, ext: str, motion_share: float
+) -> None:
+    gs = _texture(height, width, seed=height)
+    if channels > 1:
+        gs = np.dstack([gs] * channels)
+    for anchor_row in (0.0, 0.3 * (height - 1), (height - 1) / 2, height - 1.0):
+        px_per_row = (motion_share * width / height, 0.2 * motion_share * width / height)
+        rs = _rs_of(gs, anchor_row, px_per_row)
+        rs_path, gs_path = tmp_path / f"rs.{ext}", tmp_path / f"gs.{ext}"
+        assert cv2.imwrite(str(rs_path), rs) and cv2.imwrite(str(gs_path), gs)
+        out = _qa_anchor(rs_path, gs_path)
+        assert out["anchor_row"] == pytest.approx(anchor_row, abs=TOLERANCE * height), out
+        assert out["anchor_fraction"] == pytest.approx(out["anchor_row"] / (height - 1))
+        assert out["confidence"] > 0.5 and "reason" not in out
+        speed = np.hypot(*px_per_row)
+        expected_motion = np.percentile(speed * np.abs(np.arange(height) - anchor_row), 95)
+        assert out["motion_px"] == pytest.approx(expected_motion, rel=0.25)
+
+
+def test_qa_anchor_gives_no_estimate_without_motion_or_texture(tmp_path: Path) -> None:
+    still = tmp_path / "still.png"
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(still), _texture(300, 300))
+    cv2.imwrite(str(flat), np.full((300, 300), 128, np.uint8))
+    assert _qa_anchor(still, still) == {
+        "anchor_fraction": None,
+        "anchor_row": None,
+        "confidence": 0.0,
+        "motion_px": pytest.approx(0.0, abs=0.5),
+        "reason": "too little motion",
+    }
+    assert _qa_anchor(flat, flat)["reason"] == "too little texture"
+
+
+def _public_pairs() -> list[tuple[str, Path, Path, float]]:
+    """(name, rs, gs, true anchor row) for every public pair; ``_m`` is the middle scanline."""
+    if not PUBLIC_PAIRS.is_dir():
+        pytest.skip(f"public RS/GS pairs not found at {PUBLIC_PAIRS} (set RIG_RS_GS_PAIRS)")
+    pairs = []
+    for seq in sorted(PUBLIC_PAIRS.glob("*/seq_*")):
+        height = cv2.imread(str(seq / "rs_1.png"), cv2.IMREAD_UNCHANGED).shape[0]
+        pairs.append((f"{seq.parent.name}/{seq.name}_f", seq / "rs_1.png", seq / "gs_1_f.png", 0.0))
+        middle = (height - 1) / 2
+        pairs.append(
+            (f"{seq.parent.name}/{seq.name}_m", seq / "rs_1.png", seq / "gs_1_m.png", middle)
+        )
+    return pairs
+
+
+def test_qa_anchor_on_the_public_pairs_with_known_anchors() -> None:
+    """At least 95 % of the real pairs within 3 % of the height of their anchor."""
+    pairs = _public_pairs()
+    misses = []
+    for name, rs, gs, true_row in pairs:
+        out = _qa_anchor(rs, gs)
+        height = cv2.imread(str(rs), cv2.IMREAD_UNCHANGED).shape[0]
+        if out["anchor_row"] is None or abs(out["anchor_row"] - true_row) > TOLERANCE * height:
+            misses.append((name, out["anchor_row"], true_row))
+    assert len(pairs) >= 20
+    assert 1 - len(misses) / len(pairs) >= 0.95, misses
+
+
+def test_qa_anchor_on_simulated_renders_at_anchors_0_to_1(tmp_path: Path) -> None:
+    rendered = run_rig(
+        "sim", "render", "--out", str(tmp_path / "render"),
+        "--anchors", "0,0.25,0.5,0.75,1", "--pairs", "10", timeout=120,
+    )  # fmt: skip
+    assert rendered.returncode == 0, rendered.stderr
+    estimated = 0
+    for line in (tmp_path / "render" / "pairs.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        out = _qa_anchor(
+            tmp_path / "render" / record["rs_path"], tmp_path / "render" / record["gs_path"]
+        )
+        if out["anchor_row"] is not None:
+            estimated += 1
+            assert (
+                abs(out["anchor_row"] - record["anchor_row_output"]) < TOLERANCE * record["height"]
+            )
+    assert estimated >= 8
+
+
+def test_pair_flags_for_exposure_and_blur() -> None:
+    texture = np.dstack([_texture(300, 300)] * 3)
+    assert measure_pair(texture, texture, 150.0)["flags"] == ["still"]
+    saturated = np.where(texture > 100, 255, texture).astype(np.uint8)
+    assert "saturated" in measure_pair(saturated, saturated, 150.0)["flags"]
+    dark = (texture // 40).astype(np.uint8)
+    assert "underexposed" in measure_pair(dark, dark, 150.0)["flags"]
+    blurred = cv2.GaussianBlur(texture, (0, 0), 8.0)
+    assert "blurred" in measure_pair(blurred, blurred, 150.0)["flags"]
+
+
+def _pairs_table(session_dir: Path) -> list[tuple]:
+    db = sqlite3.connect(f"{(session_dir / 'manifest.sqlite').as_uri()}?mode=ro", uri=True)
+    try:
+        return db.execute("SELECT * FROM pairs ORDER BY pair_index").fetchall()
+    finally:
+        db.close()
+
+
+def _qa_table(session_dir: Path) -> list[tuple]:
+    db = sqlite3.connect(f"{(session_dir / 'manifest.sqlite').as_uri()}?mode=ro", uri=True)
+    try:
+        return db.execute(
+            "SELECT pair_index, qa_version, measured_utc, flags_json FROM qa"
+        ).fetchall()
+    finally:
+        db.close()
+
+
+def test_session_qa_on_a_recorded_session(tmp_path: Path) -> None:
+    """Record a demo-like session with the daemon, QA it twice, then a tampered copy."""
+    with rig_daemon(tmp_path) as (socket_path, _, _):
+        started = run_rig(
+            "session", "start", "--socket", str(socket_path), "--scene", "qa-demo",
+            "--anchors", "0,0.25,0.5", "--pairs", "6", "--wait", timeout=300,
+        )  # fmt: skip
+        assert started.returncode == 0, started.stderr
+    session_dir = session_dir_of(started)
+    records_before = list(open_session(session_dir).pairs())
+    table_before = _pairs_table(session_dir)
+
+    result = run_rig("qa", "session", str(session_dir), "--workers", "2", "--json", timeout=120)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    (summary,) = report["sessions"]
+    n = len(records_before)
+    assert summary["pairs"] == n == report["total"]["pairs"]
+    assert summary["anchor_mismatches"] == 0
+    assert summary["anchor_compared"] >= n // 2  # hand-held motion: most pairs show the anchor
+    assert summary["anchor_error_rows_median"] < TOLERANCE * records_before[0]["height"]
+    assert 0.0 <= summary["motion_share_2pct_mean"] <= 1.0
+    assert "qa" in result.stderr  # the progress bar
+    first = _qa_table(session_dir)
+    assert [row[0] for row in first] == [r["pair_index"] for r in records_before]
+    assert {row[1] for row in first} == {summary["qa_version"]}
+
+    again = run_rig("qa", "session", str(session_dir), "--workers", "1", timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert "mismatches 0" in again.stdout and "all sessions" in again.stdout
+    assert len(_qa_table(session_dir)) == n  # replaced, not appended
+    assert _pairs_table(session_dir) == table_before  # recorded records untouched
+    assert list(open_session(session_dir).pairs()) == records_before
+    assert verify(session_dir).ok
+
+    tampered = tmp_path / "tampered" / session_dir.name
+    shutil.copytree(session_dir, tampered)
+    db = sqlite3.connect(tampered / "manifest.sqlite")
+    db.execute("UPDATE pairs SET anchor_row_output = height - 1 - anchor_row_output")
+    db.commit()
+    db.close()
+    flagged = run_rig("qa", "session", str(tampered), "--json", timeout=120)
+    assert flagged.returncode == 1
+    total = json.loads(flagged.stdout)["total"]
+    assert total["anchor_mismatches"] >= summary["anchor_compared"] // 2
