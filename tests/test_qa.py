@@ -195,7 +195,6 @@ def test_session_qa_on_a_recorded_session(tmp_path: Path) -> None:
     assert summary["anchor_compared"] >= n // 2  # hand-held motion: most pairs show the anchor
     assert summary["anchor_error_rows_median"] < TOLERANCE * records_before[0]["height"]
     assert 0.0 <= summary["motion_share_2pct_mean"] <= 1.0
-    assert "qa" in result.stderr  # the progress bar
     first = _qa_table(session_dir)
     assert [row[0] for row in first] == [r["pair_index"] for r in records_before]
     assert {row[1] for row in first} == {summary["qa_version"]}

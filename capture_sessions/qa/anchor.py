@@ -43,7 +43,8 @@ CANDIDATES = 121
 HUBER_SCALE = 1.5  # residuals beyond this many robust sigmas are down-weighted
 ROBUST_ITERATIONS = 4
 STRONG_MOTION_SHARE = 0.03  # modelled displacement (of the width) refined coarse to fine
-STRONG_MOTION_PASSES = 3  # refinements, each DIS started from the previous fit
+STRONG_MOTION_PASSES = 3  # refinements at most, each DIS started from the previous fit
+CONVERGED_ROWS = 0.5  # a refinement that moves the anchor less (reduced rows) is the last
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST
 
 TOO_LITTLE_TEXTURE = "too little texture"
@@ -289,9 +290,11 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
             h, w = rs_small.shape
             initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
             flow = flow_px(rs_small, gs_small, DIS_PRESET, initial)
-            fit = _measure(flow, mask)
+            previous_row, fit = fit.row, _measure(flow, mask)
             if fit.confidence > best_fit.confidence:
                 best_flow, best_fit = flow, fit
+            if abs(fit.row - previous_row) < CONVERGED_ROWS:
+                break
         flow, fit = best_flow, best_fit
     magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
     motion_px = float(np.percentile(magnitude, 95)) / scale if magnitude.size else 0.0

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -110,8 +110,11 @@ def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> 
     }
 
 
-def _measure_files(job: tuple[int, str, str, float]) -> dict[str, Any]:
-    """Worker: read one pair's files and measure it."""
+PairJob = tuple[int, str, str, float]  # pair index, RS file, GS file, recorded anchor row
+
+
+def measure_files(job: PairJob) -> dict[str, Any]:
+    """Read one pair's files and measure it (``measure_pair`` plus ``pair_index``)."""
     pair_index, rs_path, gs_path, recorded_anchor_row = job
     row = measure_pair(read_image(Path(rs_path)), read_image(Path(gs_path)), recorded_anchor_row)
     row["pair_index"] = pair_index
@@ -121,6 +124,16 @@ def _measure_files(job: tuple[int, str, str, float]) -> dict[str, Any]:
 def _single_threaded_cv() -> None:
     """Pool initializer: one OpenCV thread per worker process (the pool is the parallelism)."""
     cv2.setNumThreads(1)
+
+
+def measure_jobs(jobs: list[PairJob], workers: int) -> Iterator[dict[str, Any]]:
+    """``measure_files`` of every job, in order, in ``workers`` processes (1: this one)."""
+    if workers <= 1:
+        yield from map(measure_files, jobs)
+        return
+    chunk = max(1, min(64, len(jobs) // (4 * workers)))
+    with ProcessPoolExecutor(workers, initializer=_single_threaded_cv) as pool:
+        yield from pool.map(measure_files, jobs, chunksize=chunk)
 
 
 @dataclass(frozen=True)
@@ -198,23 +211,15 @@ def run_qa(
         plans.append((reader, records, jobs))
     on_total(sum(len(jobs) for _, _, jobs in plans))
     results = []
-    pool = ProcessPoolExecutor(workers, initializer=_single_threaded_cv) if workers > 1 else None
-    try:
-        for reader, records, jobs in plans:
-            rows = []
-            mapped = (
-                pool.map(_measure_files, jobs, chunksize=16) if pool else map(_measure_files, jobs)
-            )
-            measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
-            for row in mapped:
-                row["qa_version"] = QA_VERSION
-                row["measured_utc"] = measured_utc
-                rows.append(row)
-                progress(1)
-            write_qa(reader.session_dir, rows)
-            height = records[0]["height"] if records else None
-            results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
-    finally:
-        if pool is not None:
-            pool.shutdown()
+    for reader, records, jobs in plans:
+        measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
+        rows = []
+        for row in measure_jobs(jobs, workers):
+            row["qa_version"] = QA_VERSION
+            row["measured_utc"] = measured_utc
+            rows.append(row)
+            progress(1)
+        write_qa(reader.session_dir, rows)
+        height = records[0]["height"] if records else None
+        results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
     return results
