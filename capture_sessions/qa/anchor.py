@@ -247,6 +247,12 @@ def _measure(flow: np.ndarray, mask: np.ndarray) -> AnchorFit:
     return fit_anchor_row(medians, counts, centres, mask.shape[0])
 
 
+def _motion_px(flow: np.ndarray, mask: np.ndarray) -> float:
+    """95th percentile of the flow magnitude over textured pixels (every other pixel)."""
+    magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
+    return float(np.percentile(magnitude, 95)) if magnitude.size else 0.0
+
+
 @dataclass(frozen=True)
 class PairAnalysis:
     """The estimate with what it was measured on: the reduced copy's flow and texture."""
@@ -283,6 +289,10 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         flow = flow_px(rs_small, gs_small)
     elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
+    motion_px = _motion_px(flow, mask) / scale
+    if motion_px < MIN_MOTION_PX:  # still: nothing to fit
+        still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
+        return PairAnalysis(still, flow, mask, scale)
     fit = _measure(flow, mask)
     if fit.spread_px > STRONG_MOTION_SHARE * rs_small.shape[1]:
         best_flow, best_fit = flow, fit
@@ -296,8 +306,7 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
             if abs(fit.row - previous_row) < CONVERGED_ROWS:
                 break
         flow, fit = best_flow, best_fit
-    magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
-    motion_px = float(np.percentile(magnitude, 95)) / scale if magnitude.size else 0.0
+    motion_px = _motion_px(flow, mask) / scale
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
     else:
