@@ -78,13 +78,17 @@ def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> 
     elif estimate.reason == TOO_LITTLE_TEXTURE:
         flags.append("textureless")
     shares: list[float | None] = [None] * len(MOTION_THRESHOLDS)
-    if analysis.flow_px is not None and analysis.textured.any():
-        flow = analysis.flow_px[analysis.textured] / analysis.scale
-        magnitude = np.hypot(flow[:, 0], flow[:, 1])
-        shares = [float((magnitude > t * width).mean()) for t in MOTION_THRESHOLDS]
+    textured = analysis.textured[::2, ::2]  # every other pixel: the statistics, faster
+    if analysis.flow_px is not None and textured.any():
+        flow = analysis.flow_px[::2, ::2][textured]
+        magnitude = np.hypot(flow[:, 0], flow[:, 1]) / analysis.scale
+        shares = [
+            np.count_nonzero(magnitude > t * width) / magnitude.size for t in MOTION_THRESHOLDS
+        ]
     lumas = [to_luma(rs), to_luma(gs)]
-    saturated = max(float((y >= SATURATED_LEVEL).mean()) for y in lumas)
-    dark = max(float((y <= DARK_LEVEL).mean()) for y in lumas)
+    samples = [y[::2, ::2] for y in lumas]
+    saturated = max(np.count_nonzero(y >= SATURATED_LEVEL) / y.size for y in samples)
+    dark = max(np.count_nonzero(y <= DARK_LEVEL) / y.size for y in samples)
     sharp_rs, sharp_gs = (sharpness(y) for y in lumas)
     if saturated > CLIPPED_SHARE:
         flags.append("saturated")
