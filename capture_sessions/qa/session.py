@@ -20,6 +20,7 @@ the width), and exposure and focus measures. Flags:
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -136,7 +137,8 @@ def measure_jobs(jobs: list[PairJob], workers: int) -> Iterator[dict[str, Any]]:
         yield from map(measure_files, jobs)
         return
     chunk = max(1, min(64, len(jobs) // (4 * workers)))
-    with ProcessPoolExecutor(workers, initializer=_single_threaded_cv) as pool:
+    context = multiprocessing.get_context("forkserver")  # a fork after OpenCV ran can hang
+    with ProcessPoolExecutor(workers, context, initializer=_single_threaded_cv) as pool:
         yield from pool.map(measure_files, jobs, chunksize=chunk)
 
 
