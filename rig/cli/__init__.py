@@ -7,9 +7,11 @@ import click
 
 from rig import __version__
 from rig.cli.calibrate import calibrate
+from rig.cli.export import export
 from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
+from rig.cli.qa import qa
 from rig.cli.session import daemon, session, status
 from rig.cli.sim import sim
 
@@ -25,7 +27,7 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware):
+for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware, qa, export):
     main.add_command(command)
 
 
