@@ -91,7 +91,8 @@ class _CameraReader:
     def fps(self) -> float:
         """Frames per second over the last two seconds."""
         now = time.monotonic()
-        return sum(1 for t in self.frame_times if now - t < 2.0) / 2.0
+        times = tuple(self.frame_times)  # one C-level copy: the reader thread appends meanwhile
+        return sum(1 for t in times if now - t < 2.0) / 2.0
 
     def _run(self) -> None:
         while not self._closing.is_set():
