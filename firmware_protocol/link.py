@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import queue
+import select
 import threading
 import time
 from dataclasses import dataclass, field
@@ -51,6 +52,10 @@ from .schedule import NO_INDEX, Capabilities, ScheduleViolation
 
 DEFAULT_BAUDRATE = 1_000_000
 EVENT_QUEUE_SIZE = 65536
+REPL_MARKS = (b">>> ", b"MicroPython v", b"raw REPL", b'Type "help()"')
+READ_CHUNK_BYTES = 4096
+WRITE_TIMEOUT_S = 1.0
+UNFRAMED_TAIL_BYTES = 512  # received bytes kept, before the first valid frame, to name them
 
 
 @dataclass(frozen=True)
@@ -150,13 +155,17 @@ class _Pending:
     seq: int
     command: MessageType
     done: threading.Event = field(default_factory=threading.Event)
-    resend_now: threading.Event = field(default_factory=threading.Event)
+    resend_now: bool = False  # the reader saw a garbled frame: send again at once
     reply: Packet | None = None
     received_ns: int = 0
 
 
 class McuLink:
-    """A reliable link to a sync MCU over any pyserial URL (device path, pty, ``loop://``)."""
+    """A reliable link to a sync MCU over a serial device or pty (pyserial opens it).
+
+    Reading and writing go straight to the port's file descriptor: a reader thread
+    dispatches events, and a thread waiting for a reply reads the port itself.
+    """
 
     def __init__(
         self,
@@ -181,10 +190,9 @@ class McuLink:
         self._reader_error: Exception | None = None
         self._closing = threading.Event()
         self._frames_ok = 0
+        self._unframed_tail = bytearray()
         try:
-            self._serial = serial.serial_for_url(
-                port, baudrate=baudrate, timeout=0.05, write_timeout=1.0
-            )
+            self._serial = serial.serial_for_url(port, baudrate=baudrate)
         except (serial.SerialException, ValueError, OSError) as error:
             raise LinkError(
                 f"cannot open serial port {port!r}: {error}. Check the path "
@@ -192,6 +200,10 @@ class McuLink:
                 "may access it (group 'dialout')."
             ) from error
         self._serial.reset_input_buffer()
+        self._fd = self._serial.fileno()
+        os.set_blocking(self._fd, False)
+        self._decoder = FrameDecoder()
+        self._io_lock = threading.Lock()  # held by whichever thread reads the port
         self._reader = threading.Thread(target=self._read_loop, name="mcu-link-rx", daemon=True)
         self._reader.start()
 
@@ -296,19 +308,17 @@ class McuLink:
             try:
                 while True:
                     flags = Flags.RETRANSMIT if attempts else Flags.NONE
-                    pending.resend_now.clear()
+                    pending.resend_now = False
                     self._write(encode_frame(encode_payload(command, seq, flags)))
                     attempts += 1
                     if attempts > 1:
                         self.stats.retransmits += 1
                     wait_until = min(deadline, time.monotonic() + self.attempt_timeout_s)
-                    while not pending.done.is_set() and not pending.resend_now.is_set():
-                        remaining = wait_until - time.monotonic()
-                        if remaining <= 0 or self._reader_error is not None:
-                            break
-                        pending.done.wait(min(remaining, 0.005))
+                    self._await_reply(pending, wait_until)
                     if pending.done.is_set():
                         break
+                    if self._at_repl():
+                        raise self._repl_error(what or command.TYPE.name)
                     if self._reader_error is not None:
                         raise LinkError(f"{self.port}: link lost: {self._reader_error}")
                     if time.monotonic() >= deadline:
@@ -317,6 +327,28 @@ class McuLink:
                 with self._state_lock:
                     self._pending = None
         return self._finish(command, pending, attempts, check_boot)
+
+    def _await_reply(self, pending: _Pending, wait_until: float) -> None:
+        """Wait for the reply, a resend request or ``wait_until``.
+
+        The waiting thread reads the port itself whenever the reader thread is not in the
+        middle of reading it, so a reply reaches its caller without a thread hand-off.
+        """
+        while not pending.done.is_set() and not pending.resend_now:
+            remaining = wait_until - time.monotonic()
+            if remaining <= 0 or self._reader_error is not None:
+                return
+            if not self._io_lock.acquire(blocking=False):
+                pending.done.wait(min(remaining, 0.005))
+                continue
+            try:
+                if pending.done.is_set() or pending.resend_now:
+                    return
+                ready, _, _ = select.select([self._fd], [], [], min(remaining, 0.005))
+                if ready:
+                    self._receive_available()
+            finally:
+                self._io_lock.release()
 
     def _finish(self, command: Message, pending: _Pending, attempts: int, check_boot: bool):
         packet = pending.reply
@@ -331,10 +363,24 @@ class McuLink:
             raise _nack_error(command, packet.message)
         return Reply(packet.message, packet.flags, attempts, pending.received_ns)
 
+    def _at_repl(self) -> bool:
+        """True if what came back, and no valid frame, looks like the MicroPython REPL."""
+        tail = bytes(self._unframed_tail)
+        return not self._frames_ok and any(mark in tail for mark in REPL_MARKS)
+
+    def _repl_error(self, label: str) -> LinkError:
+        return LinkError(
+            f"{self.port}: {label}: the board is at the MicroPython REPL, not running the "
+            "firmware. Install it (rig firmware install --port PORT); if it is installed, "
+            "remove the safe-mode jumper (GP22 to GND) and reset the board."
+        )
+
     def _timeout_error(self, command: Message, attempts: int, what: str) -> LinkError:
         got = self.stats.bytes_received
         ok = self._frames_ok
         label = what or command.TYPE.name
+        if self._at_repl():
+            return self._repl_error(label)
         if got and not ok:
             return LinkError(
                 f"{self.port}: {label}: received {got} bytes but no valid frame. This port "
@@ -348,44 +394,73 @@ class McuLink:
         )
 
     def _write(self, frame: bytes) -> None:
+        view = memoryview(frame)
         try:
-            self._serial.write(frame)
-        except (serial.SerialException, OSError) as error:
+            while view:
+                try:
+                    view = view[os.write(self._fd, view) :]
+                except BlockingIOError:
+                    if not select.select([], [self._fd], [], WRITE_TIMEOUT_S)[1]:
+                        raise OSError("write timed out") from None
+        except OSError as error:
             raise LinkError(f"{self.port}: write failed: {error}") from error
 
     # -- receiving ---------------------------------------------------------------------
 
     def _read_loop(self) -> None:
-        decoder = FrameDecoder()
-        while not self._closing.is_set():
+        while not self._closing.is_set() and self._reader_error is None:
             try:
-                data = self._serial.read(max(1, self._serial.in_waiting))
-            except (serial.SerialException, OSError, TypeError) as error:
+                ready, _, _ = select.select([self._fd], [], [], 0.05)
+            except (OSError, ValueError) as error:
                 if not self._closing.is_set():
                     self._reader_error = error
                 return
-            if not data:
+            if ready:
+                with self._io_lock:
+                    self._receive_available()
+
+    def _receive_available(self) -> None:
+        """Read what the port holds and dispatch every complete frame (io lock held)."""
+        try:
+            if not select.select([self._fd], [], [], 0)[0]:
+                return  # the other thread read it first
+            data = os.read(self._fd, READ_CHUNK_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as error:
+            if not self._closing.is_set():
+                self._reader_error = error
+            return
+        if not data:
+            if not self._closing.is_set():
+                self._reader_error = OSError(
+                    "the device reports data but returned none (unplugged?)"
+                )
+            return
+        now = time.monotonic_ns()
+        self.stats.bytes_received += len(data)
+        if not self._frames_ok:
+            self._unframed_tail += data
+            del self._unframed_tail[:-UNFRAMED_TAIL_BYTES]
+        decoder = self._decoder
+        for item in decoder.feed(data):
+            if isinstance(item, FrameError):
+                self.stats.frames_bad += 1
+                self._request_resend()
                 continue
-            now = time.monotonic_ns()
-            self.stats.bytes_received += len(data)
-            for item in decoder.feed(data):
-                if isinstance(item, FrameError):
-                    self.stats.frames_bad += 1
-                    self._request_resend()
-                    continue
-                self._frames_ok = decoder.stats.frames_ok
-                try:
-                    packet = decode_payload(item)
-                except MessageError:
-                    self.stats.messages_bad += 1
-                    self._request_resend()
-                    continue
-                self._dispatch(packet, now)
+            self._frames_ok = decoder.stats.frames_ok
+            try:
+                packet = decode_payload(item)
+            except MessageError:
+                self.stats.messages_bad += 1
+                self._request_resend()
+                continue
+            self._dispatch(packet, now)
 
     def _request_resend(self) -> None:
         pending = self._pending
         if pending is not None:
-            pending.resend_now.set()
+            pending.resend_now = True
 
     def _dispatch(self, packet: Packet, now_ns: int) -> None:
         mtype = packet.message.TYPE

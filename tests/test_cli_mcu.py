@@ -52,14 +52,15 @@ def test_ping_json_reports_rtt_and_clock() -> None:
 
 def test_ping_exits_nonzero_when_pings_are_lost() -> None:
     # A stalled MCU loses pings for good; the command says so and exits 1.
-    with rig_sim_mcu("--stall-after-s", "0.5", "--stall-s", "30") as port:
+    # The stall starts late enough for the command to start and shake hands under load.
+    with rig_sim_mcu("--stall-after-s", "2.5", "--stall-s", "30") as port:
         result = run_rig(
             "mcu",
             "ping",
             "--port",
             port,
             "--count",
-            "12",
+            "40",
             "--interval-s",
             "0.1",
             "--timeout-s",

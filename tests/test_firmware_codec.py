@@ -53,11 +53,13 @@ def test_every_host_message_type_has_the_same_layout_name():
         assert fw_codec.TYPE_BY_NAME[message_type.name] == int(message_type)
 
 
-def test_crc32_check_value_and_zlib():
-    assert fw_crc.crc32(b"123456789") == 0xCBF43926
+@pytest.mark.parametrize("name", ["crc32", "table_crc32"])
+def test_crc32_check_value_and_zlib(name):
+    crc32 = getattr(fw_crc, name)
+    assert crc32(b"123456789") == 0xCBF43926
     data = bytes(range(256)) * 3
-    assert fw_crc.crc32(data) == zlib.crc32(data)
-    assert fw_crc.crc32(data[100:], fw_crc.crc32(data[:100])) == zlib.crc32(data)
+    assert crc32(data) == zlib.crc32(data)
+    assert crc32(data[100:], crc32(data[:100])) == zlib.crc32(data)
 
 
 @given(st.binary(max_size=600))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import select
 import threading
 import time
 import zlib
@@ -19,6 +20,7 @@ from firmware_protocol.errors import (
 from firmware_protocol.link import EventRecord, McuLink, ResetNotice, open_link
 from firmware_protocol.messages import (
     Arm,
+    Boot,
     Channel,
     GsMode,
     NackCode,
@@ -142,7 +144,8 @@ def test_thousand_commands_through_a_noisy_link() -> None:
     emitted = dict(truth.events_emitted)
     assert all(emitted[e.seq] == e.message for e in events)
     assert events and stats.events_lost > 0
-    first_seq = min(emitted)
+    # The power-up BOOT event (seq 0) went out before the host opened the port.
+    first_seq = min(seq for seq, message in emitted.items() if not isinstance(message, Boot))
     assert len(events) + stats.events_lost == events[-1].seq - first_seq + 1
 
 
@@ -258,3 +261,33 @@ def test_stalled_mcu_times_out_then_recovers() -> None:
             link.ping()
         finally:
             link.close()
+
+
+def test_board_at_the_micropython_repl_is_named() -> None:
+    """A pty that answers like the MicroPython REPL: banner, echo, prompt."""
+    master, path = pty_pair()
+    stop = threading.Event()
+
+    def repl() -> None:
+        while not stop.is_set():
+            ready, _, _ = select.select([master], [], [], 0.05)
+            try:
+                typed = os.read(master, 256) if ready else b""
+            except OSError:  # nobody has the port open yet
+                time.sleep(0.01)
+                continue
+            if typed:  # echo, then a syntax error and the prompt (a frame is not Python)
+                os.write(master, typed.replace(b"\x00", b"") + b"\r\n")
+                os.write(master, b"SyntaxError: invalid syntax\r\n>>> ")
+
+    thread = threading.Thread(target=repl, daemon=True)
+    thread.start()
+    try:
+        started = time.monotonic()
+        with pytest.raises(LinkError, match="at the MicroPython REPL, not running the firmware"):
+            open_link(path, command_timeout_s=2.0)
+        assert time.monotonic() - started < 0.5  # named after the first attempt, not the timeout
+    finally:
+        stop.set()
+        thread.join()
+        os.close(master)

@@ -80,6 +80,26 @@ def sim() -> None:
     default=None,
     help="Announce another protocol version (to test the host's refusal).",
 )
+@click.option(
+    "--engine",
+    type=click.Choice(["cpython", "micropython"]),
+    default="cpython",
+    show_default=True,
+    help="Run the firmware core in-process, or in the MicroPython VM (make micropython-vm).",
+)
+@click.option(
+    "--tick-hz",
+    type=click.IntRange(1_000_000),
+    default=10_000_000,
+    show_default=True,
+    help="Device tick rate (whole MHz); the board's is 125000000.",
+)
+@click.option(
+    "--loopback",
+    multiple=True,
+    metavar="LINE=INPUT",
+    help="Wire trigger line rs/gs/led to strobe input INPUT (e.g. gs=1); repeatable.",
+)
 @click.option("--seed", type=int, default=None, help="Random seed for faults and boot ids.")
 def sim_mcu(
     corrupt_rate,
@@ -92,6 +112,9 @@ def sim_mcu(
     stall_after_s,
     stall_s,
     protocol_version,
+    engine,
+    tick_hz,
+    loopback,
     seed,
 ) -> None:
     """Run a simulated sync MCU on a pseudo-terminal until SIGINT/SIGTERM.
@@ -100,25 +123,40 @@ def sim_mcu(
     command (`rig mcu info --port /dev/pts/N`). SIGUSR1 resets the simulated MCU.
     """
     from rig.backends.sim.mcu import SimMcu, SimMcuConfig
+    from rig.backends.sim.mcu_core import EngineUnavailableError
 
-    config = SimMcuConfig(
-        corrupt_rate=corrupt_rate,
-        drop_rate=drop_rate,
-        drift_ppm=drift_ppm,
-        clock_offset_us=offset_us,
-        usb_latency_us=latency_us,
-        usb_jitter_us=jitter_us,
-        reset_after_s=reset_after_s,
-        stall_after_s=stall_after_s,
-        stall_s=stall_s,
-        seed=seed,
-    )
+    try:
+        wiring = {line: int(index) for line, index in (w.split("=", 1) for w in loopback)}
+    except ValueError:
+        raise click.BadParameter("use LINE=INPUT, e.g. gs=1", param_hint="--loopback") from None
+    try:
+        config = SimMcuConfig(
+            engine=engine,
+            tick_hz=tick_hz,
+            strobe_loopback=wiring,
+            corrupt_rate=corrupt_rate,
+            drop_rate=drop_rate,
+            drift_ppm=drift_ppm,
+            clock_offset_us=offset_us,
+            usb_latency_us=latency_us,
+            usb_jitter_us=jitter_us,
+            reset_after_s=reset_after_s,
+            stall_after_s=stall_after_s,
+            stall_s=stall_s,
+            seed=seed,
+        )
+    except ValueError as error:
+        raise click.UsageError(str(error)) from None
     if protocol_version is not None:
         config.protocol_version = protocol_version
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with SimMcu(config) as mcu:
+    try:
+        mcu = SimMcu(config).start()
+    except EngineUnavailableError as error:
+        raise click.ClickException(str(error)) from None
+    try:
         signal.signal(signal.SIGUSR1, lambda *_: mcu.reset())
         click.echo(f"port: {mcu.port}")
         sys.stdout.flush()
@@ -131,6 +169,8 @@ def sim_mcu(
             f"{len(truth.events_emitted)} events sent, {truth.resets} resets",
             err=True,
         )
+    finally:
+        mcu.stop()
 
 
 @sim.command("truth")

@@ -224,6 +224,10 @@ class Device:
         return codec.START_ACK, {"boot_id": self.boot_id, "start_time_ticks": start}
 
     # -- edges -------------------------------------------------------------------------
+    def edge_counters(self):
+        """The RS, GS and LED edge counters (a copy)."""
+        return list(self._edge_counters)
+
     def _queue_next_frame(self):
         edges = frame_edges(self._schedule, self._start_ticks, self._next_frame)
         for ticks, channel, slot in edges:

@@ -43,20 +43,16 @@ def cobs_decode(encoded):
     n = len(encoded)
     if n == 0:
         raise CobsError("empty COBS frame")
+    if encoded.find(b"\x00") >= 0:
+        raise CobsError("0x00 inside COBS frame")
     out = bytearray()
     i = 0
     while i < n:
         code = encoded[i]
-        if code == 0:
-            raise CobsError("0x00 inside COBS frame")
         end = i + code
         if end > n:
             raise CobsError("COBS block runs past the frame end")
-        for j in range(i + 1, end):
-            byte = encoded[j]
-            if byte == 0:
-                raise CobsError("0x00 inside COBS block")
-            out.append(byte)
+        out += encoded[i + 1 : end]
         i = end
         if code != 0xFF and i < n:
             out.append(0)

@@ -50,17 +50,14 @@ class FrameReceiver:
     def feed(self, data):
         """Feed received bytes; return the list of complete frames (payload or BAD_FRAME)."""
         frames = []
-        for byte in data:
-            if byte != 0:
-                if self._overflowed:
-                    self.bytes_discarded += 1
-                elif len(self._buffer) >= MAX_ENCODED_SIZE:
-                    self.bytes_discarded += len(self._buffer) + 1
-                    self._buffer = bytearray()
-                    self._overflowed = True
-                else:
-                    self._buffer.append(byte)
-                continue
+        start = 0
+        n = len(data)
+        while start < n or not n:
+            end = data.find(b"\x00", start)
+            self._append(data[start:] if end < 0 else data[start:end])
+            if end < 0:
+                break
+            start = end + 1
             chunk, overflowed = self._buffer, self._overflowed
             self._buffer = bytearray()
             self._overflowed = False
@@ -73,3 +70,15 @@ class FrameReceiver:
                     self.bytes_discarded += len(chunk) + 1
                 frames.append(payload)
         return frames
+
+    def _append(self, data):
+        """Buffer the bytes of a frame; an over-long frame is discarded up to its end."""
+        if self._overflowed:
+            self.bytes_discarded += len(data)
+            return
+        if len(self._buffer) + len(data) > MAX_ENCODED_SIZE:
+            self.bytes_discarded += len(self._buffer) + len(data)
+            self._buffer = bytearray()
+            self._overflowed = True
+            return
+        self._buffer += data

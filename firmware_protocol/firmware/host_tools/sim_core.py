@@ -1,0 +1,108 @@
+"""The firmware core as the simulated MCU runs it: a Device, its outputs, and its truth.
+
+The simulated MCU (``rig/backends/sim/mcu.py``) calls :meth:`SimCore.step` once per
+turn of its loop with the bytes that arrived (each with its arrival time), the strobe
+edges captured, and the time to poll at; it gets back the frames to send, the output
+starts/stops the device commanded, and what the simulator's truth counts (commands
+applied per seq, duplicates answered from the cache, events queued, events lost).
+``serve_line`` is the same call over one JSON line, for the MicroPython VM engine.
+MicroPython-compatible on purpose: no typing, no dataclasses.
+"""
+
+import binascii
+import json
+
+import device
+import wire_codec
+
+
+class _OutputRecorder:
+    """The ``hal`` of the device: records starts (with the counters then) and stops."""
+
+    def __init__(self):
+        self.device = None
+        self.calls = []
+
+    def start(self, schedule, start_ticks):
+        """Record a start of the trigger outputs; the edge counters are the bases."""
+        self.calls.append(["start", schedule, start_ticks, self.device.edge_counters()])
+
+    def stop(self):
+        """Record a stop of the trigger outputs."""
+        self.calls.append(["stop"])
+
+
+class _ObservedDevice(device.Device):
+    """A Device that counts what it applies, answers from its cache, and emits."""
+
+    def __init__(self, hal, boot_id, now_ticks):
+        self.applied = []
+        self.duplicates = 0
+        self.events = []
+        hal.device = self
+        super().__init__(hal, boot_id, now_ticks)
+
+    def _command(self, message_type, seq, fields, payload, now_ticks):
+        cached = self._last_reply
+        super()._command(message_type, seq, fields, payload, now_ticks)
+        if self._last_reply is cached:
+            self.duplicates += 1
+        else:
+            self.applied.append(seq)
+
+    def _queue_event(self, message_type, fields):
+        seq, lost = self._event_seq, self.events_lost
+        super()._queue_event(message_type, fields)
+        if self.events_lost == lost:
+            self.events.append([seq, self._tx[-1]])
+
+
+class SimCore:
+    """One boot of the firmware core; a reset makes a new one."""
+
+    def __init__(self, boot_id, now_ticks, protocol_version):
+        wire_codec.PROTOCOL_VERSION = protocol_version
+        self._outputs = _OutputRecorder()
+        self.device = _ObservedDevice(self._outputs, boot_id, now_ticks)
+
+    def step(self, received, strobes, now_ticks):
+        """Feed ``received`` ``(ticks, bytes)`` and ``strobes``, poll; return the outcome."""
+        mcu = self.device
+        for ticks, data in received:
+            mcu.receive(data, ticks)
+        for input_index, rising, ticks in strobes:
+            if input_index < device.STROBE_INPUTS:
+                mcu.strobe_edge(input_index, rising, ticks)
+        mcu.poll(now_ticks)
+        frames = []
+        frame = mcu.pop_frame()
+        while frame is not None:
+            frames.append(frame)
+            frame = mcu.pop_frame()
+        outcome = {
+            "frames": frames,
+            "outputs": self._outputs.calls,
+            "applied": mcu.applied,
+            "duplicates": mcu.duplicates,
+            "events": mcu.events,
+            "events_lost": mcu.events_lost,
+        }
+        self._outputs.calls, mcu.applied, mcu.events, mcu.duplicates = [], [], [], 0
+        return outcome
+
+
+_core = None
+
+
+def serve_line(line):
+    """Answer one JSON request line (``boot`` or ``step``) with one JSON line."""
+    global _core
+    request = json.loads(line)
+    if request["kind"] == "boot":
+        _core = SimCore(request["boot_id"], request["now_ticks"], request["protocol_version"])
+        return json.dumps({"tick_hz": device.TICK_HZ})
+    received = [(t, binascii.unhexlify(h)) for t, h in request["received"]]
+    outcome = _core.step(received, request["strobes"], request["now_ticks"])
+    outcome["frames"] = [binascii.hexlify(f).decode() for f in outcome["frames"]]
+    outcome["events"] = [[s, binascii.hexlify(f).decode()] for s, f in outcome["events"]]
+    return json.dumps(outcome)
