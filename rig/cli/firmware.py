@@ -1,6 +1,8 @@
-"""``rig firmware``: the RP2040 reference firmware: PIO edge traces and the .mpy build."""
+"""``rig firmware``: the RP2040 reference firmware: PIO edge traces, the .mpy build, install."""
 
 import json
+import re
+import shlex
 import shutil
 import subprocess
 from pathlib import Path
@@ -136,6 +138,13 @@ def firmware_trace(
 )
 def firmware_build(out_dir: Path) -> None:
     """Compile the firmware modules with mpy-cross for the RP2040 (-march=armv6m)."""
+    for built in build_firmware(out_dir):
+        note = "copied" if built.suffix == ".py" else f"{built.stat().st_size} bytes"
+        click.echo(f"{built.name}: {note}")
+
+
+def build_firmware(out_dir: Path) -> list[Path]:
+    """Compile every firmware module to ``out_dir`` (main.py copied); the files written."""
     from firmware_protocol.pio_trace import FIRMWARE_DIR
 
     try:
@@ -144,10 +153,11 @@ def firmware_build(out_dir: Path) -> None:
         raise click.ClickException(f"mpy-cross is not installed: {error}") from None
     mpy_cross.fix_perms()
     out_dir.mkdir(parents=True, exist_ok=True)
+    built = []
     for source in sorted(FIRMWARE_DIR.glob("*.py")):
         if source.name in HARDWARE_MODULES:
             shutil.copy(source, out_dir / source.name)
-            click.echo(f"{source.name}: copied")
+            built.append(out_dir / source.name)
             continue
         target = out_dir / (source.stem + ".mpy")
         result = subprocess.run(
@@ -158,4 +168,141 @@ def firmware_build(out_dir: Path) -> None:
         )
         if result.returncode != 0:
             raise click.ClickException(f"mpy-cross failed on {source.name}:\n{result.stderr}")
-        click.echo(f"{target.name}: {target.stat().st_size} bytes")
+        built.append(target)
+    return built
+
+
+MIN_MICROPYTHON = (1, 22, 0)  # rp2.DMA, .mpy version 6
+BOARD_PROBE = "import sys; print(sys.platform); print(sys.version)"
+_VERSION = re.compile(r"MicroPython v(\d+)\.(\d+)(?:\.(\d+))?")
+
+
+def parse_board_probe(text: str) -> tuple[str, tuple[int, int, int]]:
+    """Platform and MicroPython version from the output of BOARD_PROBE on the board."""
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    match = _VERSION.search(text)
+    if len(lines) < 2 or match is None:
+        raise click.ClickException(
+            f"the board did not answer like MicroPython: {text.strip()!r}. Flash the "
+            "MicroPython UF2 for the Raspberry Pi Pico first (docs/firmware.md)."
+        )
+    major, minor, patch = (int(g or 0) for g in match.groups())
+    return lines[0], (major, minor, patch)
+
+
+def check_board(platform: str, version: tuple[int, int, int]) -> None:
+    """Refuse a board that is not an RP2040 on a recent enough MicroPython."""
+    if platform != "rp2":
+        raise click.ClickException(
+            f"the board's platform is {platform!r}, not 'rp2': this firmware is for the "
+            "RP2040 (Raspberry Pi Pico)."
+        )
+    if version < MIN_MICROPYTHON:
+        have = ".".join(map(str, version))
+        need = ".".join(map(str, MIN_MICROPYTHON))
+        raise click.ClickException(
+            f"the board runs MicroPython v{have}; the firmware needs v{need} or later "
+            "(rp2.DMA, .mpy version 6). Flash a current MicroPython UF2 (docs/firmware.md)."
+        )
+
+
+def install_commands(mpremote: list[str], port: str, files: list[Path]) -> list[list[str]]:
+    """The mpremote command lines that copy ``files`` to the board and restart it.
+
+    ``main.py`` is among the files: MicroPython runs it at every boot.
+    """
+    connect = [*mpremote, "connect", port]
+    return [
+        [*connect, "fs", "cp", *(str(f) for f in files), ":"],
+        [*connect, "reset"],
+    ]
+
+
+def _mpremote() -> list[str]:
+    found = shutil.which("mpremote")
+    if found is None:
+        raise click.ClickException("mpremote is not installed: pip install mpremote")
+    return [found]
+
+
+def _run(command: list[str], what: str) -> str:
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    if result.returncode != 0:
+        raise click.ClickException(
+            f"{what} failed ({' '.join(command)}):\n{result.stderr or result.stdout}\n"
+            "If the firmware is already running, mpremote cannot interrupt it: put the "
+            "safe-mode jumper (GP22 to GND), reset the board, and try again."
+        )
+    return result.stdout
+
+
+def _handshake(port: str, wait_s: float) -> dict:
+    import time
+
+    from firmware_protocol.errors import LinkError
+    from firmware_protocol.link import open_link
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            link = open_link(port, command_timeout_s=1.0)
+        except LinkError as error:
+            if time.monotonic() >= deadline:
+                raise click.ClickException(
+                    f"installed, but the firmware does not answer: {error}"
+                ) from None
+            time.sleep(0.5)
+            continue
+        try:
+            return link.info.as_dict()
+        finally:
+            link.close()
+
+
+@firmware.command("install")
+@click.option("--port", required=True, help="Serial port of the Pico (/dev/ttyACM0).")
+@click.option(
+    "--dry-run", is_flag=True, help="Build, then print the mpremote commands instead of running."
+)
+@click.option(
+    "--build-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Keep the compiled firmware here (default: a temporary folder).",
+)
+@click.option(
+    "--wait-s",
+    type=click.FloatRange(0),
+    default=10.0,
+    show_default=True,
+    help="How long to wait for the firmware's handshake after the reset.",
+)
+def firmware_install(port: str, dry_run: bool, build_dir: Path | None, wait_s: float) -> None:
+    """Install the firmware on a Pico running MicroPython, to start at every boot.
+
+    Checks the board's platform and MicroPython version (mpremote), compiles the
+    firmware (as `rig firmware build`), copies it with main.py, resets the board and
+    confirms with a handshake. The board must be at the REPL (docs/firmware.md).
+    """
+    import tempfile
+
+    mpremote = ["mpremote"] if dry_run else _mpremote()
+    probe = [*mpremote, "connect", port, "exec", BOARD_PROBE]
+    with tempfile.TemporaryDirectory(prefix="rig-firmware-") as tmp:
+        files = build_firmware(build_dir or Path(tmp))
+        commands = install_commands(mpremote, port, files)
+        if dry_run:
+            for command in (probe, *commands):
+                click.echo(shlex.join(command))
+            return
+        platform, version = parse_board_probe(_run(probe, "reading the board's version"))
+        check_board(platform, version)
+        click.echo(f"board: {platform}, MicroPython v{'.'.join(map(str, version))}")
+        for command, what in zip(commands, ("copying the firmware", "resetting"), strict=True):
+            _run(command, what)
+            click.echo(f"{what}: done")
+    info = _handshake(port, wait_s)
+    click.echo(
+        f"firmware {info['firmware_version']} answers (protocol {info['protocol_version']}, "
+        f"boot id {info['boot_id']})"
+    )

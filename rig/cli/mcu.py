@@ -140,3 +140,97 @@ def _summary(values: list[float]) -> dict:
         "p95": ordered[min(n - 1, int(0.95 * n))],
         "max": ordered[-1],
     }
+
+
+@mcu.command("selftest")
+@PORT_OPTION
+@click.option(
+    "--rs-input", type=click.IntRange(0), default=0, show_default=True,
+    help="Strobe input the RS trigger output is wired back to.",
+)  # fmt: skip
+@click.option(
+    "--gs-input", type=click.IntRange(0), default=1, show_default=True,
+    help="Strobe input the GS trigger output is wired back to.",
+)  # fmt: skip
+@click.option(
+    "--period-us", type=click.FloatRange(100), default=10_000.0, show_default=True,
+    help="RS trigger period.",
+)  # fmt: skip
+@click.option(
+    "--gs-offset-us", type=float, default=2_500.0, show_default=True,
+    help="Commanded GS offset from each RS edge.",
+)  # fmt: skip
+@click.option(
+    "--duration-s", type=click.FloatRange(0.1), default=2.0, show_default=True,
+    help="How long the outputs run.",
+)  # fmt: skip
+@TIMEOUT_OPTION
+@json_option()
+def mcu_selftest(
+    port: str,
+    rs_input: int,
+    gs_input: int,
+    period_us: float,
+    gs_offset_us: float,
+    duration_s: float,
+    timeout_s: float,
+    as_json: bool,
+) -> None:
+    """Loopback self-test: trigger outputs wired into the strobe inputs (hardware, opt-in).
+
+    Runs an RS + GS schedule, pairs every trigger edge with the edge its strobe input
+    captured, and prints the capture delay and jitter and the accuracy of the measured
+    GS-minus-RS offset. Exits 1 if no edge came back (check the wiring).
+    """
+    import time
+
+    from firmware_protocol.link import EventRecord
+    from firmware_protocol.messages import (
+        Arm,
+        Channel,
+        GsMode,
+        SetSchedule,
+        Start,
+        Stop,
+        StrobeEdge,
+        TriggerEdge,
+    )
+    from firmware_protocol.selftest import analyse_loopback
+
+    link = _open(port, timeout_s)
+    try:
+        tick_hz = link.info.capabilities.tick_hz
+        period = round(period_us * tick_hz / 1e6)
+        pulse = max(link.info.capabilities.min_pulse_ticks, round(100 * tick_hz / 1e6))
+        offsets = (round(gs_offset_us * tick_hz / 1e6),)
+        link.request(SetSchedule(period, pulse, pulse, 0, GsMode.PER_FRAME, 1, 0, 0, offsets, ()))
+        link.request(Arm())
+        link.request(Start(0))
+        time.sleep(duration_s)
+        link.request(Stop())
+        events = []
+        while (item := link.get_event(0.3)) is not None:
+            if isinstance(item, EventRecord):
+                events.append(item.message)
+    finally:
+        link.close()
+    triggers = [m for m in events if isinstance(m, TriggerEdge)]
+    strobes = [m for m in events if isinstance(m, StrobeEdge)]
+    wiring = {Channel.RS: rs_input, Channel.GS: gs_input}
+    try:
+        report = analyse_loopback(triggers, strobes, wiring, tick_hz, offsets)
+    except ValueError as error:
+        click.echo(str(error), err=True)
+        sys.exit(1)
+    if as_json:
+        click.echo(json.dumps(report.as_dict()))
+        return
+    click.echo(f"edges paired: {report.edges_paired} ({report.edges_unpaired} unpaired)")
+    click.echo(
+        f"capture delay: median {report.capture_delay_median_us:.3f} us, jitter "
+        f"{report.capture_jitter_us:.3f} us rms, {report.capture_delay_p2p_us:.3f} us p-p"
+    )
+    click.echo(
+        f"GS-RS offset error: median {report.offset_error_median_us:.3f} us, "
+        f"max {report.offset_error_max_us:.3f} us over {report.frames_with_offset} frames"
+    )
