@@ -1,7 +1,8 @@
 """Link benchmarks: raw pty floor, protocol round trip, decoder throughput, clock error.
 
 Prints one `name: value unit` line per figure. The raw pty echo is the baseline the
-protocol's round trip is compared against, measured in the same run.
+protocol's round trip is compared against, measured in the same run; the simulated MCU
+runs the firmware's core in-process (engine ``cpython``), in its own thread.
 """
 
 from __future__ import annotations
@@ -106,8 +107,10 @@ def clock_offset_err_us(duration_s: float = 5.0) -> tuple[float, float]:
 
 def main() -> None:
     """Run every link benchmark and print its figures."""
-    print(f"pty_echo_rtt_us: {pty_echo_rtt_us():.1f} us")
-    print(f"link_rtt_us: {link_rtt_us():.1f} us")
+    floor_us, link_us = pty_echo_rtt_us(), link_rtt_us()
+    print(f"pty_echo_rtt_us: {floor_us:.1f} us")
+    print(f"link_rtt_us: {link_us:.1f} us")
+    print(f"link_rtt_over_pty_echo: {link_us / floor_us:.1f} x (issue 13 target: <= 2)")
     full, crc_only = decode_frames_per_s()
     print(f"decode_frames_per_s: {full:.0f} frames/s")
     print(f"baseline_crc_only_frames_per_s: {crc_only:.0f} frames/s")
