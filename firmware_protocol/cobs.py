@@ -30,24 +30,30 @@ def cobs_encode(data: bytes) -> bytes:
 
 
 def cobs_decode(encoded: bytes) -> bytes:
-    """Invert :func:`cobs_encode`; raise FrameError on a malformed encoding."""
-    out = bytearray()
-    i = 0
+    """Invert :func:`cobs_encode`; raise FrameError on a malformed encoding.
+
+    In place: each code byte becomes the 0x00 that ends the block before it, or goes
+    away if that block was a full one (code 255, no 0x00 after it); the first goes away.
+    """
     n = len(encoded)
     if n == 0:
         raise FrameError("empty COBS frame")
+    if 0 in encoded:
+        raise FrameError(f"0x00 inside COBS frame at offset {encoded.index(0)}")
+    out = bytearray(encoded)
+    dropped = []
+    i = 0
+    previous_full = True
     while i < n:
-        code = encoded[i]
-        if code == 0:
-            raise FrameError(f"0x00 inside COBS frame at offset {i}")
-        end = i + code
-        if end > n:
-            raise FrameError(f"COBS block at offset {i} runs past the frame end")
-        block = encoded[i + 1 : end]
-        if 0 in block:
-            raise FrameError(f"0x00 inside COBS block at offset {i}")
-        out += block
-        i = end
-        if code != 255 and i < n:
-            out.append(0)
+        code = out[i]
+        if previous_full:
+            dropped.append(i)
+        else:
+            out[i] = 0
+        previous_full = code == 255
+        i += code
+    if i != n:
+        raise FrameError(f"COBS block at offset {i - code} runs past the frame end")
+    for position in reversed(dropped):
+        del out[position]
     return bytes(out)

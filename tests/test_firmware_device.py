@@ -14,6 +14,7 @@ import zlib
 from pathlib import Path
 
 import pytest
+from cobs import cobs as reference_cobs
 
 from firmware_protocol.framing import decode_frame_body, encode_frame
 from firmware_protocol.messages import (
@@ -320,3 +321,18 @@ def test_both_interpreters_give_identical_frames_and_codec_results():
     assert [r[-1] for r in in_vm] == frames
     assert [r[3] for r in in_vm] == [v["fields"] for v in vectors]
     assert in_vm == json.loads(json.dumps(_driver().codec(frames)))
+
+
+def test_cobs_in_the_vm_at_the_254_byte_block_boundary():
+    """MicroPython's bytearray lacks some CPython methods: the block edge cases run there."""
+    cases = [
+        b"",
+        b"\x00",
+        b"a" * 253,
+        b"a" * 254,
+        b"a" * 254 + b"\x00",
+        b"a" * 508,
+        bytes(range(256)),
+    ]
+    in_vm = _run_micropython("cobs", [c.hex() for c in cases])
+    assert in_vm == [[reference_cobs.encode(c).hex(), c.hex()] for c in cases]

@@ -3,13 +3,15 @@
 ``run(script)`` takes a JSON-able script and returns a JSON-able result, so a test can
 run the same script in both interpreters and compare. Steps (``[kind, now_ticks,
 ...]``): ``rx`` hex bytes, ``poll``, ``strobe`` input rising, ``drain`` (collect the
-queued frames). ``codec(frames_hex)`` decodes and re-encodes frames.
+queued frames). ``codec(frames_hex)`` decodes and re-encodes frames; ``cobs(data_hex)``
+COBS-encodes and decodes byte strings.
 MicroPython-compatible on purpose: no typing, no dataclasses.
 """
 
 import binascii
 
 import device
+import wire_cobs
 import wire_codec
 import wire_framing
 
@@ -67,4 +69,13 @@ def codec(frames_hex):
             wire_codec.encode_payload(message_type, seq, fields, flags)
         )
         out.append([message_type, flags, seq, fields, _hex(again)])
+    return out
+
+
+def cobs(data_hex):
+    """COBS-encode each byte string and decode it again: ``[encoded_hex, decoded_hex]``."""
+    out = []
+    for item in data_hex:
+        encoded = wire_cobs.cobs_encode(binascii.unhexlify(item))
+        out.append([_hex(encoded), _hex(wire_cobs.cobs_decode(encoded))])
     return out

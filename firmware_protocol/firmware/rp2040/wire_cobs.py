@@ -31,29 +31,41 @@ def cobs_encode(data):
             out.append(0)
             code = 1
             ended_full_block = True
-    if ended_full_block:
-        out.pop()  # the data ended right after a full 254-byte block: no empty block
-    else:
-        out[code_index] = code
+    if ended_full_block:  # the data ended right after a full 254-byte block: no empty block
+        return bytes(out[:-1])  # (MicroPython's bytearray has no pop)
+    out[code_index] = code
     return bytes(out)
 
 
 def cobs_decode(encoded):
-    """Invert :func:`cobs_encode`; raise CobsError on a malformed encoding."""
+    """Invert :func:`cobs_encode`; raise CobsError on a malformed encoding.
+
+    In place: each code byte becomes the 0x00 that ends the block before it, or goes
+    away if that block was a full one (code 0xFF, no 0x00 after it); the first goes away.
+    """
     n = len(encoded)
     if n == 0:
         raise CobsError("empty COBS frame")
     if encoded.find(b"\x00") >= 0:
         raise CobsError("0x00 inside COBS frame")
-    out = bytearray()
+    out = bytearray(encoded)
+    dropped = []
     i = 0
+    previous_full = True
     while i < n:
-        code = encoded[i]
-        end = i + code
-        if end > n:
-            raise CobsError("COBS block runs past the frame end")
-        out += encoded[i + 1 : end]
-        i = end
-        if code != 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+        code = out[i]
+        if previous_full:
+            dropped.append(i)
+        else:
+            out[i] = 0
+        previous_full = code == 0xFF
+        i += code
+    if i != n:
+        raise CobsError("COBS block runs past the frame end")
+    decoded = bytearray()
+    start = 0
+    for position in dropped:
+        decoded += out[start:position]
+        start = position + 1
+    decoded += out[start:]
+    return bytes(decoded)
