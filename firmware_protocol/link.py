@@ -331,16 +331,16 @@ class McuLink:
     def _await_reply(self, pending: _Pending, wait_until: float) -> None:
         """Wait for the reply, a resend request or ``wait_until``.
 
-        The waiting thread reads the port itself whenever the reader thread is not in the
-        middle of reading it, so a reply reaches its caller without a thread hand-off.
+        The waiting thread reads the port itself (taking turns with the reader thread,
+        which may dispatch the reply first), so a reply normally reaches its caller
+        without a thread hand-off.
         """
         while not pending.done.is_set() and not pending.resend_now:
             remaining = wait_until - time.monotonic()
             if remaining <= 0 or self._reader_error is not None:
                 return
-            if not self._io_lock.acquire(blocking=False):
-                pending.done.wait(min(remaining, 0.005))
-                continue
+            if not self._io_lock.acquire(timeout=min(remaining, 0.005)):
+                continue  # the reader thread is reading (and dispatching) a long burst
             try:
                 if pending.done.is_set() or pending.resend_now:
                     return
