@@ -303,14 +303,12 @@ class SimMcu:
         if self._turn_due:
             return 0.0
         due = [now_ns + int(IDLE_WAIT_S * 1e9)]
-        if self._rx_line:
-            due.append(self._rx_line[0][0])
-        if self._tx_line:
-            due.append(self._tx_line[0][0])
+        if self._stall_until_ns > now_ns:
+            due.append(self._stall_until_ns)  # the USB queues wait for the firmware
+        else:
+            due.extend(line[0][0] for line in (self._rx_line, self._tx_line) if line)
         if (edge_ticks := self._outputs.next_edge_ticks()) is not None:
             due.append(self.host_ns_at(edge_ticks * 1e6 / self.config.tick_hz))
-        if self._stall_until_ns > now_ns:
-            due.append(self._stall_until_ns)
         for after_s in (self._reset_after_s, self._stall_after_s):
             if after_s is not None:
                 due.append(self._start_ns + int(after_s * 1e9))
