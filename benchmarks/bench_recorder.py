@@ -61,8 +61,8 @@ def frame_set(raw: bool) -> list[tuple[np.ndarray, ...]]:
     return frames
 
 
-def timing(i: int) -> PairTiming:
-    """A fixed, valid pair timing."""
+def timing(i: int, anchors_per_trigger: int = 1) -> PairTiming:
+    """A fixed, valid pair timing; pair ``i`` is slot ``i % anchors_per_trigger`` of its trigger."""
     return PairTiming(
         anchor_fraction=0.5,
         anchor_row_output=149.5,
@@ -77,6 +77,8 @@ def timing(i: int) -> PairTiming:
         rs_frame_seq=i,
         gs_frame_seq=i,
         host_time_ns=time.time_ns(),
+        rs_trigger_index=i // anchors_per_trigger,
+        anchor_slot=i % anchors_per_trigger,
     )
 
 

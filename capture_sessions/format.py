@@ -21,8 +21,9 @@ from dataclasses import dataclass, field, fields, make_dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-SESSION_SCHEMA_VERSION = 1
-MANIFEST_SCHEMA_VERSION = 1
+SESSION_SCHEMA_VERSION = 2  # 2: raw frames stored once per trigger (``raw_file``)
+MANIFEST_SCHEMA_VERSION = 2  # 2: rows of one RS trigger share their raw RS file
+READABLE_SCHEMA_VERSIONS = (1, 2)  # 1: one raw RS and one raw GS file per pair
 IMAGE_METADATA_VERSION = 1
 
 # --- the files of a session -------------------------------------------------------------------
@@ -47,9 +48,23 @@ def session_dir_name(started: datetime, scene: str, token: str) -> str:
 
 
 def pair_file(role: str, pair_index: int) -> str:
-    """Relative path of one image of a pair: ``pairs/000042_rs.tif``, ``raw/000042_gs.tif``."""
-    directory = RAW_DIR if role in RAW_ROLES else PAIRS_DIR
-    return f"{directory}/{pair_index:06d}_{role.removeprefix('raw_')}.{IMAGE_EXT}"
+    """Relative path of an output image of a pair: ``pairs/000042_rs.tif``."""
+    if role in RAW_ROLES:
+        raise ValueError(f"{role} frames are named by their trigger: use raw_file")
+    return f"{PAIRS_DIR}/{pair_index:06d}_{role}.{IMAGE_EXT}"
+
+
+def raw_file(role: str, rs_trigger_index: int, anchor_slot: int) -> str:
+    """Relative path of a raw frame, one per trigger: ``raw/t000042_rs.tif``, ``_s1_gs.tif``.
+
+    The raw RS frame of RS trigger 42 is shared by every pair made from it (one per GS
+    slot); the raw GS frame belongs to the GS trigger of slot ``anchor_slot`` of it.
+    """
+    if role == "raw_rs":
+        return f"{RAW_DIR}/t{rs_trigger_index:06d}_rs.{IMAGE_EXT}"
+    if role == "raw_gs":
+        return f"{RAW_DIR}/t{rs_trigger_index:06d}_s{anchor_slot}_gs.{IMAGE_EXT}"
+    raise ValueError(f"{role} is not a raw role: use pair_file")
 
 
 def deflate_level(role: str, compress_pairs: bool) -> int | None:
@@ -151,8 +166,8 @@ PAIR_RECORD_FIELDS: tuple[RecordField, ...] = (
     _f("scene", str, "", "scene name of the session", timing=False),
     _f("rs_trigger_index", int, "", "RS trigger index in the session", timing=True, extra=True),
     _f("anchor_slot", int, "", "GS offset slot of the schedule", timing=True, extra=True),
-    _f("raw_rs_path", str, "", "raw RS frame (null without raw)", timing=False, extra=True),
-    _f("raw_gs_path", str, "", "raw GS frame (null without raw)", timing=False, extra=True),
+    _f("raw_rs_path", str, "", "raw RS frame, shared per RS trigger", timing=False, extra=True),
+    _f("raw_gs_path", str, "", "raw GS frame, one per GS trigger", timing=False, extra=True),
 )
 PAIR_RECORD_KEYS = tuple(f.name for f in PAIR_RECORD_FIELDS)
 _FIELDS_BY_NAME = {f.name: f for f in PAIR_RECORD_FIELDS}

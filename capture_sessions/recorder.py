@@ -61,6 +61,7 @@ from .format import (
     insert_statement,
     pair_file,
     path_key,
+    raw_file,
     session_dir_name,
     session_document,
     stop_document,
@@ -121,11 +122,16 @@ def _as_hwc(image: Any, what: str, channels: tuple[int, ...]) -> np.ndarray:
 
 @dataclass
 class _Job:
-    """One pair in flight: its final record, the images to write, the caller's future."""
+    """One pair in flight: its final record, the images to write, the caller's future.
+
+    ``shared`` names the files the pair references but an earlier pair writes (the raw RS
+    frame of its trigger): role and relative path.
+    """
 
     record: PairRecord
     images: list[tuple[str, str, np.ndarray, int | None]]  # role, relative path, image, level
     future: Future
+    shared: list[tuple[str, str]]
 
 
 class SessionRecorder:
@@ -164,6 +170,8 @@ class SessionRecorder:
         self._next_commit = 0
         self._written: dict[int, tuple[_Job, list[tuple[str, int, int]]]] = {}
         self._pending: set[Future] = set()
+        self._last_raw_trigger: int | None = None  # RS trigger of the newest raw RS file
+        self._shared_files: dict[str, tuple[int, int]] = {}  # committed raw RS: size, crc
         self._pairs_committed = 0
         self._closing = False
         self._failure: RecorderError | None = None
@@ -272,8 +280,11 @@ class SessionRecorder:
 
         RS output is (H, W, 3) uint8 RGB; GS output (H, W), (H, W, 1) or (H, W, 3) uint8 of
         the same H, W. Raw frames are required exactly when the session was created with
-        ``raw=True``. Raises ``RecorderError``/``DiskFullError`` at once if the recorder is
-        closed or stopped; write errors arrive through the future.
+        ``raw=True``; then ``timing`` names the trigger (``rs_trigger_index``, ``anchor_slot``)
+        and the pairs of one RS trigger, submitted one after the other, share one raw RS
+        file: the first pair's ``raw_rs`` is written, the later pairs reference it (their
+        ``raw_rs`` is not used). Raises ``RecorderError``/``DiskFullError`` at once if the
+        recorder is closed or stopped; write errors arrive through the future.
         """
         if not isinstance(timing, PairTiming) or isinstance(timing, PairRecord):
             raise TypeError(f"timing must be a PairTiming, got {type(timing).__name__}")
@@ -288,6 +299,11 @@ class SessionRecorder:
             )
         frames = {"rs": rs, "gs": gs}
         if self.raw:
+            if timing.rs_trigger_index is None or timing.anchor_slot is None:
+                raise ValueError(
+                    "a raw session names its raw files by trigger: timing needs "
+                    "rs_trigger_index and anchor_slot"
+                )
             for role, image in zip(RAW_ROLES, (raw_rs, raw_gs), strict=True):
                 frames[role] = _as_hwc(image, role, ROLE_CHANNELS[role])
         with self._submit_lock:
@@ -296,12 +312,20 @@ class SessionRecorder:
             if self._closing:
                 raise RecorderError(f"session {self.session_id} is closed; start a new session")
             index = self._next_index
+            shared = self._shared_raw_rs(timing)
             images = [
-                (role, pair_file(role, index), image, deflate_level(role, self._compress_pairs))
+                (
+                    role,
+                    self._file(role, index, timing),
+                    image,
+                    deflate_level(role, self._compress_pairs),
+                )
                 for role, image in frames.items()
+                if role not in shared
             ]
             paths = {path_key(role): None for role in RAW_ROLES}  # null without raw frames
             paths.update({path_key(role): rel_path for role, rel_path, _, _ in images})
+            paths.update({path_key(role): rel_path for role, rel_path in shared.items()})
             record = PairRecord(
                 **{f.name: getattr(timing, f.name) for f in fields(PairTiming)},
                 **paths,
@@ -316,8 +340,35 @@ class SessionRecorder:
             self._pending.add(future)
             future.add_done_callback(self._pending.discard)
             self._next_index += 1
-            self._queue.put(_Job(record, images, future))
+            self._queue.put(_Job(record, images, future, list(shared.items())))
         return future
+
+    @staticmethod
+    def _file(role: str, pair_index: int, timing: PairTiming) -> str:
+        """Where the image of ``role`` goes: output images by pair, raw frames by trigger."""
+        if role in RAW_ROLES:
+            return raw_file(role, timing.rs_trigger_index, timing.anchor_slot)
+        return pair_file(role, pair_index)
+
+    def _shared_raw_rs(self, timing: PairTiming) -> dict[str, str]:
+        """``{"raw_rs": path}`` if an earlier pair writes this trigger's raw RS frame, else {}.
+
+        Caller holds ``_submit_lock``. Trigger indices may not go back: a raw file once
+        written is never written again.
+        """
+        if not self.raw:
+            return {}
+        trigger = timing.rs_trigger_index
+        last = self._last_raw_trigger
+        if last is not None and trigger < last:
+            raise ValueError(
+                f"rs_trigger_index {trigger} after {last}: the pairs of a raw session come in "
+                "trigger order"
+            )
+        self._last_raw_trigger = trigger
+        if trigger == last:
+            return {"raw_rs": raw_file("raw_rs", trigger, timing.anchor_slot)}
+        return {}
 
     def append(
         self,
@@ -491,10 +542,19 @@ class SessionRecorder:
                 committed_job.future.set_result(committed_job.record)
 
     def _insert_pairs(self, batch: list[tuple[_Job, list[tuple[str, int, int]]]]) -> None:
-        """Insert the batch's rows in one transaction (caller holds ``_db_lock``)."""
+        """Insert the batch's rows in one transaction (caller holds ``_db_lock``).
+
+        A shared raw RS file was written by an earlier pair of the same trigger, committed
+        before (rows commit in order): its size and crc32 repeat in every row using it.
+        """
         rows = []
         for job, files in batch:
             sizes = {role: (size, crc) for role, size, crc in files}
+            for role, rel_path, _, _ in job.images:
+                if role == "raw_rs":
+                    self._shared_files = {rel_path: sizes[role]}
+            for role, rel_path in job.shared:
+                sizes[role] = self._shared_files[rel_path]
             file_values = [v for role in FILE_ROLES for v in sizes.get(role, (None, None))]
             record = job.record.as_json()
             rows.append([record[k] for k in PAIR_RECORD_KEYS] + file_values)

@@ -22,15 +22,14 @@ from .format import (
     FILE_ROLES,
     MANIFEST_FILE,
     MANIFEST_SCHEMA,
-    MANIFEST_SCHEMA_VERSION,
     ORPHANS_DIR,
     PAIR_RECORD_KEYS,
     PAIRS_DIR,
     RAW_DIR,
     RAW_ROLES,
+    READABLE_SCHEMA_VERSIONS,
     ROLE_CHANNELS,
     SESSION_FILE,
-    SESSION_SCHEMA_VERSION,
     crc32_column,
     data_columns,
     path_key,
@@ -122,11 +121,11 @@ def _connect_read_only(session_dir: Path) -> sqlite3.Connection:
         version = db.execute("PRAGMA user_version").fetchone()[0]
     except sqlite3.Error as exc:
         raise SessionFormatError(f"cannot open the manifest {path}: {exc}") from exc
-    if version != MANIFEST_SCHEMA_VERSION:
+    if version not in READABLE_SCHEMA_VERSIONS:
         db.close()
         raise SessionFormatError(
-            f"{path} has manifest schema version {version}; this software reads version "
-            f"{MANIFEST_SCHEMA_VERSION}"
+            f"{path} has manifest schema version {version}; this software reads versions "
+            f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}"
         )
     return db
 
@@ -138,11 +137,11 @@ def _read_session_json(session_dir: Path) -> dict[str, Any]:
         record = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise SessionFormatError(f"cannot read {path}: {exc}") from exc
-    if not isinstance(record, dict) or record.get("schema_version") != SESSION_SCHEMA_VERSION:
+    if not isinstance(record, dict) or record.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
         version = record.get("schema_version") if isinstance(record, dict) else None
         raise SessionFormatError(
-            f"{path} has schema version {version!r}; this software reads version "
-            f"{SESSION_SCHEMA_VERSION}"
+            f"{path} has schema version {version!r}; this software reads versions "
+            f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))}"
         )
     return record
 
@@ -313,12 +312,17 @@ def _schema_problems(db: sqlite3.Connection) -> list[str]:
 def _check_pairs(
     session_dir: Path, db: sqlite3.Connection, session_id: str, checksums: bool, decode: bool
 ) -> tuple[int, list[str], set[str]]:
-    """Check every manifest row's files; return (rows, problems, referenced paths)."""
+    """Check every manifest row's files; return (rows, problems, referenced paths).
+
+    A file several rows share (the raw RS frame of one trigger, schema version 2) is read
+    once; every row must give it the same size and crc32.
+    """
     columns = ["pair_index", "session_id", "width", "height"] + [
         column(role) for role in FILE_ROLES for column in (path_key, size_column, crc32_column)
     ]
     problems: list[str] = []
     referenced: set[str] = set()
+    checked: dict[str, tuple[int, int]] = {}  # relative path: (size, crc32) already checked
     root = session_dir.resolve()
     n_rows = 0
     query = f"SELECT {', '.join(columns)} FROM pairs ORDER BY pair_index"
@@ -337,6 +341,15 @@ def _check_pairs(
                     problems.append(f"manifest: pair {index} has no {role}_path")
                 continue
             referenced.add(rel_path)
+            recorded = (row[size_column(role)], row[crc32_column(role)])
+            if rel_path in checked:
+                if checked[rel_path] != recorded:
+                    problems.append(
+                        f"manifest: pair {index} gives {rel_path} size/crc32 {recorded}, an "
+                        f"earlier row {checked[rel_path]}"
+                    )
+                continue
+            checked[rel_path] = recorded
             path = session_dir / rel_path
             if root not in path.resolve().parents:
                 problems.append(f"manifest: pair {index} {role}_path {rel_path!r} is outside")

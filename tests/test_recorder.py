@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -54,6 +55,13 @@ def timing(i: int) -> PairTiming:
         host_time_ns=1_797_222_993_766_335_089 + i,  # > 2**53: must survive exactly
         rs_trigger_index=i,
         anchor_slot=i % 3,
+    )
+
+
+def shared_timing(i: int, anchors_per_trigger: int = 3) -> PairTiming:
+    """``timing(i)`` with ``anchors_per_trigger`` pairs (GS slots) per RS trigger."""
+    return dataclasses.replace(
+        timing(i), rs_trigger_index=i // anchors_per_trigger, anchor_slot=i % anchors_per_trigger
     )
 
 
@@ -172,7 +180,8 @@ def test_raw_frames_at_full_size(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="raw=True"):
         rec.submit(timing(1), rs, gs)
     rec.close("stopped by user", normal=True)
-    assert record.raw_rs_path == "raw/000000_rs.tif"
+    assert record.raw_rs_path == "raw/t000000_rs.tif"
+    assert record.raw_gs_path == "raw/t000000_s0_gs.tif"
     image_in = oiio.ImageInput.open(str(rec.session_dir / record.raw_rs_path))
     assert np.array_equal(image_in.read_image(oiio.UINT8), raw_rs)
     image_in.close()
@@ -180,6 +189,77 @@ def test_raw_frames_at_full_size(tmp_path: Path) -> None:
     assert np.array_equal(raw_gs_back, raw_gs)
     assert image_description(rec.session_dir / record.raw_gs_path)["image_role"] == "raw_gs"
     assert verify(rec.session_dir, decode_images=True).ok
+
+
+def test_pairs_of_one_rs_trigger_share_its_raw_rs_file(tmp_path: Path) -> None:
+    rec = make_recorder(tmp_path, raw=True)
+    raw_rs = [smooth_images(20 + t, 90, 120)[0] for t in range(3)]
+    records = []
+    for i in range(9):  # three triggers, three anchors each
+        rs, gs = images(i)
+        raw_gs = smooth_images(40 + i, 80, 100)[1]
+        records.append(rec.append(shared_timing(i), rs, gs, raw_rs[i // 3], raw_gs))
+    with pytest.raises(ValueError, match="trigger order"):
+        rec.submit(shared_timing(0), *images(0), raw_rs[0], raw_gs)
+    rec.close("pairs reached", normal=True)
+    raw_files = sorted(p.name for p in (rec.session_dir / "raw").iterdir())
+    assert [name for name in raw_files if name.endswith("_rs.tif")] == [
+        "t000000_rs.tif",
+        "t000001_rs.tif",
+        "t000002_rs.tif",
+    ]
+    assert len([name for name in raw_files if name.endswith("_gs.tif")]) == 9
+    for record in records:
+        path = rec.session_dir / record.raw_rs_path
+        assert np.array_equal(cv2.imread(str(path))[..., ::-1], raw_rs[record.rs_trigger_index])
+    rows = list(
+        sqlite3.connect(rec.session_dir / "manifest.sqlite").execute(
+            "SELECT raw_rs_path, raw_rs_bytes, raw_rs_crc32 FROM pairs ORDER BY pair_index"
+        )
+    )
+    assert rows[0] == rows[1] == rows[2] != rows[3]
+    report = verify(rec.session_dir, decode_images=True)
+    assert report.ok and not report.problems, report.problems
+    assert repair(rec.session_dir) == []
+
+
+def test_raw_session_needs_the_trigger_of_each_pair(tmp_path: Path) -> None:
+    rec = make_recorder(tmp_path, raw=True)
+    rs, gs = images(0)
+    with pytest.raises(ValueError, match="rs_trigger_index"):
+        rec.submit(dataclasses.replace(timing(0), rs_trigger_index=None), rs, gs, rs, gs)
+    rec.close("stopped by user", normal=True)
+
+
+def test_a_version_1_session_still_verifies_and_reads(tmp_path: Path) -> None:
+    """Version 1: one raw RS and one raw GS file per pair, named by pair index."""
+    rec = make_recorder(tmp_path, raw=True)
+    raw_rs, raw_gs = smooth_images(3, 90, 120)
+    for i in range(3):
+        rec.append(timing(i), *images(i), raw_rs, raw_gs)
+    rec.close("pairs reached", normal=True)
+    session_dir = rec.session_dir
+    db = sqlite3.connect(session_dir / "manifest.sqlite")
+    for i in range(3):  # the version 1 names
+        for role in ("rs", "gs"):
+            old = db.execute(f"SELECT raw_{role}_path FROM pairs WHERE pair_index={i}").fetchone()
+            new = f"raw/{i:06d}_{role}.tif"
+            os.rename(session_dir / old[0], session_dir / new)
+            db.execute(f"UPDATE pairs SET raw_{role}_path=? WHERE pair_index={i}", (new,))
+    db.execute("PRAGMA user_version = 1")
+    db.commit()
+    db.close()
+    document = json.loads((session_dir / "session.json").read_text())
+    document["schema_version"] = 1
+    (session_dir / "session.json").write_text(json.dumps(document))
+    report = verify(session_dir, decode_images=True)
+    assert report.ok and not report.problems, report.problems
+    assert [p["raw_rs_path"] for p in open_session(session_dir).pairs()] == [
+        f"raw/{i:06d}_rs.tif" for i in range(3)
+    ]
+    document["schema_version"] = 99
+    (session_dir / "session.json").write_text(json.dumps(document))
+    assert not verify(session_dir).ok
 
 
 def test_submit_from_two_threads_keeps_indices_dense(tmp_path: Path) -> None:
@@ -252,7 +332,7 @@ CRASH_CHILD = """
 import sys
 import numpy as np
 from capture_sessions import SessionRecorder
-from tests.test_recorder import images, timing
+from tests.test_recorder import images, shared_timing
 
 rec = SessionRecorder.create(
     sys.argv[1], scene="crash", calibration_id="cal", software_version="test", raw=True
@@ -263,7 +343,7 @@ rs, gs = images(int(sys.argv[2]), 120, 160)
 print(rec.session_dir, flush=True)
 i = 0
 while True:
-    rec.submit(timing(i), rs, gs, raw_rs, raw_gs)
+    rec.submit(shared_timing(i), rs, gs, raw_rs, raw_gs)
     i += 1
 """
 
