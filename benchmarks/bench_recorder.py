@@ -1,8 +1,11 @@
 """Recorder benchmarks: the dataset and raw write paths against a naive loop and the disk.
 
 Prints one `name: value unit` line per figure. The baseline (cv2.imwrite PNG in a loop, no
-fsync, no manifest) and the disk's sequential fsync'ed write speed are measured in the same
-run, in a temporary directory on the same disk as the data root, which is removed after.
+fsync, no manifest) and the disk's sequential fsync'ed write speed (buffered and O_DIRECT)
+are measured in the same run, in a temporary directory on the same disk as the data root,
+which is removed after. `recorder_raw_over_disk` is the raw path's MB/s over the faster of
+the two disk figures; `raw_rig_rate_headroom` the raw pairs/s at three anchors per RS frame
+(one raw RS file per trigger) over the rig's full rate, 30 fps x 3 anchors = 90 pairs/s.
 The `format_*` lines are the per-image encode+write costs behind docs/decisions/0005.
 
     python benchmarks/bench_recorder.py [--data-root DIR] [--seconds S]
@@ -11,6 +14,7 @@ The `format_*` lines are the per-image encode+write costs behind docs/decisions/
 from __future__ import annotations
 
 import argparse
+import mmap
 import os
 import shutil
 import tempfile
@@ -29,6 +33,8 @@ OUTPUT_HW = (300, 300)
 RAW_RS_HW = (1080, 1920)
 RAW_GS_HW = (800, 1280)
 N_DISTINCT_FRAMES = 4
+RIG_FPS = 30
+RIG_ANCHORS = 3
 
 
 def source_images() -> list[np.ndarray]:
@@ -83,9 +89,16 @@ def timing(i: int, anchors_per_trigger: int = 1) -> PairTiming:
 
 
 def recorder_pairs_per_s(
-    root: Path, raw: bool, seconds: float, compress_pairs: bool = False
+    root: Path,
+    raw: bool,
+    seconds: float,
+    compress_pairs: bool = False,
+    anchors_per_trigger: int = 1,
 ) -> tuple[float, float]:
-    """Pairs/s and MB/s through SessionRecorder.submit (all fsyncs and manifest commits)."""
+    """Pairs/s and MB/s through SessionRecorder.submit (all fsyncs and manifest commits).
+
+    With ``anchors_per_trigger`` > 1 consecutive pairs share an RS trigger (and its raw RS file).
+    """
     frames = frame_set(raw)
     rec = SessionRecorder.create(
         root,
@@ -97,8 +110,9 @@ def recorder_pairs_per_s(
     )
     started = time.perf_counter()
     n_pairs = 0
-    while time.perf_counter() - started < seconds:
-        rec.submit(timing(n_pairs), *frames[n_pairs % len(frames)])
+    while time.perf_counter() - started < seconds or n_pairs % anchors_per_trigger:
+        trigger = n_pairs // anchors_per_trigger
+        rec.submit(timing(n_pairs, anchors_per_trigger), *frames[trigger % len(frames)])
         n_pairs += 1
     rec.flush()
     elapsed = time.perf_counter() - started
@@ -125,15 +139,19 @@ def naive_pairs_per_s(root: Path, raw: bool, seconds: float) -> float:
     return n_pairs / elapsed
 
 
-def disk_write_mb_per_s(root: Path, seconds: float, chunk_bytes: int = 8 << 20) -> float:
-    """Sequential write speed with an fsync per 8 MB file: the physical limit."""
-    buffer = np.random.default_rng(0).integers(0, 256, chunk_bytes, dtype=np.uint8)
+def disk_write_mb_per_s(
+    root: Path, seconds: float, direct: bool = False, chunk_bytes: int = 8 << 20
+) -> float:
+    """Sequential write speed with an fsync per 8 MB file (``direct``: O_DIRECT, no cache)."""
+    buffer = mmap.mmap(-1, chunk_bytes)  # page-aligned, as O_DIRECT needs
+    buffer[:] = np.random.default_rng(0).integers(0, 256, chunk_bytes, dtype=np.uint8).data
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | (os.O_DIRECT if direct else 0)
     out = root / "disk"
     out.mkdir()
     started = time.perf_counter()
     n_files = 0
     while time.perf_counter() - started < seconds:
-        fd = os.open(out / f"{n_files % 16}.bin", os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        fd = os.open(out / f"{n_files % 16}.bin", flags)
         os.write(fd, buffer)
         os.fsync(fd)
         os.close(fd)
@@ -198,7 +216,12 @@ def main() -> None:
     args.data_root.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.data_root) as tmp:
         root = Path(tmp)
-        figures = [("disk_write_mb_per_s", disk_write_mb_per_s(root, args.seconds), "MB/s")]
+        disk = disk_write_mb_per_s(root, args.seconds)
+        disk_direct = disk_write_mb_per_s(root, args.seconds, direct=True)
+        figures = [
+            ("disk_write_mb_per_s", disk, "MB/s"),
+            ("disk_write_mb_per_s_direct", disk_direct, "MB/s"),
+        ]
         dataset, dataset_mb = recorder_pairs_per_s(root, raw=False, seconds=args.seconds)
         figures.append(("recorder_pairs_per_s_dataset", dataset, "pairs/s"))
         figures.append(("recorder_mb_per_s_dataset", dataset_mb, "MB/s"))
@@ -207,6 +230,13 @@ def main() -> None:
         raw, raw_mb = recorder_pairs_per_s(root, raw=True, seconds=args.seconds)
         figures.append(("recorder_pairs_per_s_raw", raw, "pairs/s"))
         figures.append(("recorder_mb_per_s_raw", raw_mb, "MB/s"))
+        figures.append(("recorder_raw_over_disk", raw_mb / max(disk, disk_direct), "x"))
+        shared, shared_mb = recorder_pairs_per_s(
+            root, True, args.seconds, anchors_per_trigger=RIG_ANCHORS
+        )
+        figures.append(("recorder_pairs_per_s_raw_3_anchors", shared, "pairs/s"))
+        figures.append(("recorder_mb_per_s_raw_3_anchors", shared_mb, "MB/s"))
+        figures.append(("raw_rig_rate_headroom", shared / (RIG_FPS * RIG_ANCHORS), "x"))
         figures.append(
             ("baseline_naive_pairs_per_s", naive_pairs_per_s(root, False, args.seconds), "pairs/s")
         )

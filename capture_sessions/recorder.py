@@ -202,7 +202,7 @@ class SessionRecorder:
         plan: Mapping[str, Any] | None = None,
         raw: bool = False,
         compress_pairs: bool = False,
-        writer_threads: int = 4,
+        writer_threads: int = 6,
         queue_depth: int = 8,
     ) -> SessionRecorder:
         """Create ``<data_root>/<session_id>/`` and start recording into it.
