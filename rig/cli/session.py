@@ -96,7 +96,9 @@ def status(socket_path: str | None, as_json: bool) -> None:
         click.echo(
             f"session:      {session['session_id']} ({session['scene']}): "
             f"{session['pairs']} pairs, {session['drops']} drops, "
-            f"{session['elapsed_s']:.0f} s"
+            f"{session['elapsed_s']:.0f} s; writer queue {session['writer_queue_depth']}/"
+            f"{session['writer_queue_capacity']} ({session['writer_behind_drops']} "
+            "writer_behind drops)"
         )
     else:
         click.echo("session:      none")

@@ -250,6 +250,11 @@ class Pairer:
         return self._finalised_below
 
     @property
+    def pending_results(self) -> int:
+        """Results (one per GS slot) the triggers fired but not yet finalised will give."""
+        return sum(len(trigger.gs_times_us) for trigger in self._triggers.values())
+
+    @property
     def period_us(self) -> float:
         """RS trigger period."""
         return self._period_us

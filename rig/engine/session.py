@@ -4,7 +4,12 @@ The plan is solved and checked before anything is armed, so an infeasible reques
 refused with the solver's message and nothing changes. The session runs schedule segments
 through the schedule-run loop (:mod:`rig.engine.schedule_run`) as its client: every RS
 trigger ends as pairs or counted drops (see :mod:`rig.engine.pairing`), and each
-registered pair is also published on the frame bus (for the preview). Faults pause the
+registered pair is also published on the frame bus (for the preview). The pairs wait for
+the writer thread (registration and the recorder) in a bounded queue
+(:mod:`rig.engine.writer_queue`): when the disk falls behind, the oldest waiting pair
+becomes a ``writer_behind`` drop instead of frames piling up in memory. ``pairs`` N records
+exactly N: the schedule stops once the pairs accepted plus the triggers in flight will make
+N, and a pair beyond N is a ``pairs_reached`` drop. Faults pause the
 session: an MCU reset (re-handshake, reload the schedule, go on) or a lost camera (stop
 triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
 once with every committed pair kept.
@@ -26,10 +31,16 @@ from rig.backends.base import Frame
 from rig.engine.bus import PairEvent
 from rig.engine.pairing import Drop, Pair, Pairer
 from rig.engine.schedule_run import RunPorts, SegmentOutcome, run_schedule
+from rig.engine.writer_queue import WriterQueue
 from strictdata import to_dict
 
 CLOCK_WAIT_S = 5.0
 FIRST_FRAMES_TIMEOUT_S = 3.0
+WRITER_QUEUE_PAIRS = 16  # pairs waiting for registration and the recorder, at most
+
+# Drop reasons of the session (identifiers: they are stored in the session manifest).
+WRITER_BEHIND = "writer_behind"  # the writer queue was full: the oldest waiting pair
+PAIRS_REACHED = "pairs_reached"  # a pair beyond the requested number
 
 
 class SessionMode(Enum):
@@ -67,12 +78,17 @@ class SessionSummary:
     mode: str
     running: bool
     end_reason: str
+    writer_queue_depth: int  # pairs waiting for the writer (registration and the recorder)
+    writer_queue_capacity: int
+    writer_behind_drops: int
 
 
 class SessionRun:
     """A session being recorded; :meth:`start` returns once recording has begun.
 
-    ``on_ended`` is called once the session has closed its files.
+    ``on_ended`` is called once the session has closed its files. ``create_recorder``
+    (``SessionRecorder.create``'s signature) and ``writer_queue_pairs`` are for tests and
+    benchmarks.
     """
 
     def __init__(
@@ -80,6 +96,9 @@ class SessionRun:
         ports: RunPorts,
         request: SessionRequest,
         on_ended: Callable[[SessionRun], None] = lambda _: None,
+        *,
+        create_recorder: Callable[..., SessionRecorder] = SessionRecorder.create,
+        writer_queue_pairs: int = WRITER_QUEUE_PAIRS,
     ) -> None:
         self.ports = ports
         self.request = request
@@ -102,7 +121,7 @@ class SessionRun:
         self.maps = self.geometry.maps
         from rig import __version__
 
-        self.recorder = SessionRecorder.create(
+        self.recorder = create_recorder(
             config.data_root,
             scene=request.scene,
             tags=request.tags,
@@ -123,7 +142,9 @@ class SessionRun:
         self.session_id = self.recorder.session_id
         self.session_dir = self.recorder.session_dir
         self.pairs_recorded = 0
-        self.pairs_submitted = 0
+        self.pairs_accepted = 0  # pairs queued for the writer and not dropped since
+        self.writer_behind_drops = 0
+        self._writer_behind = False  # dropping; logged once until the queue is half empty
         self.drops = 0
         self.triggers = 0
         self.started_s = time.monotonic()
@@ -134,6 +155,9 @@ class SessionRun:
         self._segment_results = 0
         self._pairer: Pairer | None = None
         self._segment_started_s = 0.0
+        self._writer: WriterQueue[tuple[int, Pair]] = WriterQueue(
+            writer_queue_pairs, self._record_pair, "session-writer"
+        )
         self._thread = threading.Thread(target=self._run, name="session", daemon=True)
 
     # -- control ---------------------------------------------------------------------------
@@ -160,6 +184,9 @@ class SessionRun:
             mode=self.plan.mode,
             running=not self.ended.is_set(),
             end_reason=self.end_reason,
+            writer_queue_depth=self._writer.depth,
+            writer_queue_capacity=self._writer.capacity,
+            writer_behind_drops=self.writer_behind_drops,
         )
 
     # -- the session thread ----------------------------------------------------------------
@@ -177,11 +204,20 @@ class SessionRun:
             self._finish(normal)
 
     def _record(self) -> bool:
-        """Run schedule segments until the session ends; True if it ended normally."""
+        """Run schedule segments until the session ends; True if it ended normally.
+
+        A segment that stopped for the pair target but fell short (triggers in flight
+        became drops) is followed by another one.
+        """
         while True:
             outcome = self._segment()
             if outcome is SegmentOutcome.DONE:
-                return True
+                if self._stop_requested.is_set():
+                    return True
+                if reason := self._done_reason():
+                    self.end_reason = self.end_reason or reason
+                    return True
+                continue
             if outcome is SegmentOutcome.FAILED:
                 return False
             # PAUSED: a device fault; wait for it to clear, then run another segment.
@@ -214,6 +250,8 @@ class SessionRun:
                     "duplicates": pairer.stats.duplicate_frames,
                 },
                 "edge_events": pairer.stats.edge_events,
+                "writer_queue_peak": self._writer.peak_depth,
+                "writer_behind_drops": self.writer_behind_drops,
             },
         )
         self._trigger_base += pairer.triggers_finalised
@@ -247,7 +285,14 @@ class SessionRun:
         if self.recorder.failure is not None:
             self.end_reason = str(self.recorder.failure)
             return SegmentOutcome.FAILED
-        if self._target_reached() or self._stop_requested.is_set():
+        if self._writer.error is not None:
+            self.end_reason = f"writing pairs failed: {self._writer.error}"
+            return SegmentOutcome.FAILED
+        if (
+            self._stop_requested.is_set()
+            or self._done_reason()
+            or self._pairs_in_flight_suffice(pairer)
+        ):
             return SegmentOutcome.DONE
         if (
             pairer.stats.rs_frames == 0
@@ -262,20 +307,50 @@ class SessionRun:
         return None
 
     def on_results(self, results: list[Pair | Drop]) -> None:
-        """Record the pairs, note the drops."""
+        """Queue the pairs for the writer (beyond the target: drops), note the drops."""
         self._segment_results += len(results)
+        target = self.request.pairs
         for result in results:
+            trigger_index = self._trigger_base + result.frame_index
             if isinstance(result, Drop):
-                self.drops += 1
-                self.recorder.note_drop(
-                    self._trigger_base + result.frame_index, result.slot, result.reason
-                )
+                self._note_drop(trigger_index, result.slot, result.reason)
+            elif target is not None and self.pairs_accepted >= target:
+                self._note_drop(trigger_index, result.slot, PAIRS_REACHED)
             else:
-                self._record_pair(result)
+                self._queue_pair(trigger_index, result)
         pairer = self._pairer
         self.triggers = self._trigger_base + (pairer.triggers_finalised if pairer else 0)
 
-    def _record_pair(self, pair: Pair) -> None:
+    def _note_drop(self, trigger_index: int, slot: int, reason: str) -> None:
+        self.drops += 1
+        self.recorder.note_drop(trigger_index, slot, reason)
+
+    def _queue_pair(self, trigger_index: int, pair: Pair) -> None:
+        """Hand a pair to the writer; a full queue drops its oldest pair as writer_behind."""
+        self.pairs_accepted += 1
+        dropped = self._writer.put((trigger_index, pair))
+        if dropped is None:
+            if self._writer.depth <= self._writer.capacity // 2:
+                self._writer_behind = False
+            return
+        self.pairs_accepted -= 1
+        self.writer_behind_drops += 1
+        dropped_index, dropped_pair = dropped
+        self._note_drop(dropped_index, dropped_pair.slot, WRITER_BEHIND)
+        if not self._writer_behind:  # once per spell of drops
+            self._writer_behind = True
+            self.recorder.log_event(
+                WRITER_BEHIND,
+                {
+                    "rs_trigger_index": dropped_index,
+                    "writer_queue_capacity": self._writer.capacity,
+                    "writer_behind_drops": self.writer_behind_drops,
+                },
+            )
+
+    def _record_pair(self, item: tuple[int, Pair]) -> None:
+        """Writer thread: register one pair, submit it to the recorder, publish it."""
+        trigger_index, pair = item
         anchor = next(a for a in self.plan.anchors if a.slot == pair.slot)
         cal = self.ports.context.calibration.timing
         e_rs, e_gs = pair.rs_frame.exposure_us, pair.gs_frame.exposure_us
@@ -303,32 +378,33 @@ class SessionRun:
             rs_frame_seq=pair.rs_frame.sequence,
             gs_frame_seq=pair.gs_frame.sequence,
             host_time_ns=pair.rs_frame.host_time_ns + wall_offset_ns,
-            rs_trigger_index=self._trigger_base + pair.frame_index,
+            rs_trigger_index=trigger_index,
             anchor_slot=pair.slot,
         )
         raw = (pair.rs_frame.image, pair.gs_frame.image) if self.request.raw else (None, None)
         future = self.recorder.submit(timing, rs_out, gs_out, *raw)
-        self.ports.bus.publish_pair(
-            PairEvent(pair, timing.rs_trigger_index, row_out, (rs_out, gs_out))
-        )
-        self.pairs_submitted += 1
+        self.ports.bus.publish_pair(PairEvent(pair, trigger_index, row_out, (rs_out, gs_out)))
         future.add_done_callback(self._on_committed)
 
     def _on_committed(self, future) -> None:
         if future.exception() is None:
             self.pairs_recorded += 1
 
-    def _target_reached(self) -> bool:
+    def _done_reason(self) -> str:
+        """Why the session is done: "pairs reached", "duration reached", or "" (not done)."""
         request = self.request
-        if request.pairs is not None and self.pairs_submitted >= request.pairs:
-            self.end_reason = self.end_reason or "pairs reached"
-            return True
+        if request.pairs is not None and self.pairs_accepted >= request.pairs:
+            return "pairs reached"
         if request.duration_s is not None and (
             time.monotonic() - self.started_s >= request.duration_s
         ):
-            self.end_reason = self.end_reason or "duration reached"
-            return True
-        return False
+            return "duration reached"
+        return ""
+
+    def _pairs_in_flight_suffice(self, pairer: Pairer) -> bool:
+        """The pairs accepted plus the results of the triggers in flight make the target."""
+        target = self.request.pairs
+        return target is not None and self.pairs_accepted + pairer.pending_results >= target
 
     def _wait_devices(self) -> bool:
         """After a pause: wait until the fault clears; False if it outlasts the timeout."""
@@ -347,6 +423,10 @@ class SessionRun:
         return False
 
     def _finish(self, normal: bool) -> None:
+        self._writer.close()  # every queued pair reaches the recorder
+        if self._writer.error is not None and normal:
+            normal = False
+            self.end_reason = f"writing pairs failed: {self._writer.error}"
         if not self.end_reason:
             self.end_reason = "ended"
         try:

@@ -1,0 +1,49 @@
+"""A session run on a fake rig at the real sensor sizes: a slow writer drops, never lags."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from pathlib import Path
+
+from capture_sessions import SessionRecorder, open_session, verify
+from rig.engine.session import WRITER_BEHIND, SessionMode, SessionRequest, SessionRun
+from rig.testing.fake_rig import fake_rig_ports
+
+WRITE_DELAY_S = 0.1  # per pair: ~10 pairs/s against 90 made per second
+
+
+class SlowRecorder(SessionRecorder):
+    """A recorder whose submit takes ``WRITE_DELAY_S`` (a disk far too slow for the rig)."""
+
+    def submit(self, *args, **kwargs):
+        time.sleep(WRITE_DELAY_S)
+        return super().submit(*args, **kwargs)
+
+
+def test_a_slow_writer_drops_the_oldest_pairs_and_the_session_ends_normally(
+    tmp_path: Path,
+) -> None:
+    ports, rig = fake_rig_ports(tmp_path)
+    request = SessionRequest("slow", (0.0, 0.3, 0.6), duration_s=2.0, mode=SessionMode.PER_FRAME)
+    run = SessionRun(ports, request, create_recorder=SlowRecorder.create, writer_queue_pairs=4)
+    run.start()
+    depths = []
+    while not run.ended.wait(0.05):
+        depths.append(run.summary().writer_queue_depth)
+    summary = run.summary()
+    assert summary.end_reason == "duration reached" and summary.writer_queue_capacity == 4
+    assert max(depths) <= 4 + 1  # waiting plus the one being written: memory stays bounded
+    session = open_session(run.session_dir)
+    drops = Counter(d["reason"] for d in session.drops())
+    assert drops[WRITER_BEHIND] == summary.writer_behind_drops > 0.5 * summary.pairs
+    assert session.pair_count() == summary.pairs > 0
+    gs_triggers = rig.frames_published["gs"]  # the last RS trigger may miss its GS edges
+    assert session.pair_count() + sum(drops.values()) == gs_triggers  # every one accounted
+    events = [e for e in session.events() if e["kind"] == WRITER_BEHIND]
+    assert 0 < len(events) <= drops[WRITER_BEHIND]
+    stop = session.stop_record()
+    assert stop["ended_normally"] and stop["drops_by_reason"][WRITER_BEHIND] == drops[WRITER_BEHIND]
+    report = verify(run.session_dir)
+    assert report.ok and not report.problems, report.problems
+    assert summary.triggers == rig.frames_published["rs"] >= 2.0 * 30 * 0.9  # at full rate
