@@ -13,7 +13,7 @@ is counted as unmatched, never attached to the nearest one.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -52,6 +52,7 @@ BAD_RS_FRAME = "bad_rs_frame"
 BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
+SEEN_SEQUENCES = 1024  # per camera: the newest frame sequences, to spot duplicates
 
 
 @dataclass
@@ -63,6 +64,25 @@ class _Trigger:
     gs_achieved: dict[int, bool] = field(default_factory=dict)
     rs_frame: Frame | None = None
     gs_frames: dict[int, Frame] = field(default_factory=dict)
+
+
+class _RecentSet:
+    """The newest ``capacity`` values added (memory stays flat over a long run)."""
+
+    def __init__(self, capacity: int) -> None:
+        self._order: deque[int] = deque()
+        self._values: set[int] = set()
+        self._capacity = capacity
+
+    def add(self, value: int) -> bool:
+        """Add ``value``; False if it is among the newest values already."""
+        if value in self._values:
+            return False
+        self._values.add(value)
+        self._order.append(value)
+        if len(self._order) > self._capacity:
+            self._values.discard(self._order.popleft())
+        return True
 
 
 @dataclass
@@ -104,7 +124,7 @@ class Pairer:
         self._triggers: dict[int, _Trigger] = {}
         self._next_frame = 0
         self._finalised_below = 0
-        self._seen: dict[str, set[int]] = {"rs": set(), "gs": set()}
+        self._seen = {"rs": _RecentSet(SEEN_SEQUENCES), "gs": _RecentSet(SEEN_SEQUENCES)}
         self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
         self._newest_edge_us = {"rs": float("-inf"), "gs": float("-inf")}  # placed frames
         self._period_us = schedule.rs_period_ticks * self.tick_us
@@ -146,10 +166,9 @@ class Pairer:
         converged is kept and placed at a later poll, once it has.
         """
         seen = self._seen[camera]
-        if frame.sequence in seen:
+        if not seen.add(frame.sequence):
             self.stats.duplicate_frames += 1
             return False
-        seen.add(frame.sequence)
         if camera == "rs":
             self.stats.rs_frames += 1
         else:
