@@ -1,13 +1,17 @@
-"""A session run on a fake rig at the real sensor sizes: a slow writer drops, never lags."""
+"""A session run on a fake rig at real sensor sizes: a slow writer drops, never lags; the queue."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from pathlib import Path
 
+import pytest
+
 from capture_sessions import SessionRecorder, open_session, verify
 from rig.engine.session import WRITER_BEHIND, SessionMode, SessionRequest, SessionRun
+from rig.engine.writer_queue import WriterQueue
 from rig.testing.fake_rig import fake_rig_ports
 
 WRITE_DELAY_S = 0.1  # per pair: ~10 pairs/s against 90 made per second
@@ -47,3 +51,36 @@ def test_a_slow_writer_drops_the_oldest_pairs_and_the_session_ends_normally(
     report = verify(run.session_dir)
     assert report.ok and not report.problems, report.problems
     assert summary.triggers == rig.frames_published["rs"] >= 2.0 * 30 * 0.9  # at full rate
+
+
+def test_writer_queue_drops_the_oldest_when_full_and_drains_on_close() -> None:
+    release = threading.Event()
+    handled = []
+
+    def handle(item: int) -> None:
+        release.wait()
+        handled.append(item)
+
+    queue = WriterQueue(3, handle, "test-writer")
+    assert queue.put(0) is None
+    while queue.depth != 1 or not queue._busy:  # 0 is being handled
+        time.sleep(0.001)
+    assert [queue.put(i) for i in range(1, 6)] == [None, None, None, 1, 2]
+    assert queue.depth == 4 and queue.peak_depth == 4
+    release.set()
+    queue.close()
+    assert handled == [0, 3, 4, 5] and queue.depth == 0
+    with pytest.raises(RuntimeError, match="closed"):
+        queue.put(6)
+
+
+def test_writer_queue_stops_at_the_first_error() -> None:
+    def handle(item: int) -> None:
+        if item == 1:
+            raise OSError("disk gone")
+
+    queue = WriterQueue(8, handle, "test-writer")
+    for i in range(4):
+        queue.put(i)
+    queue.close()
+    assert isinstance(queue.error, OSError)
