@@ -4,10 +4,11 @@ A :class:`rig.testing.fake_rig.FakeRig` delivers 1920x1080 RGB RS and 1280x800 m
 frames at 30 fps, three GS triggers per RS frame (anchors 0, 0.3, 0.6, per_frame mode), to
 the engine's schedule-run loop; the session pairs, registers and records them with raw
 frames (one raw RS file per RS trigger). Prints `name: value unit` lines: the pairs/s the
-session committed against the 90 pairs/s the rig makes, its drops by reason, the peak and
-growth of the process's RSS during the session (``daemon_rss_growth_kb_per_1000_pairs``:
-from the second quarter of the run to the last, once the pairing window and the queues are
-full), and, as the baseline in the same run, the recorder alone at three anchors
+session committed (over the whole run: arming and the final settle included) against the
+90 pairs/s the rig makes, the share of the GS triggers fired that became pairs, its drops by
+reason, the peak and growth of the process's RSS during the session
+(``daemon_rss_growth_kb_per_1000_pairs``: from the second quarter of the run to the last,
+once the pairing window and the queues are full), and, as the baseline in the same run, the recorder alone at three anchors
 (``bench_recorder.recorder_pairs_per_s``). ``--seconds 120`` makes it a soak run.
 
     python benchmarks/bench_raw_session.py [--data-root DIR] [--seconds S]
@@ -98,6 +99,7 @@ def raw_session(root: Path, seconds: float) -> list[tuple[str, float, str]]:
     figures = [
         ("raw_session_pairs_per_s", pairs / elapsed, "pairs/s"),
         ("raw_session_rig_rate", RIG_FPS * RIG_ANCHORS, "pairs/s"),
+        ("raw_session_recorded_of_gs_triggers", pairs / rig.frames_published["gs"], "x"),
         ("raw_session_triggers_per_s", rig.frames_published["rs"] / elapsed, "RS frames/s"),
         ("raw_session_raw_mb_per_s", raw_bytes / elapsed / 1e6, "MB/s"),
         ("raw_session_drops", sum(drops.values()), "drops"),
