@@ -8,8 +8,9 @@ session committed (over the whole run: arming and the final settle included) aga
 90 pairs/s the rig makes, the share of the GS triggers fired that became pairs, its drops by
 reason, the peak and growth of the process's RSS during the session
 (``daemon_rss_growth_kb_per_1000_pairs``: from the second quarter of the run to the last,
-once the pairing window and the queues are full), and, as the baseline in the same run, the recorder alone at three anchors
-(``bench_recorder.recorder_pairs_per_s``). ``--seconds 120`` makes it a soak run.
+once the pairing window and the queues are full), and, as the baseline in the same run,
+the recorder alone at three anchors (``bench_recorder.recorder_pairs_per_s``).
+``--seconds 120`` makes it a soak run.
 
     python benchmarks/bench_raw_session.py [--data-root DIR] [--seconds S]
 """
