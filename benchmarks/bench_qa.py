@@ -4,7 +4,10 @@ Renders 300x300 registered pairs on the simulated rig (`rig sim render`, hand-he
 anchors 0..1) into a temporary directory, then measures them (read both files, anchor
 from the pixels, motion, exposure, focus: ``capture_sessions.qa.session.measure_jobs``)
 once in this process and once with ``--workers`` processes, and prints `name: value unit`
-lines. The bar: 40 000 pairs in under 2 minutes on 2 cores, i.e. >= 333 pairs/s.
+lines. The wall-clock rates depend on what else the machine runs; the CPU milliseconds per
+pair (measured in the one-process run) do much less, and ``qa_pairs_per_s_idle_cores`` is
+the rate they imply with every worker on a core of its own. The bar: 40 000 pairs in under
+2 minutes on 2 cores, i.e. >= 333 pairs/s.
 
     python benchmarks/bench_qa.py [--pairs N] [--workers N] [--distinct N]
 """
@@ -26,11 +29,13 @@ REPO = Path(__file__).resolve().parent.parent
 TARGET_PAIRS_PER_S = 40_000 / 120
 
 
-def pairs_per_s(jobs: list, workers: int) -> float:
-    """Pairs measured per second over ``jobs`` with ``workers`` processes."""
-    start = time.perf_counter()
+def pairs_per_s(jobs: list, workers: int) -> tuple[float, float]:
+    """Pairs measured per second over ``jobs`` with ``workers`` processes, and this
+    process's CPU milliseconds per pair (meaningful with one worker: this process)."""
+    start, cpu_start = time.perf_counter(), time.process_time()
     measured = sum(1 for _ in measure_jobs(jobs, workers))
-    return measured / (time.perf_counter() - start)
+    cpu_ms = (time.process_time() - cpu_start) / measured * 1e3
+    return measured / (time.perf_counter() - start), cpu_ms
 
 
 def main() -> None:
@@ -52,8 +57,11 @@ def main() -> None:
             (i, str(out / r["rs_path"]), str(out / r["gs_path"]), r["anchor_row_output"])
             for i, r in ((i, records[i % len(records)]) for i in range(args.pairs))
         ]
-        baseline = pairs_per_s(jobs[: max(1, args.pairs // args.workers)], 1)
-        pooled = pairs_per_s(jobs, args.workers)
+        baseline, cpu_ms = pairs_per_s(jobs[: max(1, args.pairs // args.workers)], 1)
+        pooled, _ = pairs_per_s(jobs, args.workers)
+    print(f"qa_cpu_ms_per_pair: {cpu_ms:.2f} ms (one process)")
+    idle = args.workers * 1e3 / cpu_ms
+    print(f"qa_pairs_per_s_idle_cores: {idle:.0f} pairs/s ({args.workers} cores, from CPU time)")
     print(f"qa_pairs_per_s_one_process: {baseline:.0f} pairs/s")
     print(f"qa_pairs_per_s: {pooled:.0f} pairs/s ({args.workers} workers, 300x300)")
     print(f"qa_speedup: {pooled / baseline:.2f} x")

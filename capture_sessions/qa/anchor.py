@@ -7,12 +7,15 @@ pixels"). The image velocity ``v`` varies over the image (depth, forward motion 
 the focus of expansion, rotation), so a single per-row curve can cancel or cross zero
 elsewhere (at the horizon under forward motion). The estimator therefore:
 
-1. measures dense flow (DIS) on a copy reduced to ``WORK_LONG_SIDE_PX``; under strong
-   motion DIS loses the far rows (fine texture, displacements of a tenth of the width), so
-   the flow is measured again, ``STRONG_MOTION_PASSES`` times, each starting from the
+1. measures dense flow (DIS) on a copy reduced to ``WORK_LONG_SIDE_PX``, first with the
+   cheapest preset; a fit of confidence below ``REFINE_BELOW_CONFIDENCE`` is measured again
+   with the finer ``DIS_PRESET`` (the more confident fit is kept). Under strong motion
+   DIS loses the far rows (fine texture, displacements of a tenth of the width), so the
+   flow is measured again, ``STRONG_MOTION_PASSES`` times, each starting from the
    displacement field the previous fit predicts, and the most confident fit is kept;
 2. takes texture-masked medians of each flow component in cells of ``STRIPS`` column
-   strips by row bins;
+   strips by row bins, over every ``SAMPLE_STEP_PX``-th pixel and row (DIS flow is
+   interpolated from patches a few pixels apart, so the samples lose little);
 3. fits, for every candidate ``k`` on a grid, each strip's and component's curve with
    ``(y - k) * (a + b * y)``: the zero at ``k`` shared by all curves, a velocity that may
    change linearly down the image (the ground plane nears, the horizon flips the vertical
@@ -32,8 +35,9 @@ import numpy as np
 
 WORK_LONG_SIDE_PX = 320  # the flow is measured on a copy this long at most
 STRIPS = 6  # column strips; each has its own velocity profile
-ROW_BIN_PX = 5  # rows per bin on the reduced copy
-MIN_CELL_SAMPLES = 8  # textured pixels a cell needs for its median
+SAMPLE_STEP_PX = 2  # cells take every other pixel of every other row (the flow is smooth)
+ROW_BIN_PX = 2  # sampled rows per bin (4 rows of the reduced copy)
+MIN_CELL_SAMPLES = 4  # textured samples a cell needs for its median
 MIN_TEXTURE_GRADIENT = 30.0  # Sobel magnitude (uint8 grey levels) of a textured pixel
 MIN_TEXTURED_SHARE = 0.03  # share of textured pixels below which there is no estimate
 MIN_VALID_BIN_SHARE = 0.5  # share of row bins with texture needed (no extrapolation)
@@ -45,7 +49,9 @@ ROBUST_ITERATIONS = 4
 STRONG_MOTION_SHARE = 0.03  # modelled displacement (of the width) refined coarse to fine
 STRONG_MOTION_PASSES = 3  # refinements at most, each DIS started from the previous fit
 CONVERGED_ROWS = 0.5  # a refinement that moves the anchor less (reduced rows) is the last
-DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST
+DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # the finer passes (and ``flow_px``'s default)
+FIRST_PASS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the first, cheapest pass
+REFINE_BELOW_CONFIDENCE = 0.5
 
 TOO_LITTLE_TEXTURE = "too little texture"
 TOO_LITTLE_MOTION = "too little motion"
@@ -159,29 +165,39 @@ def cell_medians(flow: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.nda
     return medians, counts, centres
 
 
-def _residuals(
-    candidates: np.ndarray, centres: np.ndarray, d: np.ndarray, w: np.ndarray, height: float
-) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class _Design:
+    """The products of the fit's regressors per candidate row, computed once per fit."""
+
+    x1: np.ndarray  # (K, bins) y - k
+    x2: np.ndarray  # (K, bins) (y - k) * (y / H - 0.5)
+    squares: np.ndarray  # (3, bins, K): x1 x1, x1 x2, x2 x2, transposed for the products
+
+
+def _design(candidates: np.ndarray, centres: np.ndarray, height: float) -> _Design:
+    """Regressors of ``(y - k)(a + b y)`` at every candidate row ``k``."""
+    x1 = centres[None, :] - candidates[:, None]
+    x2 = x1 * (centres[None, :] / height - 0.5)
+    squares = np.stack([x1 * x1, x1 * x2, x2 * x2]).transpose(0, 2, 1)
+    return _Design(x1, x2, np.ascontiguousarray(squares))
+
+
+def _residuals(design: _Design, d: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weighted residual per candidate row of the fit ``(y - k)(a + b y)`` of every curve.
 
     ``d`` and ``w`` are (curves, bins). Returns residuals (K,) and the coefficients
     (K, curves, 2).
     """
-    u = centres[None, :] - candidates[:, None]  # (K, bins)
-    x1 = u
-    x2 = u * (centres[None, :] / height - 0.5)
-    s11 = np.einsum("kb,cb->kc", x1 * x1, w)
-    s12 = np.einsum("kb,cb->kc", x1 * x2, w)
-    s22 = np.einsum("kb,cb->kc", x2 * x2, w)
+    s11, s12, s22 = w @ design.squares  # (3, curves, K)
     wd = w * d
-    r1 = np.einsum("kb,cb->kc", x1, wd)
-    r2 = np.einsum("kb,cb->kc", x2, wd)
+    r1 = wd @ design.x1.T
+    r2 = wd @ design.x2.T
     det = s11 * s22 - s12 * s12
     det = np.where(np.abs(det) > 1e-12, det, np.inf)
     a = (s22 * r1 - s12 * r2) / det
     b = (s11 * r2 - s12 * r1) / det
-    rss = (wd * d).sum(axis=1)[None, :] - a * r1 - b * r2
-    return rss.sum(axis=1), np.stack([a, b], axis=-1)
+    rss = (wd * d).sum(axis=1)[:, None] - a * r1 - b * r2  # (curves, K)
+    return rss.sum(axis=0), np.stack([a.T, b.T], axis=-1)
 
 
 def _model(k: float, coefficients: np.ndarray, centres: np.ndarray, height: float) -> np.ndarray:
@@ -214,9 +230,10 @@ def fit_anchor_row(
     base = np.sqrt(np.repeat(counts.T, 2, axis=0)) * np.isfinite(medians.reshape(bins, -1).T)
     margin = CANDIDATE_MARGIN * height
     candidates = np.linspace(-margin, height - 1 + margin, CANDIDATES)
+    design = _design(candidates, centres, height)
     weights = base
     for iteration in range(ROBUST_ITERATIONS + 1):
-        rss, coefficients = _residuals(candidates, centres, d, weights, height)
+        rss, coefficients = _residuals(design, d, weights)
         best = int(np.argmin(rss))
         if iteration == ROBUST_ITERATIONS:
             break
@@ -241,16 +258,27 @@ def fit_anchor_row(
     return AnchorFit(k, confidence, spread, predicted.T.reshape(bins, strips, 2).astype(np.float32))
 
 
+def _sampled(image: np.ndarray) -> np.ndarray:
+    """Every ``SAMPLE_STEP_PX``-th pixel of every ``SAMPLE_STEP_PX``-th row: the cell grid."""
+    return image[::SAMPLE_STEP_PX, ::SAMPLE_STEP_PX]
+
+
 def _measure(flow: np.ndarray, mask: np.ndarray) -> AnchorFit:
     """The fit of the cell medians of ``flow``."""
-    medians, counts, centres = cell_medians(flow, mask)
-    return fit_anchor_row(medians, counts, centres, mask.shape[0])
+    medians, counts, centres = cell_medians(_sampled(flow), _sampled(mask))
+    return fit_anchor_row(medians, counts, centres * SAMPLE_STEP_PX, mask.shape[0])
 
 
-def _motion_px(flow: np.ndarray, mask: np.ndarray) -> float:
-    """95th percentile of the flow magnitude over textured pixels (every other pixel)."""
-    magnitude = np.hypot(flow[::2, ::2, 0], flow[::2, ::2, 1])[mask[::2, ::2]]
-    return float(np.percentile(magnitude, 95)) if magnitude.size else 0.0
+def textured_magnitudes(flow: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Flow magnitude (reduced px) at the textured pixels of every other row and column."""
+    sampled = np.ascontiguousarray(flow[::2, ::2])
+    magnitude = cv2.magnitude(sampled[..., 0], sampled[..., 1])
+    return magnitude[mask[::2, ::2]]
+
+
+def _motion_px(magnitudes_px: np.ndarray) -> float:
+    """95th percentile of flow magnitudes (0 without any)."""
+    return float(np.percentile(magnitudes_px, 95)) if magnitudes_px.size else 0.0
 
 
 @dataclass(frozen=True)
@@ -261,6 +289,7 @@ class PairAnalysis:
     flow_px: np.ndarray | None  # (h, w, 2) in reduced pixels; None when not measured
     textured: np.ndarray  # (h, w) bool
     scale: float  # reduced pixels per pair pixel
+    motion_samples_px: np.ndarray  # flow magnitude (pair px) at ``textured_magnitudes``' pixels
 
 
 def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None) -> PairAnalysis:
@@ -281,19 +310,25 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
     rs_small, scale = reduce_for_flow(to_luma(rs))
     gs_small, _ = reduce_for_flow(to_luma(gs))
     mask = textured(rs_small) & textured(gs_small)
-    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(mask) < MIN_VALID_BIN_SHARE:
-        return PairAnalysis(
-            AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE), None, mask, scale
-        )
+    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(_sampled(mask)) < MIN_VALID_BIN_SHARE:
+        no_texture = AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE)
+        return PairAnalysis(no_texture, None, mask, scale, np.zeros(0, np.float32))
     if flow is None:
-        flow = flow_px(rs_small, gs_small)
+        flow = flow_px(rs_small, gs_small, FIRST_PASS_PRESET)
     elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
-    motion_px = _motion_px(flow, mask) / scale
+    first_flow = flow
+    samples_px = textured_magnitudes(flow, mask) / scale
+    motion_px = _motion_px(samples_px)
     if motion_px < MIN_MOTION_PX:  # still: nothing to fit
         still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
-        return PairAnalysis(still, flow, mask, scale)
+        return PairAnalysis(still, flow, mask, scale, samples_px)
     fit = _measure(flow, mask)
+    if fit.confidence < REFINE_BELOW_CONFIDENCE:
+        refined_flow = flow_px(rs_small, gs_small, DIS_PRESET)
+        refined = _measure(refined_flow, mask)
+        if refined.confidence > fit.confidence:
+            flow, fit = refined_flow, refined
     if fit.spread_px > STRONG_MOTION_SHARE * rs_small.shape[1]:
         best_flow, best_fit = flow, fit
         for _ in range(STRONG_MOTION_PASSES):
@@ -306,13 +341,15 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
             if abs(fit.row - previous_row) < CONVERGED_ROWS:
                 break
         flow, fit = best_flow, best_fit
-    motion_px = _motion_px(flow, mask) / scale
+    if flow is not first_flow:
+        samples_px = textured_magnitudes(flow, mask) / scale
+        motion_px = _motion_px(samples_px)
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
     else:
         row = float(np.clip((fit.row + 0.5) / scale - 0.5, 0.0, height - 1))
         estimate = AnchorEstimate(row, row / (height - 1), fit.confidence, motion_px, None)
-    return PairAnalysis(estimate, flow, mask, scale)
+    return PairAnalysis(estimate, flow, mask, scale, samples_px)
 
 
 def estimate_anchor(

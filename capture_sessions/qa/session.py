@@ -33,7 +33,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from capture_sessions.qa.anchor import TOO_LITTLE_MOTION, TOO_LITTLE_TEXTURE, analyse_pair, to_luma
+from capture_sessions.qa.anchor import (
+    TOO_LITTLE_MOTION,
+    TOO_LITTLE_TEXTURE,
+    analyse_pair,
+    to_luma,
+)
 from capture_sessions.qa.images import read_image
 from capture_sessions.qa.results import QA_VERSION, write_qa
 from capture_sessions.store import SessionInUseError, is_running, open_session
@@ -63,7 +68,8 @@ def sharpness(luma: np.ndarray) -> float:
 
 def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> dict[str, Any]:
     """QA measurements and flags of one registered pair (keys of the ``qa`` table)."""
-    analysis = analyse_pair(rs, gs)
+    lumas = [to_luma(rs), to_luma(gs)]
+    analysis = analyse_pair(*lumas)
     estimate = analysis.estimate
     height, width = rs.shape[:2]
     flags = []
@@ -79,14 +85,11 @@ def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> 
     elif estimate.reason == TOO_LITTLE_TEXTURE:
         flags.append("textureless")
     shares: list[float | None] = [None] * len(MOTION_THRESHOLDS)
-    textured = analysis.textured[::2, ::2]  # every other pixel: the statistics, faster
-    if analysis.flow_px is not None and textured.any():
-        flow = analysis.flow_px[::2, ::2][textured]
-        magnitude = np.hypot(flow[:, 0], flow[:, 1]) / analysis.scale
+    magnitude = analysis.motion_samples_px
+    if magnitude.size:
         shares = [
             np.count_nonzero(magnitude > t * width) / magnitude.size for t in MOTION_THRESHOLDS
         ]
-    lumas = [to_luma(rs), to_luma(gs)]
     samples = [y[::2, ::2] for y in lumas]
     saturated = max(np.count_nonzero(y >= SATURATED_LEVEL) / y.size for y in samples)
     dark = max(np.count_nonzero(y <= DARK_LEVEL) / y.size for y in samples)
