@@ -26,6 +26,7 @@ GROUPS = {
     "firmware",
     "qa",
     "export",
+    "report",
 }
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 

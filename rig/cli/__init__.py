@@ -12,6 +12,7 @@ from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
 from rig.cli.qa import qa
+from rig.cli.report import report
 from rig.cli.session import daemon, session, status
 from rig.cli.sim import sim
 
@@ -27,7 +28,19 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware, qa, export):
+for command in (
+    daemon,
+    status,
+    session,
+    sim,
+    mcu,
+    preview,
+    calibrate,
+    firmware,
+    qa,
+    export,
+    report,
+):
     main.add_command(command)
 
 

@@ -1,0 +1,1 @@
+"""The session report: one self-contained HTML page of a session's QA and timing."""

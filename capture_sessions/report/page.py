@@ -1,0 +1,338 @@
+"""``write_report``: one self-contained HTML page for recorded sessions (no network).
+
+Per session: the recorded anchor row against the one the pixels give (the ``qa`` table,
+measured first when a session has none), the anchor error histogram, per-row displacement
+curves of sample pairs with their anchor rows marked, the motion histogram, drops and
+pauses over time (the manifest's ``drops`` and ``events``), the RS trigger jitter (from the
+recorded RS trigger times), and sample pairs with their anchor rows drawn. Plots are inline
+SVG (``capture_sessions.report.svg``); images are inline PNG data URIs.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from html import escape
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from capture_sessions.qa.anchor import analyse_pair
+from capture_sessions.qa.images import as_rgb8, read_image
+from capture_sessions.qa.results import read_qa
+from capture_sessions.qa.session import run_qa, summarise
+from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
+from capture_sessions.store import SessionReader, open_session
+
+REPORT_FILE = "index.html"
+SAMPLE_PAIRS = 4  # pairs shown with their displacement curves and images
+SAMPLE_IMAGE_WIDTH_PX = 320
+JITTER_MIN_SPAN_US = 2.0  # the jitter histogram spans this much at least
+RECORDED, ESTIMATED = COLOURS[2], COLOURS[1]
+PAGE_STYLE = (
+    "body{font-family:sans-serif;margin:16px;color:#222}"
+    "figure{display:inline-block;margin:6px;vertical-align:top}"
+    "figcaption{font-size:12px;max-width:460px}"
+    "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
+    ".pair{position:relative;display:inline-block}.pair svg{position:absolute;left:0;top:0}"
+)
+
+
+@dataclass(frozen=True)
+class SessionData:
+    """What the report shows of one session, read from its files."""
+
+    reader: SessionReader
+    records: list[dict[str, Any]]
+    qa: dict[int, dict[str, Any]]
+    drops: list[dict[str, Any]]
+    events: list[dict[str, Any]]
+
+
+def load_session(ref: str | os.PathLike[str], data_root: str | os.PathLike[str] | None,
+                 workers: int) -> SessionData:  # fmt: skip
+    """Read a session's records, drops, events and QA rows (running QA if it never ran)."""
+    reader = open_session(ref, data_root)
+    qa = read_qa(reader.session_dir)
+    if not qa and reader.pair_count():
+        run_qa([reader.session_dir], workers)
+        qa = read_qa(reader.session_dir)
+    return SessionData(reader, list(reader.pairs()), qa, reader.drops(), reader.events())
+
+
+def _figure(svg: str, caption: str, figure_id: str) -> str:
+    """A plot with its caption."""
+    return (
+        f'<figure class="plot" id="{figure_id}">{svg}'
+        f"<figcaption>{escape(caption)}</figcaption></figure>"
+    )
+
+
+def anchor_plot(data: SessionData) -> Plot:
+    """Recorded anchor row (x) against the row the pixels give (y), with the diagonal."""
+    height = data.records[0]["height"]
+    plot = Plot("Anchor row: recorded vs pixels", "recorded anchor row", "estimated anchor row",
+                (0, height - 1), (0, height - 1))  # fmt: skip
+    plot.line([0, height - 1], [0, height - 1], "#999", "equal", dashed=True)
+    xs, ys = [], []
+    for record in data.records:
+        row = data.qa.get(record["pair_index"], {}).get("anchor_row_pixels")
+        if row is not None:
+            xs.append(record["anchor_row_output"])
+            ys.append(row)
+    plot.points(xs, ys, ESTIMATED, "pairs")
+    return plot
+
+
+def error_histogram(data: SessionData) -> Plot:
+    """Histogram of estimated minus recorded anchor row."""
+    errors = [
+        r["anchor_error_rows"] for r in data.qa.values() if r["anchor_error_rows"] is not None
+    ]
+    edges, counts = histogram(errors or [0.0])
+    plot = Plot("Anchor error", "estimated - recorded (rows)", "pairs",
+                (edges[0], edges[-1]), (0, max(1, int(counts.max())) * 1.1))  # fmt: skip
+    plot.bars(edges, counts if errors else np.zeros_like(counts), COLOURS[0])
+    plot.vline(0.0, "#555")
+    return plot
+
+
+def motion_histogram(data: SessionData) -> Plot:
+    """Histogram of each pair's motion (95th percentile displacement, share of the width)."""
+    width = data.records[0]["width"]
+    motion = [100 * r["motion_px"] / width for r in data.qa.values()]
+    edges, counts = histogram(motion or [0.0])
+    plot = Plot("Motion", "RS-to-GS displacement, 95th pct (% of width)", "pairs",
+                (edges[0], edges[-1]), (0, max(1, int(counts.max())) * 1.1))  # fmt: skip
+    plot.bars(edges, counts, COLOURS[4])
+    return plot
+
+
+def _seconds(host_time_ns: int, start_ns: int) -> float:
+    return (host_time_ns - start_ns) / 1e9
+
+
+def timeline_plot(data: SessionData) -> Plot:
+    """Pairs, drops and pauses over the session's time (host clock)."""
+    times = [r["host_time_ns"] for r in data.records]
+    times += [d["host_time_ns"] for d in data.drops] + [e["host_time_ns"] for e in data.events]
+    start_ns = min(times)
+    end_s = max(_seconds(t, start_ns) for t in times)
+    plot = Plot("Drops and pauses over time", "time since start (s)", "",
+                (0, max(end_s, 1e-3)), (0, 3))  # fmt: skip
+    pause_start: float | None = None
+    for event in data.events:
+        t = _seconds(event["host_time_ns"], start_ns)
+        if event["kind"] == "pause":
+            pause_start = t
+        elif event["kind"] == "resume" and pause_start is not None:
+            plot.span(pause_start, t, COLOURS[1], "paused")
+            pause_start = None
+    if pause_start is not None:
+        plot.span(pause_start, end_s, COLOURS[1], "paused")
+    plot.ticks_at([_seconds(t, start_ns) for t in times[: len(data.records)]], 1.7, 2.7,
+                  COLOURS[0], f"pairs ({len(data.records)})")  # fmt: skip
+    drops = [_seconds(d["host_time_ns"], start_ns) for d in data.drops]
+    plot.ticks_at(drops, 0.3, 1.3, COLOURS[3], f"drops ({len(drops)})")
+    return plot
+
+
+def trigger_periods_us(records: Sequence[dict[str, Any]]) -> np.ndarray:
+    """RS trigger periods (us per trigger index) between consecutive recorded pairs."""
+    ordered = sorted(
+        (r["rs_trigger_index"], r["rs_trigger_time_us"])
+        for r in records
+        if r["rs_trigger_index"] is not None
+    )
+    periods = [(t1 - t0) / (i1 - i0) for (i0, t0), (i1, t1) in pairwise(ordered) if i1 > i0]
+    return np.asarray(periods, float)
+
+
+def jitter_plot(data: SessionData) -> tuple[Plot, float | None]:
+    """Histogram of the RS trigger period's deviation from its median, and its std (us)."""
+    periods = trigger_periods_us(data.records)
+    deviation = periods - np.median(periods) if periods.size else periods
+    edges, counts = histogram(deviation.tolist() or [0.0], min_span=JITTER_MIN_SPAN_US)
+    plot = Plot("RS trigger jitter", "period - median period (us)", "periods",
+                (edges[0], edges[-1]), (0, max(1, int(counts.max())) * 1.1))  # fmt: skip
+    plot.bars(edges, counts, COLOURS[5])
+    return plot, float(np.std(deviation)) if deviation.size >= 2 else None
+
+
+def sample_records(data: SessionData, count: int = SAMPLE_PAIRS) -> list[dict[str, Any]]:
+    """Pairs spread over the session, preferring ones the pixels gave an anchor for."""
+    estimated = [
+        r
+        for r in data.records
+        if data.qa.get(r["pair_index"], {}).get("anchor_row_pixels") is not None
+    ]
+    pool = estimated if len(estimated) >= count else data.records
+    picks = np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int)
+    return [pool[i] for i in sorted(set(picks.tolist()))]
+
+
+def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per-row median x and y displacement (pair px, NaN without texture) and the scale."""
+    analysis = analyse_pair(rs, gs)
+    flow = analysis.flow_px
+    height = rs.shape[0]
+    if flow is None:
+        nan = np.full(height, np.nan)
+        return nan, nan, 1.0
+    masked = np.where(analysis.textured[..., None], flow, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rows without texture: NaN
+        per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h, 2)
+    rows = (np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
+    return rows, per_row, analysis.scale
+
+
+def displacement_plot(data: SessionData, record: dict[str, Any]) -> Plot:
+    """Per-row displacement of one pair, with its recorded and estimated anchor rows."""
+    session_dir = data.reader.session_dir
+    rs = read_image(session_dir / record["rs_path"])
+    gs = read_image(session_dir / record["gs_path"])
+    rows, per_row, _ = row_displacement_px(rs, gs)
+    values = per_row.ravel().tolist() if per_row.ndim == 2 else []
+    plot = Plot(f"Pair {record['pair_index']}: displacement per row", "row", "RS to GS (px)",
+                (0, record["height"] - 1), padded_range(values))  # fmt: skip
+    if per_row.ndim == 2:
+        plot.line(rows.tolist(), per_row[:, 0].tolist(), COLOURS[0], "x")
+        plot.line(rows.tolist(), per_row[:, 1].tolist(), COLOURS[4], "y")
+    plot.vline(record["anchor_row_output"], RECORDED, "recorded anchor")
+    estimated = data.qa.get(record["pair_index"], {}).get("anchor_row_pixels")
+    if estimated is not None:
+        plot.vline(estimated, ESTIMATED, "estimated anchor")
+    return plot
+
+
+def _png_data_uri(rgb: np.ndarray) -> str:
+    """An RGB image as a PNG data URI."""
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise OSError("could not encode a sample image")
+    return "data:image/png;base64," + base64.b64encode(encoded.tobytes()).decode("ascii")
+
+
+def pair_images(data: SessionData, record: dict[str, Any]) -> str:
+    """RS and GS side by side, scaled down, with the anchor rows drawn across both."""
+    session_dir = data.reader.session_dir
+    height, width = record["height"], record["width"]
+    scale = min(1.0, SAMPLE_IMAGE_WIDTH_PX / width)
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    estimated = data.qa.get(record["pair_index"], {}).get("anchor_row_pixels")
+    out = []
+    for role in ("rs", "gs"):
+        rgb, _ = as_rgb8(read_image(session_dir / record[f"{role}_path"]))
+        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        lines = [(record["anchor_row_output"], RECORDED)]
+        if estimated is not None:
+            lines.append((estimated, ESTIMATED))
+        marks = "".join(
+            f'<line x1="0" x2="{size[0]}" y1="{(row + 0.5) * scale:.1f}" '
+            f'y2="{(row + 0.5) * scale:.1f}" stroke="{colour}" stroke-width="2"/>'
+            for row, colour in lines
+        )
+        out.append(
+            f'<span class="pair"><img src="{_png_data_uri(small)}" width="{size[0]}" '
+            f'height="{size[1]}" alt="{role.upper()} of pair {record["pair_index"]}">'
+            f'<svg xmlns="http://www.w3.org/2000/svg" width="{size[0]}" height="{size[1]}">'
+            f"{marks}</svg></span>"
+        )
+    caption = (
+        f"Pair {record['pair_index']}: RS (left), GS (right); recorded anchor row "
+        f"{record['anchor_row_output']:.1f} (green)"
+        + (f", from the pixels {estimated:.1f} (orange)" if estimated is not None else "")
+    )
+    return (
+        f'<figure class="sample" id="sample-{record["pair_index"]}">{"".join(out)}'
+        f"<figcaption>{escape(caption)}</figcaption></figure>"
+    )
+
+
+def _summary_table(data: SessionData) -> str:
+    """Key numbers of the session."""
+    summary = summarise(list(data.qa.values()), data.records[0]["height"] if data.records else None)
+    flags = ", ".join(f"{k} {v}" for k, v in summary["flags"].items() if v) or "none"
+    median = summary["anchor_error_rows_median"]
+    rows = [
+        ("session", data.reader.session_id),
+        ("status", data.reader.status()),
+        ("pairs", len(data.records)),
+        ("drops", len(data.drops)),
+        ("pauses", sum(e["kind"] == "pause" for e in data.events)),
+        ("anchor estimated / compared / mismatches",
+         f"{summary['anchor_estimated']} / {summary['anchor_compared']} / "
+         f"{summary['anchor_mismatches']}"),
+        ("median |anchor error|", "-" if median is None else f"{median:.2f} rows"),
+        ("QA flags", flags),
+    ]  # fmt: skip
+    body = "".join(f"<tr><th>{escape(k)}</th><td>{escape(str(v))}</td></tr>" for k, v in rows)
+    return f'<table class="summary">{body}</table>'
+
+
+def session_section(data: SessionData) -> str:
+    """The report's section of one session."""
+    sid = escape(data.reader.session_id)
+    if not data.records:
+        return f"<section><h2>{sid}</h2>{_summary_table(data)}<p>No pairs.</p></section>"
+    jitter, jitter_std = jitter_plot(data)
+    jitter_text = "-" if jitter_std is None else f"{jitter_std:.2f} us"
+    figures = [
+        _figure(anchor_plot(data).svg(), "Each pair's recorded anchor row against the row its "
+                "pixels give (qa table); on the dashed line they agree.", "plot-anchor"),
+        _figure(error_histogram(data).svg(), "Estimated minus recorded anchor row.", "plot-error"),
+        _figure(motion_histogram(data).svg(), "How much the content moves between RS and GS.",
+                "plot-motion"),
+        _figure(timeline_plot(data).svg(), "Recorded pairs (blue), dropped triggers (red) and "
+                "pauses (shaded) on the host clock.", "plot-timeline"),
+        _figure(jitter.svg(), f"RS trigger period around its median; std {jitter_text}.",
+                "plot-jitter"),
+    ]  # fmt: skip
+    samples = sample_records(data)
+    for record in samples:
+        figures.append(
+            _figure(
+                displacement_plot(data, record).svg(),
+                "Median RS-to-GS displacement of "
+                "each row's textured pixels: zero at the anchor row.",
+                f"plot-rows-{record['pair_index']}",
+            )  # fmt: skip
+        )
+    images = "".join(pair_images(data, record) for record in samples)
+    return (
+        f"<section><h2>{sid}</h2>{_summary_table(data)}<div>{''.join(figures)}</div>"
+        f"<h3>Sample pairs</h3><div>{images}</div></section>"
+    )
+
+
+def render_report(sessions: Iterable[SessionData]) -> str:
+    """The whole HTML page."""
+    sections = [session_section(data) for data in sessions]
+    return (
+        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+        "<title>Session report</title>"
+        f"<style>{PAGE_STYLE}</style></head><body><h1>Session report</h1>"
+        f"{''.join(sections)}</body></html>"
+    )
+
+
+def write_report(
+    session_refs: Iterable[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    data_root: str | os.PathLike[str] | None = None,
+    workers: int = 1,
+) -> Path:
+    """Write ``index.html`` of the sessions into ``out_dir`` (created); return its path."""
+    sessions = [load_session(ref, data_root, workers) for ref in session_refs]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / REPORT_FILE
+    path.write_text(render_report(sessions), encoding="utf-8")
+    return path

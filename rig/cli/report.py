@@ -1,0 +1,48 @@
+"""``rig report``: a self-contained HTML page of recorded sessions' QA and timing."""
+
+from __future__ import annotations
+
+import os
+
+import click
+
+
+@click.command()
+@click.argument("session_refs", nargs=-1, required=True)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Directory the page (index.html) is written to.",
+)
+@click.option(
+    "--data-root",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where session ids (instead of directories) are looked up.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(1),
+    default=None,
+    help="Worker processes for sessions without QA results (default: one per CPU).",
+)
+def report(
+    session_refs: tuple[str, ...], out_dir: str, data_root: str | None, workers: int | None
+) -> None:
+    """Write one HTML page (inline plots and images, no network) about the sessions.
+
+    Per session: recorded vs estimated anchor row, the anchor error and motion histograms,
+    per-row displacement of sample pairs with their anchor rows, drops and pauses over
+    time, RS trigger jitter, and sample pairs with their anchor rows drawn. A session
+    without QA results is measured first (as `rig qa session` does).
+    """
+    from capture_sessions.report.page import write_report
+    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
+
+    try:
+        path = write_report(session_refs, out_dir, data_root, workers or os.cpu_count() or 1)
+    except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(f"report: {path}")

@@ -1,0 +1,100 @@
+"""`rig report`: a self-contained HTML page of a recorded session, checked in a real browser.
+
+The browser test needs Debian's ``chromium`` at ``/usr/bin/chromium`` (``.ci/run`` installs
+it); without it the test skips, saying so.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from capture_sessions.qa.results import read_qa
+from rig.testing.cli import run_rig
+
+CHROMIUM = Path("/usr/bin/chromium")
+WINDOW = (1000, 5000)  # px: the whole page of one session fits
+FIGURES_SCRIPT = """<script>
+const boxes = [...document.querySelectorAll("figure")].map(f => {
+  const r = f.querySelector("svg, img").getBoundingClientRect();
+  return {id: f.id, x: r.x, y: r.y, width: r.width, height: r.height};
+});
+const images = [...document.images].map(i => i.complete && i.naturalWidth > 0);
+document.body.insertAdjacentHTML("beforeend", "<pre id='figures'>" +
+  JSON.stringify({boxes, images, height: document.documentElement.scrollHeight}) + "</pre>");
+</script>"""
+
+
+@pytest.fixture(scope="module")
+def report(recorded_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The report of a copy of the recorded session (QA writes into the copy)."""
+    root = tmp_path_factory.mktemp("report")
+    session = root / "sessions" / recorded_session.name
+    shutil.copytree(recorded_session, session)
+    result = run_rig("report", str(session), "--out", str(root / "out"), "--workers", "1",
+                     timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"report: {root / 'out' / 'index.html'}"
+    assert read_qa(session)  # measured on the way
+    return root / "out" / "index.html"
+
+
+def test_report_is_one_self_contained_page(report: Path) -> None:
+    html = report.read_text()
+    assert not re.search(r"<(script|link|iframe)\b", html)
+    sources = re.findall(r'src="([^"]*)"', html)
+    assert sources and all(s.startswith("data:image/png;base64,") for s in sources)
+    assert not re.findall(r"https?://(?!www\.w3\.org/2000/svg)", html)  # only the SVG namespace
+    ids = set(re.findall(r'<figure class="plot" id="([^"]+)"', html))
+    assert {"plot-anchor", "plot-error", "plot-motion", "plot-timeline", "plot-jitter"} <= ids
+    assert any(i.startswith("plot-rows-") for i in ids)
+    assert len(re.findall(r'<figure class="sample"', html)) >= 2
+
+
+def _chromium(*args: str, profile: Path) -> subprocess.CompletedProcess[str]:
+    flags = [
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
+        f"--window-size={WINDOW[0]},{WINDOW[1]}", "--hide-scrollbars",
+    ]  # fmt: skip
+    return subprocess.run(
+        [str(CHROMIUM), *flags, *args], capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def test_report_renders_in_headless_chromium(report: Path, tmp_path: Path) -> None:
+    if not CHROMIUM.is_file():
+        pytest.skip(f"no {CHROMIUM}: install Debian's chromium (.ci/run does) to run this test")
+    # where the plots are: the page plus a script that writes their boxes into the DOM
+    probe = tmp_path / "probe.html"
+    probe.write_text(report.read_text().replace("</body>", FIGURES_SCRIPT + "</body>"))
+    dumped = _chromium("--dump-dom", probe.as_uri(), profile=tmp_path / "profile-dom")
+    assert dumped.returncode == 0, dumped.stderr
+    layout = json.loads(re.search(r"<pre id=\"figures\">(.*?)</pre>", dumped.stdout).group(1))
+    assert layout["images"] and all(layout["images"])  # every inline image decoded
+    assert layout["height"] <= WINDOW[1], "the page is longer than the screenshot"
+
+    shot = tmp_path / "report.png"
+    shown = _chromium(f"--screenshot={shot}", report.as_uri(), profile=tmp_path / "profile-shot")
+    assert shown.returncode == 0, shown.stderr
+    console = [line for line in shown.stderr.splitlines() if ":CONSOLE" in line]
+    console += [line for line in dumped.stderr.splitlines() if ":CONSOLE" in line]
+    assert not console, console  # the page logs nothing: no errors, no warnings
+
+    image = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
+    assert image is not None and image.shape == (WINDOW[1], WINDOW[0])
+    assert len(layout["boxes"]) >= 8
+    for box in layout["boxes"]:
+        x, y = round(box["x"]), round(box["y"])
+        region = image[y : y + round(box["height"]), x : x + round(box["width"])]
+        assert region.size > 1000, box
+        drawn = np.count_nonzero(region < 200) / region.size  # axes, text, data
+        assert region.std() > 20 and drawn > 0.01, (box, region.std(), drawn)
