@@ -27,6 +27,7 @@ GROUPS = {
     "qa",
     "export",
     "report",
+    "synth",
 }
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 

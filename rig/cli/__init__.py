@@ -15,6 +15,7 @@ from rig.cli.qa import qa
 from rig.cli.report import report
 from rig.cli.session import daemon, session, status
 from rig.cli.sim import sim
+from rig.cli.synth import synth
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -40,6 +41,7 @@ for command in (
     qa,
     export,
     report,
+    synth,
 ):
     main.add_command(command)
 
