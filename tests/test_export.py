@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import pytest
 
+from capture_sessions.store import open_session
 from rig.testing.cli import run_rig
 from rig.testing.sim_rig import start_sim_rig
 
@@ -123,10 +124,12 @@ def test_export_fastec_reads_back_with_the_loader_logic(session_dir: Path, tmp_p
     out = tmp_path / "fastec"
     result = _export(session_dir, out, "--layout", "fastec", "--by", "session")
     assert result.returncode == 0, result.stderr
-    assert "replicated to three channels" in result.stderr  # the simulated GS is mono
+    assert "replicated to three channels" not in result.stderr  # the simulated GS is colour
+    record = next(open_session(session_dir).pairs())
+    assert cv2.imread(str(session_dir / record["gs_path"]), -1).shape[2:] == (3,)
     rows = _index(out)
     assert {r["anchor_fraction"] for r in rows} == {0.0, 0.5}
-    assert all(r["gs_mono_replicated"] and not r["rs_mono_replicated"] for r in rows)
+    assert not any(r["gs_mono_replicated"] or r["rs_mono_replicated"] for r in rows)
     shape = (rows[0]["height"], rows[0]["width"])
     for fraction, middle in ((0.0, False), (0.5, True)):
         split = rows[0]["split"]
@@ -148,6 +151,23 @@ def test_export_fastec_reads_back_with_the_loader_logic(session_dir: Path, tmp_p
     replaced = _export(session_dir, out, "--layout", "fastec", "--by", "session", "--force")
     assert replaced.returncode == 0, replaced.stderr
     assert _index(out) == rows  # deterministic
+
+
+def test_export_says_when_a_sessions_gs_is_mono(tmp_path: Path) -> None:
+    """The OV9282-like mono GS: replicated to three channels, with a warning and a flag."""
+    with start_sim_rig(tmp_path, "sim.gs.colour=false", "sim.gs.sensor_name=SIM-OV9282") as rig:
+        session = rig.record("--scene", "mono-gs", "--anchors", "0", "--pairs", "3", timeout=300)
+    gs = cv2.imread(str(session / next(open_session(session).pairs())["gs_path"]), -1)
+    assert gs.ndim == 2  # recorded mono
+    out = tmp_path / "fastec"
+    result = _export(session, out, "--layout", "fastec", "--by", "session")
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stderr.splitlines() if "replicated" in line]
+    assert len(warnings) == 1 and "GS images are mono" in warnings[0], result.stderr
+    rows = _index(out)
+    assert rows and all(r["gs_mono_replicated"] and not r["rs_mono_replicated"] for r in rows)
+    for row in rows:
+        _assert_three_channel([str(out / row["export_gs_path"])], (row["height"], row["width"]))
 
 
 def test_export_bsrsc_reads_back_with_the_loader_logic(session_dir: Path, tmp_path: Path) -> None:

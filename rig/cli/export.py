@@ -57,9 +57,9 @@ def export(
     """
     from capture_sessions.export.layouts import ExportError, export_sessions, parse_split
     from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
-    from rig.cli.sim import parse_anchors
+    from rig.cli.options import anchor_fractions
 
-    fractions = parse_anchors(anchors) if anchors is not None else None
+    fractions = anchor_fractions(anchors) if anchors is not None else None
     try:
         report = export_sessions(
             session_refs,
