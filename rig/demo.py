@@ -6,7 +6,9 @@
 3. `rig session start --anchors 0,0.25,0.5 --pairs 60 --wait`;
 4. `rig session verify`, and a contact sheet of one pair per anchor with the anchor row
    drawn (``data/demo/<session>_contact_sheet.png``);
-5. stop the daemon and print ``session: <directory>`` as the last line.
+5. `rig qa session` (summary in ``data/demo/<session>_qa.json``) and `rig report`
+   (``data/demo/<session>_report/index.html``);
+6. stop the daemon and print ``session: <directory>`` as the last line.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ CONFIG = REPO / "configs" / "sim.toml"
 RIG = [sys.executable, "-m", "rig.cli"]
 
 
-def _rig(*args: str) -> subprocess.CompletedProcess:
+def _rig(*args: str, ok_codes: tuple[int, ...] = (0,)) -> subprocess.CompletedProcess:
     result = subprocess.run([*RIG, *args], capture_output=True, text=True, cwd=REPO)
-    if result.returncode != 0:
+    if result.returncode not in ok_codes:
         sys.exit(f"demo: rig {' '.join(args)} failed:\n{result.stdout}{result.stderr}")
     return result
 
@@ -108,6 +110,16 @@ def main() -> None:
     records = [json.loads(line) for line in pairs]
     sheet = contact_sheet(session_dir, records)
     print(f"{len(records)} pairs; one per anchor with its anchor row drawn: {sheet}")
+    qa = _rig("qa", "session", str(session_dir), "--json", ok_codes=(0, 1))  # 1: mismatches
+    qa_path = REPO / "data" / "demo" / f"{session_dir.name}_qa.json"
+    qa_path.write_text(json.dumps(json.loads(qa.stdout), indent=2) + "\n")
+    total = json.loads(qa.stdout)["total"]
+    print(
+        f"QA: {total['anchor_compared']} of {total['pairs']} pairs compared with their pixels, "
+        f"{total['anchor_mismatches']} mismatches; summary: {qa_path}"
+    )
+    report_dir = REPO / "data" / "demo" / f"{session_dir.name}_report"
+    print(_rig("report", str(session_dir), "--out", str(report_dir)).stdout.strip())
     print(f"read the pairs: rig session pairs {session_dir} --json")
     print(f"session: {session_dir}")
 
