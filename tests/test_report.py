@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 from capture_sessions.qa.results import read_qa
+from capture_sessions.report.page import trigger_periods_us
+from capture_sessions.report.svg import nice_ticks
 from rig.testing.cli import run_rig
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -98,3 +100,18 @@ def test_report_renders_in_headless_chromium(report: Path, tmp_path: Path) -> No
         assert region.size > 1000, box
         drawn = np.count_nonzero(region < 200) / region.size  # axes, text, data
         assert region.std() > 20 and drawn > 0.01, (box, region.std(), drawn)
+
+
+def test_trigger_periods_span_dropped_triggers() -> None:
+    records = [
+        {"rs_trigger_index": i, "rs_trigger_time_us": 1000.0 + i * 33_333.0 + jitter}
+        for i, jitter in ((0, 0.0), (1, 2.0), (4, -1.0), (5, 0.0))
+    ] + [{"rs_trigger_index": None, "rs_trigger_time_us": 5.0}]
+    periods = trigger_periods_us(records)
+    # 0 -> 1, 1 -> 4 (three periods across the dropped triggers), 4 -> 5
+    np.testing.assert_allclose(periods, [33_335.0, 33_333.0 - 1.0, 33_334.0])
+
+
+def test_nice_ticks_are_round_and_cover_the_range() -> None:
+    assert nice_ticks(0.0, 299.0) == [0.0, 100.0, 200.0]
+    assert nice_ticks(-7.3, 3.1) == [-5.0, -2.5, 0.0, 2.5]  # inside the range only

@@ -177,20 +177,20 @@ def sample_records(data: SessionData, count: int = SAMPLE_PAIRS) -> list[dict[st
     return [pool[i] for i in sorted(set(picks.tolist()))]
 
 
-def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Per-row median x and y displacement (pair px, NaN without texture) and the scale."""
+def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (pair px) and each row's median x and y displacement (pair px, NaN where a row
+    has no texture), measured on the estimator's reduced copy."""
     analysis = analyse_pair(rs, gs)
     flow = analysis.flow_px
     height = rs.shape[0]
     if flow is None:
-        nan = np.full(height, np.nan)
-        return nan, nan, 1.0
+        return np.arange(height, dtype=float), np.full((height, 2), np.nan)
     masked = np.where(analysis.textured[..., None], flow, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # rows without texture: NaN
         per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h, 2)
     rows = (np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
-    return rows, per_row, analysis.scale
+    return rows, per_row
 
 
 def displacement_plot(data: SessionData, record: dict[str, Any]) -> Plot:
@@ -198,13 +198,12 @@ def displacement_plot(data: SessionData, record: dict[str, Any]) -> Plot:
     session_dir = data.reader.session_dir
     rs = read_image(session_dir / record["rs_path"])
     gs = read_image(session_dir / record["gs_path"])
-    rows, per_row, _ = row_displacement_px(rs, gs)
-    values = per_row.ravel().tolist() if per_row.ndim == 2 else []
+    rows, per_row = row_displacement_px(rs, gs)
+    values = per_row.ravel().tolist()
     plot = Plot(f"Pair {record['pair_index']}: displacement per row", "row", "RS to GS (px)",
                 (0, record["height"] - 1), padded_range(values))  # fmt: skip
-    if per_row.ndim == 2:
-        plot.line(rows.tolist(), per_row[:, 0].tolist(), COLOURS[0], "x")
-        plot.line(rows.tolist(), per_row[:, 1].tolist(), COLOURS[4], "y")
+    plot.line(rows.tolist(), per_row[:, 0].tolist(), COLOURS[0], "x")
+    plot.line(rows.tolist(), per_row[:, 1].tolist(), COLOURS[4], "y")
     plot.vline(record["anchor_row_output"], RECORDED, "recorded anchor")
     estimated = data.qa.get(record["pair_index"], {}).get("anchor_row_pixels")
     if estimated is not None:
