@@ -10,8 +10,8 @@ readout. The simulated world runs on the MCU's clock: scene time is device micro
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
   ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
   than ``fsin_tolerance_us`` yields a frame flagged bad.
-- GS (snapshot; colour and AR0234-like by default, ``colour = false`` for an OV9282-like
-  mono one): one frame per edge, exposed from ``t_gs + L_gs``; an edge
+- GS (snapshot; mono and OV9282-like, or with ``colour`` AR0234-like as configs/sim.toml
+  sets it): one frame per edge, exposed from ``t_gs + L_gs``; an edge
   closer than ``min_trigger_interval_us`` to the previous accepted one is ignored (the
   sensor is busy), the first ``degraded_first_frames`` frames after start are bad.
 
@@ -94,14 +94,14 @@ class SimRsConfig:
 
 @dataclass(frozen=True)
 class SimGsConfig:
-    """Physical truth of the simulated GS camera, seen through the splitter: colour
-    (AR0234-like) by default, mono (OV9282-like) with ``colour=False``."""
+    """Physical truth of the simulated GS camera, seen through the splitter: mono
+    (OV9282-like) unless ``colour`` (AR0234-like; what configs/sim.toml sets)."""
 
     trigger_latency_us: float = 25.0
     min_trigger_interval_us: float = 4_000.0
     intrinsics: Intrinsics = GS_CAMERA_DEFAULT.intrinsics
     beam_splitter: BeamSplitter = BeamSplitter()
-    colour: bool = True
+    colour: bool = False
     noise_sigma_dn: float = 2.0
     seed: int = 1
     n_subframes: int = 1
@@ -109,7 +109,7 @@ class SimGsConfig:
     delivery_latency_us: float = 2_000.0
     timestamp_jitter_us: float = 20.0
     strobe_input: int = 1
-    sensor_name: str = "SIM-AR0234"
+    sensor_name: str = "SIM-OV9282"
     stamp_truth: bool = False
     faults: CameraFaults = CameraFaults()
 
