@@ -26,6 +26,8 @@ GROUPS = {
     "firmware",
     "qa",
     "export",
+    "report",
+    "synth",
 }
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 

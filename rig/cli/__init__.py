@@ -12,8 +12,10 @@ from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
 from rig.cli.qa import qa
+from rig.cli.report import report
 from rig.cli.session import daemon, session, status
 from rig.cli.sim import sim
+from rig.cli.synth import synth
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -27,7 +29,20 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware, qa, export):
+for command in (
+    daemon,
+    status,
+    session,
+    sim,
+    mcu,
+    preview,
+    calibrate,
+    firmware,
+    qa,
+    export,
+    report,
+    synth,
+):
     main.add_command(command)
 
 

@@ -10,7 +10,8 @@ readout. The simulated world runs on the MCU's clock: scene time is device micro
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
   ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
   than ``fsin_tolerance_us`` yields a frame flagged bad.
-- GS (OV9282-like, snapshot): one frame per edge, exposed from ``t_gs + L_gs``; an edge
+- GS (snapshot; mono and OV9282-like, or with ``colour`` AR0234-like as configs/sim.toml
+  sets it): one frame per edge, exposed from ``t_gs + L_gs``; an edge
   closer than ``min_trigger_interval_us`` to the previous accepted one is ignored (the
   sensor is busy), the first ``degraded_first_frames`` frames after start are bad.
 
@@ -93,7 +94,8 @@ class SimRsConfig:
 
 @dataclass(frozen=True)
 class SimGsConfig:
-    """Physical truth of the simulated GS camera (OV9282-like), seen through the splitter."""
+    """Physical truth of the simulated GS camera, seen through the splitter: mono
+    (OV9282-like) unless ``colour`` (AR0234-like; what configs/sim.toml sets)."""
 
     trigger_latency_us: float = 25.0
     min_trigger_interval_us: float = 4_000.0
