@@ -21,6 +21,7 @@ class RigSection:
     calibration: str = "data/calibrations/current.json"
     mcu_port: str = ""  # serial port / pyserial URL of the sync MCU (oak backend)
     oak_device_id: str = ""  # "" = the first OAK found
+    oak_ffc4p_board_revision: int = 0  # an OAK-FFC-4P's revision (R7 -> 7); 0 = not set
     rs_socket: str = "CAM_A"
     gs_socket: str = "CAM_B"
 

@@ -118,7 +118,8 @@ def test_rs_continuous_plan() -> None:
     assert (plan.sensor, plan.socket, plan.width, plan.height, plan.fps) == (
         "IMX378", "CAM_A", 1920, 1080, 30.0,
     )  # fmt: skip
-    assert plan.frame_sync_input
+    assert plan.frame_sync_mode == "INPUT"
+    assert (plan.sensor_fps, plan.output_fps) == (30.0, 30.0)
     assert (plan.trigger_burst_frames, plan.trigger_discard_frames) == (0, 0)
     assert plan.host_discard_frames == 2
     assert (plan.manual_exposure_us, plan.iso) == (5000, 400)
@@ -127,7 +128,7 @@ def test_rs_continuous_plan() -> None:
 
 def test_gs_snapshot_plan_bursts_discard_plus_one_frame() -> None:
     plan = plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B")
-    assert not plan.frame_sync_input
+    assert plan.frame_sync_mode == "INPUT"
     assert (plan.trigger_burst_frames, plan.trigger_discard_frames) == (2, 1)
     assert plan.host_discard_frames == 0
 
@@ -135,7 +136,7 @@ def test_gs_snapshot_plan_bursts_discard_plus_one_frame() -> None:
 def test_free_run_with_zero_exposure_is_auto_exposure() -> None:
     config = CameraConfig(width=1920, height=1200, fps=30, exposure_us=0)
     plan = plan_camera(config, "AR0234", "CAM_B")
-    assert (plan.manual_exposure_us, plan.iso, plan.frame_sync_input) == (0, 0, False)
+    assert (plan.manual_exposure_us, plan.iso, plan.frame_sync_mode) == (0, 0, "OFF")
 
 
 @pytest.mark.parametrize(
@@ -188,7 +189,7 @@ def test_plan_is_written_into_a_real_camera_control() -> None:
     assert (control.lowPowerNumFramesBurst, control.lowPowerNumFramesDiscard) == (2, 1)
     assert control.expManual.exposureTimeUs == 2000
     assert control.expManual.sensitivityIso == 200
-    assert control.frameSyncMode == dai.CameraControl.FrameSyncMode.AUTO  # untouched
+    assert control.frameSyncMode == dai.CameraControl.FrameSyncMode.INPUT  # never AUTO
 
     control = dai.CameraControl()
     apply_plan_to_control(control, plan_camera(RS_CONTINUOUS, "IMX378", "CAM_A"))
@@ -212,11 +213,17 @@ def test_triggered_cameras_on_one_fsin_net_are_refused() -> None:
 
 
 def test_ffc4p_needs_the_fsin_nets_split() -> None:
-    with pytest.raises(ConfigurationRefusedError, match=r"ffc4p_board_revision=7"):
+    with pytest.raises(ConfigurationRefusedError, match=r"rig.oak_ffc4p_board_revision = 7"):
         check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=False)
-    check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=True)
-    check_fsin_wiring(_rs_gs_plans(), "OTHER", None, split=False)
-    check_fsin_wiring(_rs_gs_plans()[:1], "DD2090", 7, split=False)
+    assert check_fsin_wiring(_rs_gs_plans(), "DD2090", 7, split=True) == []
+    assert check_fsin_wiring(_rs_gs_plans(), "OTHER", None, split=False) == []
+    assert check_fsin_wiring(_rs_gs_plans()[:1], "DD2090", 7, split=False) == []
+
+
+def test_unknown_board_is_a_warning_not_a_pass() -> None:
+    (warning,) = check_fsin_wiring(_rs_gs_plans(), "", None, split=False)
+    assert "unknown" in warning and "rig doctor" in warning
+    assert check_fsin_wiring(_rs_gs_plans(), "", None, split=True) == []
 
 
 def test_board_revision_and_split_gpio() -> None:
@@ -297,6 +304,7 @@ def test_frame_from_mono_imgframe() -> None:
         "iso": 400,
         "device_to_host_offset_ns": 93_000_249_000,
         "frames_discarded_per_trigger": 1,
+        "fsync": "NONE",  # a host-built frame; a frame taken under FSIN reports INPUT
     }
 
 
@@ -475,3 +483,92 @@ def test_hardware_frames_under_trigger() -> None:
     finally:
         rs.close()
         gs.close()
+
+
+# --- the GS in snapshot mode, the board revision, the start order -----------------------------
+
+
+def test_snapshot_gs_sensor_runs_at_the_mode_maximum_and_output_is_uncapped() -> None:
+    plan = plan_camera(_config(GS_SNAPSHOT, fps=30.0), "OV9282", "CAM_B")
+    assert (plan.fps, plan.sensor_fps, plan.output_fps) == (30.0, 120.0, None)
+    # anchors 0.5 then 0.0 at 30 fps: triggers 16.7 ms apart, shorter than 1/30 s
+    assert 1e6 / plan.sensor_fps < 0.5 * 1e6 / plan.fps
+
+
+class _StubDevice:
+    """A dai.Device whose EEPROM cannot be read."""
+
+    def readCalibration2(self):  # noqa: N802 (depthai's name)
+        raise RuntimeError("no calibration flashed")
+
+
+def test_unreadable_eeprom_with_a_revision_warns_and_does_not_refuse() -> None:
+    device = DepthaiDevice(ffc4p_board_revision=7)
+    device._device = _StubDevice()
+    device._read_board()
+    assert (device.board_name, device.board_revision) == ("", None)
+    device.check_wiring(_rs_gs_plans())  # split by the configured revision: no refusal
+    device_unknown = DepthaiDevice()
+    device_unknown.check_wiring(_rs_gs_plans())
+    assert any("rig doctor" in w for w in device_unknown.warnings)
+
+
+def test_config_key_reaches_the_device() -> None:
+    from rig.backends.registry import _open_oak
+    from rig.config_file import load_rig_config
+
+    config = load_rig_config(Path(__file__).parent.parent / "configs" / "oak.toml", ())
+    assert config.rig.oak_ffc4p_board_revision == 7
+    devices = _open_oak(config)
+    try:
+        assert devices.rs_camera.device.ffc4p_board_revision == 7
+        assert devices.gs_camera.device is devices.rs_camera.device
+    finally:
+        devices.close()
+
+
+class _StubPipeline:
+    def __init__(self) -> None:
+        self.started = False
+
+    def isRunning(self) -> bool:  # noqa: N802
+        return self.started
+
+    def start(self) -> None:
+        self.started = True
+
+
+class _StubCamera:
+    """A camera backend on a DepthaiDevice: configure() plans, start() starts the device."""
+
+    def __init__(self, socket: str, device: DepthaiDevice, log: list[str]) -> None:
+        self.socket = socket
+        self.plan = None
+        self.device = device
+        self._log = log
+        device._users.append(self)
+
+    def configure(self, config: CameraConfig) -> None:
+        sensor = "IMX378" if self.socket == "CAM_A" else "OV9282"
+        self.plan = plan_camera(config, sensor, self.socket)
+        self._log.append(f"configure {self.socket}")
+
+    def start(self) -> None:
+        self.device.start(self)
+        self._log.append(f"start {self.socket}")
+
+
+def test_daemon_configures_both_cameras_before_starting_and_pulses_at_once() -> None:
+    from rig.daemon.daemon import bring_up_cameras
+
+    device = DepthaiDevice()
+    device._pipeline = _StubPipeline()
+    log: list[str] = []
+    rs, gs = _StubCamera("CAM_A", device, log), _StubCamera("CAM_B", device, log)
+    with pytest.raises(ConfigurationRefusedError, match="configure CAM_B before starting"):
+        rs.configure(RS_CONTINUOUS)
+        rs.start()  # the old order: RS configured and started before the GS is configured
+    log.clear()
+    bring_up_cameras([(rs, RS_CONTINUOUS), (gs, GS_SNAPSHOT)], lambda: log.append("pulses"))
+    assert log == ["configure CAM_A", "configure CAM_B", "start CAM_A", "start CAM_B", "pulses"]
+    assert device.running

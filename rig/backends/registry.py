@@ -71,7 +71,9 @@ def _open_oak(config: RigConfig) -> Devices:
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")
-    device = DepthaiDevice(config.rig.oak_device_id or None)
+    device = DepthaiDevice(
+        config.rig.oak_device_id or None, config.rig.oak_ffc4p_board_revision or None
+    )
     rs = DepthaiCameraBackend(config.rig.rs_socket, config.cameras.rs.sensor, device=device)
     gs = DepthaiCameraBackend(config.rig.gs_socket, config.cameras.gs.sensor, device=device)
 

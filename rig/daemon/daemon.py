@@ -23,6 +23,7 @@ from calibration.model import RigCalibration
 from capture_sessions.store import list_sessions
 from firmware_protocol.link import EventRecord
 from firmware_protocol.messages import TriggerEdge
+from firmware_protocol.schedule import build_schedule
 from rig.backends.base import (
     CameraBackend,
     CameraConfig,
@@ -49,6 +50,9 @@ from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY
 from strictdata import ConfigError
 
+WAKE_PULSES_S = 0.5  # the trigger pulses right after the cameras start
+WAKE_PULSE_US = 10.0
+
 
 class CalibrationMismatchError(ConfigError):
     """The calibration in force was made for other cameras or another sensor mode."""
@@ -64,6 +68,22 @@ def check_calibration(calibration: RigCalibration, rs: SensorInfo, gs: SensorInf
                 f"{name} camera delivers {sensor.width}x{sensor.height} ({sensor.name}); "
                 "calibrate this sensor mode (rig calibrate) or select the matching calibration"
             )
+
+
+def bring_up_cameras(
+    cameras: list[tuple[CameraBackend, CameraConfig]], start_pulses: Callable[[], None]
+) -> None:
+    """Configure every camera, then start them all, then start the trigger pulses at once.
+
+    An OAK builds one pipeline for all its cameras, so none may start before all are
+    configured; and some sensors fault when no FSYNC arrives within about a second of being
+    enabled, so the MCU's pulse train follows the start without delay (docs/hardware.md).
+    """
+    for camera, config in cameras:
+        camera.configure(config)
+    for camera, _ in cameras:
+        camera.start()
+    start_pulses()
 
 
 class _CameraReader:
@@ -142,8 +162,8 @@ class RigDaemon:
             rs_sensor = self.devices.rs_camera.open()
             gs_sensor = self.devices.gs_camera.open()
             check_calibration(self.calibration, rs_sensor, gs_sensor)
-            self._configure_cameras()
             self.sync = SyncController(self.devices.mcu_port, self._on_event, self._on_reset)
+            bring_up_cameras(self._camera_configs(), self._wake_pulses)
         except BaseException:
             self.devices.close()
             raise
@@ -181,14 +201,12 @@ class RigDaemon:
             }
         )
 
-    def _configure_cameras(self) -> None:
+    def _camera_configs(self) -> list[tuple[CameraBackend, CameraConfig]]:
         cams = self.config.cameras
         fps = self.config.capture.fps
-        for camera, section, mode in (
-            (self.devices.rs_camera, cams.rs, TriggerMode.CONTINUOUS_SYNC),
-            (self.devices.gs_camera, cams.gs, TriggerMode.SNAPSHOT),
-        ):
-            camera.configure(
+        return [
+            (
+                camera,
                 CameraConfig(
                     section.width,
                     section.height,
@@ -197,9 +215,28 @@ class RigDaemon:
                     section.iso_gain,
                     mode,
                     section.frames_to_discard,
-                )
+                ),
             )
-            camera.start()
+            for camera, section, mode in (
+                (self.devices.rs_camera, cams.rs, TriggerMode.CONTINUOUS_SYNC),
+                (self.devices.gs_camera, cams.gs, TriggerMode.SNAPSHOT),
+            )
+        ]
+
+    def _wake_pulses(self) -> None:
+        """Pulse both trigger lines at the capture rate for ``WAKE_PULSES_S``, then stop."""
+        period_us = 1e6 / self.config.capture.fps
+        self.sync.run_schedule(
+            build_schedule(
+                tick_hz=self.sync.info.capabilities.tick_hz,
+                period_us=period_us,
+                rs_pulse_us=WAKE_PULSE_US,
+                gs_pulse_us=WAKE_PULSE_US,
+                gs_offsets_us=(period_us / 2,),
+            )
+        )
+        time.sleep(WAKE_PULSES_S)
+        self.sync.stop()
 
     # -- device callbacks --------------------------------------------------------------
 

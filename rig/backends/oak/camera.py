@@ -109,11 +109,11 @@ class DepthaiCameraBackend:
             node = pipeline.create(dai.node.Camera).build(
                 getattr(dai.CameraBoardSocket, plan.socket),
                 sensorResolution=(plan.width, plan.height),
-                sensorFps=plan.fps,
+                sensorFps=plan.sensor_fps,
             )
             apply_plan_to_control(node.initialControl, plan)
             output = node.requestOutput(
-                (plan.width, plan.height), dai.ImgFrame.Type.NV12, fps=plan.fps
+                (plan.width, plan.height), dai.ImgFrame.Type.NV12, fps=plan.output_fps
             )
             self._queue = output.createOutputQueue(maxSize=OUTPUT_QUEUE_SIZE, blocking=False)
             self._control_queue = node.inputControl.createInputQueue()

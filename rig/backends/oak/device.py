@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 from typing import Any, Protocol
 
 from rig.backends.base import CameraError, CameraNotFoundError, ConfigurationRefusedError
 from rig.backends.oak.errors import map_depthai_error
 from rig.backends.oak.fsin import check_fsin_wiring, fsin_split_gpio, parse_board_revision
 from rig.backends.oak.planning import DepthaiCameraPlan
+
+log = logging.getLogger(__name__)
 
 
 def list_devices() -> list[str]:
@@ -33,8 +36,10 @@ class DepthaiDevice:
     depthai 3 builds a pipeline once: every backend on the device is configured before the
     first ``start()``, which starts the pipeline for all of them. After a stop, close and
     open the backends again to reconfigure. ``ffc4p_board_revision`` (an OAK-FFC-4P's "R7"
-    = 7) makes the device boot with FSIN_MODE_SELECT driven low, splitting the FSIN nets of
-    CAM_A/CAM_D and CAM_B/CAM_C so the RS and GS can be triggered at different times.
+    = 7, the config key ``rig.oak_ffc4p_board_revision``) makes the device boot with
+    FSIN_MODE_SELECT driven low, splitting the FSIN nets of CAM_A/CAM_D and CAM_B/CAM_C so
+    the RS and GS can be triggered at different times. What cannot be checked (an
+    unreadable EEPROM) is logged and kept in :attr:`warnings`, for ``rig doctor``.
     """
 
     def __init__(self, device_id: str | None = None, ffc4p_board_revision: int | None = None):
@@ -42,6 +47,7 @@ class DepthaiDevice:
         self.ffc4p_board_revision = ffc4p_board_revision
         self.board_name = ""
         self.board_revision: int | None = None
+        self.warnings: list[str] = []
         self._device: Any = None
         self._pipeline: Any = None
         self._users: list[DeviceUser] = []
@@ -89,7 +95,12 @@ class DepthaiDevice:
         except RuntimeError as error:
             self.close()
             raise map_depthai_error(error, f"opening {matches[0].getDeviceId()}") from error
-        if self.ffc4p_board_revision not in (None, self.board_revision):
+        if self.ffc4p_board_revision is not None and self.board_revision is None:
+            self._warn(
+                f"ffc4p_board_revision={self.ffc4p_board_revision} could not be checked: the "
+                "device's EEPROM gave no board revision"
+            )
+        elif self.ffc4p_board_revision not in (None, self.board_revision):
             detected = (self.board_name, self.board_revision)
             self.close()
             raise ConfigurationRefusedError(
@@ -105,10 +116,16 @@ class DepthaiDevice:
         self.board_name = eeprom.boardName
         self.board_revision = parse_board_revision(eeprom.boardRev)
 
+    def _warn(self, message: str) -> None:
+        if message not in self.warnings:
+            self.warnings.append(message)
+            log.warning("%s", message)
+
     def check_wiring(self, plans: list[DepthaiCameraPlan]) -> None:
-        """Refuse plans whose triggers would collide on this board's FSIN nets."""
+        """Refuse plans whose triggers would collide on this board's FSIN nets; warn if unknown."""
         split = self.ffc4p_board_revision is not None
-        check_fsin_wiring(plans, self.board_name, self.board_revision, split)
+        for warning in check_fsin_wiring(plans, self.board_name, self.board_revision, split):
+            self._warn(warning)
 
     def plans(self, excluding: DeviceUser) -> list[DepthaiCameraPlan]:
         """Plans of the other configured backends on this device."""

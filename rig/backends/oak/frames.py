@@ -78,5 +78,6 @@ def frame_from_imgframe(
             "iso": img.getSensitivity(),
             "device_to_host_offset_ns": device_to_host_offset_ns(host_ns, device_ns),
             "frames_discarded_per_trigger": discarded_per_trigger,
+            "fsync": img.getFsync().name,  # the frame-sync mode it was taken in (rig doctor)
         },
     )

@@ -48,11 +48,13 @@ def fsin_split_gpio(board_revision: int) -> int:
 
 def check_fsin_wiring(
     plans: list[DepthaiCameraPlan], board_name: str, board_revision: int | None, split: bool
-) -> None:
+) -> list[str]:
     """Refuse camera plans whose external triggers would reach each other's sensors.
 
     Two triggered sensors on one FSIN net get each other's pulses; on an OAK-FFC-4P the two
-    nets are tied unless ``split`` (FSIN_MODE_SELECT driven low at boot) is configured.
+    nets are tied unless ``split`` (FSIN_MODE_SELECT driven low at boot) is configured. An
+    unknown board (``board_name`` "": its EEPROM could not be read) is neither refused nor
+    passed: the returned warnings say so, and ``rig doctor`` decides by measurement.
     """
     triggered = [p for p in plans if p.trigger_mode is not TriggerMode.FREE_RUN]
     for i, first in enumerate(triggered):
@@ -63,10 +65,20 @@ def check_fsin_wiring(
                     f"{fsin_group(first.socket)}, so each would see the other's trigger "
                     "pulses; put the RS on CAM_A or CAM_D and the GS on CAM_B or CAM_C"
                 )
-    if len(triggered) > 1 and board_name == FFC4P_BOARD_NAME and not split:
+    if len(triggered) < 2 or split:
+        return []
+    if board_name == FFC4P_BOARD_NAME:
         rev = "<R number on the board>" if board_revision is None else board_revision
         raise ConfigurationRefusedError(
             "OAK-FFC-4P: FSIN_4LANE and FSIN_2LANE may be tied together (FSIN_MODE_SELECT, "
-            "GPIO 6 up to R5, GPIO 38 from R6, pulled up on R7); open the device with "
-            f"DepthaiDevice(ffc4p_board_revision={rev}) so the backend drives it low"
+            "GPIO 6 up to R5, GPIO 38 from R6, pulled up on R7); set "
+            f"rig.oak_ffc4p_board_revision = {rev} in the rig config so the backend drives it low"
         )
+    if not board_name:
+        return [
+            "the OAK's board name is unknown (its EEPROM could not be read), so whether the "
+            "RS and GS FSIN nets are split is unknown; on an OAK-FFC-4P set "
+            "rig.oak_ffc4p_board_revision, and run rig doctor (it measures whether each "
+            "camera follows its own trigger line)"
+        ]
+    return []

@@ -28,9 +28,11 @@ class DepthaiCameraPlan:
     sensor: str
     width: int
     height: int
-    fps: float
+    fps: float  # the trigger rate (continuous sync) or the capture rate
+    sensor_fps: float  # the rate the sensor runs at (snapshot: the mode's maximum)
+    output_fps: float | None  # the output's fps cap; None = uncapped (snapshot)
     trigger_mode: TriggerMode
-    frame_sync_input: bool  # CameraControl.setFrameSyncMode(FrameSyncMode.INPUT)
+    frame_sync_mode: str  # a CameraControl.FrameSyncMode name, always set explicitly
     trigger_burst_frames: int  # setExternalTrigger(numFramesBurst, ...); 0 = not snapshot
     trigger_discard_frames: int  # setExternalTrigger(..., numFramesDiscard)
     host_discard_frames: int  # frames dropped on the host after start (non-snapshot modes)
@@ -86,14 +88,27 @@ def plan_camera(
         width=mode.width,
         height=mode.height,
         fps=config.fps,
+        # Snapshot triggers may come closer than one capture period (anchors 0.5 then 0.0
+        # are half a period apart): the sensor runs at its fastest, the output is not capped.
+        sensor_fps=mode.max_fps if snapshot else config.fps,
+        output_fps=None if snapshot else config.fps,
         trigger_mode=config.trigger_mode,
-        frame_sync_input=config.trigger_mode is TriggerMode.CONTINUOUS_SYNC,
+        frame_sync_mode=_frame_sync_mode(config.trigger_mode),
         trigger_burst_frames=1 + config.frames_to_discard if snapshot else 0,
         trigger_discard_frames=config.frames_to_discard if snapshot else 0,
         host_discard_frames=0 if snapshot else config.frames_to_discard,
         manual_exposure_us=exposure_us,
         iso=iso,
     )
+
+
+def _frame_sync_mode(trigger_mode: TriggerMode) -> str:
+    """The FrameSyncMode of a trigger mode; never depthai's default (AUTO in 3.12).
+
+    AUTO may make a sensor drive FSYNC (on the OAK-FFC-4P's CAM_B/CAM_C pair) against the
+    MCU: both triggered modes take FSIN as an input, a free-running sensor ignores it.
+    """
+    return "OFF" if trigger_mode is TriggerMode.FREE_RUN else "INPUT"
 
 
 def _find_mode(
@@ -157,8 +172,7 @@ def apply_plan_to_control(control: depthai.CameraControl, plan: DepthaiCameraPla
     """Write a plan's sync mode, trigger and manual exposure into a CameraControl."""
     import depthai as dai
 
-    if plan.frame_sync_input:
-        control.setFrameSyncMode(dai.CameraControl.FrameSyncMode.INPUT)
+    control.setFrameSyncMode(getattr(dai.CameraControl.FrameSyncMode, plan.frame_sync_mode))
     if plan.trigger_burst_frames:
         control.setExternalTrigger(plan.trigger_burst_frames, plan.trigger_discard_frames)
     if plan.manual_exposure_us:

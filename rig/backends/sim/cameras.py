@@ -15,7 +15,10 @@ readout. The simulated world runs on the MCU's clock: scene time is device micro
   sensor is busy), the first ``degraded_first_frames`` frames after start are bad.
 
 Faults per camera: dropped frames (sequence gaps), delayed delivery, a camera that stops
-delivering, a disconnect (and reconnect after a while).
+delivering, a disconnect (and reconnect after a while). Wiring faults
+(:class:`SimWiringConfig`, ``[sim.wiring]``): an RS whose FSIN is not connected free-runs
+at its own rate, a GS whose trigger is not connected never fires, swapped trigger lines
+(the RS on the GS line and the other way round), unconnected strobe outputs.
 """
 
 from __future__ import annotations
@@ -69,6 +72,27 @@ class CameraFaults:
     disconnect_after_frames: int = 0  # the camera disconnects after N frames ...
     reconnect_after_s: float = 0.0  # ... and comes back after this long (0: never)
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class SimWiringConfig:
+    """``[sim.wiring]``: how the MCU's trigger lines and strobe inputs reach the cameras."""
+
+    rs_fsin_connected: bool = True  # False: the RS free-runs at its own rate
+    rs_free_run_period_error: float = 0.003  # free-running period = (1 + this) / fps
+    gs_trigger_connected: bool = True  # False: the GS never fires
+    triggers_swapped: bool = False  # the RS on the GS line, the GS on the RS line
+    strobes_connected: bool = True  # False: no exposure-active edges reach the MCU
+
+    def line_of(self, channel: Channel) -> Channel | None:
+        """The MCU trigger line a camera's trigger input (``channel``) is wired to, if any."""
+        if channel == Channel.RS and not self.rs_fsin_connected:
+            return None
+        if channel == Channel.GS and not self.gs_trigger_connected:
+            return None
+        if self.triggers_swapped:
+            return Channel.GS if channel == Channel.RS else Channel.RS
+        return channel
 
 
 @dataclass(frozen=True)
@@ -193,16 +217,24 @@ class SimCamera(ABC):
     allowed_trigger_mode: TriggerMode
     readout_direction = ReadoutDirection.TOP_DOWN
 
-    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig | SimGsConfig) -> None:
+    def __init__(
+        self,
+        mcu: SimMcu,
+        world: SimWorld,
+        config: SimRsConfig | SimGsConfig,
+        wiring: SimWiringConfig = SimWiringConfig(),
+    ) -> None:
         self.mcu = mcu
         self.world = world
         self.sim_config = config
+        self.wiring = wiring
+        self.line = wiring.line_of(self.channel)
         self.camera = Camera(render_config(config))
         self.sensor_name = config.sensor_name
         self.faults = config.faults
         self.delivery_latency_us = config.delivery_latency_us
         self.timestamp_jitter_us = config.timestamp_jitter_us
-        self.strobe_input = config.strobe_input
+        self.strobe_input = config.strobe_input if wiring.strobes_connected else -1
         self.stamp = config.stamp_truth
         self.truth: list[FrameTruth] = []
         self.config: CameraConfig | None = None
@@ -317,7 +349,7 @@ class SimCamera(ABC):
 
     def _on_edge(self, edge: EdgeOnLine) -> None:
         self.world.on_edge(edge)
-        if edge.channel == self.channel and self._armed:
+        if edge.channel == self.line and self._armed:
             self._jobs.put(edge)
 
     def _work(self) -> None:
@@ -408,10 +440,41 @@ class SimRsCamera(SimCamera):
     shutter = ShutterType.ROLLING
     allowed_trigger_mode = TriggerMode.CONTINUOUS_SYNC
 
-    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig) -> None:
-        super().__init__(mcu, world, config)
+    def __init__(
+        self,
+        mcu: SimMcu,
+        world: SimWorld,
+        config: SimRsConfig,
+        wiring: SimWiringConfig = SimWiringConfig(),
+    ) -> None:
+        super().__init__(mcu, world, config, wiring)
         self.readout_direction = config.readout_direction
         self._last_fsin_us: float | None = None
+        self._free_run: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Arm; without FSIN the sensor free-runs at its own rate from now on."""
+        super().start()
+        if self.line is None and self._free_run is None:
+            self._free_run = threading.Thread(
+                target=self._free_running, name=f"sim-{self.sensor_name}-free-run", daemon=True
+            )
+            self._free_run.start()
+
+    def _free_running(self) -> None:
+        """Frame starts of a sensor with no FSIN: its own clock, unrelated to the MCU's."""
+        assert self.config is not None
+        period_us = (1 + self.wiring.rs_free_run_period_error) * 1e6 / self.config.fps
+        next_us = self.mcu.device_us_at(time.monotonic_ns()) + period_us
+        ticks_per_us = self.mcu.config.tick_hz / 1e6
+        frame = 0
+        while self._worker is not None:
+            self._wait_until_device_us(next_us)
+            if self._armed:
+                ticks = int(next_us * ticks_per_us)
+                self._jobs.put(EdgeOnLine(Channel.RS, 0, frame, frame, ticks, next_us, 0.0, 0))
+                frame += 1
+            next_us += period_us
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
         previous, self._last_fsin_us = self._last_fsin_us, edge.device_time_us
@@ -446,8 +509,14 @@ class SimGsCamera(SimCamera):
     shutter = ShutterType.GLOBAL
     allowed_trigger_mode = TriggerMode.SNAPSHOT
 
-    def __init__(self, mcu: SimMcu, world: SimWorld, config: SimGsConfig) -> None:
-        super().__init__(mcu, world, config)
+    def __init__(
+        self,
+        mcu: SimMcu,
+        world: SimWorld,
+        config: SimGsConfig,
+        wiring: SimWiringConfig = SimWiringConfig(),
+    ) -> None:
+        super().__init__(mcu, world, config, wiring)
         self._last_accepted_us: float | None = None
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:

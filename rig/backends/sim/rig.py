@@ -15,7 +15,14 @@ from typing import Any
 import numpy as np
 
 from calibration.model import CameraIntrinsics, RigCalibration, TimingCalibration
-from rig.backends.sim.cameras import SimGsCamera, SimGsConfig, SimRsCamera, SimRsConfig, SimWorld
+from rig.backends.sim.cameras import (
+    SimGsCamera,
+    SimGsConfig,
+    SimRsCamera,
+    SimRsConfig,
+    SimWiringConfig,
+    SimWorld,
+)
 from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 from rig.backends.sim.optics import Intrinsics, true_homography_gs_to_rs
 from rig.backends.sim.scene import SceneConfig, build_scene
@@ -30,6 +37,7 @@ class SimRigConfig:
     mcu: SimMcuConfig = field(default_factory=SimMcuConfig)
     rs: SimRsConfig = SimRsConfig()
     gs: SimGsConfig = SimGsConfig()
+    wiring: SimWiringConfig = SimWiringConfig()
     scene: SceneConfig = SceneConfig()
     trajectory: dict = field(default_factory=lambda: {"kind": "handheld"})
 
@@ -102,8 +110,8 @@ class SimRig:
         self.config = config
         self.mcu = SimMcu(config.mcu)
         self.world = SimWorld(build_scene(config.scene), trajectory_from_config(config.trajectory))
-        self.rs_camera = SimRsCamera(self.mcu, self.world, config.rs)
-        self.gs_camera = SimGsCamera(self.mcu, self.world, config.gs)
+        self.rs_camera = SimRsCamera(self.mcu, self.world, config.rs, config.wiring)
+        self.gs_camera = SimGsCamera(self.mcu, self.world, config.gs, config.wiring)
 
     @property
     def port(self) -> str:
