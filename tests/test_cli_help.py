@@ -15,7 +15,9 @@ from click.testing import CliRunner
 from rig.cli import main
 from rig.testing.cli import PACKAGE_ROOT, run_rig
 
-GROUPS = {"daemon", "status", "session", "sim", "mcu", "preview", "calibrate", "firmware"}
+GROUPS = {
+    "daemon", "status", "session", "sim", "mcu", "preview", "calibrate", "firmware", "doctor"
+}  # fmt: skip
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 
 

@@ -7,6 +7,7 @@ import click
 
 from rig import __version__
 from rig.cli.calibrate import calibrate
+from rig.cli.doctor import doctor
 from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
@@ -25,7 +26,7 @@ def main() -> None:
     """
 
 
-for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware):
+for command in (daemon, status, session, sim, mcu, preview, calibrate, firmware, doctor):
     main.add_command(command)
 
 

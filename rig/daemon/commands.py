@@ -100,6 +100,11 @@ class CaptureViews:
 
 
 @dataclass(frozen=True)
+class Doctor:
+    """Bring-up checks on the live rig (see rig.daemon.doctor)."""
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Stop a running session, then stop serving."""
 
@@ -116,6 +121,7 @@ REQUESTS: dict[str, type] = {
     "calibrate_timing": CalibrateTiming,
     "verify_timing": VerifyTiming,
     "capture_views": CaptureViews,
+    "doctor": Doctor,
     "shutdown": Shutdown,
 }
 
@@ -202,6 +208,14 @@ class ViewsCaptured:
     pairs_seen: int
 
 
+@dataclass(frozen=True)
+class DoctorReport:
+    """The checklist: each check's name, pass/fail, what it measured and its fix."""
+
+    passed: bool
+    checks: list[dict] = field(default_factory=list)
+
+
 Reply = (
     Empty
     | StatusReply
@@ -213,6 +227,7 @@ Reply = (
     | TimingVerified
     | TimingCalibrated
     | ViewsCaptured
+    | DoctorReport
 )
 
 # -- the table --------------------------------------------------------------------------------

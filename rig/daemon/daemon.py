@@ -10,6 +10,7 @@ bus, fault monitor, MCU lease) and starts the runs the control commands ask for
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import shutil
 import signal
@@ -37,13 +38,14 @@ from rig.backends.registry import Devices, open_devices
 from rig.config import RigConfig
 from rig.daemon import commands as cmd
 from rig.daemon.control import ControlServer
+from rig.daemon.doctor import DoctorInputs, StrobeTap, run_doctor
 from rig.daemon.sync import SyncController
 from rig.engine.bus import FrameBus
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
 from rig.engine.lease import Lease, McuLease
 from rig.engine.led_sweep import run_led_sweep, verify_timing
-from rig.engine.schedule_run import RunPorts
+from rig.engine.schedule_run import RunPorts, is_run_check_fault
 from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionSummary
 from rig.engine.view_capture import capture_views
 from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
@@ -152,11 +154,13 @@ class RigDaemon:
         self.session: SessionRun | None = None
         self.last_session: SessionSummary | None = None
         self._session_lease: Lease | None = None
+        self.last_run_check = ""  # the last run-check fault a session ended on
         self._lock = threading.Lock()
         self._mcu_reset_pending = threading.Event()
         self.bus = FrameBus()
         self.faults = FaultMonitor(self._recover_devices)
         self.mcu = McuLease()
+        self.strobes = StrobeTap()
         self.devices: Devices = open_devices(config)
         try:
             rs_sensor = self.devices.rs_camera.open()
@@ -197,6 +201,7 @@ class RigDaemon:
                 cmd.CalibrateTiming: lambda r: self.calibrate_timing(r.pulse_us),
                 cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
+                cmd.Doctor: lambda _: self.doctor(),
                 cmd.Shutdown: self._shutdown_request,
             }
         )
@@ -241,6 +246,7 @@ class RigDaemon:
     # -- device callbacks --------------------------------------------------------------
 
     def _on_event(self, event: EventRecord) -> None:
+        self.strobes.feed(event.message)
         if isinstance(event.message, TriggerEdge):
             # Counters are reset at every schedule start, so MCU frame indices are the run's.
             self.bus.publish_edge(event.message)
@@ -250,7 +256,14 @@ class RigDaemon:
         self.faults.report(f"mcu reset ({reason})")
 
     def _recover_devices(self) -> bool:
-        """Handshake again after an MCU reset; True once no device is missing."""
+        """Handshake again after an MCU reset; True once no device is missing.
+
+        A run-check fault (RS not locked to FSIN, frames missing the pairing window) is
+        wiring or calibration: it does not recover while a session waits, so the session
+        ends with it as the reason.
+        """
+        if self.session is not None and is_run_check_fault(self.faults.current):
+            return False
         if self._mcu_reset_pending.is_set():
             try:
                 self.sync.rehandshake()
@@ -310,6 +323,10 @@ class RigDaemon:
                     self._session_lease.release()
                     self._session_lease = None
             self.last_session = session.summary()
+            fault = self.faults.current
+            if is_run_check_fault(fault):  # the session ended on it; later runs check again
+                self.last_run_check = fault
+                self.faults.clear()
 
     def _session_drops(self) -> int | None:
         session = self.session
@@ -380,6 +397,22 @@ class RigDaemon:
         out_dir = self.config.calibration_path.parent / "captures" / stamp
         with self._mcu_run("view capture"):
             return cmd.ViewsCaptured(**capture_views(self.ports, views, out_dir, timeout_s))
+
+    def doctor(self) -> cmd.DoctorReport:
+        """Run the bring-up checks (no session may be recording); see rig.daemon.doctor."""
+        with self._mcu_run("rig doctor"):
+            checks = run_doctor(
+                DoctorInputs(
+                    self.ports,
+                    self.strobes,
+                    dict(self.sync.link.stats.__dict__),
+                    {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
+                    self.last_run_check,
+                )
+            )
+        return cmd.DoctorReport(
+            passed=all(c.ok for c in checks), checks=[dataclasses.asdict(c) for c in checks]
+        )
 
     # -- preview -------------------------------------------------------------------------
 

@@ -140,6 +140,7 @@ def _collect(
         collector,
         deadline_us=ports.context.pair_deadline_us,
         settled=collector.delivered,
+        run_checks=False,  # the sweep measures the latencies the late-frame check relies on
     )
     if result.outcome is SegmentOutcome.PAUSED:
         raise TimingCalibrationError(f"a device fault stopped the sweep: {ports.faults.current}")

@@ -8,12 +8,15 @@ timestamp, converted to MCU time through the clock model, and only if it is with
 ``tolerance_us``. A trigger is finalised when its deadline passes: one result per GS slot
 of the frame, a pair if both frames are there and good, otherwise a drop with a reason.
 Nothing is paired with the wrong trigger: a frame outside the tolerance of every trigger
-is counted as unmatched, never attached to the nearest one.
+is counted as unmatched, never attached to the nearest one. Its offset from the nearest
+trigger is kept, though: when a camera's frames keep missing the window by the same amount,
+:meth:`Pairer.late_offset` measures it (the calibrated latency is off by that much).
 """
 
 from __future__ import annotations
 
-from collections import Counter
+import statistics
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -52,6 +55,31 @@ BAD_RS_FRAME = "bad_rs_frame"
 BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
+
+OFFSET_FRAMES = 15  # consecutive unmatched frames of one camera before their offset is told
+OFFSET_SPREAD_US = 500.0  # ... and how closely their offsets must agree
+
+
+@dataclass(frozen=True)
+class LateOffset:
+    """A camera whose frames keep missing the pairing window by about the same time."""
+
+    camera: str
+    offset_us: float  # median: frame's exposure start minus the predicted one
+    spread_us: float
+    frames: int
+    tolerance_us: float
+
+    def describe(self) -> str:
+        """What it is and what to do."""
+        direction = "after" if self.offset_us > 0 else "before"
+        return (
+            f"every {self.camera.upper()} frame arrived about {abs(self.offset_us) / 1000:.1f} ms "
+            f"{direction} its predicted exposure time (last {self.frames} frames, offsets "
+            f"within {self.spread_us:.0f} us, pairing window +-{self.tolerance_us / 1000:.1f} ms), "
+            f"so none is paired: the calibration's {self.camera.upper()} latency is off by "
+            f"{self.offset_us / 1000:+.1f} ms; run rig calibrate timing"
+        )
 
 
 @dataclass
@@ -108,6 +136,10 @@ class Pairer:
         self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
         self._newest_edge_us = {"rs": float("-inf"), "gs": float("-inf")}  # placed frames
         self._period_us = schedule.rs_period_ticks * self.tick_us
+        self._miss_offsets_us = {
+            "rs": deque(maxlen=OFFSET_FRAMES),
+            "gs": deque(maxlen=OFFSET_FRAMES),
+        }
         self.last_poll_us = start_time_ticks * self.tick_us
 
     # -- feeding -------------------------------------------------------------------------
@@ -166,6 +198,7 @@ class Pairer:
         start_us = self.start_time_ticks * self.tick_us
         nearest = round((edge_us - start_us) / self._period_us)
         best: tuple[float, _Trigger, int] | None = None
+        nearest_offset_us: float | None = None
         for f in (nearest - 1, nearest, nearest + 1):
             if f < 0 or (trigger := self._trigger(f)) is None:
                 continue
@@ -176,11 +209,16 @@ class Pairer:
             )
             for time_us, slot in candidates:
                 error = abs(edge_us - time_us)
+                if nearest_offset_us is None or error < abs(nearest_offset_us):
+                    nearest_offset_us = edge_us - time_us
                 if error <= self.tolerance_us and (best is None or error < best[0]):
                     best = (error, trigger, slot)
         if best is None:
             self.stats.unmatched_frames += 1
+            if nearest_offset_us is not None:
+                self._miss_offsets_us[camera].append(nearest_offset_us)
             return False
+        self._miss_offsets_us[camera].clear()
         _, trigger, slot = best
         edge_time_us = trigger.rs_time_us if camera == "rs" else trigger.gs_times_us[slot]
         self._newest_edge_us[camera] = max(self._newest_edge_us[camera], edge_time_us)
@@ -243,6 +281,22 @@ class Pairer:
             results += self._finalise(trigger)
             self._finalised_below = f + 1
         return results
+
+    def late_offset(self) -> LateOffset | None:
+        """A camera whose last ``OFFSET_FRAMES`` frames all missed the window by about the same.
+
+        None while each camera's recent frames pair (or miss by scattered amounts: not a
+        latency error, see :mod:`rig.engine.fsin_lock`).
+        """
+        for camera, offsets in self._miss_offsets_us.items():
+            if len(offsets) < OFFSET_FRAMES:
+                continue
+            spread = max(offsets) - min(offsets)
+            if spread <= OFFSET_SPREAD_US:
+                return LateOffset(
+                    camera, statistics.median(offsets), spread, len(offsets), self.tolerance_us
+                )
+        return None
 
     @property
     def triggers_finalised(self) -> int:

@@ -6,6 +6,12 @@ frames and the pairing results, and when it is done. The loop starts the schedul
 the run's frames and edges from a critical bus subscription to a :class:`Pairer`, polls it,
 pauses on a device fault, and at the end stops the MCU, waits for the last frames and
 accounts for every trigger the MCU produced (:meth:`Pairer.finish`).
+
+Two run checks (``run_checks``) turn what the loop sees into a fault that pauses the run
+with its reason: an RS that is not locked to FSIN (:mod:`rig.engine.fsin_lock`, from the
+start of the run and continuously), and frames that keep missing the pairing window by
+the same offset (:meth:`Pairer.late_offset`: the calibrated latency is off). Waiting does
+not clear them (:func:`is_run_check_fault`): a session ends with the reason.
 """
 
 from __future__ import annotations
@@ -21,11 +27,18 @@ from rig.backends.base import Frame
 from rig.engine.bus import CameraFrame, FrameBus, Subscription, Topic
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
+from rig.engine.fsin_lock import FSIN_LOCK_FAULT, FsinLock
 from rig.engine.pairing import Drop, Pair, Pairer
 from rig.engine.ports import SyncPort
 
 POLL_INTERVAL_S = 0.02
 SETTLE_TIMEOUT_S = 10.0  # longest wait for a client's late frames after the stop
+TIMING_OFFSET_FAULT = "frames miss the pairing window"
+
+
+def is_run_check_fault(fault: str) -> bool:
+    """True for a fault of the run checks (wiring or calibration: waiting does not fix it)."""
+    return fault.startswith((FSIN_LOCK_FAULT, TIMING_OFFSET_FAULT))
 
 
 class SegmentOutcome(Enum):
@@ -88,6 +101,7 @@ def run_schedule(
     deadline_us: float,
     settle_s: float | None = None,
     settled: Callable[[], bool] | None = None,
+    run_checks: bool = True,
 ) -> SegmentResult:
     """Run ``schedule`` until ``client.check`` ends it or a fault pauses it; account for it.
 
@@ -95,6 +109,8 @@ def run_schedule(
     for the frames of the last triggers, or, with ``settled``, until it returns True (the
     client has its frames; at most ``SETTLE_TIMEOUT_S``). Then it finalises every trigger
     fired before the stop (before the fault, for a pause) and hands the results to the client.
+    ``run_checks=False`` leaves out the FSIN-lock and late-frame checks (for a run that
+    measures the timing itself).
     """
     sync, faults = ports.sync, ports.faults
     cal = ports.context.calibration.timing
@@ -109,15 +125,18 @@ def run_schedule(
         sync.device_us_at,
         deadline_us=deadline_us,
     )
+    lock = FsinLock(start_ticks * pairer.tick_us, pairer.period_us, cal.rs_latency_us)
     outcome = SegmentOutcome.DONE
     stop_error = ""
     try:
         client.started(start_ticks, pairer)
         while True:
-            _feed(subscription, pairer, client)
+            _feed(subscription, pairer, client, lambda frame: _add_rs(sync, lock, frame))
             now_us = sync.device_us_at(time.monotonic_ns())
             if now_us is not None:
                 client.on_results(pairer.poll(now_us))
+            if run_checks:
+                _check_run(faults, lock, pairer)
             fault = faults.current
             if fault:
                 client.on_pause(fault)
@@ -148,6 +167,23 @@ def run_schedule(
     return SegmentResult(outcome, start_ticks, pairer, stop_error)
 
 
+def _add_rs(sync: SyncPort, lock: FsinLock, frame: Frame) -> None:
+    device_us = sync.device_us_at(frame.host_time_ns)
+    if device_us is not None:
+        lock.add_frame(device_us)
+
+
+def _check_run(faults: FaultMonitor, lock: FsinLock, pairer: Pairer) -> None:
+    """Report a lost FSIN lock or a constant late offset as the run's fault."""
+    unlocked = lock.verdict()
+    if unlocked:
+        faults.report(unlocked)
+        return
+    late = pairer.late_offset()
+    if late is not None:
+        faults.report(f"{TIMING_OFFSET_FAULT}: {late.describe()}")
+
+
 def _settle(
     subscription: Subscription,
     pairer: Pairer,
@@ -162,12 +198,19 @@ def _settle(
         time.sleep(POLL_INTERVAL_S)
 
 
-def _feed(subscription: Subscription, pairer: Pairer, client: ScheduleClient) -> None:
+def _feed(
+    subscription: Subscription,
+    pairer: Pairer,
+    client: ScheduleClient,
+    on_rs_frame: Callable[[Frame], None] = lambda _: None,
+) -> None:
     for topic, item in subscription.drain():
         if topic is Topic.FRAME:
             assert isinstance(item, CameraFrame)
             pairer.add_frame(item.camera, item.frame)
             client.on_frame(item.camera, item.frame)
+            if item.camera == "rs":
+                on_rs_frame(item.frame)
         elif isinstance(item, TriggerEdge):
             pairer.add_edge(item.channel, item.frame_index, item.slot, item.device_time_ticks)
 

@@ -1,0 +1,80 @@
+"""``rig doctor`` on the simulated rig: it passes on a healthy rig and names each wiring fault.
+
+The doctor looks for the LED by comparing lit and dark frames, so the rig stands still
+(``sim.trajectory.kind=static``), as it would on the bench.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rig.testing.sim_rig import SimRig
+
+STILL = "sim.trajectory.kind=static"
+CHECKS = [
+    "mcu", "rs_camera", "gs_camera", "rs_follows_fsin", "gs_follows_trigger",
+    "lines_not_swapped", "strobes_wired", "led_in_view", "drops_and_throughput",
+    "timing_calibration",
+]  # fmt: skip
+
+
+def _doctor(rig: SimRig) -> tuple[int, dict]:
+    result = rig.rig("doctor", "--json", timeout=180)
+    assert result.stdout, result.stderr
+    return result.returncode, json.loads(result.stdout)
+
+
+def _failed(report: dict) -> dict[str, dict]:
+    return {check["name"]: check for check in report["checks"] if not check["ok"]}
+
+
+def test_doctor_passes_on_a_healthy_rig(sim_rig_factory) -> None:
+    code, report = _doctor(sim_rig_factory(STILL))
+    assert _failed(report) == {}
+    assert report["ok"] and code == 0
+    assert [check["name"] for check in report["checks"]] == CHECKS
+    by_name = {check["name"]: check for check in report["checks"]}
+    assert by_name["rs_follows_fsin"]["measured"]["frames_after_triggers_stopped"] == 0
+    measured = by_name["rs_follows_fsin"]["measured"]
+    assert measured["changed_interval_us"] == pytest.approx(measured["changed_period_us"], rel=0.01)
+    assert by_name["mcu"]["measured"]["clock_converged"]
+    assert all(check["fix"] == "" for check in report["checks"])
+
+
+def test_doctor_prints_a_checklist(sim_rig_factory) -> None:
+    result = sim_rig_factory(STILL, "sim.wiring.strobes_connected=false").rig("doctor", timeout=180)
+    assert result.returncode == 1
+    assert "[pass] mcu:" in result.stdout
+    assert "[FAIL] strobes_wired:" in result.stdout
+    assert "fix: RS: 0 exposure windows on strobe input 0" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("fault", "check", "fix"),
+    [
+        ("sim.wiring.rs_fsin_connected=false", "rs_follows_fsin", "the RS free-runs"),
+        ("sim.wiring.gs_trigger_connected=false", "gs_follows_trigger", "no GS frames for"),
+        ("sim.wiring.triggers_swapped=true", "lines_not_swapped", "the trigger lines are swapped"),
+        ("sim.wiring.strobes_connected=false", "strobes_wired", "wire each camera's STROBE"),
+        ("sim.scene.led.centre_m=[0.0, 0.0, -5.0]", "led_in_view", "the LED is not seen"),
+    ],
+)
+def test_doctor_names_each_wiring_fault(sim_rig_factory, fault: str, check: str, fix: str) -> None:
+    code, report = _doctor(sim_rig_factory(STILL, fault))
+    failed = _failed(report)
+    assert code == 1 and not report["ok"]
+    assert check in failed and fix in failed[check]["fix"]
+    assert {"mcu", "rs_camera", "gs_camera"}.isdisjoint(failed)
+
+
+def test_doctor_measures_a_latency_the_calibration_does_not_know(sim_rig_factory) -> None:
+    rig = sim_rig_factory(STILL, "sim.rs.trigger_latency_us=2060", calibration_overrides=())
+    code, report = _doctor(rig)
+    failed = _failed(report)
+    assert code == 1 and set(failed) == {"timing_calibration"}
+    measured = failed["timing_calibration"]["measured"]
+    assert measured["rs"]["offset_us"] == pytest.approx(2000, abs=150)
+    assert abs(measured["gs"]["offset_us"]) < 150
+    assert "rig calibrate timing" in failed["timing_calibration"]["fix"]
