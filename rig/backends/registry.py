@@ -30,6 +30,7 @@ class Devices:
     gs_camera: CameraBackend
     close: Callable[[], None]
     backend: str
+    find_mcu_port: Callable[[], str | None] | None = None  # None: by USB serial / VID:PID
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ def _open_sim(config: RigConfig) -> Devices:
     from rig.backends.sim.rig import SimRig, SimRigConfig
 
     sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
-    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim")
+    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim", sim.find_port)
 
 
 def _validate_oak(config: RigConfig) -> None:

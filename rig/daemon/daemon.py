@@ -113,7 +113,8 @@ class _CameraReader:
     def fps(self) -> float:
         """Frames per second over the last two seconds."""
         now = time.monotonic()
-        return sum(1 for t in self.frame_times if now - t < 2.0) / 2.0
+        times = tuple(self.frame_times)  # one step: the reader thread appends meanwhile
+        return sum(1 for t in times if now - t < 2.0) / 2.0
 
     def _run(self) -> None:
         while not self._closing.is_set():
@@ -166,7 +167,9 @@ class RigDaemon:
             rs_sensor = self.devices.rs_camera.open()
             gs_sensor = self.devices.gs_camera.open()
             check_calibration(self.calibration, rs_sensor, gs_sensor)
-            self.sync = SyncController(self.devices.mcu_port, self._on_event, self._on_reset)
+            self.sync = SyncController(
+                self.devices.mcu_port, self._on_event, self._on_reset, self.devices.find_mcu_port
+            )
             bring_up_cameras(self._camera_configs(), self._wake_pulses)
         except BaseException:
             self.devices.close()

@@ -3,6 +3,12 @@
 It pings the MCU in the background to keep the clock model fresh, pumps the MCU's events
 to a callback, and turns an MCU reset into a callback plus a fresh handshake and clock,
 so the daemon can pause, reload its schedule and go on.
+
+A USB-CDC MCU that resets disappears and comes back, possibly under another device name:
+a lost link is reported like a reset, and :meth:`SyncController.rehandshake` finds the MCU
+again through a port finder (:func:`usb_port_finder`: the same USB serial number, else the
+same VID:PID, from ``serial.tools.list_ports``; the simulated rig has its own) and opens
+the new port.
 """
 
 from __future__ import annotations
@@ -11,6 +17,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from serial.tools import list_ports
+
 from firmware_protocol.clock import ClockEstimate, ClockModel
 from firmware_protocol.errors import LinkError, McuResetError
 from firmware_protocol.link import DeviceInfo, EventRecord, McuLink, ResetNotice, open_link
@@ -18,20 +26,51 @@ from firmware_protocol.messages import Arm, ResetCounters, SetSchedule, Start, S
 
 PING_INTERVAL_S = 0.1
 PING_INTERVAL_CONVERGING_S = 0.03
+LOST_AFTER_TIMEOUTS = 10  # consecutive failed pings before the link counts as lost
+
+PortFinder = Callable[[], str | None]  # the MCU's current port, None while it is gone
+
+
+def usb_port_finder(port: str) -> PortFinder:
+    """Find the MCU on ``port`` again after it re-enumerates: same USB serial, else VID:PID.
+
+    A port that ``list_ports`` does not know (a pty, a pyserial URL) is found where it was.
+    """
+    known = next((p for p in list_ports.comports() if p.device == port), None)
+    if known is None or known.vid is None:
+        return lambda: port
+    serial_number, vid_pid = known.serial_number, (known.vid, known.pid)
+
+    def find() -> str | None:
+        ports = list(list_ports.comports())
+        if serial_number:
+            same = [p.device for p in ports if p.serial_number == serial_number]
+        else:
+            same = [p.device for p in ports if (p.vid, p.pid) == vid_pid]
+        return same[0] if len(same) == 1 else None
+
+    return find
 
 
 class SyncController:
-    """Owns the link to the sync MCU; thread-safe."""
+    """Owns the link to the sync MCU; thread-safe.
+
+    ``find_port`` finds the MCU again after it re-enumerated (default:
+    :func:`usb_port_finder` of ``port``).
+    """
 
     def __init__(
         self,
         port: str,
         on_event: Callable[[EventRecord], None],
         on_reset: Callable[[str], None],
+        find_port: PortFinder | None = None,
     ) -> None:
         self.port = port
         self._on_event = on_event
         self._on_reset = on_reset
+        self._find_port = find_port or usb_port_finder(port)
+        self._lost = False
         self.link: McuLink = open_link(port)
         self.clock = ClockModel(self.info.capabilities.tick_hz)
         self._clock_lock = threading.Lock()
@@ -92,11 +131,28 @@ class SyncController:
         return self.link.request(Stop()).message
 
     def rehandshake(self) -> DeviceInfo:
-        """After a reset: handshake again and start a fresh clock model."""
-        info = self.link.handshake()
+        """After a reset: handshake again (on the port the MCU is on now), fresh clock model.
+
+        LinkError while the MCU is not back yet.
+        """
+        if self._lost:
+            self._reopen()
+        else:
+            try:
+                self.link.handshake()
+            except LinkError:  # the port went away: the MCU re-enumerated
+                self._reopen()
+        self._lost = False
         with self._clock_lock:
             self.clock.reset()
-        return info
+        return self.info
+
+    def _reopen(self) -> None:
+        port = self._find_port()
+        if port is None:
+            raise LinkError(f"the MCU (last on {self.port}) is not back yet")
+        self.link.close()  # one reader per port: the old link goes first
+        self.link, self.port = open_link(port), port
 
     def close(self) -> None:
         """Stop the background threads and close the link."""
@@ -108,15 +164,23 @@ class SyncController:
     # -- background ----------------------------------------------------------------------
 
     def _ping_loop(self) -> None:
+        failures = 0
         while not self._closing.is_set():
             try:
                 sample = self.link.ping()
             except McuResetError:
                 time.sleep(0.05)  # the event loop handles the reset notice
                 continue
-            except LinkError:
-                time.sleep(0.2)
+            except LinkError as error:
+                failures += 1
+                if not self._lost and (
+                    "link lost" in str(error) or failures >= LOST_AFTER_TIMEOUTS
+                ):
+                    self._lost = True  # the port vanished: a reset, as far as runs care
+                    self._on_reset(f"link lost: {error}")
+                time.sleep(0.1)
                 continue
+            failures = 0
             with self._clock_lock:
                 self.clock.add_sample(sample.host_send_ns, sample.host_recv_ns, sample.device_ticks)
                 converged = self.clock.estimate().converged

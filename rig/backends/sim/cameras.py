@@ -59,6 +59,7 @@ from rig.backends.sim.trajectory import Trajectory
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 NO_FRAMES_TIMEOUT_S = 1.5
+MAX_WAIT_S = 0.5  # longer than any exposure plus delivery the simulator models
 
 
 @dataclass(frozen=True)
@@ -358,8 +359,9 @@ class SimCamera(ABC):
 
     def _wait_until_device_us(self, device_us: float) -> None:
         delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
+        # An MCU reset restarts its clock: a time of the old clock must not block the worker.
         if delay_s > 0:
-            time.sleep(delay_s)
+            time.sleep(min(delay_s, MAX_WAIT_S))
 
     def _produce(self, edge: EdgeOnLine) -> None:
         config = self.config

@@ -9,6 +9,8 @@ protocol; only ``rig sim truth``, ``rig sim calibration``, tests and benchmarks 
 from __future__ import annotations
 
 import datetime
+import os
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +33,14 @@ from strictdata import ConfigError, from_dict, to_dict
 
 
 @dataclass(frozen=True)
+class SimUsbConfig:
+    """``[sim.usb]``: the MCU's USB-CDC port as the host sees it."""
+
+    reenumerate_on_reset: bool = False  # a reset makes the port vanish and a new one appear
+    reenumerate_gap_s: float = 0.5  # how long no port is there
+
+
+@dataclass(frozen=True)
 class SimRigConfig:
     """Everything the simulator knows; the ``[sim]`` table of a rig config."""
 
@@ -38,6 +48,7 @@ class SimRigConfig:
     rs: SimRsConfig = SimRsConfig()
     gs: SimGsConfig = SimGsConfig()
     wiring: SimWiringConfig = SimWiringConfig()
+    usb: SimUsbConfig = SimUsbConfig()
     scene: SceneConfig = SceneConfig()
     trajectory: dict = field(default_factory=lambda: {"kind": "handheld"})
 
@@ -104,7 +115,12 @@ def truth_dict(config: SimRigConfig) -> dict[str, Any]:
 
 
 class SimRig:
-    """The simulated devices, started together; use as a context manager."""
+    """The simulated devices, started together; use as a context manager.
+
+    With ``sim.usb.reenumerate_on_reset`` an MCU reset closes its pty and, after
+    ``reenumerate_gap_s``, opens a new one (another path): :meth:`find_port` is how the
+    host finds it, the way a port listing would.
+    """
 
     def __init__(self, config: SimRigConfig) -> None:
         self.config = config
@@ -112,22 +128,52 @@ class SimRig:
         self.world = SimWorld(build_scene(config.scene), trajectory_from_config(config.trajectory))
         self.rs_camera = SimRsCamera(self.mcu, self.world, config.rs, config.wiring)
         self.gs_camera = SimGsCamera(self.mcu, self.world, config.gs, config.wiring)
+        self._port_gone = threading.Event()
+        self._stopping = threading.Event()
+        self._usb_watch: threading.Thread | None = None
 
     @property
     def port(self) -> str:
         """The pty path of the simulated MCU (after start)."""
         return self.mcu.port
 
+    def find_port(self) -> str | None:
+        """The MCU's port now, None while it is re-enumerating (the sync driver's port finder)."""
+        if self._port_gone.is_set() or not os.path.exists(self.mcu.port):
+            return None
+        return self.mcu.port
+
     def start(self) -> SimRig:
         """Start the MCU (the cameras start when the daemon starts them)."""
         self.mcu.start()
+        if self.config.usb.reenumerate_on_reset:
+            self._usb_watch = threading.Thread(target=self._watch_usb, name="sim-usb", daemon=True)
+            self._usb_watch.start()
         return self
+
+    def _watch_usb(self) -> None:
+        """On a reset (new boot id) the USB device goes away and comes back on a new pty."""
+        boot_id = self.mcu.boot_id
+        while not self._stopping.wait(0.01):
+            if self.mcu.boot_id == boot_id:
+                continue
+            self._port_gone.set()
+            self.mcu.stop()
+            if self._stopping.wait(self.config.usb.reenumerate_gap_s):
+                return
+            self.mcu.start()
+            boot_id = self.mcu.boot_id
+            self._port_gone.clear()
 
     def stop(self) -> None:
         """Close the cameras and stop the MCU."""
+        self._stopping.set()
+        if self._usb_watch is not None:
+            self._usb_watch.join(timeout=5.0)
         self.rs_camera.close()
         self.gs_camera.close()
-        self.mcu.stop()
+        if not self._port_gone.is_set():
+            self.mcu.stop()
 
     def __enter__(self) -> SimRig:
         return self.start()
