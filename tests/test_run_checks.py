@@ -154,3 +154,14 @@ def test_an_unknown_latency_is_measured_and_told(sim_rig_factory) -> None:
     assert "rig calibrate timing" in out
     pause = next(e for e in _events(session_dir) if e["kind"] == "pause")
     assert "about 2.0 ms after its predicted exposure time" in pause["reason"]
+
+
+def test_an_offset_is_measured_through_clock_noise_and_outliers() -> None:
+    p = pairer()
+    rng = random.Random(3)
+    for f in range(20):
+        noise_us = 9_000.0 if f in (4, 11) else rng.uniform(-400, 400)  # two outliers
+        p.add_frame("rs", rs_frame(f, shift_us=-2_500.0 + noise_us))
+    late = p.late_offset()
+    assert late is not None and late.offset_us == pytest.approx(-2_500.0, abs=300)
+    assert "before its predicted exposure time" in late.describe()

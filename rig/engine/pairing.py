@@ -57,7 +57,8 @@ CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
 
 OFFSET_FRAMES = 15  # consecutive unmatched frames of one camera before their offset is told
-OFFSET_SPREAD_US = 500.0  # ... and how closely their offsets must agree
+OFFSET_SPREAD_US = 500.0  # ... and how closely their offsets must agree with their median
+OFFSET_AGREEING = 0.8  # ... the fraction of them that must
 
 
 @dataclass(frozen=True)
@@ -73,11 +74,12 @@ class LateOffset:
     def describe(self) -> str:
         """What it is and what to do."""
         direction = "after" if self.offset_us > 0 else "before"
+        name = self.camera.upper()
         return (
-            f"every {self.camera.upper()} frame arrived about {abs(self.offset_us) / 1000:.1f} ms "
-            f"{direction} its predicted exposure time (last {self.frames} frames, offsets "
-            f"within {self.spread_us:.0f} us, pairing window +-{self.tolerance_us / 1000:.1f} ms), "
-            f"so none is paired: the calibration's {self.camera.upper()} latency is off by "
+            f"every {name} frame arrived about {abs(self.offset_us) / 1000:.1f} ms {direction} "
+            f"its predicted exposure time (last {self.frames} frames, spread "
+            f"{self.spread_us:.0f} us; pairing window +-{self.tolerance_us / 1000:.1f} ms), so "
+            f"none is paired: the calibration's {name} latency is off by "
             f"{self.offset_us / 1000:+.1f} ms; run rig calibrate timing"
         )
 
@@ -285,16 +287,20 @@ class Pairer:
     def late_offset(self) -> LateOffset | None:
         """A camera whose last ``OFFSET_FRAMES`` frames all missed the window by about the same.
 
-        None while each camera's recent frames pair (or miss by scattered amounts: not a
-        latency error, see :mod:`rig.engine.fsin_lock`).
+        "About the same": ``OFFSET_AGREEING`` of them within ``OFFSET_SPREAD_US`` of their
+        median (the clock model adds some noise to every frame time). None while each
+        camera's recent frames pair, or miss by scattered amounts (not a latency error: see
+        :mod:`rig.engine.fsin_lock`).
         """
         for camera, offsets in self._miss_offsets_us.items():
             if len(offsets) < OFFSET_FRAMES:
                 continue
-            spread = max(offsets) - min(offsets)
-            if spread <= OFFSET_SPREAD_US:
+            median = statistics.median(offsets)
+            agreeing = sum(abs(o - median) <= OFFSET_SPREAD_US for o in offsets)
+            if agreeing >= OFFSET_AGREEING * len(offsets):
+                deciles = statistics.quantiles(offsets, n=10)
                 return LateOffset(
-                    camera, statistics.median(offsets), spread, len(offsets), self.tolerance_us
+                    camera, median, deciles[-1] - deciles[0], len(offsets), self.tolerance_us
                 )
         return None
 
