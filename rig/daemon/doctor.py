@@ -75,6 +75,7 @@ class Probe:
     )
     edges: dict[int, list[float]] = field(default_factory=lambda: {Channel.RS: [], Channel.GS: []})
     strobes: dict[int, list[float]] = field(default_factory=dict)  # rising edges per input
+    unplaced: dict[str, int] = field(default_factory=lambda: {"rs": 0, "gs": 0})  # no clock
 
     def times(self, camera: str, *, until_us: float | None = None) -> list[float]:
         """Exposure-start times of a camera's frames (up to ``until_us``)."""
@@ -186,7 +187,9 @@ def run_probe(inputs: DoctorInputs, schedule: SetSchedule, duration_s: float) ->
         if topic is Topic.FRAME:
             assert isinstance(item, CameraFrame)
             device_us = sync.device_us_at(item.frame.host_time_ns)
-            if device_us is not None and device_us >= earliest_us:
+            if device_us is None:  # the clock model lost convergence for a moment
+                probe.unplaced[item.camera] += 1
+            elif device_us >= earliest_us:
                 probe.frames[item.camera].append((device_us, item.frame))
         elif isinstance(item, TriggerEdge) and item.channel in probe.edges:
             probe.edges[item.channel].append(item.device_time_ticks * tick_us)
@@ -338,11 +341,12 @@ def gs_follows_trigger(probe: Probe, frames_to_discard: int) -> Check:
     gs_edges = probe.edges[Channel.GS]
     times = probe.times("gs")
     latency = _median(latencies_us(times, gs_edges, probe.period_us))
-    ratio = _ratio(len(times), len(gs_edges))
+    ratio = _ratio(len(times) + probe.unplaced["gs"], len(gs_edges))
     low, high = PLAUSIBLE_LATENCY_US
     high += frames_to_discard * probe.period_us
     measured = {
         "frames": len(times),
+        "frames_not_placed": probe.unplaced["gs"],
         "edges": len(gs_edges),
         "frames_per_edge": ratio,
         "latency_us": latency,
