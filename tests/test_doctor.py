@@ -78,3 +78,58 @@ def test_doctor_measures_a_latency_the_calibration_does_not_know(sim_rig_factory
     assert measured["rs"]["offset_us"] == pytest.approx(2000, abs=150)
     assert abs(measured["gs"]["offset_us"]) < 150
     assert "rig calibrate timing" in failed["timing_calibration"]["fix"]
+
+
+# -- the analysis on synthetic probes ---------------------------------------------------------
+
+
+def _probe(rs_times_us: list[float], gs_times_us: list[float], period_us: float = 33_333.3):
+    import numpy as np
+
+    from firmware_protocol.messages import Channel
+    from rig.backends.base import Frame
+    from rig.daemon.doctor import Probe
+    from tests.test_pairing import SENSOR
+
+    def frames(times: list[float]) -> list[tuple[float, Frame]]:
+        image = np.zeros((4, 4), np.uint8)
+        return [(t, Frame(image, i, 0, 0, 1000.0, SENSOR)) for i, t in enumerate(times)]
+
+    n = 30
+    probe = Probe(period_us, 0.0, n * period_us)
+    probe.edges[Channel.RS] = [f * period_us for f in range(n)]
+    probe.edges[Channel.GS] = sorted(
+        f * period_us + o for f in range(n) for o in (0.25 * period_us, 0.75 * period_us)
+    )
+    probe.frames = {"rs": frames(rs_times_us), "gs": frames(gs_times_us)}
+    return probe
+
+
+def test_lines_not_swapped_reads_the_rs_interval() -> None:
+    from rig.daemon.doctor import gs_follows_trigger, lines_not_swapped
+
+    period = 33_333.3
+    healthy = _probe(
+        [f * period + 60 for f in range(30)],
+        [f * period / 2 + period / 4 + 25 for f in range(60)],
+    )
+    assert lines_not_swapped(healthy).ok and gs_follows_trigger(healthy, 0).ok
+    swapped = _probe(
+        [f * period / 2 + period / 4 + 60 for f in range(60)], [f * period + 25 for f in range(30)]
+    )
+    check = lines_not_swapped(swapped)
+    assert not check.ok and "the RS follows the GS line" in check.fix
+    assert check.measured["rs_interval_us"] == pytest.approx(period / 2, abs=1)
+    gs = gs_follows_trigger(swapped, 0)
+    assert not gs.ok and gs.measured["frames_per_edge"] == pytest.approx(0.5)
+
+
+def test_a_free_running_rs_keeps_delivering_after_the_stop() -> None:
+    from rig.daemon.doctor import rs_follows_fsin
+
+    period = 33_333.3
+    free = [f * period * 1.003 + 5_000 for f in range(45)]  # 15 frames past the last edge
+    changed = _probe([f * period * 1.003 for f in range(30)], [], period_us=period * 1.25)
+    check = rs_follows_fsin(_probe(free, []), changed, 60.0)
+    assert not check.ok and "the RS free-runs" in check.fix
+    assert check.measured["frames_after_triggers_stopped"] >= 10

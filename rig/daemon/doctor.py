@@ -10,8 +10,8 @@ inputs:
   means the lines are swapped); the GS one frame per GS edge at a plausible latency; each
   frame's exposure window must come back on its strobe input; no sequence gaps.
 - probe B: a longer period; the RS frame interval must follow it.
-- probe C: the LED pulsed inside the GS exposure, against the same run without it: the RS
-  must show the lit band and the GS the brightness (the LED is in view of both cameras).
+- probe C: the LED pulsed over the whole RS frame exposure (the GS exposing in its middle),
+  against the same run without it: both cameras must see a lit spot (the LED is in view).
 
 The analysis functions are pure: they take what a probe collected and return a :class:`Check`.
 """
