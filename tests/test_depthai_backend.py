@@ -28,7 +28,7 @@ from rig.backends.base import (
 )
 from rig.backends.oak.camera import DepthaiCameraBackend
 from rig.backends.oak.depthai_api import DEPTHAI_ATTRIBUTES_USED
-from rig.backends.oak.device import DepthaiDevice
+from rig.backends.oak.device import FSYNC_WAKE_S, DepthaiDevice
 from rig.backends.oak.errors import map_depthai_error, no_frames_message
 from rig.backends.oak.frames import (
     ExposurePoint,
@@ -523,6 +523,7 @@ def test_config_key_reaches_the_device() -> None:
     try:
         assert devices.rs_camera.device.ffc4p_board_revision == 7
         assert devices.gs_camera.device is devices.rs_camera.device
+        assert devices.wake_pulses_s == FSYNC_WAKE_S > 0  # the daemon pulses right after start
     finally:
         devices.close()
 

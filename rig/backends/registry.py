@@ -31,6 +31,7 @@ class Devices:
     close: Callable[[], None]
     backend: str
     find_mcu_port: Callable[[], str | None] | None = None  # None: by USB serial / VID:PID
+    wake_pulses_s: float = 0.0  # trigger pulses the sensors need right after they start
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ def _validate_oak(config: RigConfig) -> None:
 def _open_oak(config: RigConfig) -> Devices:
     """Open the OAK device and a camera backend on each of its RS and GS sockets."""
     from rig.backends.oak import DepthaiCameraBackend, DepthaiDevice
+    from rig.backends.oak.device import FSYNC_WAKE_S
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")
@@ -83,7 +85,7 @@ def _open_oak(config: RigConfig) -> Devices:
         gs.close()
         device.close()
 
-    return Devices(config.rig.mcu_port, rs, gs, close, "oak")
+    return Devices(config.rig.mcu_port, rs, gs, close, "oak", wake_pulses_s=FSYNC_WAKE_S)
 
 
 BACKENDS: dict[str, Backend] = {

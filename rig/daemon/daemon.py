@@ -52,7 +52,6 @@ from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY
 from strictdata import ConfigError
 
-WAKE_PULSES_S = 0.5  # the trigger pulses right after the cameras start
 WAKE_PULSE_US = 10.0
 
 
@@ -232,7 +231,9 @@ class RigDaemon:
         ]
 
     def _wake_pulses(self) -> None:
-        """Pulse both trigger lines at the capture rate for ``WAKE_PULSES_S``, then stop."""
+        """Pulse both trigger lines at the capture rate as long as the backend asks, then stop."""
+        if self.devices.wake_pulses_s <= 0:
+            return
         period_us = 1e6 / self.config.capture.fps
         self.sync.run_schedule(
             build_schedule(
@@ -243,7 +244,7 @@ class RigDaemon:
                 gs_offsets_us=(period_us / 2,),
             )
         )
-        time.sleep(WAKE_PULSES_S)
+        time.sleep(self.devices.wake_pulses_s)
         self.sync.stop()
 
     # -- device callbacks --------------------------------------------------------------

@@ -13,6 +13,10 @@ from rig.backends.oak.planning import DepthaiCameraPlan
 
 log = logging.getLogger(__name__)
 
+# Some sensors fault when no FSYNC arrives within about a second of being enabled
+# (docs/hardware.md): the MCU pulses both lines this long right after the pipeline starts.
+FSYNC_WAKE_S = 0.5
+
 
 def list_devices() -> list[str]:
     """Describe every OAK device visible to depthai ("<id> (<state>)")."""
