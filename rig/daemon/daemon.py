@@ -169,7 +169,11 @@ class RigDaemon:
             self.sync = SyncController(
                 self.devices.mcu_port, self._on_event, self._on_reset, self.devices.find_mcu_port
             )
-            bring_up_cameras(self._camera_configs(), self._wake_pulses)
+            try:
+                bring_up_cameras(self._camera_configs(), self._wake_pulses)
+            except BaseException:
+                self.sync.close()
+                raise
         except BaseException:
             self.devices.close()
             raise
