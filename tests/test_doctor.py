@@ -73,7 +73,7 @@ def test_doctor_measures_a_latency_the_calibration_does_not_know(sim_rig_factory
     rig = sim_rig_factory(STILL, "sim.rs.trigger_latency_us=2060", calibration_overrides=())
     code, report = _doctor(rig)
     failed = _failed(report)
-    assert code == 1 and set(failed) == {"timing_calibration"}
+    assert code == 1 and set(failed) == {"timing_calibration"}, failed
     measured = failed["timing_calibration"]["measured"]
     assert measured["rs"]["offset_us"] == pytest.approx(2000, abs=150)
     assert abs(measured["gs"]["offset_us"]) < 150
