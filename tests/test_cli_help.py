@@ -28,6 +28,7 @@ GROUPS = {
     "export",
     "report",
     "synth",
+    "doctor",
 }
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 

@@ -30,6 +30,8 @@ class Devices:
     gs_camera: CameraBackend
     close: Callable[[], None]
     backend: str
+    find_mcu_port: Callable[[], str | None] | None = None  # None: by USB serial / VID:PID
+    wake_pulses_s: float = 0.0  # trigger pulses the sensors need right after they start
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,7 @@ def _open_sim(config: RigConfig) -> Devices:
     from rig.backends.sim.rig import SimRig, SimRigConfig
 
     sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
-    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim")
+    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim", sim.find_port)
 
 
 def _validate_oak(config: RigConfig) -> None:
@@ -68,10 +70,13 @@ def _validate_oak(config: RigConfig) -> None:
 def _open_oak(config: RigConfig) -> Devices:
     """Open the OAK device and a camera backend on each of its RS and GS sockets."""
     from rig.backends.oak import DepthaiCameraBackend, DepthaiDevice
+    from rig.backends.oak.device import FSYNC_WAKE_S
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")
-    device = DepthaiDevice(config.rig.oak_device_id or None)
+    device = DepthaiDevice(
+        config.rig.oak_device_id or None, config.rig.oak_ffc4p_board_revision or None
+    )
     rs = DepthaiCameraBackend(config.rig.rs_socket, config.cameras.rs.sensor, device=device)
     gs = DepthaiCameraBackend(config.rig.gs_socket, config.cameras.gs.sensor, device=device)
 
@@ -80,7 +85,7 @@ def _open_oak(config: RigConfig) -> Devices:
         gs.close()
         device.close()
 
-    return Devices(config.rig.mcu_port, rs, gs, close, "oak")
+    return Devices(config.rig.mcu_port, rs, gs, close, "oak", wake_pulses_s=FSYNC_WAKE_S)
 
 
 BACKENDS: dict[str, Backend] = {

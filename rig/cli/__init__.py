@@ -7,6 +7,7 @@ import click
 
 from rig import __version__
 from rig.cli.calibrate import calibrate
+from rig.cli.doctor import doctor
 from rig.cli.export import export
 from rig.cli.firmware import firmware
 from rig.cli.mcu import mcu
@@ -42,6 +43,7 @@ for command in (
     export,
     report,
     synth,
+    doctor,
 ):
     main.add_command(command)
 

@@ -10,6 +10,7 @@ bus, fault monitor, MCU lease) and starts the runs the control commands ask for
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import shutil
 import signal
@@ -23,6 +24,7 @@ from calibration.model import RigCalibration
 from capture_sessions.store import list_sessions
 from firmware_protocol.link import EventRecord
 from firmware_protocol.messages import TriggerEdge
+from firmware_protocol.schedule import build_schedule
 from rig.backends.base import (
     CameraBackend,
     CameraConfig,
@@ -36,18 +38,21 @@ from rig.backends.registry import Devices, open_devices
 from rig.config import RigConfig
 from rig.daemon import commands as cmd
 from rig.daemon.control import ControlServer
+from rig.daemon.doctor import DoctorInputs, StrobeTap, run_doctor
 from rig.daemon.sync import SyncController
 from rig.engine.bus import FrameBus
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
 from rig.engine.lease import Lease, McuLease
 from rig.engine.led_sweep import run_led_sweep, verify_timing
-from rig.engine.schedule_run import RunPorts
+from rig.engine.schedule_run import RunPorts, is_run_check_fault
 from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionSummary
 from rig.engine.view_capture import capture_views
 from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY
 from strictdata import ConfigError
+
+WAKE_PULSE_US = 10.0
 
 
 class CalibrationMismatchError(ConfigError):
@@ -64,6 +69,22 @@ def check_calibration(calibration: RigCalibration, rs: SensorInfo, gs: SensorInf
                 f"{name} camera delivers {sensor.width}x{sensor.height} ({sensor.name}); "
                 "calibrate this sensor mode (rig calibrate) or select the matching calibration"
             )
+
+
+def bring_up_cameras(
+    cameras: list[tuple[CameraBackend, CameraConfig]], start_pulses: Callable[[], None]
+) -> None:
+    """Configure every camera, then start them all, then start the trigger pulses at once.
+
+    An OAK builds one pipeline for all its cameras, so none may start before all are
+    configured; and some sensors fault when no FSYNC arrives within about a second of being
+    enabled, so the MCU's pulse train follows the start without delay (docs/hardware.md).
+    """
+    for camera, config in cameras:
+        camera.configure(config)
+    for camera, _ in cameras:
+        camera.start()
+    start_pulses()
 
 
 class _CameraReader:
@@ -133,18 +154,26 @@ class RigDaemon:
         self.session: SessionRun | None = None
         self.last_session: SessionSummary | None = None
         self._session_lease: Lease | None = None
+        self.last_run_check = ""  # the last run-check fault a session ended on
         self._lock = threading.Lock()
         self._mcu_reset_pending = threading.Event()
         self.bus = FrameBus()
         self.faults = FaultMonitor(self._recover_devices)
         self.mcu = McuLease()
+        self.strobes = StrobeTap()
         self.devices: Devices = open_devices(config)
         try:
             rs_sensor = self.devices.rs_camera.open()
             gs_sensor = self.devices.gs_camera.open()
             check_calibration(self.calibration, rs_sensor, gs_sensor)
-            self._configure_cameras()
-            self.sync = SyncController(self.devices.mcu_port, self._on_event, self._on_reset)
+            self.sync = SyncController(
+                self.devices.mcu_port, self._on_event, self._on_reset, self.devices.find_mcu_port
+            )
+            try:
+                bring_up_cameras(self._camera_configs(), self._wake_pulses)
+            except BaseException:
+                self.sync.close()
+                raise
         except BaseException:
             self.devices.close()
             raise
@@ -178,18 +207,17 @@ class RigDaemon:
                 cmd.CalibrateTiming: lambda r: self.calibrate_timing(r.pulse_us),
                 cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
+                cmd.Doctor: lambda _: self.doctor(),
                 cmd.Shutdown: self._shutdown_request,
             }
         )
 
-    def _configure_cameras(self) -> None:
+    def _camera_configs(self) -> list[tuple[CameraBackend, CameraConfig]]:
         cams = self.config.cameras
         fps = self.config.capture.fps
-        for camera, section, mode in (
-            (self.devices.rs_camera, cams.rs, TriggerMode.CONTINUOUS_SYNC),
-            (self.devices.gs_camera, cams.gs, TriggerMode.SNAPSHOT),
-        ):
-            camera.configure(
+        return [
+            (
+                camera,
                 CameraConfig(
                     section.width,
                     section.height,
@@ -198,13 +226,35 @@ class RigDaemon:
                     section.iso_gain,
                     mode,
                     section.frames_to_discard,
-                )
+                ),
             )
-            camera.start()
+            for camera, section, mode in (
+                (self.devices.rs_camera, cams.rs, TriggerMode.CONTINUOUS_SYNC),
+                (self.devices.gs_camera, cams.gs, TriggerMode.SNAPSHOT),
+            )
+        ]
+
+    def _wake_pulses(self) -> None:
+        """Pulse both trigger lines at the capture rate as long as the backend asks, then stop."""
+        if self.devices.wake_pulses_s <= 0:
+            return
+        period_us = 1e6 / self.config.capture.fps
+        self.sync.run_schedule(
+            build_schedule(
+                tick_hz=self.sync.info.capabilities.tick_hz,
+                period_us=period_us,
+                rs_pulse_us=WAKE_PULSE_US,
+                gs_pulse_us=WAKE_PULSE_US,
+                gs_offsets_us=(period_us / 2,),
+            )
+        )
+        time.sleep(self.devices.wake_pulses_s)
+        self.sync.stop()
 
     # -- device callbacks --------------------------------------------------------------
 
     def _on_event(self, event: EventRecord) -> None:
+        self.strobes.feed(event.message)
         if isinstance(event.message, TriggerEdge):
             # Counters are reset at every schedule start, so MCU frame indices are the run's.
             self.bus.publish_edge(event.message)
@@ -214,7 +264,14 @@ class RigDaemon:
         self.faults.report(f"mcu reset ({reason})")
 
     def _recover_devices(self) -> bool:
-        """Handshake again after an MCU reset; True once no device is missing."""
+        """Handshake again after an MCU reset; True once no device is missing.
+
+        A run-check fault (RS not locked to FSIN, frames missing the pairing window) is
+        wiring or calibration: it does not recover while a session waits, so the session
+        ends with it as the reason.
+        """
+        if self.session is not None and is_run_check_fault(self.faults.current):
+            return False
         if self._mcu_reset_pending.is_set():
             try:
                 self.sync.rehandshake()
@@ -274,6 +331,10 @@ class RigDaemon:
                     self._session_lease.release()
                     self._session_lease = None
             self.last_session = session.summary()
+            fault = self.faults.current
+            if is_run_check_fault(fault):  # the session ended on it; later runs check again
+                self.last_run_check = fault
+                self.faults.clear()
 
     def _session_drops(self) -> int | None:
         session = self.session
@@ -344,6 +405,22 @@ class RigDaemon:
         out_dir = self.config.calibration_path.parent / "captures" / stamp
         with self._mcu_run("view capture"):
             return cmd.ViewsCaptured(**capture_views(self.ports, views, out_dir, timeout_s))
+
+    def doctor(self) -> cmd.DoctorReport:
+        """Run the bring-up checks (no session may be recording); see rig.daemon.doctor."""
+        with self._mcu_run("rig doctor"):
+            checks = run_doctor(
+                DoctorInputs(
+                    self.ports,
+                    self.strobes,
+                    dict(self.sync.link.stats.__dict__),
+                    {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
+                    self.last_run_check,
+                )
+            )
+        return cmd.DoctorReport(
+            passed=all(c.ok for c in checks), checks=[dataclasses.asdict(c) for c in checks]
+        )
 
     # -- preview -------------------------------------------------------------------------
 

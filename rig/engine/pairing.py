@@ -8,11 +8,14 @@ timestamp, converted to MCU time through the clock model, and only if it is with
 ``tolerance_us``. A trigger is finalised when its deadline passes: one result per GS slot
 of the frame, a pair if both frames are there and good, otherwise a drop with a reason.
 Nothing is paired with the wrong trigger: a frame outside the tolerance of every trigger
-is counted as unmatched, never attached to the nearest one.
+is counted as unmatched, never attached to the nearest one. Its offset from the nearest
+trigger is kept, though: when a camera's frames keep missing the window by the same amount,
+:meth:`Pairer.late_offset` measures it (the calibrated latency is off by that much).
 """
 
 from __future__ import annotations
 
+import statistics
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -53,6 +56,33 @@ BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
 SEEN_SEQUENCES = 1024  # per camera: the newest frame sequences, to spot duplicates
+
+OFFSET_FRAMES = 15  # consecutive unmatched frames of one camera before their offset is told
+OFFSET_SPREAD_US = 500.0  # ... and how closely their offsets must agree with their median
+OFFSET_AGREEING = 0.8  # ... the fraction of them that must
+
+
+@dataclass(frozen=True)
+class LateOffset:
+    """A camera whose frames keep missing the pairing window by about the same time."""
+
+    camera: str
+    offset_us: float  # median: frame's exposure start minus the predicted one
+    spread_us: float
+    frames: int
+    tolerance_us: float
+
+    def describe(self) -> str:
+        """What it is and what to do."""
+        direction = "after" if self.offset_us > 0 else "before"
+        name = self.camera.upper()
+        return (
+            f"every {name} frame arrived about {abs(self.offset_us) / 1000:.1f} ms {direction} "
+            f"its predicted exposure time (last {self.frames} frames, spread "
+            f"{self.spread_us:.0f} us; pairing window +-{self.tolerance_us / 1000:.1f} ms), so "
+            f"none is paired: the calibration's {name} latency is off by "
+            f"{self.offset_us / 1000:+.1f} ms; run rig calibrate timing"
+        )
 
 
 @dataclass
@@ -128,6 +158,10 @@ class Pairer:
         self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
         self._newest_edge_us = {"rs": float("-inf"), "gs": float("-inf")}  # placed frames
         self._period_us = schedule.rs_period_ticks * self.tick_us
+        self._miss_offsets_us = {
+            "rs": deque(maxlen=OFFSET_FRAMES),
+            "gs": deque(maxlen=OFFSET_FRAMES),
+        }
         self.last_poll_us = start_time_ticks * self.tick_us
 
     # -- feeding -------------------------------------------------------------------------
@@ -185,6 +219,7 @@ class Pairer:
         start_us = self.start_time_ticks * self.tick_us
         nearest = round((edge_us - start_us) / self._period_us)
         best: tuple[float, _Trigger, int] | None = None
+        nearest_offset_us: float | None = None
         for f in (nearest - 1, nearest, nearest + 1):
             if f < 0 or (trigger := self._trigger(f)) is None:
                 continue
@@ -195,11 +230,16 @@ class Pairer:
             )
             for time_us, slot in candidates:
                 error = abs(edge_us - time_us)
+                if nearest_offset_us is None or error < abs(nearest_offset_us):
+                    nearest_offset_us = edge_us - time_us
                 if error <= self.tolerance_us and (best is None or error < best[0]):
                     best = (error, trigger, slot)
         if best is None:
             self.stats.unmatched_frames += 1
+            if nearest_offset_us is not None:
+                self._miss_offsets_us[camera].append(nearest_offset_us)
             return False
+        self._miss_offsets_us[camera].clear()
         _, trigger, slot = best
         edge_time_us = trigger.rs_time_us if camera == "rs" else trigger.gs_times_us[slot]
         self._newest_edge_us[camera] = max(self._newest_edge_us[camera], edge_time_us)
@@ -262,6 +302,26 @@ class Pairer:
             results += self._finalise(trigger)
             self._finalised_below = f + 1
         return results
+
+    def late_offset(self) -> LateOffset | None:
+        """A camera whose last ``OFFSET_FRAMES`` frames all missed the window by about the same.
+
+        "About the same": ``OFFSET_AGREEING`` of them within ``OFFSET_SPREAD_US`` of their
+        median (the clock model adds some noise to every frame time). None while each
+        camera's recent frames pair, or miss by scattered amounts (not a latency error: see
+        :mod:`rig.engine.fsin_lock`).
+        """
+        for camera, offsets in self._miss_offsets_us.items():
+            if len(offsets) < OFFSET_FRAMES:
+                continue
+            median = statistics.median(offsets)
+            agreeing = sum(abs(o - median) <= OFFSET_SPREAD_US for o in offsets)
+            if agreeing >= OFFSET_AGREEING * len(offsets):
+                deciles = statistics.quantiles(offsets, n=10)
+                return LateOffset(
+                    camera, median, deciles[-1] - deciles[0], len(offsets), self.tolerance_us
+                )
+        return None
 
     @property
     def triggers_finalised(self) -> int:
