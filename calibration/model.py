@@ -3,6 +3,11 @@
 Stored as one human-readable JSON file per calibration, never overwritten (the store of
 the calibration issue keeps them versioned); the daemon records ``calibration_id`` in
 every session and builds its registration maps from the one in force.
+
+A new rig is calibrated part by part (:data:`PARTS`), so a calibration may be partial: a
+part not calibrated yet is None (:meth:`RigCalibration.missing_parts`). Only a complete
+calibration registers pairs and places anchors; ``parts`` records when and on which
+cameras each part was made (:mod:`calibration.parts`).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import numpy as np
 from strictdata import ConfigError, from_dict, to_dict
 
 SCHEMA_VERSION = 1
+PARTS = ("rs_intrinsics", "gs_intrinsics", "homography", "timing")
 
 
 @dataclass(frozen=True)
@@ -66,25 +72,41 @@ class TimingCalibration:
 
 @dataclass(frozen=True)
 class RigCalibration:
-    """Everything the daemon needs to register pairs and place anchors."""
+    """Everything the daemon needs to register pairs and place anchors (None: not yet)."""
 
     calibration_id: str
     created_utc: str
     method: str  # "simulator truth", "charuco+led sweep", ...
-    rs: CameraIntrinsics
-    gs: CameraIntrinsics
-    homography_gs_to_rs: tuple[tuple[float, float, float], ...]
-    timing: TimingCalibration
+    rs: CameraIntrinsics | None
+    gs: CameraIntrinsics | None
+    homography_gs_to_rs: tuple[tuple[float, float, float], ...] | None
+    timing: TimingCalibration | None
     software_version: str = ""
     residuals: dict = field(default_factory=dict)  # e.g. {"homography_rms_px": 0.12}
     rig_name: str = ""  # the config's rig.name; "" = unknown
     board: dict = field(default_factory=dict)  # the ChArUco board used (BoardSpec.as_dict)
     sources: dict = field(default_factory=dict)  # ids of the calibrations combined into this
+    parts: dict = field(default_factory=dict)  # part -> when and on which cameras it was made
 
     @property
     def homography(self) -> np.ndarray:
         """The GS->RS homography as a 3x3 array."""
+        if self.homography_gs_to_rs is None:
+            raise ValueError(f"calibration {self.calibration_id} has no homography yet")
         return np.array(self.homography_gs_to_rs, dtype=np.float64)
+
+    def part(self, name: str) -> object | None:
+        """The value of part ``name`` (one of :data:`PARTS`), None if not calibrated."""
+        return {
+            "rs_intrinsics": self.rs,
+            "gs_intrinsics": self.gs,
+            "homography": self.homography_gs_to_rs,
+            "timing": self.timing,
+        }[name]
+
+    def missing_parts(self) -> list[str]:
+        """The parts not calibrated yet, in calibration order."""
+        return [name for name in PARTS if self.part(name) is None]
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form with the schema version."""
@@ -117,6 +139,7 @@ class RigCalibration:
                 f"{SCHEMA_VERSION}; recalibrate or convert it"
             )
         calibration = from_dict(cls, data, "calibration")
-        if np.asarray(calibration.homography_gs_to_rs).shape != (3, 3):
+        h = calibration.homography_gs_to_rs
+        if h is not None and np.asarray(h).shape != (3, 3):
             raise ConfigError(f"calibration file {path}: homography_gs_to_rs must be 3x3")
         return calibration

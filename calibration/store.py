@@ -23,11 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calibration.model import SCHEMA_VERSION, CameraIntrinsics, RigCalibration
+from calibration.model import PARTS, SCHEMA_VERSION, CameraIntrinsics, RigCalibration
 from strictdata import ConfigError, from_dict, to_dict
 
 CURRENT_NAME = "current.json"
 REPORTS_DIR = "reports"
+_PART_KEYS = {  # the field of a rig calibration file that holds each part
+    "rs_intrinsics": "rs",
+    "gs_intrinsics": "gs",
+    "homography": "homography_gs_to_rs",
+    "timing": "timing",
+}
 INTRINSICS_KIND = "intrinsics"
 RIG_KIND = "rig"
 
@@ -121,7 +127,13 @@ def _summary(data: dict[str, Any]) -> str:
         views = residuals.get("n_views")
         return f"{camera} intrinsics, {rms} px RMS over {views} views"
     rms = residuals.get("homography_rms_px")
-    return "rig calibration" + (f", homography {rms} px RMS" if rms is not None else "")
+    missing = [name for name in PARTS if data.get(_PART_KEYS[name]) is None]
+    kind = "partial rig calibration" if missing else "rig calibration"
+    return (
+        kind
+        + (f", homography {rms} px RMS" if rms is not None else "")
+        + (f" (no {', '.join(missing)})" if missing else "")
+    )
 
 
 class CalibrationStore:
@@ -255,7 +267,8 @@ class CalibrationStore:
                 ("RS", calibration.rs, expected.rs),
                 ("GS", calibration.gs, expected.gs),
             ):
-                check_same_camera(want, have, f"{calibration_id} ({name})")
+                if have is not None and want is not None:
+                    check_same_camera(want, have, f"{calibration_id} ({name})")
         target = self.path_of(calibration_id)
         tmp = self.root / f".{CURRENT_NAME}.tmp"
         tmp.unlink(missing_ok=True)

@@ -189,6 +189,7 @@ def test_timing_calibration_replaces_only_the_timing(tmp_path: Path) -> None:
         "gs_exposure_us": 998.0,
         "verify_anchor_row": 540.0,
         "verify_measured_row": 540.25,
+        "cameras": {"rs": {"serial": "rs-1", "sensor_mode": "IMX378 1920x1080"}},
     }
     store = _store_with(tmp_path)
     calibration = timing_calibration(store, IN_FORCE, fit, NOW)
@@ -205,3 +206,5 @@ def test_timing_calibration_replaces_only_the_timing(tmp_path: Path) -> None:
         "timing_gs_exposure_us": 998.0,
         "timing_verify_error_rows": 0.25,
     }
+    assert calibration.parts["timing"]["cameras"] == fit["cameras"]
+    assert calibration.parts["timing"]["calibration_id"] == calibration.calibration_id

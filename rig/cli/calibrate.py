@@ -3,6 +3,10 @@
 Calibrations are versioned files in the store (the directory of the config's
 ``rig.calibration``, or ``--store DIR``); see :mod:`calibration.store` and
 docs/calibration.md. Every command takes ``--json`` to print one JSON object.
+
+On a new rig the ``--live`` commands each add their part to the calibration in force
+(none, or a partial one), put the result in force and have the daemon reload it; the
+first complete calibration comes from running all of them (``rig calibrate status``).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from rig.cli.options import (
     json_option,
     load_config,
     socket_option,
+    socket_path_or_default,
 )
 
 LIVE_SOCKET_HELP = "Control socket of the daemon (with --live; as for rig status)."
@@ -43,6 +48,28 @@ def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict
     )
     click.echo(f"captured {reply['views']} views into {reply['directory']}", err=True)
     return reply
+
+
+def _adds_part(live: bool, in_force) -> bool:
+    """True when a live command adds its part to the calibration in force (incomplete)."""
+    return live and (in_force is None or bool(in_force.missing_parts()))
+
+
+def _put_in_force(context: _Context, calibration, expected, socket_path: str | None) -> dict:
+    """Put ``calibration`` in force and have the daemon load it; what it runs with now."""
+    _guard(context.store.use, calibration.calibration_id, expected)
+    if context.config.calibration_path.resolve() != context.store.current_link.resolve():
+        raise click.ClickException(
+            f"{calibration.calibration_id} is in force in {context.store.root}, but the daemon "
+            f"loads rig.calibration = {context.config.calibration_path}: set it to "
+            f"{context.store.current_link}"
+        )
+    return call_daemon(socket_path, "reload_calibration")
+
+
+def _echo_in_force(reloaded: dict) -> None:
+    click.echo(f"in force (daemon reloaded): {reloaded['calibration_id']}")
+    click.echo(reloaded["missing"] or "the calibration is complete: sessions can start")
 
 
 class _Context:
@@ -137,7 +164,7 @@ def intrinsics_command(
     Rejects blurred, moving-board and duplicate views, reports the per-view reprojection
     error and the board poses still missing, and stores a new intrinsics calibration.
     """
-    from calibration.assemble import camera_defaults, intrinsics_record
+    from calibration.assemble import camera_defaults, intrinsics_record, with_intrinsics
     from calibration.image_folders import image_files, read_image
     from calibration.intrinsics import ScreeningLimits, calibrate_intrinsics
     from calibration.report import write_intrinsics_report
@@ -147,15 +174,18 @@ def intrinsics_command(
     board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
     if (images_dir is None) == (live_views is None):
         raise click.UsageError("give --images DIR or --live N (one of them)")
+    in_force = context.in_force()
     if live_views is not None:
-        images_dir = _live_capture(socket_path, live_views, live_timeout_s)[f"{camera}_dir"]
+        captured = _live_capture(socket_path, live_views, live_timeout_s)
+        images_dir = captured[f"{camera}_dir"]
+        default_serial = captured["cameras"][camera]["serial"]
+        default_mode = captured["cameras"][camera]["sensor_mode"]
     files = _guard(image_files, images_dir)
     views = [(p.name, _guard(read_image, p)) for p in files]
     height, width = views[0][1].shape
-    sensor = getattr(context.config.cameras, camera).sensor
-    default_serial, default_mode = camera_defaults(
-        context.in_force(), camera, sensor, width, height
-    )
+    if live_views is None:
+        sensor = getattr(context.config.cameras, camera).sensor
+        default_serial, default_mode = camera_defaults(in_force, camera, sensor, width, height)
     limits = ScreeningLimits(min_views=min_views, max_blur_px=max_blur_px)
     with _progress(len(views), f"detecting {camera.upper()}") as bar:
         result = _guard(
@@ -180,6 +210,18 @@ def intrinsics_command(
         now=now,
     )
     path = _guard(context.store.save, record)
+    reloaded = None
+    if _adds_part(live_views is not None, in_force):
+        rig = with_intrinsics(
+            context.store,
+            in_force,
+            record,
+            rig_name=context.config.rig.name,
+            software_version=__version__,
+            now=now,
+        )
+        _guard(context.store.save, rig)
+        reloaded = _put_in_force(context, rig, in_force, socket_path)
     report = write_intrinsics_report(
         Path(report_dir) if report_dir else context.store.report_dir(record.calibration_id),
         result,
@@ -194,6 +236,7 @@ def intrinsics_command(
             "path": str(path),
             "report": str(report),
             "intrinsics": record.as_dict()["intrinsics"],
+            "in_force": reloaded,
             **summary,
         }
         click.echo(json.dumps(output))
@@ -212,6 +255,8 @@ def intrinsics_command(
     for hint in result.missing_poses:
         click.echo(f"missing: {hint}")
     click.echo(f"report: {report}")
+    if reloaded is not None:
+        _echo_in_force(reloaded)
 
 
 def _echo_rejected(items) -> None:
@@ -271,11 +316,6 @@ def homography_command(
 
     context = _Context(config_path, overrides, store_dir)
     in_force = context.in_force()
-    if in_force is None:
-        raise click.ClickException(
-            f"no calibration in force at {context.store.in_force_path} to take the timing "
-            "from: create one (rig sim calibration on the simulator) or set rig.calibration"
-        )
     board = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
     if live_views is not None:
         if rs_dir or gs_dir:
@@ -286,8 +326,10 @@ def homography_command(
         raise click.UsageError("give --rs DIR and --gs DIR, or --live N")
     files = _guard(paired_files, rs_dir, gs_dir)
     pairs = [(name, _guard(read_image, rs), _guard(read_image, gs)) for name, rs, gs in files]
-    rs_record = _guard(intrinsics_for, context.store, "rs", rs_intrinsics, in_force.rs)
-    gs_record = _guard(intrinsics_for, context.store, "gs", gs_intrinsics, in_force.gs)
+    rs_expected = in_force.rs if in_force else None
+    gs_expected = in_force.gs if in_force else None
+    rs_record = _guard(intrinsics_for, context.store, "rs", rs_intrinsics, rs_expected)
+    gs_record = _guard(intrinsics_for, context.store, "gs", gs_intrinsics, gs_expected)
     limits = HomographyLimits(ransac_px=ransac_px, min_pairs=min_views)
     with _progress(len(pairs), "detecting pairs") as bar:
         result = _guard(
@@ -314,6 +356,9 @@ def homography_command(
         now=now,
     )
     path = _guard(context.store.save, calibration)
+    reloaded = None
+    if _adds_part(live_views is not None, in_force):
+        reloaded = _put_in_force(context, calibration, in_force, socket_path)
     report = write_homography_report(
         Path(report_dir) if report_dir else context.store.report_dir(calibration.calibration_id),
         result,
@@ -329,6 +374,7 @@ def homography_command(
             "path": str(path),
             "report": str(report),
             "sources": calibration.sources,
+            "in_force": reloaded,
             **summary,
         }
         click.echo(json.dumps(output))
@@ -351,7 +397,10 @@ def homography_command(
     for hint in result.hints:
         click.echo(f"note: {hint}")
     click.echo(f"report: {report}")
-    click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
+    if reloaded is not None:
+        _echo_in_force(reloaded)
+    else:
+        click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
 
 
 @calibrate.command("timing")
@@ -371,7 +420,8 @@ def homography_command(
     "--use",
     "put_in_force",
     is_flag=True,
-    help="Put the new calibration in force (restart the daemon to load it).",
+    help="Put the new calibration in force (the daemon reloads it); the default while the "
+    "calibration in force is incomplete.",
 )
 @socket_option("Control socket of the daemon (as for rig status).")
 @config_option()
@@ -398,30 +448,34 @@ def timing_command(
         )
     context = _Context(config_path, overrides, store_dir)
     click.echo("running the LED sweep in the daemon (about 20 s)...", err=True)
-    fit = call_daemon(socket_path, "calibrate_timing", timeout_s=300.0, pulse_us=pulse_us)
+    fit = call_daemon(socket_path, "calibrate_timing", timeout_s=600.0, pulse_us=pulse_us)
     base_id = fit["calibration_id"]
-    try:
-        base = context.store.load(base_id)
-    except StoreError:  # the daemon's calibration is not in this store: use the one in force
-        base = context.in_force()
-    if base is None:
-        raise click.ClickException(
-            f"the daemon runs calibration {base_id}, which is not in {context.store.root}; "
-            "give --store with the store it came from"
-        )
+    if not base_id:  # a new rig: nothing in force yet
+        base = None
+    else:
+        try:
+            base = context.store.load(base_id)
+        except StoreError:  # the daemon's calibration is not in this store: the one in force
+            base = context.in_force()
+        if base is None:
+            raise click.ClickException(
+                f"the daemon runs calibration {base_id}, which is not in {context.store.root}; "
+                "give --store with the store it came from"
+            )
     calibration = timing_calibration(context.store, base, fit, utc_now())
     verify_error = verify_error_rows(fit)
     path = _guard(context.store.save, calibration)
     report = write_timing_report(
         context.store.report_dir(calibration.calibration_id), fit, calibration.calibration_id
     )
-    if put_in_force:
-        _guard(context.store.use, calibration.calibration_id, base)
+    put_in_force = put_in_force or _adds_part(True, base)
+    reloaded = _put_in_force(context, calibration, base, socket_path) if put_in_force else None
     result = {
         "calibration_id": calibration.calibration_id,
         "path": str(path),
         "report": str(report),
         "in_force": put_in_force,
+        "missing": reloaded["missing"] if reloaded else None,
         **{
             key: fit[key]
             for key in (
@@ -458,8 +512,65 @@ def timing_command(
     )
     click.echo(f"saved {calibration.calibration_id}: {path}")
     click.echo(f"report: {report}")
-    if not put_in_force:
+    if reloaded is not None:
+        _echo_in_force(reloaded)
+    else:
         click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
+
+
+@calibrate.command("status")
+@socket_option("Control socket of the daemon (as for rig status).")
+@config_option()
+@SET_OPTION
+@STORE_OPTION
+@json_option()
+def status_command(socket_path, config_path, overrides, store_dir, as_json) -> None:
+    """What the calibration in force has and lacks, how old each part is, what is stale.
+
+    A part is stale when it was made on another camera (serial) or in another sensor mode
+    than the daemon's cameras now; without a running daemon staleness is not checked.
+    """
+    from calibration.parts import missing_message, part_status
+    from calibration.store import utc_now
+    from rig.daemon.control import ControlError, request
+
+    try:
+        status = request(socket_path_or_default(socket_path), "calibration_status")
+        status["daemon"] = True
+    except (ControlError, OSError):
+        context = _Context(config_path, overrides, store_dir)
+        calibration = context.in_force()
+        status = {
+            "calibration_id": calibration.calibration_id if calibration else "",
+            "path": str(context.store.in_force_path),
+            "complete": not missing_message(calibration),
+            "missing": missing_message(calibration),
+            "parts": part_status(calibration, None, utc_now()),
+            "cameras": {},
+            "daemon": False,
+        }
+    if as_json:
+        click.echo(json.dumps(status))
+        return
+    click.echo(f"in force: {status['calibration_id'] or 'none'} ({status['path']})")
+    for part in status["parts"]:
+        if not part["present"]:
+            click.echo(f"  {part['title']:18s} missing: {part['command']}")
+            continue
+        age = part["age_s"]
+        age_text = "age unknown" if age is None else _age_text(age)
+        stale = f"  STALE: {part['stale']}; recalibrate: {part['command']}" if part["stale"] else ""
+        click.echo(f"  {part['title']:18s} {part['calibration_id']}, {age_text}{stale}")
+    if not status["daemon"]:
+        click.echo("(no daemon running: staleness against the cameras not checked)")
+    click.echo("complete" if status["complete"] else "incomplete: sessions are refused")
+
+
+def _age_text(age_s: float) -> str:
+    for unit, seconds in (("days", 86400.0), ("hours", 3600.0), ("minutes", 60.0)):
+        if age_s >= seconds:
+            return f"{age_s / seconds:.1f} {unit} old"
+    return f"{age_s:.0f} s old"
 
 
 @calibrate.command("show")

@@ -54,8 +54,12 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
     def ready() -> None:
         click.echo(
             f"rig daemon: {config.rig.name} ({rig.devices.backend}), MCU {info.port} "
-            f"boot {info.boot_id:08x}, calibration {rig.calibration.calibration_id}"
+            f"boot {info.boot_id:08x}, calibration "
+            f"{rig.calibration.calibration_id if rig.calibration else 'none'}"
         )
+        missing = rig.status().calibration_missing
+        if missing:
+            click.echo(f"calibration:  {missing}")
         click.echo(f"socket: {path}")
         sys.stdout.flush()
 
@@ -87,7 +91,9 @@ def status(socket_path: str | None, as_json: bool) -> None:
     for name, cam in reply["cameras"].items():
         state = f"LOST: {cam['lost']}" if cam["lost"] else f"{cam['fps']:.1f} fps"
         click.echo(f"{name} camera:    {cam['sensor']} {cam['size']}, {state}")
-    click.echo(f"calibration:  {reply['calibration_id']}")
+    click.echo(f"calibration:  {reply['calibration_id'] or 'none'}")
+    if reply["calibration_missing"]:
+        click.echo(f"              {reply['calibration_missing']}")
     click.echo(f"disk free:    {reply['disk_free_gb']} GB at {reply['data_root']}")
     if reply["fault"]:
         click.echo(f"fault:        {reply['fault']}")

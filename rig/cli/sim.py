@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import threading
 
 import click
 
-from rig.cli.options import SET_OPTION, anchor_fractions, config_option, json_option, load_config
+from rig.cli.options import (
+    SET_OPTION,
+    anchor_fractions,
+    call_daemon,
+    config_option,
+    json_option,
+    load_config,
+    socket_option,
+)
 
 
 @click.group()
@@ -258,3 +267,21 @@ def sim_render(
         except ValueError as error:
             raise click.ClickException(str(error)) from None
     click.echo(f"pairs: {jsonl}")
+
+
+@sim.command("scene")
+@click.argument("name", type=click.Choice(["board", "led", "room"]))
+@socket_option("Control socket of the daemon (as for rig status).")
+@json_option()
+def sim_scene(name: str, socket_path: str | None, as_json: bool) -> None:
+    """Switch what the simulated cameras of the running daemon see.
+
+    board: a ChArUco board (11x8 squares of 20 mm, 15 mm DICT_5X5_250 markers) held
+    still in poses covering the image corners and tilts, at two distances; led: an LED
+    diffuser panel filling both views, the rig still; room: the default scene and motion.
+    """
+    reply = call_daemon(socket_path, "sim_scene", scene=name)
+    if as_json:
+        click.echo(json.dumps(reply))
+        return
+    click.echo(f"scene: {reply['scene']} ({reply['description']})")

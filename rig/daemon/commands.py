@@ -100,6 +100,23 @@ class CaptureViews:
 
 
 @dataclass(frozen=True)
+class ReloadCalibration:
+    """Load the calibration in force again (after rig calibrate put a new one in force)."""
+
+
+@dataclass(frozen=True)
+class CalibrationStatusRequest:
+    """What the calibration in force has and lacks, how old and how stale each part is."""
+
+
+@dataclass(frozen=True)
+class SimScene:
+    """Switch what the simulated cameras see: "board", "led" or "room"."""
+
+    scene: str
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Stop a running session, then stop serving."""
 
@@ -116,6 +133,9 @@ REQUESTS: dict[str, type] = {
     "calibrate_timing": CalibrateTiming,
     "verify_timing": VerifyTiming,
     "capture_views": CaptureViews,
+    "reload_calibration": ReloadCalibration,
+    "calibration_status": CalibrationStatusRequest,
+    "sim_scene": SimScene,
     "shutdown": Shutdown,
 }
 
@@ -135,7 +155,8 @@ class StatusReply:
     mcu: dict
     clock: dict
     cameras: dict
-    calibration_id: str
+    calibration_id: str  # "" = none in force
+    calibration_missing: str  # what it lacks and the commands that supply it ("" = complete)
     fault: str
     data_root: str
     disk_free_gb: float
@@ -188,7 +209,8 @@ class TimingCalibrated:
     rs_samples: list[tuple[float, float]]
     gs_samples: list[tuple[float, float]]
     rows_read_out: int
-    calibration_id: str
+    calibration_id: str  # the calibration in force the sweep ran with ("" = none)
+    cameras: dict  # "rs"/"gs" -> serial and sensor mode the sweep ran on
 
 
 @dataclass(frozen=True)
@@ -200,6 +222,35 @@ class ViewsCaptured:
     gs_dir: str
     views: int
     pairs_seen: int
+    cameras: dict  # "rs"/"gs" -> serial and sensor mode of the cameras that took them
+
+
+@dataclass(frozen=True)
+class CalibrationReloaded:
+    """The calibration the daemon runs with now."""
+
+    calibration_id: str  # "" = none in force
+    missing: str  # "" = complete
+
+
+@dataclass(frozen=True)
+class CalibrationStatus:
+    """The parts of the calibration in force (calibration.parts.part_status)."""
+
+    calibration_id: str
+    path: str
+    complete: bool
+    missing: str
+    parts: list[dict]
+    cameras: dict
+
+
+@dataclass(frozen=True)
+class SceneSwitched:
+    """What the simulated cameras see now."""
+
+    scene: str
+    description: str
 
 
 Reply = (
@@ -213,6 +264,9 @@ Reply = (
     | TimingVerified
     | TimingCalibrated
     | ViewsCaptured
+    | CalibrationReloaded
+    | CalibrationStatus
+    | SceneSwitched
 )
 
 # -- the table --------------------------------------------------------------------------------

@@ -6,6 +6,11 @@ model converged, and reads both cameras continuously, publishing frames and trig
 events to the frame bus. It builds the ports the runs are given (rig context, sync port,
 bus, fault monitor, MCU lease) and starts the runs the control commands ask for
 (:mod:`rig.daemon.commands`); one run drives the MCU at a time.
+
+A new rig has no calibration, or a partial one: the daemon starts anyway and runs with
+the nominal values of the missing parts (:mod:`calibration.nominal`) for the preview and
+the calibration captures; a session needs a complete calibration. ``reload_calibration``
+loads the calibration in force again (the calibrate commands call it).
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from calibration.model import RigCalibration
+from calibration.nominal import nominal_intrinsics, nominal_timing, working_calibration
+from calibration.parts import CameraIdentity, missing_message, part_status, require_complete
 from capture_sessions.store import list_sessions
 from firmware_protocol.link import EventRecord
 from firmware_protocol.messages import TriggerEdge
@@ -57,13 +64,26 @@ class CalibrationMismatchError(ConfigError):
 def check_calibration(calibration: RigCalibration, rs: SensorInfo, gs: SensorInfo) -> None:
     """Refuse a calibration whose image sizes do not match the cameras' sensor modes."""
     for name, intr, sensor in (("RS", calibration.rs, rs), ("GS", calibration.gs, gs)):
-        if (intr.width_px, intr.height_px) != (sensor.width, sensor.height):
+        if intr is not None and (intr.width_px, intr.height_px) != (sensor.width, sensor.height):
             raise CalibrationMismatchError(
                 f"calibration {calibration.calibration_id} is for a {intr.width_px}x"
                 f"{intr.height_px} {name} image ({intr.sensor_mode or 'unknown mode'}), but the "
                 f"{name} camera delivers {sensor.width}x{sensor.height} ({sensor.name}); "
                 "calibrate this sensor mode (rig calibrate) or select the matching calibration"
             )
+
+
+def load_in_force(path: Path) -> RigCalibration | None:
+    """The calibration in force at ``path``; None when there is none yet (a new rig)."""
+    if not path.exists():
+        return None
+    return RigCalibration.load(path)
+
+
+def camera_identity(camera: CameraBackend, sensor: SensorInfo) -> CameraIdentity:
+    """The camera's serial (when its backend reports one) and sensor mode."""
+    serial = getattr(camera, "serial", "")  # not every backend knows its camera's serial
+    return CameraIdentity(serial, f"{sensor.name} {sensor.width}x{sensor.height}")
 
 
 class _CameraReader:
@@ -122,12 +142,14 @@ class RigDaemon:
     """The running daemon; :meth:`serve` blocks until shutdown.
 
     ``sync`` (the MCU driver), ``devices`` (with ``devices.backend``) and ``calibration``
-    are the daemon's own; runs get :attr:`ports` instead.
+    (the one in force, None on a new rig; possibly partial) are the daemon's own; runs get
+    :attr:`ports` instead, whose context holds the working calibration (nominal values
+    for the missing parts).
     """
 
     def __init__(self, config: RigConfig) -> None:
         self.config = config
-        self.calibration = RigCalibration.load(config.calibration_path)
+        self.calibration = load_in_force(config.calibration_path)
         self.closing = threading.Event()
         self.session: SessionRun | None = None
         self.last_session: SessionSummary | None = None
@@ -139,31 +161,25 @@ class RigDaemon:
         self.mcu = McuLease()
         self.devices: Devices = open_devices(config)
         try:
-            rs_sensor = self.devices.rs_camera.open()
-            gs_sensor = self.devices.gs_camera.open()
-            check_calibration(self.calibration, rs_sensor, gs_sensor)
+            self.rs_sensor = self.devices.rs_camera.open()
+            self.gs_sensor = self.devices.gs_camera.open()
+            if self.calibration is not None:
+                check_calibration(self.calibration, self.rs_sensor, self.gs_sensor)
             self._configure_cameras()
             self.sync = SyncController(self.devices.mcu_port, self._on_event, self._on_reset)
         except BaseException:
             self.devices.close()
             raise
         self.faults.attach_clock(self.sync.device_us_at)
-        self.ports = RunPorts(
-            RigContext(config, self.calibration, rs_sensor, gs_sensor),
-            self.sync,
-            self.bus,
-            self.faults,
-        )
+        self.cameras = {
+            "rs": camera_identity(self.devices.rs_camera, self.rs_sensor),
+            "gs": camera_identity(self.devices.gs_camera, self.gs_sensor),
+        }
         self.readers = [
             _CameraReader("rs", self.devices.rs_camera, self.bus, self.faults, self.closing),
             _CameraReader("gs", self.devices.gs_camera, self.bus, self.faults, self.closing),
         ]
-        self.preview = PreviewHub(
-            self.ports,
-            self.mcu,
-            lambda: {reader.name: reader.fps() for reader in self.readers},
-            self._session_drops,
-        )
+        self._install_calibration(self.calibration)
         self._commands = cmd.CommandTable(
             {
                 cmd.Ping: lambda _: cmd.Empty(),
@@ -177,9 +193,80 @@ class RigDaemon:
                 cmd.CalibrateTiming: lambda r: self.calibrate_timing(r.pulse_us),
                 cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
+                cmd.ReloadCalibration: lambda _: self.reload_calibration(),
+                cmd.CalibrationStatusRequest: lambda _: self.calibration_status(),
+                cmd.SimScene: lambda r: self.sim_scene(r.scene),
                 cmd.Shutdown: self._shutdown_request,
             }
         )
+
+    def _install_calibration(self, calibration: RigCalibration | None) -> None:
+        """Run with ``calibration`` (the one in force): new ports and preview hub."""
+        rs, gs = self.rs_sensor, self.gs_sensor
+        working = working_calibration(
+            calibration,
+            nominal_intrinsics(rs.width, rs.height, **self.cameras["rs"].as_dict()),
+            nominal_intrinsics(gs.width, gs.height, **self.cameras["gs"].as_dict()),
+            nominal_timing(
+                rs.rows_read_out, self.config.capture.fps, self.config.cameras.rs.exposure_us
+            ),
+        )
+        self.calibration = calibration
+        self.ports = RunPorts(
+            RigContext(self.config, working, rs, gs), self.sync, self.bus, self.faults
+        )
+        self.preview = PreviewHub(
+            self.ports,
+            self.mcu,
+            lambda: {reader.name: reader.fps() for reader in self.readers},
+            self._session_drops,
+        )
+
+    def reload_calibration(self) -> cmd.CalibrationReloaded:
+        """Load the calibration in force again; refused while a run holds the MCU.
+
+        Preview clients are detached (the preview is rebuilt on the new calibration).
+        """
+        with self._lock:
+            calibration = load_in_force(self.config.calibration_path)
+            if calibration is not None:
+                check_calibration(calibration, self.rs_sensor, self.gs_sensor)
+            lease = self.mcu.acquire("the calibration is being reloaded")
+            try:
+                self.preview.close()
+                self._install_calibration(calibration)
+            finally:
+                lease.release()
+        return cmd.CalibrationReloaded(
+            calibration_id=calibration.calibration_id if calibration else "",
+            missing=missing_message(calibration),
+        )
+
+    def calibration_status(self) -> cmd.CalibrationStatus:
+        """The parts of the calibration in force against the cameras the rig has now."""
+        calibration = self.calibration
+        return cmd.CalibrationStatus(
+            calibration_id=calibration.calibration_id if calibration else "",
+            path=str(self.config.calibration_path),
+            complete=not missing_message(calibration),
+            missing=missing_message(calibration),
+            parts=part_status(calibration, self.cameras, datetime.datetime.now(datetime.UTC)),
+            cameras={name: identity.as_dict() for name, identity in self.cameras.items()},
+        )
+
+    def sim_scene(self, scene: str) -> cmd.SceneSwitched:
+        """Switch what the simulated cameras see (board, led, room); the sim backend only."""
+        if self.devices.backend != "sim":
+            raise ValueError(
+                f"sim_scene needs the simulated rig; this is the {self.devices.backend} backend"
+            )
+        from rig.backends.sim.rig import SimRigConfig
+        from rig.backends.sim.scenes import switch_scene
+
+        description = switch_scene(
+            self.devices.rs_camera.world, scene, SimRigConfig.from_dict(self.config.sim)
+        )
+        return cmd.SceneSwitched(scene=scene, description=description)
 
     def _configure_cameras(self) -> None:
         cams = self.config.cameras
@@ -244,6 +331,7 @@ class RigDaemon:
     def start_session(self, request: SessionRequest) -> SessionSummary:
         """Start recording; refuse if the MCU is busy, a fault is set or the plan infeasible."""
         with self._lock:
+            require_complete(self.calibration, "a session")
             self.faults.check_clear()
             lease = self.mcu.acquire("a session is starting", "stop it first (rig session stop)")
             try:
@@ -289,9 +377,14 @@ class RigDaemon:
         return self.mcu.acquire(f"{what} is running")
 
     def calibrate_timing(self, pulse_us: float) -> cmd.TimingCalibrated:
-        """Run the LED timing sweep (no session may be recording); return the fit."""
+        """Run the LED timing sweep (no session may be recording); return the fit.
+
+        Without a timing in force the sweep starts from the nominal timing and is run twice
+        (the second on the first's fit).
+        """
+        nominal = self.calibration is None or self.calibration.timing is None
         with self._mcu_run("timing calibration"):
-            outcome = run_led_sweep(self.ports, pulse_us=pulse_us)
+            outcome = run_led_sweep(self.ports, pulse_us=pulse_us, nominal_guess=nominal)
         result, verification = outcome.result, outcome.verification
         return cmd.TimingCalibrated(
             line_time_us=result.line_time_us,
@@ -312,15 +405,26 @@ class RigDaemon:
             rs_samples=outcome.rs_samples,
             gs_samples=outcome.gs_samples,
             rows_read_out=self.ports.context.rs_sensor.rows_read_out,
-            calibration_id=self.calibration.calibration_id,
+            calibration_id=self._calibration_id(),
+            cameras=self._camera_dicts(),
         )
+
+    def _calibration_id(self) -> str:
+        """The id of the calibration in force ("" on a new rig)."""
+        return self.calibration.calibration_id if self.calibration else ""
+
+    def _camera_dicts(self) -> dict[str, dict[str, str]]:
+        return {name: identity.as_dict() for name, identity in self.cameras.items()}
 
     def verify_timing(self, pulse_us: float) -> cmd.TimingVerified:
         """Verify the calibration in force with the LED: RS band row and GS window."""
+        calibration = self.calibration
+        if calibration is None or calibration.timing is None:
+            raise ValueError(f"nothing to verify: {missing_message(calibration)}")
         with self._mcu_run("timing verification"):
             verification = verify_timing(
                 self.ports,
-                self.calibration.timing,
+                calibration.timing,
                 self.config.cameras.gs.exposure_us,
                 pulse_us,
             )
@@ -334,7 +438,7 @@ class RigDaemon:
             verify_gs_exposure_error_us=verification.gs_exposure_error_us,
             verify_gs_ok=not verification.gs_failure(),
             pulse_us=pulse_us,
-            calibration_id=self.calibration.calibration_id,
+            calibration_id=calibration.calibration_id,
         )
 
     def capture_views(self, views: int, timeout_s: float) -> cmd.ViewsCaptured:
@@ -342,7 +446,8 @@ class RigDaemon:
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
         out_dir = self.config.calibration_path.parent / "captures" / stamp
         with self._mcu_run("view capture"):
-            return cmd.ViewsCaptured(**capture_views(self.ports, views, out_dir, timeout_s))
+            captured = capture_views(self.ports, views, out_dir, timeout_s)
+        return cmd.ViewsCaptured(**captured, cameras=self._camera_dicts())
 
     # -- preview -------------------------------------------------------------------------
 
@@ -381,7 +486,8 @@ class RigDaemon:
                     self.readers, (context.rs_sensor, context.gs_sensor), strict=True
                 )
             },
-            calibration_id=self.calibration.calibration_id,
+            calibration_id=self._calibration_id(),
+            calibration_missing=missing_message(self.calibration),
             fault=self.faults.current,
             data_root=str(data_root),
             disk_free_gb=round(usage.free / 1e9, 2),

@@ -16,6 +16,11 @@ LED pulses over the frames:
   pulse adds back.
 
 A GS window that disagrees with the timing by more than ``GS_TOLERANCE_US`` fails it.
+
+On a new rig (no timing in force) the sweep is planned on the nominal timing
+(:func:`calibration.nominal.nominal_timing`: the longest line time that fits the frame)
+with a wide GS window, run once to find the band and the GS trapezoid, and then again on
+that first fit (:func:`run_led_sweep` with ``nominal_guess``).
 """
 
 from __future__ import annotations
@@ -188,32 +193,80 @@ def dark_frames(ports: RunPorts, gs_offset_us: float) -> dict[str, np.ndarray]:
     return {name: _mean_frames([f for n, f in frames if n == name]) for name in ("rs", "gs")}
 
 
+NOMINAL_GS_MARGIN_US = 800.0  # GS window margin of the first sweep on the nominal timing
+NOMINAL_GS_STEP_US = 20.0
+
+
 def run_led_sweep(
     ports: RunPorts,
     *,
     pulse_us: float = 200.0,
+    nominal_guess: bool = False,
     progress: Callable[[str], None] = lambda _: None,
 ) -> SweepOutcome:
     """Sweep, fit and verify; TimingCalibrationError when the LED is not seen or the fit fails.
 
-    The calibration in force only provides the guesses the sweep is planned around.
+    The working calibration only provides the guesses the sweep is planned around; with
+    ``nominal_guess`` (no timing calibrated yet) a first, wider sweep finds them.
     """
     context = ports.context
-    caps = ports.sync.info.capabilities
     guess: TimingCalibration = context.calibration.timing
+    rows = context.rs_sensor.rows_read_out
+    if nominal_guess:
+        progress("first sweep on the nominal timing")
+        first = _sweep_and_fit(
+            ports, guess, pulse_us, progress,
+            gs_margin_us=NOMINAL_GS_MARGIN_US, gs_step_us=NOMINAL_GS_STEP_US,
+        )  # fmt: skip
+        guess = TimingCalibration(
+            first.result.line_time_us, first.result.rs_latency_us, first.result.gs_latency_us, rows
+        )
+    outcome = _sweep_and_fit(ports, guess, pulse_us, progress)
+    result = outcome.result
+    progress("verifying")
+    fitted = TimingCalibration(
+        result.line_time_us, result.rs_latency_us, result.gs_latency_us, rows
+    )
+    verification = verify_timing(ports, fitted, result.gs_exposure_us, pulse_us, outcome.dark)
+    failure = verification.gs_failure()
+    if failure:
+        raise TimingCalibrationError(failure)
+    return SweepOutcome(result, verification, outcome.rs_samples, outcome.gs_samples)
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """One sweep's fit, samples and dark frames."""
+
+    result: TimingResult
+    rs_samples: list[tuple[float, float]]
+    gs_samples: list[tuple[float, float]]
+    dark: dict[str, np.ndarray]
+
+
+def _sweep_and_fit(
+    ports: RunPorts,
+    guess: TimingCalibration,
+    pulse_us: float,
+    progress: Callable[[str], None],
+    **plan_options: float,
+) -> _Fit:
+    """Run the sweep planned on ``guess`` and fit it."""
+    context = ports.context
+    caps = ports.sync.info.capabilities
     cams = context.config.cameras
     e_rs, e_gs = cams.rs.exposure_us, cams.gs.exposure_us
-    rows = context.rs_sensor.rows_read_out
     steps = plan_sweep(
         fps=context.config.capture.fps,
         tick_hz=caps.tick_hz,
-        rows=rows,
+        rows=context.rs_sensor.rows_read_out,
         line_time_guess_us=guess.line_time_us,
         rs_latency_guess_us=guess.rs_latency_us,
         gs_latency_guess_us=guess.gs_latency_us,
         rs_exposure_us=e_rs,
         gs_exposure_us=e_gs,
         pulse_us=pulse_us,
+        **plan_options,
     )
     progress("dark frames")
     dark = dark_frames(ports, steps[0].gs_offset_us)
@@ -241,15 +294,7 @@ def run_led_sweep(
                     (delay - step.gs_offset_us, frame_brightness(frame.image, dark["gs"]))
                 )
     result = fit_timing(rs_samples, gs_samples, pulse_us, e_rs)
-    progress("verifying")
-    fitted = TimingCalibration(
-        result.line_time_us, result.rs_latency_us, result.gs_latency_us, rows
-    )
-    verification = verify_timing(ports, fitted, result.gs_exposure_us, pulse_us, dark)
-    failure = verification.gs_failure()
-    if failure:
-        raise TimingCalibrationError(failure)
-    return SweepOutcome(result, verification, rs_samples, gs_samples)
+    return _Fit(result, rs_samples, gs_samples, dark)
 
 
 def verify_timing(

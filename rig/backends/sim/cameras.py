@@ -176,6 +176,11 @@ class SimWorld:
                     iv for iv in self._led_on_us if iv[1] > edge.device_time_us - 2e6
                 ]
 
+    def switch(self, scene: Scene, trajectory: Trajectory) -> None:
+        """Show ``scene`` along ``trajectory`` from the next frame on (``rig sim scene``)."""
+        with self._lock:
+            self.scene, self.trajectory = scene, trajectory
+
     def scene_at(self, start_us: float, end_us: float) -> Scene:
         """The scene with the LED intervals that overlap ``[start_us, end_us]``."""
         if self.scene.led is None:
@@ -406,6 +411,7 @@ class SimRsCamera(SimCamera):
 
     channel = Channel.RS
     shutter = ShutterType.ROLLING
+    serial = "sim-rs"
     allowed_trigger_mode = TriggerMode.CONTINUOUS_SYNC
 
     def __init__(self, mcu: SimMcu, world: SimWorld, config: SimRsConfig) -> None:
@@ -444,6 +450,7 @@ class SimGsCamera(SimCamera):
 
     channel = Channel.GS
     shutter = ShutterType.GLOBAL
+    serial = "sim-gs"
     allowed_trigger_mode = TriggerMode.SNAPSHOT
 
     def __init__(self, mcu: SimMcu, world: SimWorld, config: SimGsConfig) -> None:

@@ -74,8 +74,8 @@ def truth_calibration(config: SimRigConfig, software_version: str = "") -> RigCa
         calibration_id=f"sim-truth-{now:%Y%m%dT%H%M%SZ}",
         created_utc=now.isoformat(timespec="seconds"),
         method="simulator truth",
-        rs=_intrinsics(rs.intrinsics, "sim-rs", rs.sensor_name),
-        gs=_intrinsics(gs.intrinsics, "sim-gs", gs.sensor_name),
+        rs=_intrinsics(rs.intrinsics, SimRsCamera.serial, rs.sensor_name),
+        gs=_intrinsics(gs.intrinsics, SimGsCamera.serial, gs.sensor_name),
         homography_gs_to_rs=tuple(tuple(float(v) for v in row) for row in h),
         timing=TimingCalibration(
             line_time_us=rs.line_time_us,
