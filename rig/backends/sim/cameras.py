@@ -56,6 +56,7 @@ from rig.backends.sim.trajectory import Trajectory
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 NO_FRAMES_TIMEOUT_S = 1.5
+MAX_RENDER_LAG_US = 250_000  # a trigger older than this when its render would start is skipped
 
 
 @dataclass(frozen=True)
@@ -210,6 +211,7 @@ class SimCamera(ABC):
         self.strobe_input = config.strobe_input
         self.stamp = config.stamp_truth
         self.truth: list[FrameTruth] = []
+        self.skipped_edges = 0  # triggers skipped because rendering fell behind (_behind)
         self.config: CameraConfig | None = None
         self._rng = random.Random(config.faults.seed)
         self._jobs: queue.Queue[EdgeOnLine | None] = queue.Queue()
@@ -327,7 +329,19 @@ class SimCamera(ABC):
 
     def _work(self) -> None:
         while (edge := self._jobs.get()) is not None:
+            if self._behind(edge):
+                # A host too loaded to render in time: the frame would arrive after every
+                # pairing deadline. Skip it (the trigger still counts for the sensor).
+                assert self.config is not None
+                self._accept(edge, self.config)
+                self.skipped_edges += 1
+                continue
             self._produce(edge)
+
+    def _behind(self, edge: EdgeOnLine) -> bool:
+        """True if rendering has fallen more than ``MAX_RENDER_LAG_US`` behind ``edge``."""
+        lag_ns = time.monotonic_ns() - self.mcu.host_ns_at(edge.device_time_us)
+        return lag_ns > MAX_RENDER_LAG_US * 1000
 
     def _wait_until_device_us(self, device_us: float) -> None:
         delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
