@@ -644,17 +644,22 @@ def list_command(config_path, overrides, store_dir, as_json) -> None:
     is_flag=True,
     help="Accept other camera serials than the calibration in force (cameras replaced).",
 )
+@socket_option("Control socket of a running daemon, which reloads the calibration.")
 @config_option()
 @SET_OPTION
 @STORE_OPTION
 @json_option()
-def use_command(calibration_id, new_cameras, config_path, overrides, store_dir, as_json) -> None:
+def use_command(
+    calibration_id, new_cameras, socket_path, config_path, overrides, store_dir, as_json
+) -> None:
     """Put a rig calibration in force: point the store's current.json at it.
 
     Refused if it was made for other cameras or another sensor mode than the calibration
     in force and the config's [cameras] (pass --new-cameras after replacing a camera).
+    A running daemon that loads it reloads it.
     """
     from calibration.model import RigCalibration
+    from rig.daemon.control import ControlError, request
 
     context = _Context(config_path, overrides, store_dir)
     calibration = _guard(context.store.load, calibration_id)
@@ -676,6 +681,14 @@ def use_command(calibration_id, new_cameras, config_path, overrides, store_dir, 
     _guard(context.store.use, calibration_id, in_force)
     link = context.store.current_link
     effective = context.config.calibration_path.resolve() == link.resolve()
+    reloaded = False
+    if effective:
+        try:
+            request(socket_path_or_default(socket_path), "reload_calibration")
+            reloaded = True
+        except ControlError as error:
+            if "no rig daemon" not in str(error):
+                raise click.ClickException(str(error)) from None
     if as_json:
         click.echo(
             json.dumps(
@@ -683,11 +696,12 @@ def use_command(calibration_id, new_cameras, config_path, overrides, store_dir, 
                     "calibration_id": calibration_id,
                     "current": str(link),
                     "daemon_loads_it": effective,
+                    "daemon_reloaded": reloaded,
                 }
             )
         )
         return
-    click.echo(f"in force: {calibration_id} ({link})")
+    click.echo(f"in force: {calibration_id} ({link})" + (" (daemon reloaded)" if reloaded else ""))
     if not effective:
         click.echo(
             f"note: the daemon loads rig.calibration = {context.config.calibration_path}; set it "
