@@ -56,7 +56,6 @@ from rig.backends.sim.trajectory import Trajectory
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 NO_FRAMES_TIMEOUT_S = 1.5
-MAX_RENDER_LAG_US = 250_000  # a trigger older than this when its render would start is skipped
 
 
 @dataclass(frozen=True)
@@ -89,6 +88,7 @@ class SimRsConfig:
     strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
     sensor_name: str = "SIM-IMX378"
     stamp_truth: bool = False  # write the trigger edge's truth into row 0 (see stamp_truth)
+    max_render_lag_us: float = 0.0  # skip triggers rendering fell this far behind; 0 = never
     faults: CameraFaults = CameraFaults()
 
 
@@ -110,6 +110,7 @@ class SimGsConfig:
     strobe_input: int = 1
     sensor_name: str = "SIM-OV9282"
     stamp_truth: bool = False
+    max_render_lag_us: float = 0.0  # as SimRsConfig.max_render_lag_us
     faults: CameraFaults = CameraFaults()
 
 
@@ -339,9 +340,12 @@ class SimCamera(ABC):
             self._produce(edge)
 
     def _behind(self, edge: EdgeOnLine) -> bool:
-        """True if rendering has fallen more than ``MAX_RENDER_LAG_US`` behind ``edge``."""
+        """True if rendering has fallen more than ``max_render_lag_us`` behind ``edge``."""
+        max_lag_us = self.sim_config.max_render_lag_us
+        if max_lag_us <= 0:
+            return False
         lag_ns = time.monotonic_ns() - self.mcu.host_ns_at(edge.device_time_us)
-        return lag_ns > MAX_RENDER_LAG_US * 1000
+        return lag_ns > max_lag_us * 1000
 
     def _wait_until_device_us(self, device_us: float) -> None:
         delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
