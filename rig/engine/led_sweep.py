@@ -193,7 +193,10 @@ def dark_frames(ports: RunPorts, gs_offset_us: float) -> dict[str, np.ndarray]:
     return {name: _mean_frames([f for n, f in frames if n == name]) for name in ("rs", "gs")}
 
 
-NOMINAL_GS_MARGIN_US = 800.0  # GS window margin of the first sweep on the nominal timing
+# The first sweep on the nominal timing: its RS delays span the longest plausible readout,
+# so a short true line time lights only the first part of them: three times as many.
+NOMINAL_RS_POINTS = 96
+NOMINAL_GS_MARGIN_US = 800.0  # GS window margin
 NOMINAL_GS_STEP_US = 20.0
 
 
@@ -216,7 +219,8 @@ def run_led_sweep(
         progress("first sweep on the nominal timing")
         first = _sweep_and_fit(
             ports, guess, pulse_us, progress,
-            gs_margin_us=NOMINAL_GS_MARGIN_US, gs_step_us=NOMINAL_GS_STEP_US,
+            rs_points=NOMINAL_RS_POINTS, gs_margin_us=NOMINAL_GS_MARGIN_US,
+            gs_step_us=NOMINAL_GS_STEP_US,
         )  # fmt: skip
         guess = TimingCalibration(
             first.result.line_time_us, first.result.rs_latency_us, first.result.gs_latency_us, rows
@@ -249,7 +253,7 @@ def _sweep_and_fit(
     guess: TimingCalibration,
     pulse_us: float,
     progress: Callable[[str], None],
-    **plan_options: float,
+    **plan_options: float | int,
 ) -> _Fit:
     """Run the sweep planned on ``guess`` and fit it."""
     context = ports.context
