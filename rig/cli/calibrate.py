@@ -55,15 +55,20 @@ def _adds_part(live: bool, in_force) -> bool:
     return live and (in_force is None or bool(in_force.missing_parts()))
 
 
-def _put_in_force(context: _Context, calibration, expected, socket_path: str | None) -> dict:
-    """Put ``calibration`` in force and have the daemon load it; what it runs with now."""
+def _put_in_force(context: _Context, calibration, expected, socket_path: str | None) -> dict | None:
+    """Put ``calibration`` in force and have the daemon load it; what it runs with now.
+
+    None (with a note) when the daemon does not load the store's current.json.
+    """
     _guard(context.store.use, calibration.calibration_id, expected)
     if context.config.calibration_path.resolve() != context.store.current_link.resolve():
-        raise click.ClickException(
-            f"{calibration.calibration_id} is in force in {context.store.root}, but the daemon "
-            f"loads rig.calibration = {context.config.calibration_path}: set it to "
-            f"{context.store.current_link}"
+        click.echo(
+            f"note: {calibration.calibration_id} is in force in {context.store.root}, but the "
+            f"daemon loads rig.calibration = {context.config.calibration_path}; set it to "
+            f"{context.store.current_link}",
+            err=True,
         )
+        return None
     return call_daemon(socket_path, "reload_calibration")
 
 
