@@ -114,6 +114,7 @@ class SimRsConfig:
     strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
     sensor_name: str = "SIM-IMX378"
     stamp_truth: bool = False  # write the trigger edge's truth into row 0 (see stamp_truth)
+    max_render_lag_us: float = 0.0  # skip triggers rendering fell this far behind; 0 = never
     faults: CameraFaults = CameraFaults()
 
 
@@ -136,6 +137,7 @@ class SimGsConfig:
     strobe_input: int = 1
     sensor_name: str = "SIM-OV9282"
     stamp_truth: bool = False
+    max_render_lag_us: float = 0.0  # as SimRsConfig.max_render_lag_us
     faults: CameraFaults = CameraFaults()
 
 
@@ -203,6 +205,11 @@ class SimWorld:
                     iv for iv in self._led_on_us if iv[1] > edge.device_time_us - 2e6
                 ]
 
+    def switch(self, scene: Scene, trajectory: Trajectory) -> None:
+        """Show ``scene`` along ``trajectory`` from the next frame on (``rig sim scene``)."""
+        with self._lock:
+            self.scene, self.trajectory = scene, trajectory
+
     def scene_at(self, start_us: float, end_us: float) -> Scene:
         """The scene with the LED intervals that overlap ``[start_us, end_us]``."""
         if self.scene.led is None:
@@ -240,6 +247,7 @@ class SimCamera(ABC):
         self.strobe_input = config.strobe_input if wiring.strobes_connected else -1
         self.stamp = config.stamp_truth
         self.truth: list[FrameTruth] = []
+        self.skipped_edges = 0  # triggers skipped because rendering fell behind (_behind)
         self.config: CameraConfig | None = None
         self._rng = random.Random(config.faults.seed)
         self._jobs: queue.Queue[EdgeOnLine | None] = queue.Queue()
@@ -357,7 +365,22 @@ class SimCamera(ABC):
 
     def _work(self) -> None:
         while (edge := self._jobs.get()) is not None:
+            if self._behind(edge):
+                # A host too loaded to render in time: the frame would arrive after every
+                # pairing deadline. Skip it (the trigger still counts for the sensor).
+                assert self.config is not None
+                self._accept(edge, self.config)
+                self.skipped_edges += 1
+                continue
             self._produce(edge)
+
+    def _behind(self, edge: EdgeOnLine) -> bool:
+        """True if rendering has fallen more than ``max_render_lag_us`` behind ``edge``."""
+        max_lag_us = self.sim_config.max_render_lag_us
+        if max_lag_us <= 0:
+            return False
+        lag_ns = time.monotonic_ns() - self.mcu.host_ns_at(edge.device_time_us)
+        return lag_ns > max_lag_us * 1000
 
     def _wait_until_device_us(self, device_us: float) -> None:
         delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
@@ -442,6 +465,7 @@ class SimRsCamera(SimCamera):
 
     channel = Channel.RS
     shutter = ShutterType.ROLLING
+    serial = "sim-rs"
     allowed_trigger_mode = TriggerMode.CONTINUOUS_SYNC
 
     def __init__(
@@ -511,6 +535,7 @@ class SimGsCamera(SimCamera):
 
     channel = Channel.GS
     shutter = ShutterType.GLOBAL
+    serial = "sim-gs"
     allowed_trigger_mode = TriggerMode.SNAPSHOT
 
     def __init__(
