@@ -44,7 +44,7 @@ def test_usb_port_finder_without_serial_number_uses_a_unique_vid_pid(monkeypatch
 
 
 def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
-    rig = sim_rig_factory(*STAMPS, "sim.mcu.reset_after_s=4.0", "sim.usb.reenumerate_on_reset=true")
+    rig = sim_rig_factory(*STAMPS, "sim.mcu.reset_after_s=4.0", "sim.mcu.reenumerate_on_reset=true")
     port_before = json.loads(rig.rig("status", "--json").stdout)["mcu"]["port"]
     session_dir = rig.record("--scene", "reenumerate", "--duration", "8")
     port_after = json.loads(rig.rig("status", "--json").stdout)["mcu"]["port"]

@@ -23,8 +23,9 @@ def test_pairs_n_records_exactly_n_with_one_raw_rs_file_per_trigger(sim_rig: Sim
     for record in records:
         assert record["raw_rs_path"] == f"raw/t{record['rs_trigger_index']:06d}_rs.tif"
     assert len(list((session_dir / "raw").glob("*_gs.tif"))) == 60  # one per GS trigger
-    fired = max(triggers) + 1
-    assert len(records) + len(session.drops()) <= 3 * fired  # the rest are counted drops
+    drops = list(session.drops())
+    fired = max([*triggers, *(d["rs_trigger_index"] for d in drops)]) + 1
+    assert len(records) + len(drops) <= 3 * fired  # the rest are counted drops
     report = verify(session_dir, decode_images=True)
     assert report.ok and not report.problems, report.problems
 

@@ -153,6 +153,7 @@ class SessionRun:
         self._stop_requested = threading.Event()
         self._trigger_base = 0
         self._segment_results = 0
+        self._segment_pairs = 0  # pairs this segment accepted (see _pairs_in_flight_suffice)
         self._pairer: Pairer | None = None
         self._segment_started_s = 0.0
         self._writer: WriterQueue[tuple[int, Pair]] = WriterQueue(
@@ -271,6 +272,7 @@ class SessionRun:
         )
         self._pairer = pairer
         self._segment_results = 0
+        self._segment_pairs = 0
         self._segment_started_s = time.monotonic()
 
     def on_frame(self, camera: str, frame: Frame) -> None:
@@ -328,6 +330,7 @@ class SessionRun:
     def _queue_pair(self, trigger_index: int, pair: Pair) -> None:
         """Hand a pair to the writer; a full queue drops its oldest pair as writer_behind."""
         self.pairs_accepted += 1
+        self._segment_pairs += 1
         dropped = self._writer.put((trigger_index, pair))
         if dropped is None:
             if self._writer.depth <= self._writer.capacity // 2:
@@ -402,9 +405,18 @@ class SessionRun:
         return ""
 
     def _pairs_in_flight_suffice(self, pairer: Pairer) -> bool:
-        """The pairs accepted plus the results of the triggers in flight make the target."""
+        """The pairs accepted plus the results of the triggers in flight make the target.
+
+        Only once this segment has made a pair: the first frames after a start are often
+        bad (an RS sensor re-locking to FSIN), and trusting them looped forever on
+        one-trigger segments whose only trigger was dropped.
+        """
         target = self.request.pairs
-        return target is not None and self.pairs_accepted + pairer.pending_results >= target
+        return (
+            target is not None
+            and self._segment_pairs > 0
+            and self.pairs_accepted + pairer.pending_results >= target
+        )
 
     def _wait_devices(self) -> bool:
         """After a pause: wait until the fault clears; False if it outlasts the timeout."""

@@ -64,6 +64,8 @@ class SimMcuConfig:
     protocol_version: int = PROTOCOL_VERSION
     engine: str = "cpython"  # or "micropython": the core in the MicroPython VM
     strobe_loopback: dict[str, int] = field(default_factory=dict)  # "rs"/"gs"/"led" -> input
+    reenumerate_on_reset: bool = False  # a reset makes the USB port vanish, a new one appear
+    reenumerate_gap_s: float = 0.5  # how long no port is there (the rig reopens the pty)
     seed: int | None = None
 
     def __post_init__(self) -> None:

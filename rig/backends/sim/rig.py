@@ -33,14 +33,6 @@ from strictdata import ConfigError, from_dict, to_dict
 
 
 @dataclass(frozen=True)
-class SimUsbConfig:
-    """``[sim.usb]``: the MCU's USB-CDC port as the host sees it."""
-
-    reenumerate_on_reset: bool = False  # a reset makes the port vanish and a new one appear
-    reenumerate_gap_s: float = 0.5  # how long no port is there
-
-
-@dataclass(frozen=True)
 class SimRigConfig:
     """Everything the simulator knows; the ``[sim]`` table of a rig config."""
 
@@ -48,7 +40,6 @@ class SimRigConfig:
     rs: SimRsConfig = SimRsConfig()
     gs: SimGsConfig = SimGsConfig()
     wiring: SimWiringConfig = SimWiringConfig()
-    usb: SimUsbConfig = SimUsbConfig()
     scene: SceneConfig = SceneConfig()
     trajectory: dict = field(default_factory=lambda: {"kind": "handheld"})
 
@@ -117,7 +108,7 @@ def truth_dict(config: SimRigConfig) -> dict[str, Any]:
 class SimRig:
     """The simulated devices, started together; use as a context manager.
 
-    With ``sim.usb.reenumerate_on_reset`` an MCU reset closes its pty and, after
+    With ``sim.mcu.reenumerate_on_reset`` an MCU reset closes its pty and, after
     ``reenumerate_gap_s``, opens a new one (another path): :meth:`find_port` is how the
     host finds it, the way a port listing would.
     """
@@ -146,7 +137,7 @@ class SimRig:
     def start(self) -> SimRig:
         """Start the MCU (the cameras start when the daemon starts them)."""
         self.mcu.start()
-        if self.config.usb.reenumerate_on_reset:
+        if self.config.mcu.reenumerate_on_reset:
             self._usb_watch = threading.Thread(target=self._watch_usb, name="sim-usb", daemon=True)
             self._usb_watch.start()
         return self
@@ -159,7 +150,7 @@ class SimRig:
                 continue
             self._port_gone.set()
             self.mcu.stop()
-            if self._stopping.wait(self.config.usb.reenumerate_gap_s):
+            if self._stopping.wait(self.config.mcu.reenumerate_gap_s):
                 return
             self.mcu.start()
             boot_id = self.mcu.boot_id
