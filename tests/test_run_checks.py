@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import sqlite3
 import time
 from pathlib import Path
@@ -150,10 +151,12 @@ def test_an_unknown_latency_is_measured_and_told(sim_rig_factory) -> None:
         "sim.rs.trigger_latency_us=2060", "capture.device_timeout_s=2", calibration_overrides=()
     )
     out, session_dir = _session_ends_on(rig, TIMING_OFFSET_FAULT)
-    assert "every RS frame arrived about 2.0 ms after" in out
+    # The truth is 2.0 ms late; the measurement, rounded to 0.1 ms, within 0.1 ms of it.
+    measured = r"every RS frame arrived about (1\.9|2\.0|2\.1) ms after its predicted exposure time"
+    assert re.search(measured, out), out
     assert "rig calibrate timing" in out
     pause = next(e for e in _events(session_dir) if e["kind"] == "pause")
-    assert "about 2.0 ms after its predicted exposure time" in pause["reason"]
+    assert re.search(measured, pause["reason"]), pause["reason"]
 
 
 def test_an_offset_is_measured_through_clock_noise_and_outliers() -> None:

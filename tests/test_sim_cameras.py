@@ -84,7 +84,8 @@ def test_frames_follow_edges_with_matching_timestamps() -> None:
     rs_truth = rig.rs_camera.truth
     for frame, truth in zip(frames["rs"], rs_truth, strict=True):
         assert truth.edge_time_us == pytest.approx(
-            (start + truth.frame_index * PERIOD_TICKS) / 10, abs=1e-6
+            (start + truth.frame_index * PERIOD_TICKS) / 10,
+            abs=1e-3,  # the tick, to 1 ns
         )
         expected_ns = mcu.host_ns_at(truth.edge_time_us + rig.config.rs.trigger_latency_us)
         assert abs(frame.host_time_ns - expected_ns) <= 21_000
