@@ -6,7 +6,14 @@ device time the MCU stamped in between; its midpoint is the sample, its round-tr
 seen are discarded (they met a busy USB stack), then a least-squares line is fitted and
 refitted without residual outliers (more than 4 robust sigmas).
 
-The reported uncertainty is three standard errors of the prediction plus an allowance
+The fit has a third term, the exchange's RTT above the smallest: when the extra delay of
+a slow exchange falls on one side (a busy host or firmware answers late, after the MCU
+stamped), its midpoint is off by up to half that extra, and a load that changes during
+the window would otherwise tilt the fitted drift. The offset is read off at the
+smallest RTT, where that bias vanishes; with symmetric jitter the term fits to zero.
+
+The reported uncertainty is three standard errors (the larger of the textbook and a
+jackknife estimate, see :class:`_Fit`) of the prediction plus an allowance
 for an asymmetric link (up and down latencies that differ on average), taken as
 ``asymmetry_fraction`` (default 10 %) of half the smallest RTT. Half the smallest RTT is
 the hard bound no asymmetry can exceed; it is reported as ``bound_us``.
@@ -21,19 +28,30 @@ import numpy as np
 
 MIN_SAMPLES = 8
 MIN_SPAN_S = 1.0
+JACKKNIFE_BLOCKS = 10
 
 
 @dataclass(frozen=True)
 class _Fit:
-    """Least-squares line y = intercept + slope * x, x in s since t_ref, y in us."""
+    """Least squares y = intercept + slope * x + rtt_slope * (rtt - rtt_min).
+
+    x in s since t_ref, y in us. ``covariances`` are two estimates of the covariance of
+    (intercept, slope, rtt_slope): the textbook one (independent residuals) and a
+    delete-a-block jackknife over time (residuals correlated in bursts, as a busy host
+    makes them); predictions take the larger.
+    """
 
     t_ref_ns: float
     slope: float
     intercept: float
-    s2: float  # residual variance, us^2
-    x_mean: float
-    sxx: float
+    covariances: tuple[np.ndarray, ...]
     n_used: int
+
+    def variance(self, v: np.ndarray) -> float:
+        """Variance of ``v @ coefficients`` (us^2 for an offset, ppm^2 for the drift)."""
+        if not self.covariances:
+            return float("inf")
+        return max(float(v @ c @ v) for c in self.covariances)
 
 
 @dataclass(frozen=True)
@@ -101,27 +119,36 @@ class ClockModel:
         x = (data[:, 0] - t_ref_ns) / 1e9
         y = data[:, 1]
         rtt = data[:, 2]
+        design = np.column_stack([np.ones_like(x), x, rtt - rtt.min()])
         keep = rtt <= max(rtt.min() * self.rtt_gate, rtt.min() + 20.0)
         for _ in range(3):
-            if keep.sum() < 3:
+            if keep.sum() < 4:
                 break
-            slope, intercept = np.polyfit(x[keep], y[keep], 1)
-            residual = y - (intercept + slope * x)
+            coef = np.linalg.lstsq(design[keep], y[keep], rcond=None)[0]
+            residual = y - design @ coef
             sigma = 1.4826 * np.median(np.abs(residual[keep])) + 1e-3
             new_keep = keep & (np.abs(residual) <= 4 * sigma)
             if np.array_equal(new_keep, keep):
                 break
             keep = new_keep
-        xs, ys = x[keep], y[keep]
-        n = len(xs)
-        if n < 3:
-            return _Fit(t_ref_ns, 0.0, float(np.median(y)), float("inf"), 0.0, 0.0, n)
-        slope, intercept = np.polyfit(xs, ys, 1)
-        residual = ys - (intercept + slope * xs)
-        s2 = float(residual @ residual) / max(n - 2, 1)
-        x_mean = float(xs.mean())
-        sxx = float(((xs - x_mean) ** 2).sum())
-        return _Fit(t_ref_ns, float(slope), float(intercept), s2, x_mean, sxx, n)
+        a, ys = design[keep], y[keep]
+        n = len(ys)
+        if n < 4 or np.linalg.cond(a.T @ a) > 1e12:
+            return _Fit(t_ref_ns, 0.0, float(np.median(y)), (), n)
+        coef = np.linalg.lstsq(a, ys, rcond=None)[0]
+        residual = ys - a @ coef
+        s2 = float(residual @ residual) / max(n - 3, 1)
+        covariances = [s2 * np.linalg.inv(a.T @ a)]
+        blocks = np.array_split(np.arange(n), min(JACKKNIFE_BLOCKS, n))
+        if len(blocks) >= 4:
+            drop_one = []
+            for block in blocks:
+                rest = np.ones(n, dtype=bool)
+                rest[block] = False
+                drop_one.append(np.linalg.lstsq(a[rest], ys[rest], rcond=None)[0])
+            spread = np.array(drop_one) - np.mean(drop_one, axis=0)
+            covariances.append((len(blocks) - 1) / len(blocks) * spread.T @ spread)
+        return _Fit(t_ref_ns, float(coef[1]), float(coef[0]), tuple(covariances), n)
 
     def estimate(self, host_ns: int | None = None) -> ClockEstimate:
         """Fit and evaluate at ``host_ns`` (default: the newest sample)."""
@@ -136,11 +163,8 @@ class ClockModel:
         x = (host_ns - fit.t_ref_ns) / 1e9
         n_used = fit.n_used
         span_s = (self._samples[-1][0] - self._samples[0][0]) / 1e9
-        if fit.sxx > 0:
-            se = float(np.sqrt(fit.s2 * (1.0 / n_used + (x - fit.x_mean) ** 2 / fit.sxx)))
-            uncertainty = 3.0 * se + self.asymmetry_fraction * float(rtts.min()) / 2
-        else:
-            uncertainty = float("inf")
+        se = float(np.sqrt(fit.variance(np.array([1.0, x, 0.0]))))
+        uncertainty = 3.0 * se + self.asymmetry_fraction * float(rtts.min()) / 2
         reason = ""
         if n_used < MIN_SAMPLES:
             reason = f"only {n_used} usable ping samples, need {MIN_SAMPLES}"
@@ -154,9 +178,7 @@ class ClockModel:
         return ClockEstimate(
             offset_us=fit.intercept + fit.slope * x,
             drift_ppm=fit.slope,  # us of offset per second of host time == ppm
-            drift_uncertainty_ppm=(
-                3.0 * float(np.sqrt(fit.s2 / fit.sxx)) if fit.sxx > 0 else float("inf")
-            ),
+            drift_uncertainty_ppm=3.0 * float(np.sqrt(fit.variance(np.array([0.0, 1.0, 0.0])))),
             uncertainty_us=uncertainty,
             bound_us=float(rtts.min()) / 2,
             rtt_min_us=float(rtts.min()),

@@ -48,6 +48,29 @@ def test_recovers_offset_and_drift_within_reported_uncertainty() -> None:
     assert abs(model.host_ns_at(device_us) - at_ns) < 1_000  # inverse within 1 us
 
 
+def test_uncertainty_covers_bursts_of_one_sided_delay() -> None:
+    """A busy host answers late in bursts: correlated, one-sided errors tilt the drift."""
+    misses = 0
+    for seed in range(40):
+        rng = random.Random(seed)
+        model = ClockModel(TICK_HZ)
+        burst_until_s = -1.0
+        for i in range(250):
+            send_s = i * 0.02
+            if send_s > burst_until_s and rng.random() < 0.02:
+                burst_until_s = send_s + rng.uniform(0.3, 1.0)
+            late_us = rng.uniform(200, 300) if send_s < burst_until_s else 0.0
+            up_us, down_us = 300 + rng.uniform(0, 150), 300 + rng.uniform(0, 150) + late_us
+            stamp_us = send_s * 1e6 + up_us
+            device_us = stamp_us + 5_000.0 + 200e-6 * stamp_us
+            recv_ns = int((stamp_us + down_us) * 1000)
+            model.add_sample(int(send_s * 1e9), recv_ns, int(device_us * TICK_HZ / 1e6))
+        estimate = model.estimate()
+        assert estimate.converged, estimate.reason
+        misses += abs(estimate.drift_ppm - 200.0) > estimate.drift_uncertainty_ppm
+    assert misses <= 1  # three standard errors: about 1 in 400 if the errors were normal
+
+
 def test_says_why_it_has_not_converged() -> None:
     model = ClockModel(TICK_HZ)
     assert model.estimate().reason == "no ping samples"
