@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+from rig.backends.sim.cameras import SimGsConfig
 from rig.testing.sim_rig import SimRig
 
 # A still rig (the LED check compares lit and dark frames) with the mono simulated GS: probe A
@@ -33,14 +34,6 @@ def _failed(report: dict) -> dict[str, dict]:
     return {check["name"]: check for check in report["checks"] if not check["ok"]}
 
 
-GS_LATENCY_REGRESSION = pytest.mark.skip(
-    reason="open in issue 10: since the merge of the simulated MCU on the firmware core and the "
-    "colour GS, gs_follows_trigger measures every GS frame one probe period (16.6 ms) late on a "
-    "healthy simulated rig; the wiring-fault tests still pass"
-)
-
-
-@GS_LATENCY_REGRESSION
 def test_doctor_passes_on_a_healthy_rig(sim_rig_factory) -> None:
     code, report = _doctor(sim_rig_factory(*STILL))
     assert _failed(report) == {}
@@ -52,6 +45,10 @@ def test_doctor_passes_on_a_healthy_rig(sim_rig_factory) -> None:
     assert measured["changed_interval_us"] == pytest.approx(measured["changed_period_us"], rel=0.01)
     assert by_name["mcu"]["measured"]["clock_converged"]
     assert all(check["fix"] == "" for check in report["checks"])
+    gs = by_name["gs_follows_trigger"]["measured"]
+    # The simulated GS's true latency, seen through the clock model within its uncertainty.
+    true_latency_us = SimGsConfig().trigger_latency_us
+    assert abs(gs["latency_us"] - true_latency_us) <= -gs["plausible_latency_us"][0]
 
 
 def test_doctor_prints_a_checklist(sim_rig_factory) -> None:
@@ -81,7 +78,6 @@ def test_doctor_names_each_wiring_fault(sim_rig_factory, fault: str, check: str,
     assert {"mcu", "rs_camera", "gs_camera"}.isdisjoint(failed)
 
 
-@GS_LATENCY_REGRESSION
 def test_doctor_measures_a_latency_the_calibration_does_not_know(sim_rig_factory) -> None:
     rig = sim_rig_factory(*STILL, "sim.rs.trigger_latency_us=2060", calibration_overrides=())
     code, report = _doctor(rig)
@@ -126,14 +122,14 @@ def test_lines_not_swapped_reads_the_rs_interval() -> None:
         [f * period + 60 for f in range(30)],
         [f * period / 2 + period / 4 + 25 for f in range(60)],
     )
-    assert lines_not_swapped(healthy).ok and gs_follows_trigger(healthy, 0).ok
+    assert lines_not_swapped(healthy).ok and gs_follows_trigger(healthy, 0, 0.0).ok
     swapped = _probe(
         [f * period / 2 + period / 4 + 60 for f in range(60)], [f * period + 25 for f in range(30)]
     )
     check = lines_not_swapped(swapped)
     assert not check.ok and "the RS follows the GS line" in check.fix
     assert check.measured["rs_interval_us"] == pytest.approx(period / 2, abs=1)
-    gs = gs_follows_trigger(swapped, 0)
+    gs = gs_follows_trigger(swapped, 0, 0.0)
     assert not gs.ok and gs.measured["frames_per_edge"] == pytest.approx(0.5)
 
 

@@ -76,6 +76,7 @@ class Probe:
     edges: dict[int, list[float]] = field(default_factory=lambda: {Channel.RS: [], Channel.GS: []})
     strobes: dict[int, list[float]] = field(default_factory=dict)  # rising edges per input
     unplaced: dict[str, int] = field(default_factory=lambda: {"rs": 0, "gs": 0})  # no clock
+    clock_uncertainty_us: float = 0.0  # how far a frame's placement on the MCU clock may be off
 
     def times(self, camera: str, *, until_us: float | None = None) -> list[float]:
         """Exposure-start times of a camera's frames (up to ``until_us``)."""
@@ -134,7 +135,7 @@ def run_doctor(inputs: DoctorInputs) -> list[Check]:
     cal = context.calibration.timing
     checks += [
         rs_follows_fsin(probe_a, probe_b, cal.rs_latency_us),
-        gs_follows_trigger(probe_a, context.config.cameras.gs.frames_to_discard),
+        gs_follows_trigger(probe_a, context.config.cameras.gs.frames_to_discard, cal.gs_latency_us),
         lines_not_swapped(probe_a),
         strobes_wired(probe_a),
         led_in_view(inputs),
@@ -182,6 +183,7 @@ def run_probe(inputs: DoctorInputs, schedule: SetSchedule, duration_s: float) ->
         subscription.close()
         strobes = inputs.strobes.stop()
     probe = Probe(schedule.rs_period_ticks * tick_us, start_us, stop_us)
+    probe.clock_uncertainty_us = sync.estimate().uncertainty_us
     earliest_us = start_us - probe.period_us / 2  # frames of earlier runs are not the probe's
     for topic, item in collected:
         if topic is Topic.FRAME:
@@ -221,15 +223,30 @@ def frame_interval_us(frames: list[tuple[float, Frame]]) -> float | None:
 
 
 def latencies_us(
-    frame_times_us: list[float], edges_us: list[float], period_us: float
+    frame_times_us: list[float],
+    edges_us: list[float],
+    period_us: float,
+    expected_latency_us: float = 0.0,
 ) -> list[float]:
-    """Each frame's exposure start minus the latest trigger edge before it (within a period)."""
+    """Each frame's exposure start minus the trigger edge that made it.
+
+    The edge is the one nearest to where the frame's expected latency puts it (within half
+    a period): frames are placed on the MCU clock through the clock model, so a short
+    latency can measure slightly negative, and "the latest edge before the frame" would
+    then be the previous trigger.
+    """
     edges = np.sort(np.asarray(edges_us, dtype=np.float64))
     out = []
+    if not len(edges):
+        return out
     for t in frame_times_us:
-        i = int(np.searchsorted(edges, t, side="right")) - 1
-        if i >= 0 and t - edges[i] < period_us:
-            out.append(float(t - edges[i]))
+        made_at = t - expected_latency_us
+        i = int(np.searchsorted(edges, made_at))
+        nearest = min(
+            (j for j in (i - 1, i) if 0 <= j < len(edges)), key=lambda j: abs(edges[j] - made_at)
+        )
+        if abs(edges[nearest] - made_at) < period_us / 2:
+            out.append(float(t - edges[nearest]))
     return out
 
 
@@ -336,14 +353,15 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
     return Check("rs_follows_fsin", not fix, measured, fix)
 
 
-def gs_follows_trigger(probe: Probe, frames_to_discard: int) -> Check:
+def gs_follows_trigger(probe: Probe, frames_to_discard: int, gs_latency_us: float) -> Check:
     """One GS frame per GS edge, at a plausible latency after it."""
     gs_edges = probe.edges[Channel.GS]
     times = probe.times("gs")
-    latency = _median(latencies_us(times, gs_edges, probe.period_us))
+    latency = _median(latencies_us(times, gs_edges, probe.period_us, gs_latency_us))
     ratio = _ratio(len(times) + probe.unplaced["gs"], len(gs_edges))
     low, high = PLAUSIBLE_LATENCY_US
-    high += frames_to_discard * probe.period_us
+    low -= round(probe.clock_uncertainty_us, 1)
+    high += frames_to_discard * probe.period_us + round(probe.clock_uncertainty_us, 1)
     measured = {
         "frames": len(times),
         "frames_not_placed": probe.unplaced["gs"],
@@ -549,7 +567,9 @@ def timing_offsets(
         ("rs", Channel.RS, rs_latency_us),
         ("gs", Channel.GS, gs_latency_us),
     ):
-        latency = _median(latencies_us(probe.times(camera), probe.edges[channel], probe.period_us))
+        latency = _median(
+            latencies_us(probe.times(camera), probe.edges[channel], probe.period_us, calibrated)
+        )
         offset = None if latency is None else round(latency - calibrated, 1)
         measured[camera] = {
             "latency_us": latency,
