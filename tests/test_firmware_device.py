@@ -336,3 +336,57 @@ def test_cobs_in_the_vm_at_the_254_byte_block_boundary():
     ]
     in_vm = _run_micropython("cobs", [c.hex() for c in cases])
     assert in_vm == [[reference_cobs.encode(c).hex(), c.hex()] for c in cases]
+
+
+# -- strobe edges through the DMA ring ------------------------------------------------------
+
+
+@pytest.fixture(params=["cpython", "micropython"])
+def run_ring(request):
+    """Run a strobe-ring script in one interpreter."""
+
+    def run(steps):
+        if request.param == "cpython":
+            return _driver().ring({"steps": steps})
+        return _run_micropython("ring", {"steps": steps})
+
+    return run
+
+
+def test_strobe_ring_reads_in_order_and_counts_what_the_dma_overwrote(run_ring) -> None:
+    capacity = firmware_module("strobe_ring").RING_WORDS
+    result = run_ring(
+        [["write", 5], ["drain"], ["write", capacity + 44], ["drain"], ["drain"],
+         ["write", 10], ["drain_racing", capacity - 6], ["drain", 0, 50], ["drain"]]
+    )  # fmt: skip
+    drains = [([tuple(k) for k in kept], lost, waiting) for kept, lost, waiting in result["drains"]]
+    first, overflow, empty, racing, bounded, rest = drains
+    assert first == ([(i, i % 2 == 0, 1000 + i) for i in range(5)], 0, 0)
+    # A ring's worth arrived beyond what it holds: the oldest 44 were overwritten.
+    assert overflow[1] == 44 and [k[0] for k in overflow[0]] == list(range(49, 5 + capacity + 44))
+    assert all(rising == (index % 2 == 0) for index, rising, _ in overflow[0])
+    assert all(word == 1000 + index for index, _, word in overflow[0])
+    assert empty == ([], 0, 0)
+    # While the 10 new slots were read the DMA wrote capacity - 6 more: the 4 oldest of the
+    # slots read may have been overwritten under the reader, so they count as lost.
+    start = 5 + capacity + 44
+    assert racing[:2] == ([(i, i % 2 == 0, 1000 + i) for i in range(start + 4, start + 10)], 4)
+    # A drain bounded to 50 words (the room in the transmit queue) leaves the rest waiting.
+    assert [k[0] for k in bounded[0]] == list(range(start + 10, start + 60))
+    assert bounded[1:] == (0, capacity - 56)
+    assert [k[0] for k in rest[0]] == list(range(start + 60, start + capacity + 4))
+    assert rest[1:] == (0, 0) and result["lost"] == 48
+
+
+def test_lost_strobe_edges_are_event_loss_the_host_sees(run_script) -> None:
+    drained, result = run_script(
+        [["strobe", 10, 0, True], ["strobe_lost", 20, 0, 3], ["strobe", 30, 0, False], drain()]
+    )
+    ((boot, first, overrun, second),) = drained
+    assert isinstance(first.message, StrobeEdge) and first.message.edge_counter == 0
+    assert isinstance(overrun.message, ErrorEvent)
+    assert (overrun.message.code, overrun.message.detail) == (McuErrorCode.EVENT_OVERRUN, 3)
+    # The lost edges took their seqs and edge counters: the host counts a gap of 3.
+    assert overrun.seq - first.seq - 1 == 3
+    assert second.message.edge_counter == 4 and second.seq == overrun.seq + 1
+    assert result["events_lost"] == 3

@@ -148,3 +148,34 @@ def test_micropython_engine_missing_is_a_clear_error(monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(mcu_core, "VM_PACKAGE", mcu_core.REPO_ROOT / "no_such_package")
     with pytest.raises(EngineUnavailableError, match="make micropython-vm"):
         SimMcu(SimMcuConfig(engine="micropython")).start()
+
+
+def test_a_hung_firmware_loses_only_the_strobe_edges_its_dma_ring_cannot_hold() -> None:
+    """The DMA keeps filling the ring while the firmware hangs; the overflow is event loss."""
+    ring_words = load_core_modules(1_000_000)["strobe_ring"].RING_WORDS
+    flood = ring_words + 100
+    with SimMcu(SimMcuConfig(usb_jitter_us=0, seed=6)) as sim:
+        link = open_link(sim.port)
+        try:
+            sim.stall(0.5)
+            first_ticks = sim.device_ticks_at(time.monotonic_ns())
+            for i in range(flood):
+                sim.strobe_edge(0, i % 2 == 0, first_ticks + 100 * i)
+            strobes = []
+            deadline = time.monotonic() + 5.0
+            while len(strobes) < ring_words and time.monotonic() < deadline:
+                item = link.get_event(0.2)
+                if isinstance(item, EventRecord) and isinstance(item.message, StrobeEdge):
+                    strobes.append(item.message)
+            events_lost = link.stats.events_lost
+        finally:
+            link.close()
+    # The oldest 100 were overwritten in the ring; the rest came, in order, with the right
+    # polarity, and the host counted the 100 as lost.
+    assert [s.edge_counter for s in strobes] == list(range(100, flood))
+    assert [s.device_time_ticks for s in strobes] == [
+        first_ticks + 100 * i for i in range(100, flood)
+    ]
+    assert all(s.rising == (s.edge_counter % 2 == 0) for s in strobes)
+    assert events_lost == 100
+    assert sim.truth.events_overrun == 100

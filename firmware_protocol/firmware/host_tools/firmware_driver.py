@@ -2,15 +2,18 @@
 
 ``run(script)`` takes a JSON-able script and returns a JSON-able result, so a test can
 run the same script in both interpreters and compare. Steps (``[kind, now_ticks,
-...]``): ``rx`` hex bytes, ``poll``, ``strobe`` input rising, ``drain`` (collect the
-queued frames). ``codec(frames_hex)`` decodes and re-encodes frames; ``cobs(data_hex)``
-COBS-encodes and decodes byte strings.
+...]``): ``rx`` hex bytes, ``poll``, ``strobe`` input rising, ``strobe_lost`` input
+count, ``drain`` (collect the queued frames). ``ring(script)`` runs a strobe DMA ring.
+``codec(frames_hex)`` decodes and re-encodes frames; ``cobs(data_hex)`` COBS-encodes and
+decodes byte strings.
 MicroPython-compatible on purpose: no typing, no dataclasses.
 """
 
 import binascii
 
 import device
+import sim_core
+import strobe_ring
 import wire_cobs
 import wire_codec
 import wire_framing
@@ -48,6 +51,8 @@ def run(script):
             mcu.poll(now)
         elif kind == "strobe":
             mcu.strobe_edge(step[2], step[3], now)
+        elif kind == "strobe_lost":
+            mcu.strobe_edges_lost(step[2], step[3])
         elif kind == "drain":
             frames = []
             frame = mcu.pop_frame()
@@ -56,6 +61,45 @@ def run(script):
                 frame = mcu.pop_frame()
             drained.append(frames)
     return {"drained": drained, "hal": hal.calls, "events_lost": mcu.events_lost}
+
+
+def ring(script):
+    """A strobe DMA ring: ``write`` n words, ``drain`` [0, at most m words], ``drain_racing``
+    k (k words written while the slots are read) [, m]; returns ``[[kept, lost, waiting],
+    ...]`` per drain, kept as ``[index, rising, word]`` (the words written are 1000 + their
+    stream index)."""
+    dma = sim_core.StrobeDma()
+    reader = strobe_ring.StrobeRing()
+    written = [0]
+
+    def write(n):
+        for _ in range(n):
+            dma.write(1000 + written[0])
+            written[0] += 1
+
+    drains = []
+    for step in script["steps"]:
+        if step[0] == "write":
+            write(step[1])
+            continue
+        racing = step[1] if step[0] == "drain_racing" else 0
+        max_words = step[2] if len(step) > 2 else 1 << 20
+        kept, lost = _drain(reader, dma, write, racing, max_words)
+        drains.append([[[i, r, w] for i, r, w in kept], lost, reader.waiting])
+    return {"drains": drains, "lost": reader.lost, "capacity": reader.capacity}
+
+
+def _drain(reader, dma, write, racing, max_words):
+    """One drain; ``write(racing)`` runs after the slots are read, before the recount."""
+    reads = [0]
+
+    def transfer_count():
+        reads[0] += 1
+        if reads[0] == 2:
+            write(racing)
+        return dma.transfer_count()
+
+    return reader.drain(transfer_count, dma.read_slot, max_words)
 
 
 def codec(frames_hex):

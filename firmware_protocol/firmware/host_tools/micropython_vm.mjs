@@ -1,4 +1,4 @@
-// Runs firmware_driver.py (beside this file) in the MicroPython WebAssembly VM with the firmware's
+// Runs firmware_driver.py (and sim_core.py, beside this file) in the MicroPython WebAssembly VM with the firmware's
 // pure modules; usage: node micropython_vm.mjs FIRMWARE_DIR FUNCTION < input.json
 // prints the JSON result of firmware_driver.FUNCTION(input).
 import { readFileSync, readdirSync } from "node:fs";
@@ -17,7 +17,9 @@ for (const name of readdirSync(firmwareDir)) {
     mp.FS.writeFile(join("/fw", name), readFileSync(join(firmwareDir, name)));
   }
 }
-mp.FS.writeFile("/fw/firmware_driver.py", readFileSync(join(here, "firmware_driver.py")));
+for (const name of ["firmware_driver.py", "sim_core.py"]) {
+  mp.FS.writeFile(join("/fw", name), readFileSync(join(here, name)));
+}
 mp.FS.writeFile("/input.json", readFileSync(0));
 mp.runPython(
   "import sys, json\n" +

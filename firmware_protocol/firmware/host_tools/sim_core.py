@@ -5,6 +5,10 @@ turn of its loop with the bytes that arrived (each with its arrival time), the s
 edges captured, and the time to poll at; it gets back the frames to send, the output
 starts/stops the device commanded, and what the simulator's truth counts (commands
 applied per seq, duplicates answered from the cache, events queued, events lost).
+Strobe edges go through the board's path: each input's DMA channel (:class:`StrobeDma`)
+writes the captured word into its ring, and the main loop reads it with the firmware's
+``strobe_ring`` (losses counted when more than a ring's worth arrived between turns; no
+more at a time than the transmit queue has room for, the rest wait in the ring).
 ``serve_line`` is the same call over one JSON line, for the MicroPython VM engine.
 MicroPython-compatible on purpose: no typing, no dataclasses.
 """
@@ -13,6 +17,7 @@ import binascii
 import json
 
 import device
+import strobe_ring
 import wire_codec
 
 
@@ -57,6 +62,27 @@ class _ObservedDevice(device.Device):
             self.events.append([seq, self._tx[-1]])
 
 
+class StrobeDma:
+    """One strobe input's DMA channel: writes each captured word into the next ring slot."""
+
+    def __init__(self):
+        self.slots = [0] * strobe_ring.RING_WORDS
+        self.count = strobe_ring.COUNT_START  # TRANS_COUNT, counting down
+
+    def write(self, word):
+        """The timestamper pushed ``word``; the channel moves it into the ring."""
+        self.slots[(strobe_ring.COUNT_START - self.count) % len(self.slots)] = word
+        self.count -= 1
+
+    def transfer_count(self):
+        """TRANS_COUNT as the main loop reads it."""
+        return self.count
+
+    def read_slot(self, i):
+        """Ring slot ``i`` as the main loop reads it."""
+        return self.slots[i]
+
+
 class SimCore:
     """One boot of the firmware core; a reset makes a new one."""
 
@@ -64,14 +90,27 @@ class SimCore:
         wire_codec.PROTOCOL_VERSION = protocol_version
         self._outputs = _OutputRecorder()
         self.device = _ObservedDevice(self._outputs, boot_id, now_ticks)
+        self._strobe_dma = [StrobeDma() for _ in range(device.STROBE_INPUTS)]
+        self._strobe_rings = [strobe_ring.StrobeRing() for _ in range(device.STROBE_INPUTS)]
 
     def step(self, received, strobes, now_ticks):
-        """Feed ``received`` ``(ticks, bytes)`` and ``strobes``, poll; return the outcome."""
+        """Feed ``received`` ``(ticks, bytes)`` and ``strobes``, poll; return the outcome.
+
+        ``strobes`` are ``(input, rising, ticks)`` captured since the last turn, oldest
+        first; the polarity comes from the ring's stream index, as on the board.
+        """
         mcu = self.device
         for ticks, data in received:
             mcu.receive(data, ticks)
-        for input_index, rising, ticks in strobes:
+        for input_index, _rising, ticks in strobes:
             if input_index < device.STROBE_INPUTS:
+                self._strobe_dma[input_index].write(ticks)
+        for input_index, ring in enumerate(self._strobe_rings):
+            dma = self._strobe_dma[input_index]
+            kept, lost = ring.drain(dma.transfer_count, dma.read_slot, mcu.event_room())
+            if lost:
+                mcu.strobe_edges_lost(input_index, lost)
+            for _index, rising, ticks in kept:
                 mcu.strobe_edge(input_index, rising, ticks)
         mcu.poll(now_ticks)
         frames = []
@@ -86,6 +125,7 @@ class SimCore:
             "duplicates": mcu.duplicates,
             "events": mcu.events,
             "events_lost": mcu.events_lost,
+            "strobes_waiting": sum(ring.waiting for ring in self._strobe_rings),
         }
         self._outputs.calls, mcu.applied, mcu.events, mcu.duplicates = [], [], [], 0
         return outcome

@@ -258,6 +258,22 @@ class Device:
                 },
             )
 
+    def event_room(self):
+        """Events the transmit queue takes now without losing one (one slot is kept for
+        an EVENT_OVERRUN report)."""
+        return max(0, TX_QUEUE_FRAMES - 1 - len(self._tx))
+
+    def strobe_edges_lost(self, input_index, count):
+        """``count`` edges on strobe input ``input_index`` were lost before they were read.
+
+        They take their edge counters and event seqs, so the host sees the gap and counts
+        it as event loss; EVENT_OVERRUN follows with the count.
+        """
+        self._strobe_counters[input_index] += count
+        self._event_seq += count
+        self._events_lost_pending += count
+        self.events_lost += count
+
     def strobe_edge(self, input_index, rising, ticks):
         """Report an edge on strobe input ``input_index`` captured at ``ticks``."""
         counter = self._strobe_counters[input_index]

@@ -18,6 +18,7 @@ import micropython
 import pio_plan
 import pio_programs
 import rp2
+import strobe_ring
 from schedule_rules import earliest_offset_ticks
 from ticks import (
     CYCLES_PER_US,
@@ -40,10 +41,12 @@ _TIMER_RAWL = 0x40054028
 _PIO0_CTRL = 0x50200000
 _PIO1_CTRL = 0x50300000
 _PIO0_TXF = 0x50200010  # TXF0; TXF1 and TXF2 follow, 4 bytes apart
+_PIO1_RXF = 0x50300020  # RXF0; RXF1 follows
 _DMA_BASE = 0x50000000
 _DMA_CHANNEL_SIZE = 0x40
 _DMA_AL3_READ_ADDR_TRIG = 0x3C
 _DREQ_PIO0_TX0 = 0
+_DREQ_PIO1_RX0 = 12
 _START_SETUP_US = 500  # the SMs start this long before the first edge of a schedule
 _START_SPIN_US = 2_000  # busy-wait the last part of the wait for the start cycle
 
@@ -114,6 +117,44 @@ class _DmaRing:
         self.data.close()
 
 
+class _StrobeCapture:
+    """DMA from one strobe timestamper's RX FIFO into a RAM ring the main loop reads."""
+
+    def __init__(self, sm_index):
+        import uctypes
+
+        size = 1 << strobe_ring.RING_BITS
+        self._buffer = bytearray(2 * size)  # the ring is the size-aligned window inside
+        self._base = (uctypes.addressof(self._buffer) + size - 1) & ~(size - 1)
+        self.ring = strobe_ring.StrobeRing()
+        self.dma = rp2.DMA()
+        ctrl = self.dma.pack_ctrl(
+            size=2,
+            inc_read=False,
+            inc_write=True,
+            ring_size=strobe_ring.RING_BITS,
+            ring_sel=True,
+            treq_sel=_DREQ_PIO1_RX0 + sm_index,
+        )
+        self.dma.config(
+            read=_PIO1_RXF + 4 * sm_index,
+            write=self._base,
+            count=strobe_ring.COUNT_START,
+            ctrl=ctrl,
+            trigger=True,
+        )
+
+    def drain(self, max_words):
+        """``([(index, rising, raw_count)], lost)``: the oldest new words, up to ``max_words``."""
+        return self.ring.drain(self._transfer_count, self._slot, max_words)
+
+    def _transfer_count(self):
+        return self.dma.count
+
+    def _slot(self, i):
+        return machine.mem32[self._base + 4 * i] & 0xFFFFFFFF
+
+
 def _address_bytes(buffer):
     import uctypes
 
@@ -134,13 +175,14 @@ class Rp2Hal:
             machine.Pin(p, machine.Pin.OUT, value=0) for p in (RS_PIN, GS_PIN, LED_PIN)
         ]
         self._strobe_sms = []
-        self._strobe_rising = [True] * len(STROBE_PINS)
+        self._strobe_captures = []
         for i, pin_number in enumerate(STROBE_PINS):
             pin = machine.Pin(pin_number, machine.Pin.IN)
             sm = rp2.StateMachine(
                 4 + i, self._programs["strobe_timestamps"], freq=SYS_CLOCK_HZ, jmp_pin=pin
             )
             self._strobe_sms.append(sm)
+            self._strobe_captures.append(_StrobeCapture(i))
         before = timer_us()
         machine.mem32[_PIO1_CTRL] = 0x303  # restart the clock dividers of SM0+SM1, enable both
         after = timer_us()
@@ -199,18 +241,25 @@ class Rp2Hal:
         for pin in self._output_pins:
             pin.init(machine.Pin.OUT, value=0)
 
-    def strobe_edges(self):
-        """Drain the strobe timestamp FIFOs: a list of ``(input, rising, ticks)``."""
+    def strobe_edges(self, max_edges):
+        """Read the strobe DMA rings: ``(edges, lost)``, at most ``max_edges`` edges.
+
+        ``edges`` is a list of ``(input, rising, ticks)``, ``lost[i]`` how many edges of
+        input ``i`` the ring lost before they were read (they precede its edges). Edges
+        beyond ``max_edges`` wait in the rings for the next call.
+        """
         edges = []
+        lost = []
         approx_count = (timer_us() - self._strobe_start_us) * CYCLES_PER_US // 2
-        for i, sm in enumerate(self._strobe_sms):
-            while sm.rx_fifo():
-                count = unwrap_down_counter(sm.get(), approx_count)
+        for i, capture in enumerate(self._strobe_captures):
+            words, lost_here = capture.drain(max_edges - len(edges))
+            lost.append(lost_here)
+            for _index, rising, raw in words:
+                count = unwrap_down_counter(raw, approx_count)
                 cycle = 2 * count + pio_programs.STROBE_SAMPLE_OFFSET_CYCLES - INPUT_SYNC_CYCLES
                 ticks = self._strobe_start_us * TICKS_PER_US + cycles_to_ticks(cycle)
-                edges.append((i, self._strobe_rising[i], ticks))
-                self._strobe_rising[i] = not self._strobe_rising[i]
-        return edges
+                edges.append((i, rising, ticks))
+        return edges, lost
 
 
 def _words_array(words):

@@ -14,7 +14,11 @@ def run():
         if data:
             mcu.receive(data, hal_rp2.now_ticks())
         hal.service()
-        for input_index, rising, ticks in hal.strobe_edges():
+        edges, lost = hal.strobe_edges(mcu.event_room())
+        for input_index, count in enumerate(lost):
+            if count:
+                mcu.strobe_edges_lost(input_index, count)
+        for input_index, rising, ticks in edges:
             mcu.strobe_edge(input_index, rising, ticks)
         mcu.poll(hal_rp2.now_ticks())
         frame = mcu.pop_frame()

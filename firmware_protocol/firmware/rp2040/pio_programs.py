@@ -50,9 +50,10 @@ high:
 
 # Strobe input: X counts down once every 2 cycles on every path, from 0xFFFFFFFF at
 # cycle 0; the input (the jmp pin) is sampled every 2 cycles and each change pushes X
-# (noblock: the MCU drains the joined 8-word RX FIFO). An edge path takes 6 cycles with 3
-# decrements, so the count stays in step; every jmp x-- falls through to its own target,
-# so the wrap of X after 2**32 decrements costs nothing. The first word is a rising edge.
+# (noblock; a DMA channel drains the joined 8-word RX FIFO into a RAM ring, see
+# strobe_ring). An edge path takes 6 cycles with 3 decrements, so the count stays in step;
+# every jmp x-- falls through to its own target, so the wrap of X after 2**32 decrements
+# costs nothing. The first word is a rising edge.
 STROBE_TIMESTAMPS = """
 .program strobe_timestamps
     mov x, ~null

@@ -18,7 +18,9 @@ One thread runs the board: it waits (``select``) for bytes from the host, a wake
 edge, a scheduled fault), then runs one turn of the firmware core. With zero USB
 latency a received frame is answered in the same turn, with no thread hand-off.
 Faults: :meth:`reset` (new boot id, state lost), :meth:`stall` (the firmware hangs: no
-replies, no events, input lost; the PIO keeps running), ``reset_after_s`` and
+replies, no events, USB input lost; the PIO keeps running and the strobe DMA keeps
+filling its rings, so strobe edges beyond a ring's 256 words per input are lost and
+reported as event loss), ``reset_after_s`` and
 ``stall_after_s``, a different ``protocol_version`` in INFO.
 
 The simulator's truth (:class:`SimMcuTruth`) is measured at the core; production code
@@ -171,7 +173,7 @@ class SimMcu:
         self._wake()
 
     def stall(self, duration_s: float) -> None:
-        """Hang the firmware for ``duration_s`` (no replies, no events, input lost)."""
+        """Hang the firmware for ``duration_s`` (no replies, no events, USB input lost)."""
         self._stall_until_ns = time.monotonic_ns() + int(duration_s * 1e9)
         self._wake()
 
@@ -332,7 +334,11 @@ class SimMcu:
             if edge.channel in self._loopback:
                 strobes.extend(self._looped_back(edge))
         if now_ns < self._stall_until_ns:
-            return  # the firmware hangs; the PIO keeps running, captured edges are lost
+            # The firmware hangs; the PIO and the strobe DMA keep running: captured edges
+            # wait in the DMA rings for the core (which loses the oldest beyond a ring).
+            with self._lock:
+                self._strobes[:0] = strobes
+            return
         received = []
         while self._rx_line and self._rx_line[0][0] <= now_ns:
             due, data = self._rx_line.popleft()
@@ -361,6 +367,7 @@ class SimMcu:
         for seq, frame in outcome.events:
             message = decode_payload(decode_frame_body(frame[:-1])).message
             truth.events_emitted.append((seq, message))
+        self._turn_due = self._turn_due or outcome.strobes_waiting > 0
         truth.events_overrun += outcome.events_lost - self._events_lost_seen
         self._events_lost_seen = outcome.events_lost
         for frame in outcome.frames:

@@ -52,6 +52,7 @@ class StepOutcome:
     duplicates: int
     events: list[tuple[int, bytes]]  # (event seq, frame) queued for sending
     events_lost: int  # since boot
+    strobes_waiting: int  # strobe words left in the DMA rings for the next turn
 
 
 def core_sources(tick_hz: int) -> dict[str, str]:
@@ -201,6 +202,7 @@ class MicropythonCore:
             duplicates=result["duplicates"],
             events=[(seq, bytes.fromhex(f)) for seq, f in result["events"]],
             events_lost=result["events_lost"],
+            strobes_waiting=result["strobes_waiting"],
         )
 
     def close(self) -> None:
