@@ -28,7 +28,8 @@ from capture_sessions import PairTiming, SessionRecorder
 from capture_sessions.tiff import encode_tiff
 
 REPO = Path(__file__).resolve().parent.parent
-SAMPLES = REPO.parent / "shared" / "data" / "rs-gs-pairs" / "Fastec"
+# Real photos compress like real data: RIG_RS_GS_PAIRS names a folder of public RS/GS pairs.
+PUBLIC_PAIRS = os.environ.get("RIG_RS_GS_PAIRS")
 OUTPUT_HW = (300, 300)
 RAW_RS_HW = (1080, 1920)
 RAW_GS_HW = (800, 1280)
@@ -39,7 +40,8 @@ RIG_ANCHORS = 3
 
 def source_images() -> list[np.ndarray]:
     """RGB photos to resize (real texture compresses like real data); synthetic if absent."""
-    photos = sorted(SAMPLES.glob("seq_*/rs_1.png"))[:N_DISTINCT_FRAMES]
+    samples = Path(PUBLIC_PAIRS) / "Fastec" if PUBLIC_PAIRS else None
+    photos = sorted(samples.glob("seq_*/rs_1.png"))[:N_DISTINCT_FRAMES] if samples else []
     if photos:
         return [cv2.imread(str(p))[:, :, ::-1] for p in photos]
     rng = np.random.default_rng(0)

@@ -18,14 +18,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from capture_sessions.qa.results import read_qa
 from capture_sessions.qa.session import measure_pair
 from capture_sessions.store import open_session, verify
 from rig.cli import main
-from rig.testing.cli import PACKAGE_ROOT, run_rig
+from rig.testing.cli import run_rig
 
-PUBLIC_PAIRS = Path(
-    os.environ.get("RIG_RS_GS_PAIRS", PACKAGE_ROOT.parent / "shared/data/rs-gs-pairs")
-)
+PUBLIC_PAIRS = Path(os.environ["RIG_RS_GS_PAIRS"]) if "RIG_RS_GS_PAIRS" in os.environ else None
 TOLERANCE = 0.03  # of the height
 
 
@@ -100,8 +99,11 @@ def test_qa_anchor_gives_no_estimate_without_motion_or_texture(tmp_path: Path) -
 
 def _public_pairs() -> list[tuple[str, Path, Path, float]]:
     """(name, rs, gs, true anchor row) for every public pair; ``_m`` is the middle scanline."""
-    if not PUBLIC_PAIRS.is_dir():
-        pytest.skip(f"public RS/GS pairs not found at {PUBLIC_PAIRS} (set RIG_RS_GS_PAIRS)")
+    if PUBLIC_PAIRS is None or not PUBLIC_PAIRS.is_dir():
+        pytest.skip(
+            f"public RS/GS pairs not found ({PUBLIC_PAIRS or 'RIG_RS_GS_PAIRS is not set'}): "
+            "set RIG_RS_GS_PAIRS to a folder of Fastec/Carla-style seq_* folders"
+        )
     pairs = []
     for seq in sorted(PUBLIC_PAIRS.glob("*/seq_*")):
         height = cv2.imread(str(seq / "rs_1.png"), cv2.IMREAD_UNCHANGED).shape[0]
@@ -215,3 +217,51 @@ def test_session_qa_on_a_recorded_session(tmp_path: Path, sim_rig) -> None:
     assert flagged.returncode == 1
     total = json.loads(flagged.stdout)["total"]
     assert total["anchor_mismatches"] >= summary["anchor_compared"] // 2
+
+
+def test_session_qa_on_a_local_dask_cluster(tmp_path: Path, recorded_session: Path) -> None:
+    """--dask gives the pool's results, from worker processes of a real cluster."""
+    distributed = pytest.importorskip("distributed")
+    local = tmp_path / "local" / recorded_session.name
+    clustered = tmp_path / "clustered" / recorded_session.name
+    shutil.copytree(recorded_session, local)
+    shutil.copytree(recorded_session, clustered)
+    pooled = run_rig("qa", "session", str(local), "--workers", "1", "--json", timeout=120)
+    assert pooled.returncode == 0, pooled.stderr
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        result = run_rig(
+            "qa", "session", str(clustered), "--dask", cluster.scheduler_address, "--json",
+            timeout=180,
+        )  # fmt: skip
+        with distributed.Client(cluster) as client:
+            worker_pids = set(client.run(os.getpid).values())
+    assert result.returncode == 0, result.stderr
+    assert len(worker_pids) == 2 and os.getpid() not in worker_pids
+    assert json.loads(result.stdout)["total"] == json.loads(pooled.stdout)["total"]
+
+    # Row for row the same measurements (the QA time stamps aside).
+    def measurements(session: Path) -> dict[int, dict]:
+        rows = read_qa(session)
+        return {i: {k: v for k, v in row.items() if k != "measured_utc"} for i, row in rows.items()}
+
+    assert measurements(clustered) == measurements(local)
+    assert len(measurements(local)) == len(list(open_session(local).pairs()))
+
+
+def test_session_qa_refuses_an_unreachable_cluster_and_writes_nothing(
+    tmp_path: Path, recorded_session: Path
+) -> None:
+    pytest.importorskip("distributed")
+    session = tmp_path / recorded_session.name
+    shutil.copytree(recorded_session, session)
+    before = (session / "manifest.sqlite").read_bytes()
+    result = run_rig(
+        "qa", "session", str(session), "--dask", "tcp://127.0.0.1:9", "--json", timeout=120
+    )
+    assert result.returncode == 1
+    assert "cannot reach the dask scheduler at tcp://127.0.0.1:9" in result.stderr
+    assert (session / "manifest.sqlite").read_bytes() == before
+    both = run_rig("qa", "session", str(session), "--dask", "tcp://x:1", "--workers", "2")
+    assert both.returncode == 2 and "choose one" in both.stderr

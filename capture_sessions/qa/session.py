@@ -14,12 +14,14 @@ the width), and exposure and focus measures. Flags:
   top / bottom of the range;
 - ``blurred``: the RS or GS sharpness (variance of the Laplacian) below ``MIN_SHARPNESS``.
 
-``run_qa`` measures a session's pairs in a local process pool and writes the ``qa`` table
+``run_qa`` measures the sessions' pairs in this process, a local process pool, or on a
+dask.distributed cluster (``measure_jobs``), and writes each session's ``qa`` table
 (``capture_sessions.qa.results``); the recorded records are only read, through the store.
 """
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing
 import os
 from collections import Counter
@@ -49,6 +51,8 @@ MOTION_THRESHOLDS = (0.02, 0.06, 0.10)  # of the width
 SATURATED_LEVEL = 250
 DARK_LEVEL = 5
 CLIPPED_SHARE = 0.05
+DASK_CHUNK_PAIRS = 32  # pairs per dask task (one task per pair costs more than it measures)
+DASK_CONNECT_TIMEOUT_S = 10
 MIN_SHARPNESS = 10.0  # variance of the Laplacian of the luma (grey levels squared)
 FLAGS = (
     "anchor_mismatch",
@@ -134,8 +138,44 @@ def _single_threaded_cv() -> None:
     cv2.setNumThreads(1)
 
 
-def measure_jobs(jobs: list[PairJob], workers: int) -> Iterator[dict[str, Any]]:
-    """``measure_files`` of every job, in order, in ``workers`` processes (1: this one)."""
+class ClusterUnavailableError(OSError):
+    """The dask cluster cannot be used (not installed, scheduler unreachable)."""
+
+
+def _measure_chunk(jobs: list[PairJob]) -> list[dict[str, Any]]:
+    """``measure_files`` of each job (one dask task)."""
+    return [measure_files(job) for job in jobs]
+
+
+def _dask_measure(jobs: list[PairJob], address: str) -> Iterator[dict[str, Any]]:
+    """``measure_files`` of every job, in order, on the dask scheduler at ``address``."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ClusterUnavailableError(
+            "--dask needs dask.distributed: pip install 'rsgs-rig[cluster]'"
+        ) from None
+    try:
+        client = Client(address, timeout=f"{DASK_CONNECT_TIMEOUT_S}s")
+    except (OSError, TimeoutError) as error:
+        raise ClusterUnavailableError(
+            f"cannot reach the dask scheduler at {address}: {error} (is it running, and is "
+            "the address host:port of its scheduler, e.g. tcp://10.0.0.5:8786?)"
+        ) from None
+    with client:
+        chunks = [jobs[i : i + DASK_CHUNK_PAIRS] for i in range(0, len(jobs), DASK_CHUNK_PAIRS)]
+        for future in client.map(_measure_chunk, chunks, pure=False):
+            yield from future.result()
+
+
+def measure_jobs(
+    jobs: list[PairJob], workers: int, dask_address: str | None = None
+) -> Iterator[dict[str, Any]]:
+    """``measure_files`` of every job, in order: on the dask cluster at ``dask_address``
+    if given, else in ``workers`` local processes (1: this one)."""
+    if dask_address is not None:
+        yield from _dask_measure(jobs, dask_address)
+        return
     if workers <= 1:
         yield from map(measure_files, jobs)
         return
@@ -193,13 +233,17 @@ def run_qa(
     data_root: str | os.PathLike[str] | None = None,
     progress: Callable[[int], None] = lambda _: None,
     on_total: Callable[[int], None] = lambda _: None,
+    dask_address: str | None = None,
 ) -> list[SessionQA]:
     """Measure every pair of every session, write each session's ``qa`` table, return all.
 
-    Sessions are directories, or ids under ``data_root``.
-    ``workers`` processes (1: in this process). ``on_total`` learns the number of pairs
-    before the work starts; ``progress`` is called with 1 per pair measured. A session a
-    recorder is still writing raises ``SessionInUseError`` before anything is measured.
+    Sessions are directories, or ids under ``data_root``. The pairs of all sessions go
+    through one pool of ``workers`` processes (1: in this process), or to the dask
+    scheduler at ``dask_address`` (its workers need this package and the session files at
+    the same paths). ``on_total`` learns the number of pairs before the work starts;
+    ``progress`` is called with 1 per pair measured. A session a recorder is still writing
+    raises ``SessionInUseError``, a cluster that cannot be used ``ClusterUnavailableError``,
+    before anything is written.
     """
     readers = [open_session(ref, data_root) for ref in session_refs]
     for reader in readers:
@@ -219,16 +263,20 @@ def run_qa(
         ]
         plans.append((reader, records, jobs))
     on_total(sum(len(jobs) for _, _, jobs in plans))
+    measured = measure_jobs([job for _, _, jobs in plans for job in jobs], workers, dask_address)
     results = []
-    for reader, records, jobs in plans:
-        measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
-        rows = []
-        for row in measure_jobs(jobs, workers):
-            row["qa_version"] = QA_VERSION
-            row["measured_utc"] = measured_utc
-            rows.append(row)
-            progress(1)
-        write_qa(reader.session_dir, rows)
-        height = records[0]["height"] if records else None
-        results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
+    try:
+        for reader, records, jobs in plans:
+            measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
+            rows = []
+            for row in itertools.islice(measured, len(jobs)):
+                row["qa_version"] = QA_VERSION
+                row["measured_utc"] = measured_utc
+                rows.append(row)
+                progress(1)
+            write_qa(reader.session_dir, rows)
+            height = records[0]["height"] if records else None
+            results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
+    finally:
+        measured.close()
     return results

@@ -61,9 +61,22 @@ def qa_anchor(rs_path: str, gs_path: str, as_json: bool) -> None:
     default=None,
     help="Worker processes (default: one per CPU; 1 measures in this process).",
 )
+@click.option(
+    "--dask",
+    "dask_address",
+    metavar="ADDRESS",
+    default=None,
+    help="Measure on a dask.distributed cluster instead (its scheduler, e.g. "
+    "tcp://10.0.0.5:8786). Needs pip install 'rsgs-rig[cluster]'; every worker needs "
+    "rsgs-rig and the session files at the same paths.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object: sessions + total.")
 def qa_session(
-    session_refs: tuple[str, ...], data_root: str | None, workers: int | None, as_json: bool
+    session_refs: tuple[str, ...],
+    data_root: str | None,
+    workers: int | None,
+    dask_address: str | None,
+    as_json: bool,
 ) -> None:
     """Measure every pair of the sessions and store the results in each manifest's qa table.
 
@@ -80,6 +93,8 @@ def qa_session(
     from capture_sessions.qa.session import run_qa, summarise
     from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
 
+    if workers is not None and dask_address is not None:
+        raise click.UsageError("--workers and --dask: choose one (the cluster has its own)")
     with tqdm(unit="pair", desc="qa", disable=None, file=sys.stderr) as bar:
         try:
             results = run_qa(
@@ -88,6 +103,7 @@ def qa_session(
                 data_root,
                 progress=bar.update,
                 on_total=lambda n: bar.reset(total=n),
+                dask_address=dask_address,
             )
         except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
             raise click.ClickException(str(error)) from None
