@@ -105,9 +105,22 @@ def clock_offset_err_us(duration_s: float = 5.0) -> tuple[float, float]:
         return abs(estimate.offset_us - sim.true_offset_us(now)), estimate.uncertainty_us
 
 
+def interleaved_rtts_us(rounds: int = 5, n: int = 200) -> tuple[float, float]:
+    """Median pty echo and link round trips, measured in alternating rounds.
+
+    Alternating keeps both under the same conditions (the machine's other load, its clock
+    speed), which one long run of each does not on a shared machine.
+    """
+    floors, links = [], []
+    for _ in range(rounds):
+        floors.append(pty_echo_rtt_us(n))
+        links.append(link_rtt_us(n))
+    return statistics.median(floors), statistics.median(links)
+
+
 def main() -> None:
     """Run every link benchmark and print its figures."""
-    floor_us, link_us = pty_echo_rtt_us(), link_rtt_us()
+    floor_us, link_us = interleaved_rtts_us()
     print(f"pty_echo_rtt_us: {floor_us:.1f} us")
     print(f"link_rtt_us: {link_us:.1f} us")
     print(f"link_rtt_over_pty_echo: {link_us / floor_us:.1f} x (issue 13 target: <= 2)")

@@ -10,22 +10,19 @@ from .errors import FrameError
 
 
 def cobs_encode(data: bytes) -> bytes:
-    """Return the COBS encoding of ``data`` (no trailing delimiter)."""
+    """Return the COBS encoding of ``data`` (no trailing delimiter).
+
+    Block by block between the zeros (``bytes.split``), not byte by byte: a frame is a few
+    slices, not a Python loop over its bytes.
+    """
     out = bytearray()
-    block = bytearray()
-    for byte in data:
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(byte)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-    out.append(len(block) + 1)
-    out += block
+    for block in bytes(data).split(b"\x00"):
+        while len(block) >= 254:
+            out.append(255)
+            out += block[:254]
+            block = block[254:]
+        out.append(len(block) + 1)
+        out += block
     return bytes(out)
 
 

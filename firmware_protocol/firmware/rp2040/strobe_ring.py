@@ -40,6 +40,9 @@ class StrobeRing:
         while they were read is lost, not returned.
         """
         written = self.count_start - transfer_count()
+        if written == self.next_index:  # nothing new: the common case, kept cheap
+            self.waiting = 0
+            return [], 0
         first = max(self.next_index, written - self.capacity)
         last = min(written, first + max(0, max_words))
         words = [(i, read_slot(i % self.capacity)) for i in range(first, last)]

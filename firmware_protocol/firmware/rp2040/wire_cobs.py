@@ -10,30 +10,23 @@ class CobsError(ValueError):
 
 
 def cobs_encode(data):
-    """Return the COBS encoding of ``data`` (no trailing delimiter)."""
-    out = bytearray(1)
-    code_index = 0
-    code = 1
-    ended_full_block = False
-    for byte in data:
-        ended_full_block = False
-        if byte == 0:
-            out[code_index] = code
-            code_index = len(out)
-            out.append(0)
-            code = 1
-            continue
-        out.append(byte)
-        code += 1
-        if code == 0xFF:
-            out[code_index] = code
-            code_index = len(out)
-            out.append(0)
-            code = 1
-            ended_full_block = True
-    if ended_full_block:  # the data ended right after a full 254-byte block: no empty block
-        return bytes(out[:-1])  # (MicroPython's bytearray has no pop)
-    out[code_index] = code
+    """Return the COBS encoding of ``data`` (no trailing delimiter).
+
+    Block by block between the zeros (``bytes.split``, in C), not byte by byte.
+    """
+    out = bytearray()
+    blocks = bytes(data).split(b"\x00")
+    last = len(blocks) - 1
+    for n, block in enumerate(blocks):
+        full = False
+        while len(block) >= 254:
+            out.append(0xFF)
+            out += block[:254]
+            block = block[254:]
+            full = True
+        if not (full and not block and n == last):  # no empty block after a final full one
+            out.append(len(block) + 1)
+            out += block
     return bytes(out)
 
 
