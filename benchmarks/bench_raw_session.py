@@ -4,9 +4,10 @@ A :class:`rig.testing.fake_rig.FakeRig` delivers 1920x1080 RGB RS and 1280x800 m
 frames at 30 fps, three GS triggers per RS frame (anchors 0, 0.3, 0.6, per_frame mode), to
 the engine's schedule-run loop; the session pairs, registers and records them with raw
 frames (one raw RS file per RS trigger). Prints `name: value unit` lines: the pairs/s the
-session committed (over the whole run: arming and the final settle included) against the
-90 pairs/s the rig makes, the share of the GS triggers fired that became pairs, its drops by
-reason, the peak and growth of the process's RSS during the session
+session committed (over the whole run: arming and the final settle included; and
+``raw_session_steady_pairs_per_s`` between the first and the last quarter of the run)
+against the 90 pairs/s the rig makes, the share of the GS triggers fired that became
+pairs, its drops by reason, the peak and growth of the process's RSS during the session
 (``daemon_rss_growth_kb_per_1000_pairs``: from the second quarter of the run to the last,
 once the pairing window and the queues are full), and, as the baseline in the same run,
 the recorder alone at three anchors (``bench_recorder.recorder_pairs_per_s``).
@@ -51,6 +52,7 @@ class RssSampler:
     def __init__(self, pairs: Callable[[], int]) -> None:
         self.samples: list[int] = []
         self.pairs: list[int] = []
+        self.times_s: list[float] = []
         self._count_pairs = pairs
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -67,6 +69,15 @@ class RssSampler:
         while not self._done.wait(RSS_SAMPLE_S):
             self.samples.append(rss_kb())
             self.pairs.append(self._count_pairs())
+            self.times_s.append(time.perf_counter())
+
+    def steady_pairs_per_s(self) -> float:
+        """Pairs committed per second from the first quarter of the run to the last."""
+        quarter = len(self.samples) // 4
+        if quarter == 0:
+            return float("nan")
+        first, last = quarter, 3 * quarter
+        return (self.pairs[last] - self.pairs[first]) / (self.times_s[last] - self.times_s[first])
 
     def growth_kb_per_1000_pairs(self) -> float:
         """Mean RSS of the last quarter minus that of the second, per 1000 pairs between."""
@@ -99,6 +110,7 @@ def raw_session(root: Path, seconds: float) -> list[tuple[str, float, str]]:
     shutil.rmtree(run.session_dir)
     figures = [
         ("raw_session_pairs_per_s", pairs / elapsed, "pairs/s"),
+        ("raw_session_steady_pairs_per_s", rss.steady_pairs_per_s(), "pairs/s"),
         ("raw_session_rig_rate", RIG_FPS * RIG_ANCHORS, "pairs/s"),
         ("raw_session_recorded_of_gs_triggers", pairs / rig.frames_published["gs"], "x"),
         ("raw_session_triggers_per_s", rig.frames_published["rs"] / elapsed, "RS frames/s"),

@@ -67,9 +67,18 @@ class RegistrationMaps:
 
     def register(self, rs_raw: np.ndarray, gs_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return (RS output, GS registered onto it), both at the output size."""
-        return (
-            cv2.remap(rs_raw, self.rs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-            cv2.remap(gs_raw, self.gs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+        return self.rs_output(rs_raw), self.gs_output(gs_raw)
+
+    def rs_output(self, rs_raw: np.ndarray) -> np.ndarray:
+        """The RS frame undistorted and cropped to the output."""
+        return cv2.remap(
+            rs_raw, self.rs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
+
+    def gs_output(self, gs_raw: np.ndarray) -> np.ndarray:
+        """The GS frame registered onto the RS output."""
+        return cv2.remap(
+            gs_raw, self.gs_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
         )
 
 

@@ -84,3 +84,51 @@ def test_writer_queue_stops_at_the_first_error() -> None:
         queue.put(i)
     queue.close()
     assert isinstance(queue.error, OSError)
+
+
+def test_the_last_triggers_wait_for_the_writer_instead_of_dropping(tmp_path: Path) -> None:
+    """At the stop a pairing deadline's worth of pairs comes at once; none is writer_behind.
+
+    The writer keeps up on average only just (a 20 ms write, pairs every 11 ms), so drops
+    during the run are allowed; the pairs the stop finalises wait for room instead.
+    """
+
+    class Recorder(SessionRecorder):
+        def submit(self, *args, **kwargs):
+            time.sleep(0.02)
+            return super().submit(*args, **kwargs)
+
+    ports, rig = fake_rig_ports(tmp_path)
+    request = SessionRequest("end", (0.0, 0.3, 0.6), duration_s=1.5, mode=SessionMode.PER_FRAME)
+    run = SessionRun(ports, request, create_recorder=Recorder.create, writer_queue_pairs=4)
+    run.start()
+    assert run.ended.wait(30)
+    session = open_session(run.session_dir)
+    last_trigger = max(p["rs_trigger_index"] for p in session.pairs())
+    period_us = 1e6 / ports.context.config.capture.fps
+    in_the_final_batch = int(ports.context.pair_deadline_us // period_us) - 1
+    assert in_the_final_batch >= 8  # the burst is larger than the queue (4)
+    first_of_the_batch = last_trigger - in_the_final_batch + 1
+    late_drops = [
+        d for d in session.drops()
+        if d["reason"] == WRITER_BEHIND and d["rs_trigger_index"] >= first_of_the_batch
+    ]  # fmt: skip
+    assert late_drops == []
+    drops = sum(1 for _ in session.drops())
+    assert session.pair_count() + drops == rig.frames_published["gs"]
+    assert run.summary().end_reason == "duration reached"
+
+
+def test_writer_queue_put_may_wait_for_room() -> None:
+    release = threading.Event()
+    queue = WriterQueue(1, lambda item: release.wait(), "test-writer")
+    queue.put(0)
+    while not queue._busy:
+        time.sleep(0.001)
+    assert queue.put(1) is None  # waiting, not being handled
+    started = time.monotonic()
+    assert queue.put(2, wait_s=0.2) == 1  # no room came: the oldest waiting one is dropped
+    assert time.monotonic() - started >= 0.19
+    threading.Timer(0.1, release.set).start()
+    assert queue.put(3, wait_s=5.0) is None  # the writer took 2 within the wait
+    queue.close()

@@ -24,6 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
+import numpy as np
+
 from calibration.timing_model import anchor_from_trigger_times
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
 from capture_sessions.timing import TimingPlan, plan_timing
@@ -37,6 +39,7 @@ from strictdata import to_dict
 CLOCK_WAIT_S = 5.0
 FIRST_FRAMES_TIMEOUT_S = 3.0
 WRITER_QUEUE_PAIRS = 16  # pairs waiting for registration and the recorder, at most
+WRITER_DRAIN_WAIT_S = 5.0  # a stopping segment's last pairs wait this long for room, in all
 
 # Drop reasons of the session (identifiers: they are stored in the session manifest).
 WRITER_BEHIND = "writer_behind"  # the writer queue was full: the oldest waiting pair
@@ -144,6 +147,9 @@ class SessionRun:
         self.pairs_recorded = 0
         self.pairs_accepted = 0  # pairs queued for the writer and not dropped since
         self.writer_behind_drops = 0
+        self._registered_rs: tuple[Frame, np.ndarray] | None = None  # the writer thread's
+        # Set when the segment's schedule stops: until then its last pairs may wait for room.
+        self._drain_until: float | None = None
         self._writer_behind = False  # dropping; logged once until the queue is half empty
         self.drops = 0
         self.triggers = 0
@@ -271,6 +277,7 @@ class SessionRun:
             },
         )
         self._pairer = pairer
+        self._drain_until = None
         self._segment_results = 0
         self._segment_pairs = 0
         self._segment_started_s = time.monotonic()
@@ -280,10 +287,17 @@ class SessionRun:
 
     def on_pause(self, fault: str) -> None:
         """A device fault pauses the segment."""
+        self._drain_until = time.monotonic() + WRITER_DRAIN_WAIT_S
         self.recorder.log_event("pause", {"reason": fault})
 
     def check(self, pairer: Pairer) -> SegmentOutcome | None:
         """End on a recorder failure, the target, a stop, or an RS camera that sends nothing."""
+        outcome = self._check(pairer)
+        if outcome is not None:
+            self._drain_until = time.monotonic() + WRITER_DRAIN_WAIT_S
+        return outcome
+
+    def _check(self, pairer: Pairer) -> SegmentOutcome | None:
         if self.recorder.failure is not None:
             self.end_reason = str(self.recorder.failure)
             return SegmentOutcome.FAILED
@@ -331,7 +345,10 @@ class SessionRun:
         """Hand a pair to the writer; a full queue drops its oldest pair as writer_behind."""
         self.pairs_accepted += 1
         self._segment_pairs += 1
-        dropped = self._writer.put((trigger_index, pair))
+        # Once the schedule is stopping no frames come that waiting could cost: the pairs of
+        # the last triggers (a pairing deadline's worth, at once) wait for room instead.
+        wait_s = 0.0 if self._drain_until is None else self._drain_until - time.monotonic()
+        dropped = self._writer.put((trigger_index, pair), wait_s)
         if dropped is None:
             if self._writer.depth <= self._writer.capacity // 2:
                 self._writer_behind = False
@@ -365,7 +382,7 @@ class SessionRun:
             e_gs,
             self.geometry.geometry,
         )
-        rs_out, gs_out = self.maps.register(pair.rs_frame.image, pair.gs_frame.image)
+        rs_out, gs_out = self._rs_output(pair.rs_frame), self.maps.gs_output(pair.gs_frame.image)
         wall_offset_ns = time.time_ns() - time.monotonic_ns()
         timing = PairTiming(
             anchor_fraction=anchor.anchor_fraction,
@@ -388,6 +405,16 @@ class SessionRun:
         future = self.recorder.submit(timing, rs_out, gs_out, *raw)
         self.ports.bus.publish_pair(PairEvent(pair, trigger_index, row_out, (rs_out, gs_out)))
         future.add_done_callback(self._on_committed)
+
+    def _rs_output(self, rs_frame: Frame) -> np.ndarray:
+        """The RS frame registered, once per RS frame: the pairs of its anchors share it
+        (read-only), which saves two of three RS remaps at three anchors."""
+        cached = self._registered_rs
+        if cached is None or cached[0] is not rs_frame:
+            image = self.maps.rs_output(rs_frame.image)
+            image.flags.writeable = False
+            self._registered_rs = cached = (rs_frame, image)
+        return cached[1]
 
     def _on_committed(self, future) -> None:
         if future.exception() is None:

@@ -4,6 +4,7 @@ A session's run loop must keep pairing at the cameras' rate whatever the disk do
 pairs it makes wait here for the writer thread (registration and the recorder). When the
 queue is full, :meth:`WriterQueue.put` drops the oldest waiting item and returns it, so the
 caller can account for it (a counted drop), and memory stays bounded by ``capacity`` items.
+A caller with nothing else to do (a run whose triggers have stopped) may wait for room.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class WriterQueue(Generic[Item]):
         self._busy = False
         self._closed = False
         self._ready = threading.Condition()
+        self._room = threading.Condition(self._ready)  # notified when the writer takes one
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -43,11 +45,16 @@ class WriterQueue(Generic[Item]):
         with self._ready:
             return len(self._items) + self._busy
 
-    def put(self, item: Item) -> Item | None:
-        """Queue ``item``; if the queue was full, drop and return its oldest waiting item."""
+    def put(self, item: Item, wait_s: float = 0.0) -> Item | None:
+        """Queue ``item``; if the queue is full (after waiting up to ``wait_s`` for room),
+        drop and return its oldest waiting item."""
         with self._ready:
             if self._closed:
                 raise RuntimeError("the writer queue is closed")
+            if wait_s > 0:
+                self._room.wait_for(
+                    lambda: len(self._items) < self.capacity or self.error is not None, wait_s
+                )
             dropped = self._items.popleft() if len(self._items) >= self.capacity else None
             self._items.append(item)
             self.peak_depth = max(self.peak_depth, len(self._items) + self._busy)
@@ -70,6 +77,7 @@ class WriterQueue(Generic[Item]):
                     return
                 item = self._items.popleft()
                 self._busy = True
+                self._room.notify_all()
             try:
                 if self.error is None:
                     self._handle(item)
@@ -78,3 +86,4 @@ class WriterQueue(Generic[Item]):
             finally:
                 with self._ready:
                     self._busy = False
+                    self._room.notify_all()
