@@ -13,6 +13,7 @@ from rig.engine.pairing import (
     LATE,
     NO_GS_FRAME,
     NO_RS_FRAME,
+    UNPLACED_FRAMES,
     Drop,
     Pair,
     Pairer,
@@ -176,6 +177,26 @@ def test_frames_wait_for_the_clock_and_drops_say_why() -> None:
     assert [type(r) for r in results] == [Drop, Drop]
     assert {r.reason for r in results} == {LATE}  # RS frame 1 was placed; no GS frame came
     assert p.stats.unmatched_frames == 2  # trigger 0's two frames were placed too late
+
+
+def test_frames_waiting_for_the_clock_are_bounded() -> None:
+    """A long loss of convergence keeps the newest UNPLACED_FRAMES frames, not all of them."""
+    clock = {"ok": False}
+    p = Pairer(
+        SCHEDULE, START, TICK_HZ, L_RS, L_GS,
+        lambda ns: device_us_of(ns) if clock["ok"] else None, deadline_us=200_000.0,
+    )  # fmt: skip
+    triggers = UNPLACED_FRAMES  # three frames each: three times what is kept
+    for f in range(triggers):
+        p.add_frame("rs", rs_frame(f))
+        p.add_frame("gs", gs_frame(f, 0))
+        p.add_frame("gs", gs_frame(f, 1))
+    clock["ok"] = True
+    results = p.poll(end_us(triggers))
+    paired = sorted({r.frame_index for r in results if isinstance(r, Pair)})
+    kept_triggers = UNPLACED_FRAMES // 3  # whole triggers among the newest frames kept
+    assert paired == list(range(triggers - kept_triggers, triggers))
+    assert len(results) == 2 * triggers  # the others are accounted as drops
 
 
 def test_round_robin_has_one_slot_per_frame() -> None:

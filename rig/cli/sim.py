@@ -175,7 +175,7 @@ def sim_mcu(
         click.echo(
             f"stopped: {sum(truth.applied.values())} commands applied, "
             f"{truth.duplicates} duplicates answered from cache, "
-            f"{len(truth.events_emitted)} events sent, {truth.resets} resets",
+            f"{truth.events_sent} events sent, {truth.resets} resets",
             err=True,
         )
     finally:

@@ -56,6 +56,7 @@ BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
 SEEN_SEQUENCES = 1024  # per camera: the newest frame sequences, to spot duplicates
+UNPLACED_FRAMES = 64  # frames kept while the clock model cannot place them (the newest)
 
 OFFSET_FRAMES = 15  # consecutive unmatched frames of one camera before their offset is told
 OFFSET_SPREAD_US = 500.0  # ... and how closely their offsets must agree with their median
@@ -155,7 +156,9 @@ class Pairer:
         self._next_frame = 0
         self._finalised_below = 0
         self._seen = {"rs": _RecentSet(SEEN_SEQUENCES), "gs": _RecentSet(SEEN_SEQUENCES)}
-        self._unplaced: list[tuple[str, Frame]] = []  # waiting for the clock model
+        # Waiting for the clock model; bounded, the oldest go (their triggers are dropped
+        # as clock_not_converged) so a long loss of convergence cannot fill the memory.
+        self._unplaced: deque[tuple[str, Frame]] = deque(maxlen=UNPLACED_FRAMES)
         self._newest_edge_us = {"rs": float("-inf"), "gs": float("-inf")}  # placed frames
         self._period_us = schedule.rs_period_ticks * self.tick_us
         self._miss_offsets_us = {
@@ -258,7 +261,8 @@ class Pairer:
     # -- results ---------------------------------------------------------------------------
 
     def _retry_unplaced(self) -> None:
-        waiting, self._unplaced = self._unplaced, []
+        waiting = list(self._unplaced)
+        self._unplaced.clear()
         for camera, frame in waiting:
             self._place(camera, frame)
 

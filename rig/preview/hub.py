@@ -16,6 +16,8 @@ middle anchor and pairs are produced without recording.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import socket
 import threading
 import time
@@ -297,6 +299,7 @@ class PreviewHub:
             client.recording.disconnect()
         except Exception as error:  # report, the daemon goes on
             client.error = client.error or f"closing the preview failed: {error}"
+        return_freed_memory()
 
     def _ensure_worker(self) -> None:
         if self._worker is None or not self._worker.is_alive():
@@ -510,6 +513,12 @@ class PreviewHub:
             return drops
         alignment = self._alignment
         return alignment.drops if alignment is not None else 0
+
+
+def return_freed_memory() -> None:
+    """Hand the heap a client freed back to the OS (glibc keeps it in its arenas otherwise)."""
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to do
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 def _text(message: str):

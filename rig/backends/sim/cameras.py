@@ -24,6 +24,7 @@ at its own rate, a GS whose trigger is not connected never fires, swapped trigge
 
 from __future__ import annotations
 
+import collections
 import queue
 import random
 import struct
@@ -61,6 +62,7 @@ from rig.backends.sim.trajectory import Trajectory
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 NO_FRAMES_TIMEOUT_S = 1.5
 MAX_WAIT_S = 0.5  # longer than any exposure plus delivery the simulator models
+TRUTH_FRAMES = 600  # frames whose truth a camera keeps (the newest), 20 s at 30 fps
 
 
 @dataclass(frozen=True)
@@ -246,7 +248,8 @@ class SimCamera(ABC):
         self.timestamp_jitter_us = config.timestamp_jitter_us
         self.strobe_input = config.strobe_input if wiring.strobes_connected else -1
         self.stamp = config.stamp_truth
-        self.truth: list[FrameTruth] = []
+        # The newest TRUTH_FRAMES frames' truth (a daemon on the simulated rig runs for days).
+        self.truth: collections.deque[FrameTruth] = collections.deque(maxlen=TRUTH_FRAMES)
         self.skipped_edges = 0  # triggers skipped because rendering fell behind (_behind)
         self.config: CameraConfig | None = None
         self._rng = random.Random(config.faults.seed)

@@ -45,6 +45,7 @@ from firmware_protocol.messages import PROTOCOL_VERSION, Channel, Message, decod
 from rig.backends.sim.mcu_core import ENGINES, StepOutcome, make_core
 from rig.backends.sim.mcu_pio import EdgeOnLine, TriggerOutputs
 
+TRUTH_HISTORY = 2_000  # events the truth keeps (the newest), about 15 s at three anchors
 TX_BACKLOG_FRAMES = 512  # frames the USB side holds before the firmware's writes are lost
 IDLE_WAIT_S = 0.1
 
@@ -86,7 +87,11 @@ class SimMcuTruth:
 
     applied: collections.Counter = field(default_factory=collections.Counter)  # seq -> times
     duplicates: int = 0
-    events_emitted: list[tuple[int, Message]] = field(default_factory=list)
+    # The newest TRUTH_HISTORY events (a daemon on the simulated rig runs for days).
+    events_emitted: collections.deque[tuple[int, Message]] = field(
+        default_factory=lambda: collections.deque(maxlen=TRUTH_HISTORY)
+    )
+    events_sent: int = 0  # every event queued for sending since start
     events_overrun: int = 0
     resets: int = 0
     bytes_corrupted: int = 0
@@ -367,6 +372,7 @@ class SimMcu:
         for seq, frame in outcome.events:
             message = decode_payload(decode_frame_body(frame[:-1])).message
             truth.events_emitted.append((seq, message))
+            truth.events_sent += 1
         self._turn_due = self._turn_due or outcome.strobes_waiting > 0
         truth.events_overrun += outcome.events_lost - self._events_lost_seen
         self._events_lost_seen = outcome.events_lost
