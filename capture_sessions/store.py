@@ -230,7 +230,8 @@ def open_session(
     where = f"no session with that id under {data_root}" if data_root else "no data root given"
     raise SessionNotFoundError(
         f"session {text!r} not found: it is not a session directory (no {SESSION_FILE}) and "
-        f"{where}. `list_sessions(data_root)` shows the sessions there."
+        f"{where}. `rig session list --config CONFIG` shows the sessions under the rig's data "
+        "root; give a session directory, or an id with --data-root DIR."
     )
 
 

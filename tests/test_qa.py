@@ -199,7 +199,7 @@ def test_session_qa_on_a_recorded_session(tmp_path: Path, sim_rig) -> None:
     assert [row[0] for row in first] == [r["pair_index"] for r in records_before]
     assert {row[1] for row in first} == {summary["qa_version"]}
 
-    again = run_rig("qa", "session", str(session_dir), "--workers", "1", timeout=120)
+    again = run_rig("qa", str(session_dir), "--workers", "1", timeout=120)  # qa = qa session
     assert again.returncode == 0, again.stderr
     assert "mismatches 0" in again.stdout and "all sessions" in again.stdout
     assert len(_qa_table(session_dir)) == n  # replaced, not appended

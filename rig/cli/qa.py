@@ -1,7 +1,7 @@
 """``rig qa``: the anchor row from the pixels of a pair, and QA of recorded sessions.
 
-Two subcommands rather than a group that also runs by itself: ``rig qa anchor RS GS`` for
-one pair of image files, ``rig qa session SESSION...`` for recorded sessions.
+``rig qa anchor RS GS`` for one pair of image files, ``rig qa session SESSION...`` for
+recorded sessions; ``rig qa SESSION...`` (anything that is not a subcommand) is the latter.
 """
 
 from __future__ import annotations
@@ -13,9 +13,22 @@ from pathlib import Path
 import click
 
 
-@click.group()
+class _SessionsByDefault(click.Group):
+    """``rig qa SESSION...`` means ``rig qa session SESSION...``."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        """Put ``session`` in front of arguments that do not start with a subcommand."""
+        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
+            args = ["session", *args]
+        return super().parse_args(ctx, args)
+
+
+@click.group(cls=_SessionsByDefault)
 def qa() -> None:
-    """Check pairs from their pixels: the anchor row, motion, exposure, focus."""
+    """Check pairs from their pixels: the anchor row, motion, exposure, focus.
+
+    rig qa SESSION... is rig qa session SESSION...
+    """
 
 
 @qa.command("anchor")
