@@ -29,6 +29,7 @@ import numpy as np
 MIN_SAMPLES = 8
 MIN_SPAN_S = 1.0
 JACKKNIFE_BLOCKS = 10
+MIN_RTT_SPREAD_US = 1.0  # RTTs closer together than this leave the RTT term out of the fit
 
 
 @dataclass(frozen=True)
@@ -131,13 +132,15 @@ class ClockModel:
             if np.array_equal(new_keep, keep):
                 break
             keep = new_keep
-        a, ys = design[keep], y[keep]
+        # Without an RTT spread (a link of constant delay) the RTT term is left out.
+        terms = 3 if keep.any() and np.ptp(rtt[keep]) >= MIN_RTT_SPREAD_US else 2
+        a, ys = design[keep][:, :terms], y[keep]
         n = len(ys)
-        if n < 4 or np.linalg.cond(a.T @ a) > 1e12:
+        if n < terms + 1 or np.linalg.cond(a.T @ a) > 1e12:
             return _Fit(t_ref_ns, 0.0, float(np.median(y)), (), n)
         coef = np.linalg.lstsq(a, ys, rcond=None)[0]
         residual = ys - a @ coef
-        s2 = float(residual @ residual) / max(n - 3, 1)
+        s2 = float(residual @ residual) / max(n - terms, 1)
         covariances = [s2 * np.linalg.inv(a.T @ a)]
         blocks = np.array_split(np.arange(n), min(JACKKNIFE_BLOCKS, n))
         if len(blocks) >= 4:
@@ -148,7 +151,12 @@ class ClockModel:
                 drop_one.append(np.linalg.lstsq(a[rest], ys[rest], rcond=None)[0])
             spread = np.array(drop_one) - np.mean(drop_one, axis=0)
             covariances.append((len(blocks) - 1) / len(blocks) * spread.T @ spread)
-        return _Fit(t_ref_ns, float(coef[1]), float(coef[0]), tuple(covariances), n)
+        padded = []
+        for covariance in covariances:  # as (intercept, slope, rtt_slope) in every case
+            full = np.zeros((3, 3))
+            full[:terms, :terms] = covariance
+            padded.append(full)
+        return _Fit(t_ref_ns, float(coef[1]), float(coef[0]), tuple(padded), n)
 
     def estimate(self, host_ns: int | None = None) -> ClockEstimate:
         """Fit and evaluate at ``host_ns`` (default: the newest sample)."""

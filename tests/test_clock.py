@@ -71,6 +71,19 @@ def test_uncertainty_covers_bursts_of_one_sided_delay() -> None:
     assert misses <= 1  # three standard errors: about 1 in 400 if the errors were normal
 
 
+def test_converges_on_a_link_of_constant_delay() -> None:
+    """No RTT spread: the fit leaves its RTT term out instead of failing."""
+    model = ClockModel(TICK_HZ)
+    for i in range(40):
+        send_ns = int(i * 0.05e9)
+        device_us = (send_ns + 150_000) / 1000 + 777.0 + 50e-6 * (send_ns + 150_000) / 1000
+        model.add_sample(send_ns, send_ns + 300_000, int(device_us * TICK_HZ / 1e6))
+    estimate = model.estimate()
+    assert estimate.converged, estimate.reason
+    assert abs(estimate.drift_ppm - 50.0) < 0.1
+    assert abs(estimate.offset_us - (777.0 + 50e-6 * (39 * 0.05e6 + 150))) < 1.0
+
+
 def test_says_why_it_has_not_converged() -> None:
     model = ClockModel(TICK_HZ)
     assert model.estimate().reason == "no ping samples"
