@@ -358,7 +358,7 @@ def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
     assert sum(s["slot_results"] for s in segments) == len(records) + drops
 
 
-@pytest.mark.sim_rig("sim.rs.faults.disconnect_after_frames=20", "capture.device_timeout_s=1.5")
+@pytest.mark.sim_rig("sim.rs.faults.disconnect_after_frames=60", "capture.device_timeout_s=1.5")
 def test_camera_that_never_comes_back_ends_the_session(sim_rig: SimRig) -> None:
     result = sim_rig.rig(
         "session", "start", "--scene", "gone", "--duration", "30", "--wait", timeout=120

@@ -23,10 +23,12 @@ from firmware_protocol.clock import ClockEstimate, ClockModel
 from firmware_protocol.errors import LinkError, McuResetError
 from firmware_protocol.link import DeviceInfo, EventRecord, McuLink, ResetNotice, open_link
 from firmware_protocol.messages import Arm, ResetCounters, SetSchedule, Start, Stop, StopAck
+from rig.engine.pairing import PAIRING_TOLERANCE_US
 
 PING_INTERVAL_S = 0.1
 PING_INTERVAL_CONVERGING_S = 0.03
 LOST_AFTER_TIMEOUTS = 10  # consecutive failed pings before the link counts as lost
+CLOCK_TARGET_UNCERTAINTY_US = PAIRING_TOLERANCE_US / 2  # a frame this far off still pairs
 
 PortFinder = Callable[[], str | None]  # the MCU's current port, None while it is gone
 
@@ -72,7 +74,10 @@ class SyncController:
         self._find_port = find_port or usb_port_finder(port)
         self._lost = False
         self.link: McuLink = open_link(port)
-        self.clock = ClockModel(self.info.capabilities.tick_hz)
+        # Converged means frames land on the MCU clock well inside the pairing window.
+        self.clock = ClockModel(
+            self.info.capabilities.tick_hz, target_uncertainty_us=CLOCK_TARGET_UNCERTAINTY_US
+        )
         self._clock_lock = threading.Lock()
         self._closing = threading.Event()
         self._threads = [

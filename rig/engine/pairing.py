@@ -56,6 +56,7 @@ BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
 SEEN_SEQUENCES = 1024  # per camera: the newest frame sequences, to spot duplicates
+PAIRING_TOLERANCE_US = 1_000.0  # a frame's edge within this of its trigger's edge
 UNPLACED_FRAMES = 64  # frames kept while the clock model cannot place them (the newest)
 
 OFFSET_FRAMES = 15  # consecutive unmatched frames of one camera before their offset is told
@@ -139,7 +140,7 @@ class Pairer:
         gs_latency_us: float,
         host_ns_to_device_us: Callable[[int], float | None],
         *,
-        tolerance_us: float = 1_000.0,
+        tolerance_us: float = PAIRING_TOLERANCE_US,
         deadline_us: float = 500_000.0,
     ) -> None:
         self.schedule = schedule
