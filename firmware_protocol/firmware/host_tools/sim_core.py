@@ -92,6 +92,19 @@ class SimCore:
         self.device = _ObservedDevice(self._outputs, boot_id, now_ticks)
         self._strobe_dma = [StrobeDma() for _ in range(device.STROBE_INPUTS)]
         self._strobe_rings = [strobe_ring.StrobeRing() for _ in range(device.STROBE_INPUTS)]
+        self._strobes_waiting = 0  # words left in the rings: read them on the next turn
+
+    def _read_strobe_rings(self):
+        """The main loop's turn at the strobe DMA rings (as many edges as the queue takes)."""
+        mcu = self.device
+        for input_index, ring in enumerate(self._strobe_rings):
+            dma = self._strobe_dma[input_index]
+            kept, lost = ring.drain(dma.transfer_count, dma.read_slot, mcu.event_room())
+            if lost:
+                mcu.strobe_edges_lost(input_index, lost)
+            for _index, rising, ticks in kept:
+                mcu.strobe_edge(input_index, rising, ticks)
+        self._strobes_waiting = sum(ring.waiting for ring in self._strobe_rings)
 
     def step(self, received, strobes, now_ticks):
         """Feed ``received`` ``(ticks, bytes)`` and ``strobes``, poll; return the outcome.
@@ -105,13 +118,8 @@ class SimCore:
         for input_index, _rising, ticks in strobes:
             if input_index < device.STROBE_INPUTS:
                 self._strobe_dma[input_index].write(ticks)
-        for input_index, ring in enumerate(self._strobe_rings):
-            dma = self._strobe_dma[input_index]
-            kept, lost = ring.drain(dma.transfer_count, dma.read_slot, mcu.event_room())
-            if lost:
-                mcu.strobe_edges_lost(input_index, lost)
-            for _index, rising, ticks in kept:
-                mcu.strobe_edge(input_index, rising, ticks)
+        if strobes or self._strobes_waiting:
+            self._read_strobe_rings()
         mcu.poll(now_ticks)
         frames = []
         frame = mcu.pop_frame()
@@ -125,7 +133,7 @@ class SimCore:
             "duplicates": mcu.duplicates,
             "events": mcu.events,
             "events_lost": mcu.events_lost,
-            "strobes_waiting": sum(ring.waiting for ring in self._strobe_rings),
+            "strobes_waiting": self._strobes_waiting,
         }
         self._outputs.calls, mcu.applied, mcu.events, mcu.duplicates = [], [], [], 0
         return outcome
