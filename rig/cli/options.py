@@ -57,6 +57,19 @@ DATA_ROOT_OPTION = click.option(
     default=None,
     help="Where sessions live, to find a session by id (default: from --config).",
 )
+SESSION_IDS_ROOT_OPTION = click.option(
+    "--data-root",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where session ids (instead of directories) are looked up.",
+)
+
+
+def workers_option(help: str):
+    """``--workers N`` (at least 1; None: one per CPU) for commands that measure pairs."""
+    return click.option("--workers", type=click.IntRange(1), default=None, help=help)
+
+
 STORE_OPTION = click.option(
     "--store",
     "store_dir",

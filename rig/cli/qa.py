@@ -12,6 +12,8 @@ from pathlib import Path
 
 import click
 
+from rig.cli.options import SESSION_IDS_ROOT_OPTION, workers_option
+
 
 class _SessionsByDefault(click.Group):
     """``rig qa SESSION...`` means ``rig qa session SESSION...``."""
@@ -62,18 +64,8 @@ def qa_anchor(rs_path: str, gs_path: str, as_json: bool) -> None:
 
 @qa.command("session")
 @click.argument("session_refs", nargs=-1, required=True)
-@click.option(
-    "--data-root",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Where session ids (instead of directories) are looked up.",
-)
-@click.option(
-    "--workers",
-    type=click.IntRange(1),
-    default=None,
-    help="Worker processes (default: one per CPU; 1 measures in this process).",
-)
+@SESSION_IDS_ROOT_OPTION
+@workers_option("Worker processes (default: one per CPU; 1 measures in this process).")
 @click.option(
     "--dask",
     "dask_address",

@@ -6,6 +6,8 @@ import os
 
 import click
 
+from rig.cli.options import SESSION_IDS_ROOT_OPTION, workers_option
+
 
 @click.command()
 @click.argument("session_refs", nargs=-1, required=True)
@@ -16,18 +18,8 @@ import click
     required=True,
     help="Directory the page (index.html) is written to.",
 )
-@click.option(
-    "--data-root",
-    type=click.Path(file_okay=False),
-    default=None,
-    help="Where session ids (instead of directories) are looked up.",
-)
-@click.option(
-    "--workers",
-    type=click.IntRange(1),
-    default=None,
-    help="Worker processes for sessions without QA results (default: one per CPU).",
-)
+@SESSION_IDS_ROOT_OPTION
+@workers_option("Worker processes for sessions without QA results (default: one per CPU).")
 def report(
     session_refs: tuple[str, ...], out_dir: str, data_root: str | None, workers: int | None
 ) -> None:
