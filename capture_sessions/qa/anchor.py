@@ -29,6 +29,7 @@ fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -45,13 +46,13 @@ MIN_MOTION_PX = 1.0  # modelled displacement spread over the image (pair pixels)
 CANDIDATE_MARGIN = 0.1  # candidate rows extend this share of the height beyond the image
 CANDIDATES = 121
 HUBER_SCALE = 1.5  # residuals beyond this many robust sigmas are down-weighted
-ROBUST_ITERATIONS = 4
+ROBUST_ITERATIONS = 3
 STRONG_MOTION_SHARE = 0.03  # modelled displacement (of the width) refined coarse to fine
 STRONG_MOTION_PASSES = 3  # refinements at most, each DIS started from the previous fit
-CONVERGED_ROWS = 0.5  # a refinement that moves the anchor less (reduced rows) is the last
+CONVERGED_SHARE = 0.01  # a refinement moving the anchor less (of the height) is the last
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # the finer passes (and ``flow_px``'s default)
 FIRST_PASS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the first, cheapest pass
-REFINE_BELOW_CONFIDENCE = 0.5
+REFINE_BELOW_CONFIDENCE = 0.25  # the QA compares no estimate below it (MIN_CONFIDENCE)
 
 TOO_LITTLE_TEXTURE = "too little texture"
 TOO_LITTLE_MOTION = "too little motion"
@@ -149,55 +150,88 @@ def cell_medians(flow: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.nda
     ``counts`` (bins, strips) and ``centres`` (bins,) in rows of ``flow``.
     """
     bins, rows_per_bin, cols = _cell_shape(mask)
-    cropped = flow[: bins * rows_per_bin, : STRIPS * cols]
-    valid = mask[: bins * rows_per_bin, : STRIPS * cols]
-    values = np.where(valid[..., None], cropped, np.inf)
-    values = values.reshape(bins, rows_per_bin, STRIPS, cols, 2).transpose(0, 2, 4, 1, 3)
-    values = values.reshape(bins, STRIPS, 2, rows_per_bin * cols)
-    ordered = np.sort(values, axis=-1)  # the masked-out (inf) samples sort last
-    counts = cell_counts(mask)
-    n = np.repeat(counts[..., None], 2, axis=-1)[..., None]
-    low = np.take_along_axis(ordered, np.maximum(n - 1, 0) // 2, axis=-1)[..., 0]
-    high = np.take_along_axis(ordered, np.minimum(n // 2, ordered.shape[-1] - 1), axis=-1)[..., 0]
+    height, width, samples = bins * rows_per_bin, STRIPS * cols, rows_per_bin * cols
+    components = flow[:height, :width].transpose(2, 0, 1)  # (2, rows, columns), a view
+    values = components.reshape(2, bins, rows_per_bin, STRIPS, cols).transpose(1, 3, 0, 2, 4)
+    valid = mask[:height, :width].reshape(bins, rows_per_bin, STRIPS, cols).transpose(0, 2, 1, 3)
+    valid = valid.reshape(bins, STRIPS, 1, samples)
+    values = np.where(valid, values.reshape(bins, STRIPS, 2, samples), np.float32(np.inf))
+    values.sort(axis=-1)  # the masked-out (inf) samples sort last
+    counts = valid[:, :, 0].sum(axis=-1)
+    n = np.repeat(counts.ravel(), 2)  # per (bin, strip, component): the row of ``ordered``
+    ordered = values.reshape(-1, samples)
+    cell = np.arange(len(ordered))
+    low = ordered[cell, np.maximum(n - 1, 0) // 2].reshape(bins, STRIPS, 2)
+    high = ordered[cell, np.minimum(n // 2, samples - 1)].reshape(bins, STRIPS, 2)
     enough = (counts >= MIN_CELL_SAMPLES)[..., None]
     medians = np.where(enough, 0.5 * (low + high), np.nan).astype(np.float32)
     centres = np.arange(bins) * rows_per_bin + (rows_per_bin - 1) / 2
     return medians, counts, centres
 
 
+def _median(values: np.ndarray) -> float:
+    """The median of a 1-D array (``np.median``'s value, by partition: no sort, less overhead)."""
+    n = values.size
+    low, high = (n - 1) // 2, n // 2
+    part = np.partition(values, (low, high))
+    return 0.5 * (float(part[low]) + float(part[high]))
+
+
 @dataclass(frozen=True)
 class _Design:
-    """The products of the fit's regressors per candidate row, computed once per fit."""
+    """What the fit's sums over bins need, computed once per image size.
 
-    x1: np.ndarray  # (K, bins) y - k
-    x2: np.ndarray  # (K, bins) (y - k) * (y / H - 0.5)
-    squares: np.ndarray  # (3, bins, K): x1 x1, x1 x2, x2 x2, transposed for the products
-
-
-def _design(candidates: np.ndarray, centres: np.ndarray, height: float) -> _Design:
-    """Regressors of ``(y - k)(a + b y)`` at every candidate row ``k``."""
-    x1 = centres[None, :] - candidates[:, None]
-    x2 = x1 * (centres[None, :] / height - 0.5)
-    squares = np.stack([x1 * x1, x1 * x2, x2 * x2]).transpose(0, 2, 1)
-    return _Design(x1, x2, np.ascontiguousarray(squares))
-
-
-def _residuals(design: _Design, d: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted residual per candidate row of the fit ``(y - k)(a + b y)`` of every curve.
-
-    ``d`` and ``w`` are (curves, bins). Returns residuals (K,) and the coefficients
-    (K, curves, 2).
+    With ``u = y - k`` and ``z = y / H - 0.5`` the sums are polynomials in the candidate
+    row ``k``: ``sum w u^2 = sum w y^2 - 2 k sum w y + k^2 sum w``, and so on. So the bins
+    are summed once per fit into moments, which are then evaluated at every candidate.
     """
-    s11, s12, s22 = w @ design.squares  # (3, curves, K)
+
+    weight_basis: np.ndarray  # (bins, 9): [1, y, y^2] times 1, z, z^2 (for u^2, u^2 z, u^2 z^2)
+    data_basis: np.ndarray  # (bins, 4): [1, y] times 1, z (for u, u z)
+    square_powers: np.ndarray  # (3, K): k^2, -2k, 1
+    linear_powers: np.ndarray  # (2, K): -k, 1
+
+
+def _candidates(height: float) -> np.ndarray:
+    """The candidate anchor rows (reduced rows; a little beyond the image either side)."""
+    margin = CANDIDATE_MARGIN * height
+    return np.linspace(-margin, height - 1 + margin, CANDIDATES)
+
+
+@lru_cache(maxsize=16)
+def _design(height: float, centres_key: bytes) -> _Design:
+    """The bases and candidate powers of ``(y - k)(a + b z)`` at every candidate row ``k``
+    (``centres_key``: the float64 bytes of the bin centres ``y``; one per image size)."""
+    y = np.frombuffer(centres_key)
+    z = y / height - 0.5
+    k = _candidates(height)
+    powers = np.stack([np.ones_like(y), y, y * y], axis=1)  # (bins, 3)
+    weight_basis = np.hstack([powers, powers * z[:, None], powers * (z * z)[:, None]])
+    data_basis = np.hstack([powers[:, :2], powers[:, :2] * z[:, None]])
+    square_powers = np.stack([k * k, -2 * k, np.ones_like(k)])
+    return _Design(weight_basis, data_basis, square_powers, np.stack([-k, np.ones_like(k)]))
+
+
+def _residuals(
+    design: _Design, d: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted residual per candidate row of the fit ``(y - k)(a + b z)`` of every curve.
+
+    ``d`` and ``w`` are (curves, bins). Returns residuals (K,) and the coefficients ``a``
+    and ``b`` (curves, K).
+    """
+    curves = len(w)
+    squares = (w @ design.weight_basis).reshape(curves * 3, 3) @ design.square_powers
+    s11, s12, s22 = squares.reshape(curves, 3, -1).transpose(1, 0, 2)  # (curves, K) each
     wd = w * d
-    r1 = wd @ design.x1.T
-    r2 = wd @ design.x2.T
+    sums = (wd @ design.data_basis).reshape(curves * 2, 2) @ design.linear_powers
+    r1, r2 = sums.reshape(curves, 2, -1).transpose(1, 0, 2)
     det = s11 * s22 - s12 * s12
-    det = np.where(np.abs(det) > 1e-12, det, np.inf)
+    det = np.where(np.abs(det) > 1e-9 * np.maximum(s11 * s22, 1e-300), det, np.inf)
     a = (s22 * r1 - s12 * r2) / det
     b = (s11 * r2 - s12 * r1) / det
     rss = (wd * d).sum(axis=1)[:, None] - a * r1 - b * r2  # (curves, K)
-    return rss.sum(axis=0), np.stack([a.T, b.T], axis=-1)
+    return rss.sum(axis=0), a, b
 
 
 def _model(k: float, coefficients: np.ndarray, centres: np.ndarray, height: float) -> np.ndarray:
@@ -228,17 +262,17 @@ def fit_anchor_row(
     bins, strips, _ = medians.shape
     d = np.nan_to_num(medians.reshape(bins, strips * 2).T.astype(np.float64))
     base = np.sqrt(np.repeat(counts.T, 2, axis=0)) * np.isfinite(medians.reshape(bins, -1).T)
-    margin = CANDIDATE_MARGIN * height
-    candidates = np.linspace(-margin, height - 1 + margin, CANDIDATES)
-    design = _design(candidates, centres, height)
+    candidates = _candidates(height)
+    design = _design(float(height), np.asarray(centres, np.float64).tobytes())
     weights = base
     for iteration in range(ROBUST_ITERATIONS + 1):
-        rss, coefficients = _residuals(design, d, weights)
+        rss, a, b = _residuals(design, d, weights)
         best = int(np.argmin(rss))
+        coefficients = np.stack([a[:, best], b[:, best]], axis=-1)  # (curves, 2)
         if iteration == ROBUST_ITERATIONS:
             break
-        residual = d - _model(candidates[best], coefficients[best], centres, height)
-        sigma = 1.4826 * np.median(np.abs(residual[base > 0])) + 0.05
+        residual = d - _model(candidates[best], coefficients, centres, height)
+        sigma = 1.4826 * _median(np.abs(residual[base > 0])) + 0.05
         weights = base * np.minimum(1.0, HUBER_SCALE * sigma / np.maximum(np.abs(residual), 1e-9))
     k = float(candidates[best])
     if 0 < best < len(candidates) - 1:
@@ -252,33 +286,51 @@ def fit_anchor_row(
     neighbours = [rss[i] for i in (best - step, best + step) if 0 <= i < len(rss)]
     sharpness = 1.0 - rss[best] / min(neighbours) if neighbours else 0.0
     confidence = float(np.clip(fit_quality, 0, 1) * np.clip(sharpness, 0, 1))
-    predicted = _model(k, coefficients[best], centres, height)  # (curves, bins)
+    predicted = _model(k, coefficients, centres, height)  # (curves, bins)
     seen = predicted[base.any(axis=1)]
     spread = float(np.abs(seen).max()) if seen.size else 0.0
     return AnchorFit(k, confidence, spread, predicted.T.reshape(bins, strips, 2).astype(np.float32))
 
 
 def _sampled(image: np.ndarray) -> np.ndarray:
-    """Every ``SAMPLE_STEP_PX``-th pixel of every ``SAMPLE_STEP_PX``-th row: the cell grid."""
-    return image[::SAMPLE_STEP_PX, ::SAMPLE_STEP_PX]
+    """Every ``SAMPLE_STEP_PX``-th pixel of every ``SAMPLE_STEP_PX``-th row (of the whole
+    steps; contiguous): the grid the cells, the texture share and the motion samples use.
+
+    ``image[::2, ::2]`` less a last odd row or column, copied by OpenCV's nearest-neighbour
+    resize (several times faster than NumPy's strided copy).
+    """
+    step = SAMPLE_STEP_PX
+    rows, columns = image.shape[0] // step, image.shape[1] // step
+    whole = image[: rows * step, : columns * step]
+    if image.dtype == bool:
+        whole = whole.view(np.uint8)
+    grid = cv2.resize(whole, (columns, rows), interpolation=cv2.INTER_NEAREST)
+    return grid.view(bool) if image.dtype == bool else grid
 
 
-def _measure(flow: np.ndarray, mask: np.ndarray) -> AnchorFit:
-    """The fit of the cell medians of ``flow``."""
-    medians, counts, centres = cell_medians(_sampled(flow), _sampled(mask))
-    return fit_anchor_row(medians, counts, centres * SAMPLE_STEP_PX, mask.shape[0])
+def _measure(flow_grid: np.ndarray, mask_grid: np.ndarray, height: int) -> AnchorFit:
+    """The fit of the cell medians of a flow sampled on the grid (``_sampled``)."""
+    medians, counts, centres = cell_medians(flow_grid, mask_grid)
+    return fit_anchor_row(medians, counts, centres * SAMPLE_STEP_PX, height)
 
 
-def textured_magnitudes(flow: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Flow magnitude (reduced px) at the textured pixels of every other row and column."""
-    sampled = np.ascontiguousarray(flow[::2, ::2])
-    magnitude = cv2.magnitude(sampled[..., 0], sampled[..., 1])
-    return magnitude[mask[::2, ::2]]
+def textured_magnitudes(flow_grid: np.ndarray, mask_grid: np.ndarray) -> np.ndarray:
+    """Flow magnitude (reduced px) at the textured pixels of the grid (``_sampled``)."""
+    magnitude = cv2.magnitude(flow_grid[..., 0].copy(), flow_grid[..., 1].copy())
+    return magnitude[mask_grid]
 
 
 def _motion_px(magnitudes_px: np.ndarray) -> float:
-    """95th percentile of flow magnitudes (0 without any)."""
-    return float(np.percentile(magnitudes_px, 95)) if magnitudes_px.size else 0.0
+    """95th percentile of flow magnitudes (linear interpolation, as ``np.percentile``; 0
+    without any), by partition."""
+    n = magnitudes_px.size
+    if n == 0:
+        return 0.0
+    position = 0.95 * (n - 1)
+    low = int(position)
+    high = min(low + 1, n - 1)
+    part = np.partition(magnitudes_px, (low, high))
+    return float(part[low] + (part[high] - part[low]) * (position - low))
 
 
 @dataclass(frozen=True)
@@ -310,39 +362,42 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
     rs_small, scale = reduce_for_flow(to_luma(rs))
     gs_small, _ = reduce_for_flow(to_luma(gs))
     mask = textured(rs_small) & textured(gs_small)
-    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(_sampled(mask)) < MIN_VALID_BIN_SHARE:
+    mask_grid = _sampled(mask)
+    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(mask_grid) < MIN_VALID_BIN_SHARE:
         no_texture = AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE)
         return PairAnalysis(no_texture, None, mask, scale, np.zeros(0, np.float32))
     if flow is None:
         flow = flow_px(rs_small, gs_small, FIRST_PASS_PRESET)
     elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
-    first_flow = flow
-    samples_px = textured_magnitudes(flow, mask) / scale
+    first_flow, flow_grid = flow, _sampled(flow)
+    samples_px = textured_magnitudes(flow_grid, mask_grid) / scale
     motion_px = _motion_px(samples_px)
     if motion_px < MIN_MOTION_PX:  # still: nothing to fit
         still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
         return PairAnalysis(still, flow, mask, scale, samples_px)
-    fit = _measure(flow, mask)
+    h, w = rs_small.shape
+    fit = _measure(flow_grid, mask_grid, h)
     if fit.confidence < REFINE_BELOW_CONFIDENCE:
         refined_flow = flow_px(rs_small, gs_small, DIS_PRESET)
-        refined = _measure(refined_flow, mask)
+        refined_grid = _sampled(refined_flow)
+        refined = _measure(refined_grid, mask_grid, h)
         if refined.confidence > fit.confidence:
-            flow, fit = refined_flow, refined
-    if fit.spread_px > STRONG_MOTION_SHARE * rs_small.shape[1]:
-        best_flow, best_fit = flow, fit
+            flow, flow_grid, fit = refined_flow, refined_grid, refined
+    if fit.spread_px > STRONG_MOTION_SHARE * w:
+        best = flow, flow_grid, fit
         for _ in range(STRONG_MOTION_PASSES):
-            h, w = rs_small.shape
             initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
             flow = flow_px(rs_small, gs_small, DIS_PRESET, initial)
-            previous_row, fit = fit.row, _measure(flow, mask)
-            if fit.confidence > best_fit.confidence:
-                best_flow, best_fit = flow, fit
-            if abs(fit.row - previous_row) < CONVERGED_ROWS:
+            flow_grid = _sampled(flow)
+            previous_row, fit = fit.row, _measure(flow_grid, mask_grid, h)
+            if fit.confidence > best[2].confidence:
+                best = flow, flow_grid, fit
+            if abs(fit.row - previous_row) < CONVERGED_SHARE * h:
                 break
-        flow, fit = best_flow, best_fit
+        flow, flow_grid, fit = best
     if flow is not first_flow:
-        samples_px = textured_magnitudes(flow, mask) / scale
+        samples_px = textured_magnitudes(flow_grid, mask_grid) / scale
         motion_px = _motion_px(samples_px)
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)

@@ -7,10 +7,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from capture_sessions.tiff import decode_tiff
+
 
 def read_image(path: Path) -> np.ndarray:
-    """(H, W) mono or (H, W, 3|4) RGB(A) array, uint8 or uint16, as stored in ``path``."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """(H, W) mono or (H, W, 3|4) RGB(A) array, uint8 or uint16, as stored in ``path``.
+
+    A TIFF the recorder wrote is decoded by ``capture_sessions.tiff`` (read-only, a view
+    of the file's bytes); every other file by OpenCV.
+    """
+    data = Path(path).read_bytes()
+    if data[:4] == b"II*\0":
+        try:
+            recorded = decode_tiff(data)
+        except ValueError as error:
+            raise OSError(f"cannot read {path} as an image: {error}") from None
+        if recorded is not None:
+            return recorded
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise OSError(f"cannot read {path} as an image")
     if image.ndim == 3 and image.shape[2] == 1:

@@ -43,7 +43,7 @@ from capture_sessions.qa.anchor import (
 )
 from capture_sessions.qa.images import read_image
 from capture_sessions.qa.results import QA_VERSION, write_qa
-from capture_sessions.store import SessionInUseError, is_running, open_session
+from capture_sessions.store import SessionInUseError, SessionReader, is_running, open_session
 
 ANCHOR_TOLERANCE = 0.03  # of the height
 MIN_CONFIDENCE = 0.25  # estimates below are reported, not compared (see docs/qa-and-export.md)
@@ -67,7 +67,8 @@ FLAGS = (
 
 def sharpness(luma: np.ndarray) -> float:
     """Variance of the Laplacian of a uint8 luma image (higher is sharper)."""
-    return float(cv2.Laplacian(luma, cv2.CV_32F).var())
+    _, deviation = cv2.meanStdDev(cv2.Laplacian(luma, cv2.CV_16S))
+    return float(deviation[0, 0]) ** 2
 
 
 def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> dict[str, Any]:
@@ -125,6 +126,19 @@ def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> 
 PairJob = tuple[int, str, str, float]  # pair index, RS file, GS file, recorded anchor row
 
 
+def session_jobs(reader: SessionReader, records: Iterable[dict[str, Any]]) -> list[PairJob]:
+    """The QA job of each of a session's pair ``records`` (files as absolute paths)."""
+    return [
+        (
+            r["pair_index"],
+            str(reader.session_dir / r["rs_path"]),
+            str(reader.session_dir / r["gs_path"]),
+            r["anchor_row_output"],
+        )
+        for r in records
+    ]
+
+
 def measure_files(job: PairJob) -> dict[str, Any]:
     """Read one pair's files and measure it (``measure_pair`` plus ``pair_index``)."""
     pair_index, rs_path, gs_path, recorded_anchor_row = job
@@ -176,8 +190,13 @@ def measure_jobs(
     if dask_address is not None:
         yield from _dask_measure(jobs, dask_address)
         return
-    if workers <= 1:
-        yield from map(measure_files, jobs)
+    if workers <= 1:  # one OpenCV thread here too: its threads cost more than they gain
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            yield from map(measure_files, jobs)
+        finally:
+            cv2.setNumThreads(threads)
         return
     chunk = max(1, min(64, len(jobs) // (4 * workers)))
     context = multiprocessing.get_context("forkserver")  # a fork after OpenCV ran can hang
@@ -252,16 +271,7 @@ def run_qa(
     plans = []
     for reader in readers:
         records = list(reader.pairs())
-        jobs = [
-            (
-                r["pair_index"],
-                str(reader.session_dir / r["rs_path"]),
-                str(reader.session_dir / r["gs_path"]),
-                r["anchor_row_output"],
-            )
-            for r in records
-        ]
-        plans.append((reader, records, jobs))
+        plans.append((reader, records, session_jobs(reader, records)))
     on_total(sum(len(jobs) for _, _, jobs in plans))
     measured = measure_jobs([job for _, _, jobs in plans for job in jobs], workers, dask_address)
     results = []
