@@ -87,7 +87,7 @@ def measure(name: str, distinct: list[PairJob], pairs: int, workers: int) -> Non
 def main() -> None:
     """Record and render the pairs, measure each set with one process and the pool."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=int, default=1200, help="pairs measured per run")
+    parser.add_argument("--pairs", type=int, default=4000, help="pairs measured per run")
     parser.add_argument("--distinct", type=int, default=60, help="pairs recorded (cycled)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args()

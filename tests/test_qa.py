@@ -11,6 +11,8 @@ import json
 import os
 import shutil
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -22,7 +24,7 @@ from capture_sessions.qa.results import read_qa
 from capture_sessions.qa.session import measure_pair
 from capture_sessions.store import open_session, verify
 from rig.cli import main
-from rig.testing.cli import run_rig
+from rig.testing.cli import rig_env, run_rig
 
 PUBLIC_PAIRS = Path(os.environ["RIG_RS_GS_PAIRS"]) if "RIG_RS_GS_PAIRS" in os.environ else None
 TOLERANCE = 0.03  # of the height
@@ -265,3 +267,41 @@ def test_session_qa_refuses_an_unreachable_cluster_and_writes_nothing(
     assert (session / "manifest.sqlite").read_bytes() == before
     both = run_rig("qa", "session", str(session), "--dask", "tcp://x:1", "--workers", "2")
     assert both.returncode == 2 and "choose one" in both.stderr
+
+
+FAULTS_PER_PAIR = """
+import resource, sys
+from capture_sessions import open_session
+from capture_sessions.qa import session as qa
+reader = open_session(sys.argv[1])
+jobs = qa.session_jobs(reader, reader.pairs())
+if sys.argv[2] == "prepared":
+    qa._prepare_qa_process()
+for job in jobs[:3]:  # warm up: imports, caches, the heap's first growth
+    qa.measure_files(job)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(3):
+    for job in jobs:
+        qa.measure_files(job)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / (3 * len(jobs)))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc settings")
+def test_a_qa_process_reuses_freed_memory_instead_of_faulting_pages_in(
+    recorded_session: Path,
+) -> None:
+    """Set up for QA, a process measures pairs in the memory earlier pairs freed: each
+    fresh mapping would cost a page fault per 4 KiB (a fifth of a pair's time)."""
+
+    def faults_per_pair(mode: str) -> float:
+        result = subprocess.run(
+            [sys.executable, "-c", FAULTS_PER_PAIR, str(recorded_session), mode],
+            capture_output=True, text=True, timeout=120, env=rig_env(),
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        return float(result.stdout)
+
+    prepared, default = faults_per_pair("prepared"), faults_per_pair("default")
+    assert prepared < 50, prepared
+    assert default > 5 * prepared, (default, prepared)  # the default does fault: a real check

@@ -21,9 +21,11 @@ dask.distributed cluster (``measure_jobs``), and writes each session's ``qa`` ta
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import multiprocessing
 import os
+import sys
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -53,6 +55,8 @@ DARK_LEVEL = 5
 CLIPPED_SHARE = 0.05
 DASK_CHUNK_PAIRS = 32  # pairs per dask task (one task per pair costs more than it measures)
 DASK_CONNECT_TIMEOUT_S = 10
+MALLOC_MMAP_FROM_BYTES = 64 << 20  # glibc: allocations below this come from the heap
+MALLOC_KEEP_FREED_BYTES = 256 << 20  # glibc: freed heap memory kept for reuse up to this
 MIN_SHARPNESS = 10.0  # variance of the Laplacian of the luma (grey levels squared)
 FLAGS = (
     "anchor_mismatch",
@@ -147,9 +151,26 @@ def measure_files(job: PairJob) -> dict[str, Any]:
     return row
 
 
-def _single_threaded_cv() -> None:
-    """Pool initializer: one OpenCV thread per worker process (the pool is the parallelism)."""
+def _keep_freed_memory() -> None:
+    """Have glibc serve a pair's arrays (0.1 to 1 MB each) from the memory the last pair
+    freed, not from fresh mappings: a fresh mapping costs a page fault per 4 KiB, about
+    1 100 per 300x300 pair, a fifth of its time. Nothing happens without glibc."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters
+    mallopt(m_mmap_threshold, MALLOC_MMAP_FROM_BYTES)
+    mallopt(m_trim_threshold, MALLOC_KEEP_FREED_BYTES)
+
+
+def _prepare_qa_process() -> None:
+    """A QA process's set-up: one OpenCV thread (the pool is the parallelism; in one
+    process OpenCV's threads cost more than they gain) and freed memory kept for reuse."""
     cv2.setNumThreads(1)
+    _keep_freed_memory()
 
 
 class ClusterUnavailableError(OSError):
@@ -157,7 +178,8 @@ class ClusterUnavailableError(OSError):
 
 
 def _measure_chunk(jobs: list[PairJob]) -> list[dict[str, Any]]:
-    """``measure_files`` of each job (one dask task)."""
+    """``measure_files`` of each job (one dask task, on a worker set up for QA)."""
+    _prepare_qa_process()
     return [measure_files(job) for job in jobs]
 
 
@@ -186,13 +208,14 @@ def measure_jobs(
     jobs: list[PairJob], workers: int, dask_address: str | None = None
 ) -> Iterator[dict[str, Any]]:
     """``measure_files`` of every job, in order: on the dask cluster at ``dask_address``
-    if given, else in ``workers`` local processes (1: this one)."""
+    if given, else in ``workers`` local processes (1: this one). Each process measuring is
+    set up for QA (``_prepare_qa_process``: this one keeps glibc's new setting)."""
     if dask_address is not None:
         yield from _dask_measure(jobs, dask_address)
         return
-    if workers <= 1:  # one OpenCV thread here too: its threads cost more than they gain
+    if workers <= 1:
         threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
+        _prepare_qa_process()
         try:
             yield from map(measure_files, jobs)
         finally:
@@ -200,7 +223,7 @@ def measure_jobs(
         return
     chunk = max(1, min(64, len(jobs) // (4 * workers)))
     context = multiprocessing.get_context("forkserver")  # a fork after OpenCV ran can hang
-    with ProcessPoolExecutor(workers, context, initializer=_single_threaded_cv) as pool:
+    with ProcessPoolExecutor(workers, context, initializer=_prepare_qa_process) as pool:
         yield from pool.map(measure_files, jobs, chunksize=chunk)
 
 
