@@ -232,10 +232,18 @@ def test_kill_9_mid_session_leaves_a_verifiable_session(sim_rig_factory) -> None
         assert "crashed" in listed.stdout
 
 
+def _session_pairs(sim_rig: SimRig) -> int:
+    """Pairs the running session recorded so far (0 without one)."""
+    status = json.loads(sim_rig.rig("status", "--json").stdout)
+    return status["session"]["pairs"] if status["session"] else 0
+
+
 def test_sigterm_mid_session_ends_it_cleanly(sim_rig: SimRig) -> None:
     started = sim_rig.rig("session", "start", "--scene", "term", "--duration", "60")
     assert started.returncode == 0, started.stderr
-    time.sleep(2.0)
+    deadline = time.monotonic() + 30  # the session well under way, however busy the machine
+    while _session_pairs(sim_rig) <= 10 and time.monotonic() < deadline:
+        time.sleep(0.2)
     sim_rig.process.send_signal(signal.SIGTERM)
     sim_rig.process.wait(timeout=60)
     # The exit status is not checked: after a session the interpreter sometimes aborts at
@@ -245,7 +253,7 @@ def test_sigterm_mid_session_ends_it_cleanly(sim_rig: SimRig) -> None:
     stop = json.loads((session_dir / "session.json").read_text())["stop"]
     assert stop is not None and stop["end_reason"] == "daemon shut down", stop
     records = _pairs(session_dir)
-    assert stop["pairs_recorded"] == len(records) > 10  # 30 fps for 2 s, less the arming
+    assert stop["pairs_recorded"] == len(records) > 10  # all recorded before the signal kept
     stop_events = [e for e in _events(session_dir) if e["kind"] == "stop"]
     assert len(stop_events) == 1 and stop_events[0]["end_reason"] == "daemon shut down"
     verify = run_rig("session", "verify", str(session_dir))
