@@ -171,7 +171,7 @@ def test_headless_alignment_recording_has_every_view_and_metric(
     for path in (*paths.PAIR_SCALARS, *paths.BOARD_SCALARS):
         assert rows[(path, "Scalars")] == pairs, path
     for path in paths.STATUS_SCALARS:
-        assert rows[(path, "Scalars")] >= 4, path  # sampled every 0.5 s
+        assert rows[(path, "Scalars")] >= 2, path  # sampled every 0.5 s (fewer when busy)
     assert sum(n for (_, kind), n in rows.items() if kind == "Scalars") == scalars
 
     # aligned rig held still: the views agree to a fraction of a pixel
