@@ -15,8 +15,15 @@ from rig.testing.sim_rig import SimRig
 
 # A still rig (the LED check compares lit and dark frames) with the mono simulated GS: probe A
 # triggers the GS at twice the capture rate, which the colour GS renderer cannot do in real
-# time on a 2-core machine (the GS is then late, not miswired).
-STILL = ("sim.trajectory.kind=static", "sim.gs.colour=false")
+# time on a 2-core machine (the GS is then late, not miswired). The simulator renders every
+# frame however late a loaded host makes it (no skipped triggers: a real camera does not skip
+# them); the doctor waits for such a backlog.
+STILL = (
+    "sim.trajectory.kind=static",
+    "sim.gs.colour=false",
+    "sim.rs.max_render_lag_us=0",
+    "sim.gs.max_render_lag_us=0",
+)
 CHECKS = [
     "mcu", "rs_camera", "gs_camera", "rs_follows_fsin", "gs_follows_trigger",
     "lines_not_swapped", "strobes_wired", "led_in_view", "drops_and_throughput",
@@ -142,3 +149,50 @@ def test_a_free_running_rs_keeps_delivering_after_the_stop() -> None:
     check = rs_follows_fsin(_probe(free, []), changed, 60.0)
     assert not check.ok and "the RS free-runs" in check.fix
     assert check.measured["frames_after_triggers_stopped"] >= 10
+
+
+def test_frames_the_clock_could_not_place_are_named_not_called_missing() -> None:
+    from rig.daemon.doctor import gs_follows_trigger, rs_follows_fsin
+
+    probe = _probe([], [])
+    probe.unplaced = {"rs": 44, "gs": 88}
+    gs = gs_follows_trigger(probe, 0, 25.0)
+    assert not gs.ok and "88 GS frames came but none could be placed" in gs.fix
+    rs = rs_follows_fsin(probe, probe, 60.0)
+    assert not rs.ok and "44 RS frames came but none could be placed" in rs.fix
+
+
+def test_the_probe_waits_for_frames_a_loaded_host_delivers_late() -> None:
+    """Frames exposed before the stop hold the probe open; a free-running RS's do not."""
+    import numpy as np
+
+    from rig.backends.base import Frame
+    from rig.daemon.doctor import _collect_backlog
+    from rig.engine.bus import CameraFrame, Topic
+    from tests.test_pairing import SENSOR
+
+    class Clock:  # host ns is device us x 1000
+        def device_us_at(self, host_ns: int) -> float:
+            return host_ns / 1000
+
+    def frame(device_us: float) -> tuple[Topic, CameraFrame]:
+        image = np.zeros((4, 4), np.uint8)
+        return Topic.FRAME, CameraFrame(
+            "gs", Frame(image, 0, 0, int(device_us * 1000), 1e3, SENSOR)
+        )
+
+    stop_us = 1_000_000.0
+    late = [[frame(900_000.0)], [frame(950_000.0)], [], [frame(990_000.0)]]
+    drains: list[float] = []
+
+    def drain(timeout_s: float) -> list:
+        drains.append(timeout_s)
+        return late.pop(0) if late else []
+
+    collected: list = []
+    _collect_backlog(drain, collected, Clock(), stop_us)
+    assert len(collected) == 2 and len(drains) == 3  # a quiet drain ends it
+    free_running = [[frame(stop_us + 33_000 * i)] for i in range(1, 50)]
+    collected = []
+    _collect_backlog(lambda _s: free_running.pop(0), collected, Clock(), stop_us)
+    assert len(collected) == 1 and len(free_running) == 48

@@ -31,14 +31,17 @@ from firmware_protocol.messages import Channel, SetSchedule, StrobeEdge, Trigger
 from firmware_protocol.schedule import build_schedule
 from rig.backends.base import Frame
 from rig.engine.bus import CameraFrame, Topic
+from rig.engine.ports import SyncPort
 from rig.engine.schedule_run import RunPorts
 
 TRIGGER_PULSE_US = 10.0
-CLOCK_WAIT_S = 5.0
+CLOCK_WAIT_S = 15.0  # at most, for the clock model to converge before the probes
 PROBE_A_S = 1.5
 PROBE_B_S = 1.0
 PROBE_LED_S = 0.8
 AFTER_STOP_S = 1.0  # frames still arriving after the stop (render and delivery latency)
+BACKLOG_MAX_S = 15.0  # a loaded host may deliver a probe's frames this long after the stop
+BACKLOG_QUIET_S = 0.5  # no frame of the probe for this long: its backlog is delivered
 CHANGED_PERIOD_FACTOR = 1.25  # probe B's period against the capture period
 INTERVAL_TOLERANCE = 0.01  # a locked RS frame interval is within 1 % of its trigger period
 FOLLOW_RATIO = (0.9, 1.1)  # frames per trigger edge of a camera that follows its line
@@ -179,6 +182,7 @@ def run_probe(inputs: DoctorInputs, schedule: SetSchedule, duration_s: float) ->
         sync.stop()
         stop_us = sync.device_us_at(time.monotonic_ns()) or start_us + duration_s * 1e6
         _collect(subscription.drain, collected, AFTER_STOP_S)
+        _collect_backlog(subscription.drain, collected, sync, stop_us)
     finally:
         subscription.close()
         strobes = inputs.strobes.stop()
@@ -207,6 +211,31 @@ def _collect(
     deadline = time.monotonic() + duration_s
     while (left := deadline - time.monotonic()) > 0:
         into.extend(drain(min(left, 0.05)))
+
+
+def _collect_backlog(
+    drain: Callable[[float], list[tuple[Topic, Any]]],
+    into: list,
+    sync: SyncPort,
+    stop_us: float,
+) -> None:
+    """Keep collecting while frames exposed before the stop still arrive (a loaded host).
+
+    Frames exposed after the stop (a free-running RS) do not hold the probe open.
+    """
+    deadline = time.monotonic() + BACKLOG_MAX_S
+    while time.monotonic() < deadline:
+        items = drain(BACKLOG_QUIET_S)
+        into.extend(items)
+        late = [
+            item
+            for topic, item in items
+            if topic is Topic.FRAME
+            and (device_us := sync.device_us_at(item.frame.host_time_ns)) is not None
+            and device_us < stop_us
+        ]
+        if not late:
+            return
 
 
 # -- measurements ----------------------------------------------------------------------------
@@ -248,6 +277,16 @@ def latencies_us(
         if abs(edges[nearest] - made_at) < period_us / 2:
             out.append(float(t - edges[nearest]))
     return out
+
+
+def _unplaced_fix(probe: Probe, camera: str) -> str:
+    """The fix when a camera's frames came but none could be placed on the MCU clock."""
+    if probe.frames[camera] or not probe.unplaced[camera]:
+        return ""
+    return (
+        f"{probe.unplaced[camera]} {camera.upper()} frames came but none could be placed on the "
+        "MCU clock (the clock model was not converged): see the mcu check"
+    )
 
 
 def _median(values: list[float]) -> float | None:
@@ -336,7 +375,9 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
         "fsync": fsync or "not reported by this backend",
     }
     fix = ""
-    if not probe_a.frames["rs"]:
+    if unplaced := _unplaced_fix(probe_a, "rs"):
+        fix = unplaced
+    elif not probe_a.frames["rs"]:
         fix = (
             "no RS frames under trigger: check the FSIN wire to the RS module (1.8 V logic, "
             "level shifter, common ground), and that the RS runs in continuous FSIN sync"
@@ -371,7 +412,9 @@ def gs_follows_trigger(probe: Probe, frames_to_discard: int, gs_latency_us: floa
         "plausible_latency_us": [low, high],
     }
     fix = ""
-    if not times:
+    if unplaced := _unplaced_fix(probe, "gs"):
+        fix = unplaced
+    elif not times:
         fix = (
             f"no GS frames for {len(gs_edges)} GS trigger edges: check the GS trigger wire "
             "(1.8 V logic, common ground) and that the GS runs in snapshot mode"
