@@ -51,3 +51,37 @@ def test_led_never_seen_writes_no_calibration(sim_rig) -> None:
     assert "LED" in result.stderr and "in view" in result.stderr
     store = sim_rig.calibration_path.parent
     assert sorted(p.name for p in store.glob("*.json")) == ["calibration.json"]
+
+
+def test_a_sweep_step_waits_for_late_frames_but_not_for_dropped_ones(tmp_path, monkeypatch) -> None:
+    import time
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from rig.backends.base import Frame
+    from rig.engine import led_sweep
+    from rig.testing.fake_rig import fake_rig_ports
+
+    clock = SimpleNamespace(now_s=100.0)
+    monkeypatch.setattr(led_sweep, "time", SimpleNamespace(monotonic=lambda: clock.now_s))
+    ports, _ = fake_rig_ports(tmp_path)
+    collector = led_sweep._FrameCollector(ports, frames=3, period_s=0.01)
+    collector.started(0, pairer=None)  # type: ignore[arg-type]
+
+    def frame(camera: str, sequence: int) -> None:
+        sensor = ports.context.rs_sensor if camera == "rs" else ports.context.gs_sensor
+        host_ns = time.monotonic_ns()
+        image = np.zeros((4, 4), np.uint8)
+        collector.on_frame(camera, Frame(image, sequence, host_ns, host_ns, 1e3, sensor))
+
+    for sequence in range(3):
+        frame("rs", sequence)
+    frame("gs", 0)
+    assert not collector.delivered()  # two GS frames are still on their way
+    clock.now_s += 0.9 * led_sweep.DELIVERY_QUIET_S
+    frame("gs", 1)  # a late one comes
+    clock.now_s += 0.9 * led_sweep.DELIVERY_QUIET_S
+    assert not collector.delivered()  # frames are still coming
+    clock.now_s += 0.2 * led_sweep.DELIVERY_QUIET_S
+    assert collector.delivered()  # none for longer than DELIVERY_QUIET_S: the last was dropped

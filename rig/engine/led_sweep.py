@@ -53,6 +53,7 @@ DARK_FRAMES = 8
 VERIFY_CYCLES = 4  # frames of each verification pulse
 GS_TOLERANCE_US = 8.0  # largest disagreement of the GS window edges with the timing
 START_LEAD_S = 0.1  # the schedule starts this long after it is sent
+DELIVERY_QUIET_S = 1.0  # no frame for this long after a stop: the missing ones will not come
 
 # The verification's LED pulses, in the order they cycle over the frames.
 MID, WINDOW_START, WINDOW_END = 0, 1, 2
@@ -96,7 +97,9 @@ class _FrameCollector(ClientBase):
     """Collects the frames of a schedule run that triggers ``frames`` RS periods.
 
     After the stop it waits until both cameras delivered that many frames of this run
-    (:meth:`delivered`): a camera that delivers late (a loaded host) only makes it longer.
+    (:meth:`delivered`): a camera that delivers late (a loaded host) only makes it longer,
+    and a frame that never comes (a dropped one) ends the wait once no frame has come for
+    ``DELIVERY_QUIET_S``.
     """
 
     def __init__(self, ports: RunPorts, frames: int, period_s: float) -> None:
@@ -108,6 +111,7 @@ class _FrameCollector(ClientBase):
         self._start_us = 0.0
         self._started_s = 0.0
         self._counts = {"rs": 0, "gs": 0}
+        self._last_frame_s = time.monotonic()
 
     def started(self, start_ticks: int, pairer: Pairer) -> None:
         """Time the run from here."""
@@ -118,6 +122,7 @@ class _FrameCollector(ClientBase):
     def on_frame(self, camera: str, frame: Frame) -> None:
         """Keep the frame; count it when it belongs to this run."""
         self.frames.append((camera, frame))
+        self._last_frame_s = time.monotonic()
         device_us = self._ports.sync.device_us_at(frame.host_time_ns)
         if device_us is not None and device_us >= self._start_us:
             self._counts[camera] += 1
@@ -129,8 +134,9 @@ class _FrameCollector(ClientBase):
         return None
 
     def delivered(self) -> bool:
-        """True once both cameras delivered the run's frames."""
-        return min(self._counts.values()) >= self.wanted
+        """True once both cameras delivered the run's frames, or frames stopped coming."""
+        quiet_s = time.monotonic() - self._last_frame_s
+        return min(self._counts.values()) >= self.wanted or quiet_s > DELIVERY_QUIET_S
 
 
 def _collect(
@@ -298,6 +304,12 @@ def _sweep_and_fit(
                 gs_samples.append(
                     (delay - step.gs_offset_us, frame_brightness(frame.image, dark["gs"]))
                 )
+        if number == 1 and not rs_samples:
+            raise TimingCalibrationError(
+                f"no RS frame of the first sweep step showed the LED band ({len(frames)} "
+                "frames came): is the LED in view of the RS camera, powered, and bright "
+                "enough for the exposure?"
+            )
     result = fit_timing(rs_samples, gs_samples, pulse_us, e_rs)
     return _Fit(result, rs_samples, gs_samples, dark)
 
