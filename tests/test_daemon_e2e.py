@@ -27,6 +27,7 @@ from calibration.geometry import output_crop, output_geometry
 from calibration.model import RigCalibration
 from calibration.timing_model import ReadoutDirection, sensor_row_to_output_row
 from rig.backends.sim.cameras import read_truth_stamp
+from rig.backends.sim.mcu import SimMcuConfig
 from rig.backends.sim.optics import Intrinsics, project
 from rig.backends.sim.render import rs_row_exposure_start_us
 from rig.testing.cli import run_rig, session_dir_of
@@ -358,8 +359,10 @@ def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
     pause = next(e for e in events if e["kind"] == "pause")
     assert "gs camera lost" in pause["reason"]
     records = _pairs(session_dir)
-    resumed_at = [e for e in events if e["kind"] == "schedule_started"][1]
-    assert len(records) > 40 and resumed_at  # pairs on both sides of the outage
+    resumed = [e for e in events if e["kind"] == "schedule_started"][1]
+    resumed_us = int(resumed["start_time_ticks"]) * 1e6 / SimMcuConfig().tick_hz
+    before = [r for r in records if r["rs_trigger_time_us"] < resumed_us]
+    assert before and len(before) < len(records)  # pairs on both sides of the outage
     segments = [e for e in events if e["kind"] == "segment_end"]
     session = json.loads((session_dir / "session.json").read_text())
     drops = sum(session["stop"]["drops_by_reason"].values())

@@ -163,9 +163,10 @@ def test_a_fault_pauses_the_run_and_only_triggers_before_it_count() -> None:
     assert faults.current == "rs camera lost" and not faults.recover()
     fault_us = faults.device_us
     start_us = result.start_ticks
-    # Triggers up to the fault are accounted (triggers 0..5), later ones never were.
-    assert _indices(cameras.results) == list(range(6))
-    assert all(start_us + r.frame_index * PERIOD_US <= fault_us for r in cameras.results)
+    # Triggers up to the fault are accounted (0..5, or more when a loaded host fires the
+    # timer late), later ones never were.
+    before_fault = [f for f in range(20) if start_us + f * PERIOD_US <= fault_us]
+    assert len(before_fault) >= 6 and _indices(cameras.results) == before_fault
     assert all(isinstance(r, Pair) for r in cameras.results)
 
 

@@ -31,7 +31,7 @@ def session_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp_path = tmp_path_factory.mktemp("export")
     with start_sim_rig(tmp_path) as rig:
         return rig.record(
-            "--scene", "export-demo", "--anchors", "0,0.25,0.5", "--pairs", "6", timeout=300
+            "--scene", "export-demo", "--anchors", "0,0.25,0.5", "--pairs", "12", timeout=300
         )  # fmt: skip
 
 

@@ -106,8 +106,12 @@ def test_refusals_carry_code_index_and_values() -> None:
             link.close()
 
 
-def test_thousand_commands_through_a_noisy_link() -> None:
+def test_thousand_commands_through_a_noisy_link(monkeypatch) -> None:
     """2 % of bytes corrupted and 0.5 % dropped, both ways: every command completes once."""
+    from rig.backends.sim import mcu
+
+    # The truth keeps every event: phase 2 streams them for as long as the pings take.
+    monkeypatch.setattr(mcu, "TRUTH_HISTORY", 1_000_000)
     config = SimMcuConfig(corrupt_rate=0.02, drop_rate=0.005, seed=11)
     with SimMcu(config) as sim:
         link = open_link(sim.port, attempt_timeout_s=0.01)

@@ -235,3 +235,21 @@ def test_finish_accounts_only_for_edges_that_fired() -> None:
     ]  # frame 2 slot 1 never fired: not a drop
     assert all(isinstance(r, Pair) for r in results)
     assert p.triggers_finalised == 3
+
+
+def test_frames_too_late_for_their_trigger_are_no_latency_error() -> None:
+    """Frames that come after their triggers' deadline (a loaded host) are measured against
+    their own trigger's scheduled time: on time they tell nothing, 2 ms late they tell 2 ms."""
+    from rig.engine.pairing import OFFSET_FRAMES
+
+    for shift_us, told in ((0.0, None), (2_060.0, 2_060.0)):
+        p = pairer()
+        frames = OFFSET_FRAMES + 5
+        p.poll(end_us(frames))  # every trigger finalised before any frame came
+        for f in range(frames):
+            assert not p.add_frame("rs", rs_frame(f, shift_us=shift_us))
+        offset = p.late_offset()
+        if told is None:
+            assert offset is None
+        else:
+            assert offset is not None and abs(offset.offset_us - told) < 1

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from collections import Counter
 
+import pytest
+
 from capture_sessions import open_session, verify
 from rig.testing.sim_rig import SimRig
 
 
+# Three GS frames per RS frame: at 10 fps with the mono GS the simulator renders them in real
+# time on a loaded 2-core machine (at 30 fps with colour it would need three cores).
+@pytest.mark.sim_rig("capture.fps=10", "sim.gs.colour=false")
 def test_pairs_n_records_exactly_n_with_one_raw_rs_file_per_trigger(sim_rig: SimRig) -> None:
     session_dir = sim_rig.record(
         "--scene", "exact", "--anchors", "0,0.3,0.6", "--mode", "per_frame", "--raw",

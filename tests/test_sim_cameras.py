@@ -26,6 +26,7 @@ FPS = 30.0
 PERIOD_TICKS = 333_333
 RS_CONFIG = CameraConfig(640, 400, FPS, 2_000.0, trigger_mode=TriggerMode.CONTINUOUS_SYNC)
 GS_CONFIG = CameraConfig(640, 400, FPS, 1_000.0, trigger_mode=TriggerMode.SNAPSHOT)
+QUIET_S = 0.5  # no frame for this long after the stop: every frame has come
 
 
 def _rig(**overrides) -> SimRig:
@@ -60,11 +61,15 @@ def _run(
                 if (frame := camera.get_frame(0.002)) is not None:
                     frames[name].append(frame)
         counts = link.request(Stop()).message
-        settle = time.monotonic() + 0.3
-        while time.monotonic() < settle:
+        # The frames of the last edges, however late a loaded host renders them: until none
+        # has come for QUIET_S (at most 30 s).
+        last_frame_s = time.monotonic()
+        give_up_s = last_frame_s + 30.0
+        while time.monotonic() - last_frame_s < QUIET_S and time.monotonic() < give_up_s:
             for name, camera in (("rs", rig.rs_camera), ("gs", rig.gs_camera)):
                 if (frame := camera.get_frame(0.01)) is not None:
                     frames[name].append(frame)
+                    last_frame_s = time.monotonic()
         events = []
         while (item := link.get_event(0.05)) is not None:
             events.append(item)

@@ -174,15 +174,16 @@ class Pairer:
         if frame_index < self._finalised_below:
             return None
         while self._next_frame <= frame_index:
-            f = self._next_frame
-            edges = frame_edges(self.schedule, self.start_time_ticks, f)
-            rs = next(e for e in edges if e.channel == Channel.RS)
-            gs = {
-                e.slot: e.device_time_ticks * self.tick_us for e in edges if e.channel == Channel.GS
-            }
-            self._triggers[f] = _Trigger(f, rs.device_time_ticks * self.tick_us, gs)
+            self._triggers[self._next_frame] = self._scheduled(self._next_frame)
             self._next_frame += 1
         return self._triggers.get(frame_index)
+
+    def _scheduled(self, frame_index: int) -> _Trigger:
+        """Trigger ``frame_index`` at its scheduled edge times."""
+        edges = frame_edges(self.schedule, self.start_time_ticks, frame_index)
+        rs = next(e for e in edges if e.channel == Channel.RS)
+        gs = {e.slot: e.device_time_ticks * self.tick_us for e in edges if e.channel == Channel.GS}
+        return _Trigger(frame_index, rs.device_time_ticks * self.tick_us, gs)
 
     def add_edge(self, channel: int, frame_index: int, slot: int, device_time_ticks: int) -> None:
         """Record an achieved edge time from the MCU (frame index relative to this run)."""
@@ -225,8 +226,12 @@ class Pairer:
         best: tuple[float, _Trigger, int] | None = None
         nearest_offset_us: float | None = None
         for f in (nearest - 1, nearest, nearest + 1):
-            if f < 0 or (trigger := self._trigger(f)) is None:
+            if f < 0:
                 continue
+            # A finalised trigger no longer takes frames; its scheduled times still tell how
+            # far off a frame that came too late for it is.
+            pending = self._trigger(f)
+            trigger = pending or self._scheduled(f)
             candidates = (
                 [(trigger.rs_time_us, 0)]
                 if camera == "rs"
@@ -236,11 +241,13 @@ class Pairer:
                 error = abs(edge_us - time_us)
                 if nearest_offset_us is None or error < abs(nearest_offset_us):
                     nearest_offset_us = edge_us - time_us
-                if error <= self.tolerance_us and (best is None or error < best[0]):
-                    best = (error, trigger, slot)
+                if pending and error <= self.tolerance_us and (best is None or error < best[0]):
+                    best = (error, pending, slot)
         if best is None:
             self.stats.unmatched_frames += 1
-            if nearest_offset_us is not None:
+            # Off by more than the window: a latency the calibration does not know. A frame
+            # within the window of a finalised trigger only came too late (a loaded host).
+            if nearest_offset_us is not None and abs(nearest_offset_us) > self.tolerance_us:
                 self._miss_offsets_us[camera].append(nearest_offset_us)
             return False
         self._miss_offsets_us[camera].clear()

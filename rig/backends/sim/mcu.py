@@ -332,26 +332,40 @@ class SimMcu:
         if reset:
             self._reboot(now_ns)
         now_ticks = self.device_ticks_at(now_ns)
-        edges = self._outputs.edges_until(now_ticks)
+        if now_ns < self._stall_until_ns:
+            # The firmware hangs; the PIO and the strobe DMA keep running: captured edges
+            # wait in the DMA rings for the core (which loses the oldest beyond a ring).
+            self._drive_lines(now_ticks, strobes)
+            with self._lock:
+                self._strobes[:0] = strobes
+            return
+        # The firmware handles each message when it arrives: the lines carry the edges up
+        # to then first, so a STOP ends them where the firmware counts them, however late
+        # a loaded host runs this turn.
+        while self._rx_line and self._rx_line[0][0] <= now_ns:
+            due, data = self._rx_line.popleft()
+            due_ticks = self.device_ticks_at(due)
+            self._drive_lines(due_ticks, strobes)
+            self._turn_due = False
+            self._apply(self._core.step([(due_ticks, data)], [], due_ticks), now_ns)
+        edges = self._drive_lines(now_ticks, strobes)
+        if strobes or edges or self._turn_due:
+            self._turn_due = False
+            self._apply(self._core.step([], strobes, now_ticks), now_ns)
+        self._flush_tx(now_ns)
+
+    def _drive_lines(self, until_ticks: int, strobes: list[tuple[int, int, int]]) -> int:
+        """Hand the trigger edges up to ``until_ticks`` to the listeners; count them.
+
+        An edge on a line looped back to a strobe input adds its capture to ``strobes``.
+        """
+        edges = self._outputs.edges_until(until_ticks)
         for edge in edges:
             for listener in self._listeners:
                 listener(edge)
             if edge.channel in self._loopback:
                 strobes.extend(self._looped_back(edge))
-        if now_ns < self._stall_until_ns:
-            # The firmware hangs; the PIO and the strobe DMA keep running: captured edges
-            # wait in the DMA rings for the core (which loses the oldest beyond a ring).
-            with self._lock:
-                self._strobes[:0] = strobes
-            return
-        received = []
-        while self._rx_line and self._rx_line[0][0] <= now_ns:
-            due, data = self._rx_line.popleft()
-            received.append((self.device_ticks_at(due), data))
-        if received or strobes or edges or self._turn_due:
-            self._turn_due = False
-            self._apply(self._core.step(received, strobes, now_ticks), now_ns)
-        self._flush_tx(now_ns)
+        return len(edges)
 
     def _looped_back(self, edge: EdgeOnLine) -> list[tuple[int, int, int]]:
         """A trigger line wired to a strobe input: its rising and falling edge, captured."""
