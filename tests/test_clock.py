@@ -126,4 +126,6 @@ def test_converges_against_simulated_mcu_with_drift_and_jitter() -> None:
     assert converged_after_s is not None and converged_after_s < 5.0
     assert len(errors) > 20
     assert all(error < uncertainty for error, uncertainty in errors), errors[-5:]
-    assert abs(estimate.drift_ppm - 200.0) < max(estimate.drift_uncertainty_ppm, 5.0) < 40.0
+    # The drift is measured: within its uncertainty, which is at most half the 200 ppm (it
+    # grows with the host's load: 37 to 83 ppm from 3 s of pings on a busy 2-core machine).
+    assert abs(estimate.drift_ppm - 200.0) < max(estimate.drift_uncertainty_ppm, 5.0) < 100.0
