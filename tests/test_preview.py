@@ -164,7 +164,9 @@ def test_headless_alignment_recording_has_every_view_and_metric(
     image_rows = {path: rows.get((path, "EncodedImage"), 0) for path in paths.IMAGE_ENTITIES}
     assert sum(image_rows.values()) == images
     pairs = image_rows[paths.RS_IMAGE]
-    assert pairs >= 6  # 5 pairs/s for 3.5 s, less the arming
+    # Up to 5 pairs/s for 3.5 s, less the arming; fewer on a loaded machine (a CI run here
+    # previewed 4): no throughput threshold, enough pairs to see every view of each.
+    assert pairs >= 2
     assert set(image_rows.values()) == {pairs}  # every view of every previewed pair
     assert rows[(paths.DISPLACEMENT_PER_ROW, "BarChart")] == pairs
     assert rows[(paths.RS_ANCHOR_ROW, "LineStrips2D")] == pairs
@@ -183,7 +185,7 @@ def test_headless_alignment_recording_has_every_view_and_metric(
     assert 0 < metrics["rs"] <= 33 and 0 < metrics["gs"] <= 33
 
     session_rows = _rows_per_entity(tmp_path / "session.rrd")
-    assert session_rows[(paths.RS_IMAGE, "EncodedImage")] >= 3
+    assert session_rows[(paths.RS_IMAGE, "EncodedImage")] >= 1
     sessions = [d for d in sim_rig.data_root.iterdir() if d.is_dir()]
     assert len(sessions) == 1  # aligning records nothing
 
