@@ -195,11 +195,19 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
         "sim.mcu.drop_rate=0.002",
         "sim.mcu.reset_after_s=4.0",
         "sim.rs.faults.drop_rate=0.05",
+        "sim.rs.faults.seed=1131",
         "sim.gs.faults.drop_rate=0.1",
-        "sim.gs.faults.seed=4",
+        "sim.gs.faults.seed=258",
     ]
-    session_dir = sim_rig_factory(*faults).record("--scene", "faults", "--duration", "6")
+    # These seeds drop at least one frame in every 31 (RS) and 23 (GS) of the first 500
+    # frames, so 100 pairs hold drops of both however the reset (4 s after the MCU started)
+    # splits them: a fixed duration held too few on a loaded host.
+    session_dir = sim_rig_factory(*faults).record("--scene", "faults", "--pairs", "100")
     records = _pairs(session_dir)
+    times_us = [r["rs_trigger_time_us"] for r in records]
+    restarts = [i for i in range(1, len(times_us)) if times_us[i] < times_us[i - 1]]
+    # Pairs from before the reset and after it: the reset restarted the MCU's clock once.
+    assert len(restarts) == 1, restarts
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
     assert "pause" in kinds and "resume" in kinds, kinds  # the MCU reset paused the session

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from types import SimpleNamespace
 
@@ -57,7 +58,9 @@ def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
     boots = {e["boot_id"] for e in events if e["kind"] == "schedule_started"}
     assert len(boots) == 2  # the schedule ran before and after the reset
     records = _pairs(session_dir)
-    assert records
+    times_us = [r["rs_trigger_time_us"] for r in records]
+    # Pairs after the reset too: the new boot's clock restarted, so its trigger times are lower.
+    assert any(later < earlier for earlier, later in itertools.pairwise(times_us)), times_us
     segments = [e for e in events if e["kind"] == "segment_end"]
     session = json.loads((session_dir / "session.json").read_text())
     drops = session["stop"]["drops_by_reason"]

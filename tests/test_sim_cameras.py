@@ -127,6 +127,24 @@ def test_gs_ignores_triggers_while_busy() -> None:
     assert {t.slot for t in rig.gs_camera.truth} == {0}
 
 
+def test_gs_takes_triggers_again_after_an_mcu_reset() -> None:
+    # A reset restarts the MCU's clock: the GS sensor must not count the earlier time of the
+    # new clock as "busy since the last trigger" (it then refused every trigger after it).
+    with _rig() as rig:
+        _run(rig, (0,), 0.5)
+        taken_before = len(rig.gs_camera.truth)
+        before_us = rig.gs_camera.truth[-1].edge_time_us
+        boot_id = rig.mcu.boot_id
+        rig.mcu.reset()
+        deadline = time.monotonic() + 5.0
+        while rig.mcu.boot_id == boot_id and time.monotonic() < deadline:
+            time.sleep(0.01)
+        frames, _, counts, _ = _run(rig, (0,), 0.5)
+    taken_after = list(rig.gs_camera.truth)[taken_before:]
+    assert all(t.edge_time_us < before_us for t in taken_after)  # the clock restarted
+    assert counts.gs_edges >= 10 and len(frames["gs"]) == counts.gs_edges == len(taken_after)
+
+
 def test_irregular_fsin_gives_bad_rs_frames() -> None:
     # Triggering at 25 fps a sensor configured for 30 fps: every frame after the first is bad.
     with _rig() as rig:

@@ -553,8 +553,9 @@ class SimGsCamera(SimCamera):
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
         previous = self._last_accepted_us
+        # A negative interval is an MCU reset (its clock restarted), not a busy sensor.
         if previous is not None and (
-            edge.device_time_us - previous < self.sim_config.min_trigger_interval_us
+            0 <= edge.device_time_us - previous < self.sim_config.min_trigger_interval_us
         ):
             return False, False  # the sensor is still busy with the previous frame
         self._last_accepted_us = edge.device_time_us

@@ -114,6 +114,7 @@ class SimMcu:
             Channel[name.upper()]: index for name, index in self.config.strobe_loopback.items()
         }
         self._running = False
+        self._started = False
         self._reset_requested = False
         self._stall_until_ns = 0
         self._reset_after_s = self.config.reset_after_s  # one-shot faults
@@ -136,9 +137,11 @@ class SimMcu:
         os.set_blocking(self._wake_r, False)
         self.port = os.ttyname(self._slave)
         self._running = True
-        self._start_ns = time.monotonic_ns()
-        self._clock_origin(self._start_ns, c.clock_offset_us)
-        self._boot_core(self._start_ns)
+        if not self._started:  # a start after re-enumerating keeps the clock the reset restarted
+            self._started = True
+            self._start_ns = time.monotonic_ns()
+            self._clock_origin(self._start_ns, c.clock_offset_us)
+        self._boot_core(time.monotonic_ns())
         self._thread = threading.Thread(target=self._run, name="sim-mcu", daemon=True)
         self._thread.start()
         return self
