@@ -200,9 +200,10 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
         "sim.gs.faults.seed=258",
     ]
     # These seeds drop at least one frame in every 31 (RS) and 23 (GS) of the first 500
-    # frames, so 100 pairs hold drops of both however the reset (4 s after the MCU started)
-    # splits them: a fixed duration held too few on a loaded host.
-    session_dir = sim_rig_factory(*faults).record("--scene", "faults", "--pairs", "100")
+    # frames, so 120 pairs hold drops of both however the reset (4 s after the MCU started)
+    # splits them: a fixed duration held too few on a loaded host. At most about 90 pairs
+    # fit before the reset, so some come after it.
+    session_dir = sim_rig_factory(*faults).record("--scene", "faults", "--pairs", "120")
     records = _pairs(session_dir)
     times_us = [r["rs_trigger_time_us"] for r in records]
     restarts = [i for i in range(1, len(times_us)) if times_us[i] < times_us[i - 1]]
@@ -360,7 +361,9 @@ def test_clients_without_a_daemon_say_how_to_start_one(tmp_path) -> None:
     "sim.gs.faults.disconnect_after_frames=40", "sim.gs.faults.reconnect_after_s=1.0"
 )
 def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
-    session_dir = sim_rig.record("--scene", "unplug", "--duration", "5")
+    # At most 40 pairs before the outage (40 GS frames): 60 pairs hold some after it,
+    # however slowly a loaded host resumes.
+    session_dir = sim_rig.record("--scene", "unplug", "--pairs", "60")
     events = _events(session_dir)
     kinds = [e["kind"] for e in events]
     assert kinds.index("pause") < kinds.index("resume"), kinds

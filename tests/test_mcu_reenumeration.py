@@ -47,7 +47,9 @@ def test_usb_port_finder_without_serial_number_uses_a_unique_vid_pid(monkeypatch
 def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
     rig = sim_rig_factory(*STAMPS, "sim.mcu.reset_after_s=4.0", "sim.mcu.reenumerate_on_reset=true")
     port_before = json.loads(rig.rig("status", "--json").stdout)["mcu"]["port"]
-    session_dir = rig.record("--scene", "reenumerate", "--duration", "8")
+    # At most about 110 pairs fit before the reset (4 s after the MCU started at 30 fps):
+    # 150 pairs hold some after it, however slowly a loaded host resumes.
+    session_dir = rig.record("--scene", "reenumerate", "--pairs", "150")
     port_after = json.loads(rig.rig("status", "--json").stdout)["mcu"]["port"]
     assert port_after != port_before
     events = _events(session_dir)
