@@ -199,7 +199,7 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
         "sim.gs.faults.drop_rate=0.1",
         "sim.gs.faults.seed=258",
     ]
-    # These seeds drop at least one frame in every 31 (RS) and 23 (GS) of the first 500
+    # These seeds drop a frame in any 30 (RS) and any 22 (GS) consecutive ones of the first 500
     # frames, so 120 pairs hold drops of both however the reset (4 s after the MCU started)
     # splits them: a fixed duration held too few on a loaded host. At most about 90 pairs
     # fit before the reset, so some come after it.
