@@ -2,13 +2,17 @@
 
 Runs the simulated MCU and both simulated cameras at 30 fps with three GS triggers per
 RS frame (the busiest schedule the default GS accepts) for a few seconds and prints the
-delivered frame rates against the commanded ones (the baseline, from the same run) and
-the latency from exposure start to delivery (exposure, readout, render and queueing).
+delivered frame rates against the commanded ones (the baseline, from the same run), the
+frames the host queue lost (``host_behind``), the latency from exposure start to delivery
+(exposure, readout, render and queueing) and the CPU the whole rig used (cores: CPU
+seconds of this process per wall second; the target is 0.5). ``--colour-gs`` runs the
+colour GS of configs/sim.toml instead of the simulator's default mono one.
 """
 
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 
 from firmware_protocol.link import open_link
@@ -23,7 +27,8 @@ GS_OFFSETS_TICKS = (0, 100_000, 200_000)  # 0, 10 and 20 ms after the RS edge
 
 def main() -> None:
     """Run the rig for DURATION_S and print rates and latency."""
-    config = SimRigConfig.from_dict({"trajectory": {"kind": "handheld"}})
+    colour = "--colour-gs" in sys.argv
+    config = SimRigConfig.from_dict({"trajectory": {"kind": "handheld"}, "gs": {"colour": colour}})
     with SimRig(config) as rig:
         link = open_link(rig.port)
         rs, gs = rig.rs_camera, rig.gs_camera
@@ -41,21 +46,30 @@ def main() -> None:
         link.request(Arm())
         link.request(Start(0))
         counts = {"rs": 0, "gs": 0}
+        lost = {"rs": 0, "gs": 0}
         latencies_ms = []
         started = time.monotonic()
+        cpu_started = time.process_time()
         while time.monotonic() - started < DURATION_S:
             for name, camera in (("rs", rs), ("gs", gs)):
                 frame = camera.get_frame(0.002)
-                if frame is not None:
+                if frame is not None and frame.lost:
+                    lost[name] += 1
+                elif frame is not None:
                     counts[name] += 1
                     latencies_ms.append((time.monotonic_ns() - frame.host_time_ns) / 1e6)
         edges = link.request(Stop()).message
         link.close()
     elapsed = time.monotonic() - started
+    cpu_cores = (time.process_time() - cpu_started) / elapsed
+    print(f"sim_rig_configured_rs_fps: {FPS:.1f} frames/s")
     print(f"sim_rig_commanded_rs_fps: {edges.rs_edges / elapsed:.1f} frames/s")
     print(f"sim_rig_delivered_rs_fps: {counts['rs'] / elapsed:.1f} frames/s")
     print(f"sim_rig_commanded_gs_fps: {edges.gs_edges / elapsed:.1f} frames/s")
     print(f"sim_rig_delivered_gs_fps: {counts['gs'] / elapsed:.1f} frames/s")
+    print(f"sim_rig_host_behind_rs: {lost['rs']} frames")
+    print(f"sim_rig_host_behind_gs: {lost['gs']} frames")
+    print(f"sim_rig_cpu_cores: {cpu_cores:.2f} cores")
     print(f"sim_rig_latency_ms_median: {statistics.median(latencies_ms):.1f} ms")
     print(f"sim_rig_latency_ms_max: {max(latencies_ms):.1f} ms")
 

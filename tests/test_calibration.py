@@ -245,12 +245,12 @@ def test_intrinsics_reject_blurred_moving_and_duplicate_views(config, pairs) -> 
 def test_missing_poses_are_named(config, pairs) -> None:
     centred = [
         ((320, 200), 1.5, (0, 0, 0)),
-        ((320, 200), 1.3, (15, 0, 0)),
+        ((320, 200), 1.3, (25, 0, 0)),
         ((320, 200), 1.7, (0, 0, 30)),
     ]
     views = [(name, rs) for name, rs, _ in render_pairs(config, centred)]
     result = calibrate_intrinsics(views, BOARD, "rs", limits=ScreeningLimits(min_views=3))
-    regions, tilt = result.missing_poses  # the 15 deg tilt about x comes out larger: 3 views
+    regions, tilt = result.missing_poses  # the 25 deg tilt about x is seen: two hints
     assert "top-left" in regions and "bottom-right" in regions and " centre," not in regions
     assert "about the vertical axis (largest 0 deg)" in tilt
     full = calibrate_intrinsics([(name, rs) for name, rs, _ in pairs], BOARD, "rs")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from calibration.timing_model import ReadoutDirection
@@ -10,6 +12,7 @@ from rig.backends.base import Frame, SensorInfo, ShutterType
 from rig.engine.pairing import (
     BAD_GS_FRAME,
     CLOCK_NOT_CONVERGED,
+    HOST_BEHIND,
     LATE,
     NO_GS_FRAME,
     NO_RS_FRAME,
@@ -82,6 +85,22 @@ def test_complete_frames_make_one_pair_per_slot() -> None:
             == SCHEDULE.gs_offsets_ticks[pair.slot] / 10
         )
         assert not pair.rs_time_achieved  # no edge events: times come from the schedule
+
+
+def test_frames_the_host_queue_lost_are_named_host_behind() -> None:
+    # The camera exposed them (true timestamps) but a full queue lost their pixels.
+    p = pairer()
+    lost = {"lost": HOST_BEHIND}
+    p.add_frame("rs", rs_frame(0))
+    p.add_frame("gs", dataclasses.replace(gs_frame(0, 0), **lost))
+    p.add_frame("gs", gs_frame(0, 1))
+    p.add_frame("rs", dataclasses.replace(rs_frame(1), **lost))
+    p.add_frame("gs", gs_frame(1, 0))
+    p.add_frame("gs", gs_frame(1, 1))
+    by_key = {(r.frame_index, r.slot): r for r in p.poll(end_us(2))}
+    assert by_key[(0, 0)] == Drop(0, 0, HOST_BEHIND) and isinstance(by_key[(0, 1)], Pair)
+    assert by_key[(1, 0)] == Drop(1, 0, HOST_BEHIND) == dataclasses.replace(by_key[(1, 1)], slot=0)
+    assert p.drop_reasons[HOST_BEHIND] == 3
 
 
 def test_missing_and_bad_frames_become_drops_with_reasons() -> None:

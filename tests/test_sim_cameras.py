@@ -269,3 +269,28 @@ def test_sim_backend_opens_through_the_registry_without_depthai() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert result.stdout.split() == ["sim", "rolling", "True", "False"]
+
+
+def test_a_host_too_slow_to_render_loses_frames_only_in_its_queue_and_says_so() -> None:
+    # The sensor exposes on every trigger; a renderer 4x too slow for 60 GS frames/s fills
+    # the one-frame host queue, and each frame that finds it full comes as a notice.
+    with _rig(gs={"host_queue_frames": 1}) as rig:
+        render = rig.gs_camera._render
+
+        def slow_render(*args):
+            time.sleep(0.065)
+            return render(*args)
+
+        rig.gs_camera._render = slow_render
+        frames, _, counts, _ = _run(rig, (0, 100_000), 1.5)
+    gs = sorted(frames["gs"], key=lambda f: f.sequence)  # a notice comes before the renders
+    lost = [f for f in gs if f.lost]
+    assert len(gs) == counts.gs_edges  # every trigger: a frame, or a notice of its loss
+    assert [f.sequence for f in gs] == list(range(counts.gs_edges))
+    assert len(lost) == rig.gs_camera.host_behind_drops >= counts.gs_edges // 2
+    assert {f.lost for f in lost} == {"host_behind"} and all(f.image.size == 0 for f in lost)
+    assert all(f.image.shape == (400, 640) for f in gs if not f.lost)
+    # Late or lost, each keeps the true exposure start of its trigger.
+    for frame, truth in zip(gs, rig.gs_camera.truth, strict=True):
+        expected_ns = rig.mcu.host_ns_at(truth.exposure_start_us)
+        assert abs(frame.host_time_ns - expected_ns) <= 21_000

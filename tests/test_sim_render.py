@@ -290,18 +290,63 @@ def test_led_on_fraction_sums_intervals(scene):
     np.testing.assert_allclose(fraction, [15 / 40, 7 / 17, 0.0, 0.0])
 
 
-def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam):
-    traj = trajectory_from_config({"kind": "handheld", "seed": 5, "t0_us": T0_US})
-    rows = np.arange(0, 400, 9)
-    mids = rs_row_times_us(400, T0_US + 30_000, LINE_TIME_US, EXPOSURE_US, "top_down")[rows]
+@pytest.mark.parametrize("seed", [5, 6])
+def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam, seed):
+    """The fast rasteriser against the reference ray caster, at every pixel of a frame.
+
+    Geometry: each pixel's atlas coordinates within 0.05 texel of the reference (a pixel
+    that saw another plane would be off by texels). Pixels: the uint8 atlas (0.5 DN) and
+    OpenCV's 1/32-texel interpolation weights keep every value within 2.5 DN of the
+    reference's unrounded float intensity.
+    """
+    traj = trajectory_from_config({"kind": "handheld", "seed": seed, "t0_us": T0_US})
+    mids = rs_row_times_us(400, T0_US + 30_000, LINE_TIME_US, EXPOSURE_US, "top_down")
     r_wc, c_w = traj.pose_at(mids)
-    dirs_world = pixel_rays(rs_cam.K, rs_cam.dist, 640, 400, rows) @ np.swapaxes(r_wc, 1, 2)
-    origins = np.repeat(c_w[:, None], 640, axis=1)
-    intensity, depth = scene.shade(origins.reshape(-1, 3), dirs_world.reshape(-1, 3))
+    dirs_world = pixel_rays(rs_cam.K, rs_cam.dist, 640, 400) @ np.swapaxes(r_wc, 1, 2)
+    origins = np.repeat(c_w[:, None], 640, axis=1).reshape(-1, 3)
+    index, ref_x, ref_y = scene.atlas_coordinates(origins, dirs_world.reshape(-1, 3))
+    maps = scene.frame_maps(r_wc, c_w, rs_cam.grid)
+    hit = index.reshape(400, 640) > 0
+    assert 0.5 < hit.mean() <= 1.0
+    np.testing.assert_array_equal(maps.map_x > -1e5, hit)  # misses where the reference misses
+    error = np.hypot(maps.map_x - ref_x.reshape(400, 640), maps.map_y - ref_y.reshape(400, 640))
+    assert error[hit].max() < 0.05, error[hit].max()
+    intensity, depth = scene.shade(origins, dirs_world.reshape(-1, 3))
     image = render_rs(scene, traj, rs_cam, T0_US + 30_000, LINE_TIME_US, EXPOSURE_US, "top_down")
-    expected = np.clip(np.rint(intensity * 255), 0, 255).reshape(len(rows), 640, 3)
-    assert np.abs(image[rows].astype(int) - expected).max() <= 1
+    difference = np.abs(image - intensity.reshape(400, 640, 3) * 255.0)
+    assert difference.max() <= 2.5 and difference.mean() < 0.4, difference.max()
     assert np.all(np.isfinite(depth)) and depth.min() > 1.0 and depth.max() < 12.0
+
+
+def test_fast_renderer_finds_a_sliver_between_its_samples():
+    """A plane narrower than the coarse column spacing is still drawn, corner to corner."""
+    from rig.backends.sim.planes import Plane
+    from rig.backends.sim.scene import Scene
+
+    wall = Plane(
+        "wall",
+        np.array([0.0, 0.0, 5.0]),
+        np.eye(3),
+        (8.0, 8.0),
+        np.full((8, 8, 3), 0.2, np.float32),
+    )
+    # Pixels 317-319 at 2 m (f = 500 px), between the coarse samples at 315.5 and 323.5;
+    # its corners far above and below the image.
+    sliver = Plane(
+        "sliver",
+        np.array([-0.006, 0.0, 2.0]),
+        np.eye(3),
+        (0.006, 4.0),
+        np.full((8, 8, 3), 0.9, np.float32),
+    )
+    scene_2 = Scene((wall, sliver), 0.5)
+    cam = Camera(
+        CameraConfig(intrinsics=Intrinsics(dist=NO_DISTORTION), noise_sigma_dn=0.0, colour=False)
+    )
+    image = render_gs(scene_2, trajectory_from_config({"kind": "static"}), cam, T0_US, EXPOSURE_US)
+    bright_columns = np.flatnonzero(image[200] > 128)
+    np.testing.assert_array_equal(bright_columns, [317, 318, 319])
+    assert bright_columns.size == 3 and np.all(image[:, bright_columns] > 128)
 
 
 def test_shade_depth_and_background(scene):

@@ -16,7 +16,7 @@ PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
 ]
 # The simulator renders every frame however late a loaded host makes it (it skips none: the
 # verification needs a GS frame of each of its pulses); the sweep waits for them.
-EVERY_FRAME = ["sim.rs.max_render_lag_us=0", "sim.gs.max_render_lag_us=0"]
+EVERY_FRAME = ["sim.rs.host_queue_frames=0", "sim.gs.host_queue_frames=0"]
 TRUTH = [
     "sim.rs.line_time_us=37.3",
     "sim.rs.trigger_latency_us=83.0",

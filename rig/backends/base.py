@@ -128,6 +128,9 @@ class Frame:
     sensor: SensorInfo
     timestamp_reference: str = "exposure_start"
     bad: bool = False  # the sensor flagged this frame as corrupt (e.g. irregular FSIN)
+    # Non-empty: the sensor exposed this frame but its pixels were lost on the way to the
+    # host, and why (e.g. "host_behind": the host fell behind a bounded queue); no image.
+    lost: str = ""
     extra: dict = field(default_factory=dict)
 
 

@@ -12,14 +12,38 @@ from rig.cli.options import call_daemon, json_option, socket_option
 DOCTOR_TIMEOUT_S = 120.0
 
 
+def check_mark(check: dict) -> str:
+    """``pass``, ``HOST`` (the host could not keep up: not the rig's fault) or ``FAIL``."""
+    if check["ok"]:
+        return "pass"
+    return "HOST" if check.get("host") else "FAIL"
+
+
+def summary_line(checks: list[dict]) -> str:
+    """The checklist's last line: all passed, only the host's failures, or rig faults."""
+    failed = [check for check in checks if not check["ok"]]
+    host = [check for check in failed if check.get("host")]
+    if not failed:
+        return "all checks passed"
+    if len(host) == len(failed):
+        return (
+            "no wiring fault found, but the host could not keep up ([HOST] checks): close other "
+            "programs and re-run rig doctor"
+        )
+    also = f"; {len(host)} of them because the host could not keep up ([HOST])" if host else ""
+    return f"some checks failed{also}"
+
+
 @click.command("doctor")
 @socket_option()
 @json_option()
 def doctor(socket_path: str | None, as_json: bool) -> None:
     """Check the MCU, cameras, trigger and strobe wiring, LED, drops; exit 1 if any fails.
 
-    Each check prints pass/fail, what it measured and, when it fails, the fix. The daemon
-    drives the MCU for a few seconds (no session may be recording).
+    Each check prints pass/fail, what it measured and, when it fails, the fix. A check
+    marked HOST failed because the host could not keep up (busy CPU, late or lost frames),
+    not because of the wiring. The daemon drives the MCU for a few seconds (no session may
+    be recording).
     """
     reply = call_daemon(socket_path, "doctor", timeout_s=DOCTOR_TIMEOUT_S)
     report = {"ok": reply["passed"], "checks": reply["checks"]}
@@ -27,10 +51,9 @@ def doctor(socket_path: str | None, as_json: bool) -> None:
         click.echo(json.dumps(report))
     else:
         for check in report["checks"]:
-            mark = "pass" if check["ok"] else "FAIL"
-            click.echo(f"[{mark}] {check['name']}: {json.dumps(check['measured'])}")
+            click.echo(f"[{check_mark(check)}] {check['name']}: {json.dumps(check['measured'])}")
             if check["fix"]:
                 click.echo(f"       fix: {check['fix']}")
-        click.echo("all checks passed" if report["ok"] else "some checks failed")
+        click.echo(summary_line(report["checks"]))
     if not report["ok"]:
         sys.exit(1)

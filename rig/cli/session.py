@@ -90,6 +90,8 @@ def status(socket_path: str | None, as_json: bool) -> None:
     )
     for name, cam in reply["cameras"].items():
         state = f"LOST: {cam['lost']}" if cam["lost"] else f"{cam['fps']:.1f} fps"
+        if cam.get("host_behind"):
+            state += f", {cam['host_behind']} frames lost: the host fell behind (host_behind)"
         click.echo(f"{name} camera:    {cam['sensor']} {cam['size']}, {state}")
     click.echo(f"calibration:  {reply['calibration_id'] or 'none'}")
     if reply["calibration_missing"]:

@@ -47,7 +47,7 @@ from rig.daemon import commands as cmd
 from rig.daemon.control import ControlServer
 from rig.daemon.doctor import DoctorInputs, StrobeTap, run_doctor
 from rig.daemon.sync import SyncController
-from rig.engine.bus import FrameBus
+from rig.engine.bus import CameraFrame, FrameBus, Topic
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
 from rig.engine.lease import Lease, McuLease
@@ -126,6 +126,7 @@ class _CameraReader:
         self.frame_times: deque[float] = deque(maxlen=600)
         self.lost: str = ""
         self.last_error: str = ""
+        self.host_behind = 0  # frames the camera exposed whose pixels the host queue lost
         self._thread = threading.Thread(target=self._run, name=f"read-{name}", daemon=True)
         self._thread.start()
 
@@ -155,6 +156,10 @@ class _CameraReader:
                 continue
             self.lost = ""
             if frame is None:
+                continue
+            if frame.lost:
+                self.host_behind += 1
+                self._bus.publish(Topic.LOST, CameraFrame(self.name, frame))
                 continue
             self.frame_times.append(time.monotonic())
             self._bus.publish_frame(self.name, frame)
@@ -521,6 +526,7 @@ class RigDaemon:
                     dict(self.sync.link.stats.__dict__),
                     {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
                     self.last_run_check,
+                    backends={r.name: r.camera for r in self.readers},
                 )
             )
         return cmd.DoctorReport(
@@ -558,6 +564,7 @@ class RigDaemon:
                     "size": f"{sensor.width}x{sensor.height}",
                     "fps": reader.fps(),
                     "lost": reader.lost,
+                    "host_behind": reader.host_behind,
                     "last_error": reader.last_error,
                 }
                 for reader, sensor in zip(

@@ -13,15 +13,24 @@ inputs:
 - probe C: the LED pulsed over the whole RS frame exposure (the GS exposing in its middle),
   against the same run without it: both cameras must see a lit spot (the LED is in view).
 
+Each probe also records how the host kept up (:class:`HostLoad`): how busy its CPU was,
+the frames delivered late, the frames a camera lost in its hand-off queue because the host
+was behind (lost-frame notices on the bus, the backends' ``host_behind_drops``), and the
+sequence gaps. A shortfall the host explains (the frames that came follow their own line,
+and the host lost the rest or was loaded) is the host's (:attr:`Check.host`), not a wiring
+fault: a camera whose trigger is not connected delivers no frames at all, and swapped lines
+give frames on the other line's edges.
+
 The analysis functions are pure: they take what a probe collected and return a :class:`Check`.
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,21 +63,73 @@ LED_SPOT_SNR = 10.0  # the LED spot against the spread of the rest of the image
 LED_SPOT_MIN_DN = 3.0
 RS_STROBE_INPUT = 0  # the RS exposure-active output goes to strobe input 0, the GS to 1
 GS_STROBE_INPUT = 1
+LATE_DELIVERY_US = 200_000.0  # a frame received this long after its exposure ended is late
+HOST_BUSY_FRACTION = 0.9  # of all cores busy during a probe: the host is loaded
+HOST_LATE_FRACTION = 0.1  # of a camera's frames received late: the host fell behind
+PROC_STAT = "/proc/stat"
+HOST_FIX = "close other programs (or lower capture.fps) and re-run rig doctor"
+CAMERAS = (("rs", Channel.RS), ("gs", Channel.GS))
+# Notices of frames a camera exposed but lost on the way to the host (``Frame.lost``), on a
+# bus that carries them; their count is the host's queue drops of the probe.
 
 
 @dataclass(frozen=True)
 class Check:
-    """One line of the checklist: pass/fail, what was measured, and the fix when it fails."""
+    """One line of the checklist: pass/fail, what was measured, and the fix when it fails.
+
+    ``host`` marks a failure that is the host's (it could not keep up), not the rig's.
+    """
 
     name: str
     ok: bool
     measured: dict[str, Any]
     fix: str = ""
+    host: bool = False
+
+
+def _per_camera(value: Any) -> dict[str, Any]:
+    return {"rs": value, "gs": value}
+
+
+@dataclass
+class HostLoad:
+    """How the host kept up while a probe ran: its CPU, and the frames it lost or was late with."""
+
+    wall_s: float = 0.0
+    cpu_busy_fraction: float | None = None  # of all cores, from /proc/stat over the probe
+    load_per_core: float | None = None  # the 1-minute load average per core, at the end
+    daemon_cpu_cores: float | None = None  # this process's CPU seconds per wall second
+    # Frames lost in a hand-off queue because the host was behind: the backends' counters over
+    # the probe, or the lost-frame notices of the probe's frames, whichever is more.
+    host_behind_drops: dict[str, int] = field(default_factory=lambda: _per_camera(0))
+    received: dict[str, int] = field(default_factory=lambda: _per_camera(0))  # any run's
+    late: dict[str, int] = field(default_factory=lambda: _per_camera(0))  # > LATE_DELIVERY_US
+    max_delivery_lag_us: dict[str, float | None] = field(default_factory=lambda: _per_camera(None))
+
+    def busy(self) -> bool:
+        """The CPU was (nearly) saturated during the probe (else the load average says so)."""
+        if self.cpu_busy_fraction is not None:
+            return self.cpu_busy_fraction >= HOST_BUSY_FRACTION
+        return self.load_per_core is not None and self.load_per_core >= 1.0
+
+    def late_frames(self, camera: str) -> int:
+        """The camera's frames received late, when they are a sign of a host behind (else 0)."""
+        late = self.late.get(camera, 0)
+        return late if late and late >= HOST_LATE_FRACTION * self.received.get(camera, 0) else 0
+
+    def count_delivery(self, camera: str, lag_us: float) -> None:
+        """A frame of ``camera`` received ``lag_us`` after its exposure ended."""
+        self.received[camera] = self.received.get(camera, 0) + 1
+        if lag_us > LATE_DELIVERY_US:
+            self.late[camera] = self.late.get(camera, 0) + 1
+        worst = self.max_delivery_lag_us.get(camera)
+        self.max_delivery_lag_us[camera] = lag_us if worst is None else max(worst, lag_us)
 
 
 @dataclass
 class Probe:
-    """What one probe schedule produced: frames at their exposure start, edges, strobes."""
+    """What one probe schedule produced: frames at their exposure start, edges, strobes, and
+    how the host kept up."""
 
     period_us: float
     start_us: float
@@ -80,6 +141,7 @@ class Probe:
     strobes: dict[int, list[float]] = field(default_factory=dict)  # rising edges per input
     unplaced: dict[str, int] = field(default_factory=lambda: {"rs": 0, "gs": 0})  # no clock
     clock_uncertainty_us: float = 0.0  # how far a frame's placement on the MCU clock may be off
+    host: HostLoad = field(default_factory=HostLoad)
 
     def times(self, camera: str, *, until_us: float | None = None) -> list[float]:
         """Exposure-start times of a camera's frames (up to ``until_us``)."""
@@ -121,6 +183,9 @@ class DoctorInputs:
     link_stats: dict[str, int]
     cameras: dict[str, dict[str, Any]]  # per camera: lost, fps (the daemon's readers)
     last_run_check: str  # the run-check fault the last session ended on, "" if none
+    # Per camera, its backend: its ``host_behind_drops`` (frames lost in its hand-off queue
+    # because the host fell behind; a backend without one has 0) are read around each probe.
+    backends: Mapping[str, object] = field(default_factory=dict)
 
 
 def run_doctor(inputs: DoctorInputs) -> list[Check]:
@@ -139,12 +204,13 @@ def run_doctor(inputs: DoctorInputs) -> list[Check]:
     checks += [
         rs_follows_fsin(probe_a, probe_b, cal.rs_latency_us),
         gs_follows_trigger(probe_a, context.config.cameras.gs.frames_to_discard, cal.gs_latency_us),
-        lines_not_swapped(probe_a),
+        lines_not_swapped(probe_a, cal.rs_latency_us, cal.gs_latency_us),
         strobes_wired(probe_a),
         led_in_view(inputs),
         drops_and_throughput(probe_a),
         timing_offsets(probe_a, cal.rs_latency_us, cal.gs_latency_us, inputs.last_run_check),
     ]
+    checks.append(host_kept_up({"A": probe_a, "B": probe_b}, checks))
     return checks
 
 
@@ -169,36 +235,62 @@ def _schedule(
 
 
 def run_probe(inputs: DoctorInputs, schedule: SetSchedule, duration_s: float) -> Probe:
-    """Run ``schedule`` for ``duration_s``, stop, and keep watching for ``AFTER_STOP_S``."""
+    """Run ``schedule`` for ``duration_s``, stop, and keep watching for ``AFTER_STOP_S``.
+
+    The probe also gets how the host kept up meanwhile (:class:`HostMeter`, each frame's
+    delivery lag, the lost-frame notices).
+    """
     ports = inputs.ports
     sync = ports.sync
     tick_us = 1e6 / sync.info.capabilities.tick_hz
-    subscription = ports.bus.subscribe({Topic.FRAME, Topic.EDGE})
+    subscription = ports.bus.subscribe({Topic.FRAME, Topic.EDGE, Topic.LOST})
+    received_ns: list[int] = []  # when each collected item was taken off the bus
+
+    def drain(timeout_s: float) -> list[tuple[Topic, Any]]:
+        items = subscription.drain(timeout_s)
+        received_ns.extend([time.monotonic_ns()] * len(items))
+        return items
+
     inputs.strobes.start()
     collected: list[tuple[Topic, Any]] = []
+    meter = HostMeter(inputs.backends)
     try:
         start_us = sync.run_schedule(schedule) * tick_us
-        _collect(subscription.drain, collected, duration_s)
+        _collect(drain, collected, duration_s)
         sync.stop()
         stop_us = sync.device_us_at(time.monotonic_ns()) or start_us + duration_s * 1e6
-        _collect(subscription.drain, collected, AFTER_STOP_S)
-        _collect_backlog(subscription.drain, collected, sync, stop_us)
+        _collect(drain, collected, AFTER_STOP_S)
+        _collect_backlog(drain, collected, sync, stop_us)
     finally:
         subscription.close()
         strobes = inputs.strobes.stop()
     probe = Probe(schedule.rs_period_ticks * tick_us, start_us, stop_us)
+    probe.host = meter.stop()
     probe.clock_uncertainty_us = sync.estimate().uncertainty_us
     earliest_us = start_us - probe.period_us / 2  # frames of earlier runs are not the probe's
-    for topic, item in collected:
-        if topic is Topic.FRAME:
+    timing = ports.context.calibration.timing
+    readout_us = {"rs": (timing.rows_read_out - 1) * timing.line_time_us, "gs": 0.0}
+    notices = _per_camera(0)  # lost-frame notices of the probe's frames
+    for (topic, item), taken_ns in zip(collected, received_ns, strict=True):
+        if topic in (Topic.FRAME, Topic.LOST):
             assert isinstance(item, CameraFrame)
             device_us = sync.device_us_at(item.frame.host_time_ns)
+            if item.frame.lost:  # exposed, its pixels lost before the host
+                if device_us is None or device_us >= earliest_us:
+                    notices[item.camera] = notices.get(item.camera, 0) + 1
+                continue
+            exposed_us = readout_us.get(item.camera, 0.0) + item.frame.exposure_us
+            lag_us = _delivery_lag_us(sync, item.frame, device_us, exposed_us, taken_ns)
+            probe.host.count_delivery(item.camera, lag_us)
             if device_us is None:  # the clock model lost convergence for a moment
                 probe.unplaced[item.camera] += 1
             elif device_us >= earliest_us:
                 probe.frames[item.camera].append((device_us, item.frame))
         elif isinstance(item, TriggerEdge) and item.channel in probe.edges:
             probe.edges[item.channel].append(item.device_time_ticks * tick_us)
+    for camera, count in notices.items():
+        drops = probe.host.host_behind_drops
+        drops[camera] = max(drops.get(camera, 0), count)
     for edge in strobes:
         if edge.rising:
             probe.strobes.setdefault(edge.input, []).append(edge.device_time_ticks * tick_us)
@@ -236,6 +328,84 @@ def _collect_backlog(
         ]
         if not late:
             return
+
+
+def _delivery_lag_us(
+    sync: SyncPort, frame: Frame, device_us: float | None, exposed_us: float, taken_ns: int
+) -> float:
+    """How long after its exposure ended a frame was taken off the bus.
+
+    On the MCU clock when the clock model places both (the frame's exposure start, the
+    receive time), else on the host clock.
+    """
+    taken_us = sync.device_us_at(taken_ns) if device_us is not None else None
+    if device_us is not None and taken_us is not None:
+        return taken_us - (device_us + exposed_us)
+    return (taken_ns - frame.host_time_ns) / 1000 - exposed_us
+
+
+def cpu_jiffies(path: str = PROC_STAT) -> tuple[int, int] | None:
+    """All cores' (busy, total) CPU time from ``/proc/stat``; None where there is none.
+
+    Busy is everything but idle and I/O wait (steal counts: the host could not run us).
+    """
+    try:
+        with open(path, encoding="ascii") as file:
+            fields = file.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    values = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    total = sum(values)
+    return total - values[3] - values[4], total
+
+
+def busy_fraction(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The fraction of all cores busy between two :func:`cpu_jiffies` readings."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return max(0.0, min(1.0, (after[0] - before[0]) / (after[1] - before[1])))
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class HostMeter:
+    """Measures the host while a probe runs: CPU, this process's CPU, backends' queue drops."""
+
+    def __init__(self, backends: Mapping[str, object]) -> None:
+        self._backends = backends
+        self._drops = self._host_behind_drops()
+        self._jiffies = cpu_jiffies()
+        self._process_s = time.process_time()
+        self._wall_s = time.monotonic()
+
+    def _host_behind_drops(self) -> dict[str, int]:
+        # Backends without the counter (the OAK backend, older objects) lost none this way.
+        return {
+            name: int(getattr(backend, "host_behind_drops", 0) or 0)
+            for name, backend in self._backends.items()
+        }
+
+    def stop(self) -> HostLoad:
+        """What the host did since this meter started."""
+        wall_s = max(time.monotonic() - self._wall_s, 1e-6)
+        drops = self._host_behind_drops()
+        load = HostLoad(wall_s=round(wall_s, 2))
+        load.cpu_busy_fraction = busy_fraction(self._jiffies, cpu_jiffies())
+        load.daemon_cpu_cores = round((time.process_time() - self._process_s) / wall_s, 2)
+        try:
+            load.load_per_core = round(os.getloadavg()[0] / _cores(), 2)
+        except OSError:  # no load average here
+            load.load_per_core = None
+        for name, count in drops.items():
+            load.host_behind_drops[name] = max(0, count - self._drops.get(name, 0))
+        return load
 
 
 # -- measurements ----------------------------------------------------------------------------
@@ -287,6 +457,142 @@ def _unplaced_fix(probe: Probe, camera: str) -> str:
         f"{probe.unplaced[camera]} {camera.upper()} frames came but none could be placed on the "
         "MCU clock (the clock model was not converged): see the mcu check"
     )
+
+
+def sequence_gaps(frames: list[tuple[float, Frame]]) -> int:
+    """Frames missing between the sequence numbers of the frames that came."""
+    sequences = sorted(f.sequence for _, f in frames)
+    return sum(b - a - 1 for a, b in zip(sequences, sequences[1:], strict=False) if b > a + 1)
+
+
+def line_matches(
+    frame_times_us: list[float],
+    own_edges_us: list[float],
+    other_edges_us: list[float],
+    latency_us: float = 0.0,
+) -> tuple[int, int]:
+    """How many frames an edge of their own line made, and how many the other line's.
+
+    Each frame, moved back by its expected latency, counts for the line with the nearer
+    edge. Frames the host lost or delivered late do not move the others: the frames that
+    came still sit on their own line's edges, while swapped wires put them on the other's.
+    """
+    own = np.sort(np.asarray(own_edges_us, dtype=np.float64))
+    other = np.sort(np.asarray(other_edges_us, dtype=np.float64))
+    on_own = on_other = 0
+    for t in frame_times_us:
+        made_at = t - latency_us
+        d_own = _nearest_distance_us(own, made_at) if len(own) else float("inf")
+        d_other = _nearest_distance_us(other, made_at) if len(other) else float("inf")
+        if d_own <= d_other:
+            on_own += 1
+        else:
+            on_other += 1
+    return on_own, on_other
+
+
+def host_lost(probe: Probe, camera: str) -> int:
+    """Frames of ``camera`` the host lost: its queue's drops or the sequence gaps, whichever
+    is more (a queue drop is a gap too; frames the clock could not place leave gaps)."""
+    gaps = max(0, sequence_gaps(probe.frames[camera]) - probe.unplaced[camera])
+    return max(gaps, probe.host.host_behind_drops.get(camera, 0))
+
+
+def host_evidence(probe: Probe, camera: str, *, with_gaps: bool = True) -> list[str]:
+    """What says the host fell behind during the probe, for ``camera``; empty if nothing."""
+    name = camera.upper()
+    host = probe.host
+    evidence = []
+    drops = host.host_behind_drops.get(camera, 0)
+    if drops:
+        evidence.append(f"{drops} {name} frames lost in the host's queue")
+    gaps = max(0, sequence_gaps(probe.frames[camera]) - probe.unplaced[camera])
+    if with_gaps and gaps > drops:
+        evidence.append(f"{gaps} {name} frames missing between sequence numbers")
+    if late := host.late_frames(camera):
+        evidence.append(
+            f"{late} of {host.received[camera]} {name} frames received over "
+            f"{LATE_DELIVERY_US / 1000:g} ms after their exposure"
+        )
+    if host.busy():
+        evidence.append(_cpu_phrase(host))
+    return evidence
+
+
+def _cpu_phrase(host: HostLoad) -> str:
+    if host.cpu_busy_fraction is not None:
+        busy = f"CPU {_percent(host.cpu_busy_fraction):g} % busy during the probe"
+    else:
+        busy = f"load average {host.load_per_core:g} per core"
+    if host.daemon_cpu_cores is not None:
+        busy += f" ({host.daemon_cpu_cores:g} cores in the daemon)"
+    return busy
+
+
+def host_figures(probe: Probe, camera: str) -> dict[str, Any]:
+    """The host's figures for one camera in a probe (a check's details)."""
+    host = probe.host
+    return {
+        "cpu_busy_percent": _percent(host.cpu_busy_fraction),
+        "daemon_cpu_cores": host.daemon_cpu_cores,
+        "sequence_gaps": sequence_gaps(probe.frames[camera]),
+        "host_queue_drops": host.host_behind_drops.get(camera, 0),
+        "late_frames": host.late.get(camera, 0),
+        "frames_received": host.received.get(camera, 0),
+    }
+
+
+def host_explains_shortfall(probe: Probe, camera: str, latency_us: float) -> list[str]:
+    """The host's evidence when it explains ``camera`` delivering fewer frames than edges.
+
+    It does when the frames that came follow their own line's edges and either the frames
+    the host lost make up the shortfall or the host was loaded (a busy CPU, late frames).
+    Empty when it does not: no frames at all with nothing lost (an unconnected trigger),
+    frames on the other line's edges (swapped wires), or no sign of a host behind.
+    """
+    evidence = host_evidence(probe, camera)
+    if not evidence:
+        return []
+    channel, other = (Channel.RS, Channel.GS) if camera == "rs" else (Channel.GS, Channel.RS)
+    times = probe.times(camera)
+    on_own, _ = line_matches(times, probe.edges[channel], probe.edges[other], latency_us)
+    if times and on_own < FOLLOW_RATIO[0] * len(times):
+        return []
+    edges = len(probe.edges[channel])
+    delivered = len(times) + probe.unplaced[camera]
+    if edges and delivered + host_lost(probe, camera) >= FOLLOW_RATIO[0] * edges:
+        return evidence
+    loaded = probe.host.busy() or probe.host.late_frames(camera)
+    return evidence if times and loaded else []
+
+
+def host_loaded(probe: Probe, camera: str) -> bool:
+    """The host shows it fell behind (its queue's drops, a busy CPU, late frames), beyond
+    sequence gaps alone (which the USB link can make too)."""
+    return bool(host_evidence(probe, camera, with_gaps=False))
+
+
+def _host_fix(what: str, evidence: list[str]) -> str:
+    return f"the host could not keep up: {what}; {', '.join(evidence)}: {HOST_FIX}"
+
+
+def _shortfall(
+    probe: Probe, camera: str, what: str, evidence: list[str]
+) -> tuple[str, bool, dict[str, Any]]:
+    """The fix, whether it is the host's, and the host's figures, for a shortfall the host
+    side explains: the host's when it was loaded, else frames lost on their way to it."""
+    figures = host_figures(probe, camera)
+    if host_loaded(probe, camera):
+        return _host_fix(what, evidence), True, figures
+    fix = (
+        f"{what}; {', '.join(evidence)}: the frames were lost on their way to the host, not "
+        "at the trigger: see drops_and_throughput"
+    )
+    return fix, False, figures
+
+
+def _percent(fraction: float | None) -> float | None:
+    return None if fraction is None else round(100 * fraction, 1)
 
 
 def _median(values: list[float]) -> float | None:
@@ -374,14 +680,29 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
         "changed_interval_us": _round(interval_b),
         "fsync": fsync or "not reported by this backend",
     }
-    fix = ""
+    fix, host, figures = "", False, {}
     if unplaced := _unplaced_fix(probe_a, "rs"):
         fix = unplaced
     elif not probe_a.frames["rs"]:
-        fix = (
-            "no RS frames under trigger: check the FSIN wire to the RS module (1.8 V logic, "
-            "level shifter, common ground), and that the RS runs in continuous FSIN sync"
+        if evidence := host_explains_shortfall(probe_a, "rs", rs_latency_us):
+            what = f"no RS frames came for {len(rs_edges)} RS edges"
+            fix, host, figures = _shortfall(probe_a, "rs", what, evidence)
+        else:
+            fix = (
+                "no RS frames under trigger: check the FSIN wire to the RS module (1.8 V logic, "
+                "level shifter, common ground), and that the RS runs in continuous FSIN sync"
+            )
+    elif (
+        len(after) <= 1
+        and not follows_b
+        and (evidence := host_explains_shortfall(probe_b, "rs", rs_latency_us))
+    ):
+        # Frames stop with the triggers and sit on the RS edges: the host lost the others.
+        what = (
+            f"{len(probe_b.frames['rs'])} RS frames for {len(probe_b.edges[Channel.RS])} RS "
+            "edges at the changed period, on the RS line's edges"
         )
+        fix, host, figures = _shortfall(probe_b, "rs", what, evidence)
     elif len(after) > 1 or not follows_b:
         fix = (
             "the RS free-runs: its frames go on without triggers or do not follow a changed "
@@ -391,7 +712,9 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
         )
     elif fsync and fsync != ["INPUT"]:
         fix = f"the RS frames report frame-sync mode {', '.join(fsync)}, not INPUT"
-    return Check("rs_follows_fsin", not fix, measured, fix)
+    if figures:
+        measured["host"] = figures
+    return Check("rs_follows_fsin", not fix, measured, fix, host=host)
 
 
 def gs_follows_trigger(probe: Probe, frames_to_discard: int, gs_latency_us: float) -> Check:
@@ -411,9 +734,14 @@ def gs_follows_trigger(probe: Probe, frames_to_discard: int, gs_latency_us: floa
         "latency_us": latency,
         "plausible_latency_us": [low, high],
     }
-    fix = ""
+    fix, host = "", False
+    short = ratio is not None and ratio < FOLLOW_RATIO[0]
+    evidence = host_explains_shortfall(probe, "gs", gs_latency_us) if short else []
     if unplaced := _unplaced_fix(probe, "gs"):
         fix = unplaced
+    elif evidence:
+        what = f"{len(times)} GS frames for {len(gs_edges)} GS edges, on the GS line's edges"
+        fix, host, measured["host"] = _shortfall(probe, "gs", what, evidence)
     elif not times:
         fix = (
             f"no GS frames for {len(gs_edges)} GS trigger edges: check the GS trigger wire "
@@ -429,36 +757,64 @@ def gs_follows_trigger(probe: Probe, frames_to_discard: int, gs_latency_us: floa
         fix = (
             f"GS latency {latency} us is outside {low:g}..{high:g} us: check the GS trigger wiring"
         )
-    return Check("gs_follows_trigger", not fix, measured, fix)
+    return Check("gs_follows_trigger", not fix, measured, fix, host=host)
 
 
-def lines_not_swapped(probe: Probe) -> Check:
-    """The RS frame interval follows the RS line (probe A's GS line runs at twice its rate)."""
+def lines_not_swapped(
+    probe: Probe, rs_latency_us: float = 0.0, gs_latency_us: float = 0.0
+) -> Check:
+    """The RS frame interval follows the RS line (probe A's GS line runs at twice its rate).
+
+    A GS frame count nearer the RS line's edge count is the host's, not swapped wires, when
+    the host explains the GS shortfall (the GS frames that came sit on the GS line's edges).
+    """
     interval = frame_interval_us(probe.frames["rs"])
     gs_frames = len(probe.frames["gs"])
     rs_edges, gs_edges = len(probe.edges[Channel.RS]), len(probe.edges[Channel.GS])
-    measured = {
+    rs_lines = line_matches(
+        probe.times("rs"), probe.edges[Channel.RS], probe.edges[Channel.GS], rs_latency_us
+    )
+    gs_lines = line_matches(
+        probe.times("gs"), probe.edges[Channel.GS], probe.edges[Channel.RS], gs_latency_us
+    )
+    measured: dict[str, Any] = {
         "rs_interval_us": _round(interval),
         "rs_line_period_us": round(probe.period_us, 1),
         "gs_line_period_us": round(probe.period_us / 2, 1),
         "gs_frames": gs_frames,
         "rs_edges": rs_edges,
         "gs_edges": gs_edges,
+        "rs_frames_on_rs_gs_edges": list(rs_lines),
+        "gs_frames_on_gs_rs_edges": list(gs_lines),
     }
     rs_on_gs_line = interval is not None and abs(interval - probe.period_us / 2) < abs(
         interval - probe.period_us
     )
     gs_on_rs_line = bool(gs_frames) and abs(gs_frames - rs_edges) < abs(gs_frames - gs_edges)
-    fix = ""
+    fix, host = "", False
     if interval is None:
-        fix = "too few RS frames to tell which line the RS follows (see rs_follows_fsin)"
+        if evidence := host_explains_shortfall(probe, "rs", rs_latency_us):
+            what = f"{len(probe.frames['rs'])} RS frames for {rs_edges} RS edges"
+            fix, host, measured["host"] = _shortfall(probe, "rs", what, evidence)
+        else:
+            fix = "too few RS frames to tell which line the RS follows (see rs_follows_fsin)"
+    elif (
+        gs_on_rs_line
+        and not rs_on_gs_line
+        and (evidence := host_explains_shortfall(probe, "gs", gs_latency_us))
+    ):
+        what = (
+            f"{gs_frames} GS frames for {gs_edges} GS edges, all of them on the GS line's "
+            "edges (no swapped wires seen)"
+        )
+        fix, host, measured["host"] = _shortfall(probe, "gs", what, evidence)
     elif rs_on_gs_line or gs_on_rs_line:
         fix = (
             "the trigger lines are swapped: the RS follows the GS line"
             if rs_on_gs_line
             else "the GS follows the RS line"
         ) + ": swap the two trigger wires at the MCU (RS line to the RS FSIN, GS line to the GS)"
-    return Check("lines_not_swapped", not fix, measured, fix)
+    return Check("lines_not_swapped", not fix, measured, fix, host=host)
 
 
 def strobes_wired(probe: Probe) -> Check:
@@ -572,32 +928,101 @@ def _gray_mean(images: list[np.ndarray]) -> np.ndarray:
 
 
 def drops_and_throughput(probe: Probe) -> Check:
-    """No sequence gaps, every trigger delivered, and the USB throughput at this rate."""
+    """No sequence gaps, every trigger delivered, and the USB throughput at this rate.
+
+    Gaps are the host's when it shows it fell behind (its queue's drops, a busy CPU, late
+    frames); without such signs they are the USB link's.
+    """
     duration_s = max((probe.stop_us - probe.start_us) / 1e6, 1e-3)
     measured: dict[str, Any] = {}
     problems = []
-    for camera, channel in (("rs", Channel.RS), ("gs", Channel.GS)):
+    explained: list[list[str]] = []  # per problem, the host's evidence (empty: none)
+    for camera, channel in CAMERAS:
         frames = [f for _, f in probe.frames[camera]]
-        sequences = sorted(f.sequence for f in frames)
-        gaps = sum(b - a - 1 for a, b in zip(sequences, sequences[1:], strict=False) if b > a + 1)
+        gaps = sequence_gaps(probe.frames[camera])
         edges = len(probe.edges[channel])
         megabytes = sum(f.image.nbytes for f in frames) / 1e6
         measured[camera] = {
             "frames": len(frames),
             "edges": edges,
             "sequence_gaps": gaps,
+            "host_queue_drops": probe.host.host_behind_drops.get(camera, 0),
             "fps": round(len(frames) / duration_s, 1),
             "usb_mb_per_s": round(megabytes / duration_s, 1),
         }
         if gaps:
             problems.append(f"{camera.upper()} lost {gaps} frames (sequence gaps)")
+            explained.append(host_evidence(probe, camera, with_gaps=False))
+    host = bool(problems) and all(explained)
     fix = ""
-    if problems:
+    if host:
+        evidence = list(dict.fromkeys(e for found in explained for e in found))
+        fix = _host_fix("; ".join(problems), evidence)
+    elif problems:
         fix = (
             "; ".join(problems)
             + ": use a USB3 port and cable (no hub), or lower the fps or the resolution"
         )
-    return Check("drops_and_throughput", not fix, measured, fix)
+    return Check("drops_and_throughput", not fix, measured, fix, host=host)
+
+
+def host_kept_up(probes: Mapping[str, Probe], checks: list[Check]) -> Check:
+    """The host's figures over the probes; fails when it lost frames or another check is its.
+
+    A busy CPU or late frames alone do not fail it: they are shown for a lab member to see.
+    """
+    measured: dict[str, Any] = {
+        "cores": _cores(),
+        "late_after_ms": LATE_DELIVERY_US / 1000,
+    }
+    for label, probe in probes.items():
+        host = probe.host
+        measured[f"probe_{label}"] = {
+            "seconds": host.wall_s,
+            "cpu_busy_percent": _percent(host.cpu_busy_fraction),
+            "load_per_core": host.load_per_core,
+            "daemon_cpu_cores": host.daemon_cpu_cores,
+            **{
+                camera: {
+                    "frames_received": host.received.get(camera, 0),
+                    "late_frames": host.late.get(camera, 0),
+                    "max_delivery_lag_ms": _ms(host.max_delivery_lag_us.get(camera)),
+                    "sequence_gaps": sequence_gaps(probe.frames[camera]),
+                    "host_queue_drops": host.host_behind_drops.get(camera, 0),
+                }
+                for camera, _ in CAMERAS
+            },
+        }
+    hosts = [c.name for c in checks if c.host]
+    dropped = sum(n for p in probes.values() for n in p.host.host_behind_drops.values())
+    fix = ""
+    if hosts or dropped:
+        because = f"{', '.join(hosts)} failed because of it" if hosts else "it lost frames"
+        seen = "; ".join(f"probe {label}: {_host_summary(p)}" for label, p in probes.items())
+        fix = f"the host could not keep up during the probes ({because}); {seen}: {HOST_FIX}"
+    return Check("host_kept_up", not fix, measured, fix, host=bool(fix))
+
+
+def _host_summary(probe: Probe) -> str:
+    """One probe's host figures in words: CPU, and per camera late, lost and missing frames."""
+    host = probe.host
+    parts = [
+        f"CPU {_percent(host.cpu_busy_fraction):g} % busy"
+        if host.cpu_busy_fraction is not None
+        else f"load average {host.load_per_core} per core"
+    ]
+    for camera, _ in CAMERAS:
+        name = camera.upper()
+        if late := host.late.get(camera, 0):
+            parts.append(
+                f"{late} of {host.received.get(camera, 0)} {name} frames over "
+                f"{LATE_DELIVERY_US / 1000:g} ms late"
+            )
+        if drops := host.host_behind_drops.get(camera, 0):
+            parts.append(f"{drops} {name} frames lost in the host's queue")
+        if gaps := sequence_gaps(probe.frames[camera]):
+            parts.append(f"{gaps} {name} sequence gaps")
+    return ", ".join(parts)
 
 
 def timing_offsets(
@@ -639,3 +1064,7 @@ def _nearest_distance_us(sorted_us: np.ndarray, t_us: float) -> float:
 
 def _round(value: float | None) -> float | None:
     return None if value is None else round(value, 1)
+
+
+def _ms(value_us: float | None) -> float | None:
+    return None if value_us is None else round(value_us / 1000, 1)

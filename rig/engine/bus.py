@@ -30,6 +30,7 @@ class Topic(Enum):
     FRAME = "frame"  # CameraFrame
     EDGE = "edge"  # TriggerEdge
     PAIR = "pair"  # PairEvent
+    LOST = "lost"  # CameraFrame of a frame exposed but lost before the host (Frame.lost)
 
 
 @dataclass(frozen=True)

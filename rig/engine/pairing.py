@@ -55,6 +55,7 @@ BAD_RS_FRAME = "bad_rs_frame"
 BAD_GS_FRAME = "bad_gs_frame"
 CLOCK_NOT_CONVERGED = "clock_not_converged"
 LATE = "late"  # no frame by the deadline, and the camera had delivered nothing newer yet
+HOST_BEHIND = "host_behind"  # the camera exposed the frame; a full queue to the host lost it
 SEEN_SEQUENCES = 1024  # per camera: the newest frame sequences, to spot duplicates
 PAIRING_TOLERANCE_US = 1_000.0  # a frame's edge within this of its trigger's edge
 UNPLACED_FRAMES = 64  # frames kept while the clock model cannot place them (the newest)
@@ -391,6 +392,9 @@ class Pairer:
             return NO_RS_FRAME
         if slot not in trigger.gs_frames:
             return NO_GS_FRAME
+        for frame in (trigger.rs_frame, trigger.gs_frames[slot]):
+            if frame.lost:
+                return frame.lost
         if trigger.rs_frame.bad:
             return BAD_RS_FRAME
         if trigger.gs_frames[slot].bad:

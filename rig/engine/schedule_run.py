@@ -115,7 +115,7 @@ def run_schedule(
     sync, faults = ports.sync, ports.faults
     cal = ports.context.calibration.timing
     start_ticks = sync.run_schedule(schedule)
-    subscription = ports.bus.subscribe({Topic.FRAME, Topic.EDGE})
+    subscription = ports.bus.subscribe({Topic.FRAME, Topic.EDGE, Topic.LOST})
     pairer = Pairer(
         schedule,
         start_ticks,
@@ -209,6 +209,11 @@ def _feed(
             assert isinstance(item, CameraFrame)
             pairer.add_frame(item.camera, item.frame)
             client.on_frame(item.camera, item.frame)
+            if item.camera == "rs":
+                on_rs_frame(item.frame)
+        elif topic is Topic.LOST:  # exposed, its pixels lost: the pairer names the drop
+            assert isinstance(item, CameraFrame)
+            pairer.add_frame(item.camera, item.frame)
             if item.camera == "rs":
                 on_rs_frame(item.frame)
         elif isinstance(item, TriggerEdge):

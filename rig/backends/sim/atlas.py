@@ -1,8 +1,11 @@
-"""The texture atlas: every plane's texture packed into one float32 image, sampled by remap.
+"""The texture atlas: every plane's texture packed into one image, sampled by remap.
 
-Every pixel is shaded with one bilinear ``cv2.remap`` of the atlas (OpenCV 5 float remap
-interpolates exactly, no 1/32 texel table). Besides the atlas, :func:`build_tables` stacks
-the plane geometry the shading needs (centres, axes, half sizes, corners).
+A frame is shaded with one bilinear ``cv2.remap`` of the uint8 atlas (``rgb_u8``,
+``mono_u8``: 1/255 levels, OpenCV's 1/32-texel interpolation weights). The reference ray
+caster (:meth:`rig.backends.sim.scene.Scene.shade`) samples the float32 atlas (``rgb``,
+``mono``; OpenCV 5 float remap interpolates exactly). Besides the atlas,
+:func:`build_tables` stacks the plane geometry the shading needs (centres, axes, half
+sizes, corners).
 """
 
 from __future__ import annotations
@@ -82,16 +85,24 @@ def build_tables(planes: Sequence[Plane]) -> dict[str, Any]:
     def table(v: list[float]) -> np.ndarray:
         return np.asarray(v, dtype=np.float32)
 
+    mono = np.ascontiguousarray(rgb @ LUMA_WEIGHTS)
     return {
         "centres": np.stack([p.centre_m for p in planes]),
         "axes": np.stack([p.axes for p in planes]),
         "half_sizes": np.array([p.half_size_m for p in planes]),
         "corners": np.stack([p.corners_m() for p in planes]),
         "rgb": rgb,
-        "mono": np.ascontiguousarray(rgb @ LUMA_WEIGHTS),
+        "mono": mono,
+        "rgb_u8": to_u8(rgb),
+        "mono_u8": to_u8(mono),
         "scale_x": table(scale_x),
         "offset_x": table(offset_x),
         "scale_y": table(scale_y),
         "offset_y": table(offset_y),
         "led_index": led[0] if led else None,
     }
+
+
+def to_u8(intensity: np.ndarray) -> np.ndarray:
+    """Intensity in [0, 1] as rounded, saturated uint8 DN (1.0 = 255)."""
+    return np.clip(np.rint(intensity * 255.0), 0, 255).astype(np.uint8)

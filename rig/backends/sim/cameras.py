@@ -1,11 +1,21 @@
 """Simulated RS and GS cameras wired to the simulated MCU's trigger lines.
 
-Each camera implements :class:`rig.backends.base.CameraBackend`. A trigger edge on its
-line (from :meth:`rig.backends.sim.mcu.SimMcu.add_trigger_listener`) becomes a render job; a
-worker waits until the exposure is over in real time (so every LED pulse inside it has
-happened), renders the frame at the physical times the edge dictates (docs/timing-model.md,
-Anchor formula) and delivers it with a host timestamp, like a real camera would after
-readout. The simulated world runs on the MCU's clock: scene time is device microseconds.
+Each camera implements :class:`rig.backends.base.CameraBackend` and has two halves, as a
+real camera has a sensor and a link to the host:
+
+- the **sensor** decides at each trigger edge on its line (from
+  :meth:`rig.backends.sim.mcu.SimMcu.add_trigger_listener`, in the MCU's thread, at the
+  edge's time) whether it exposes (busy = exposure + readout, physical numbers), gives the
+  frame its sequence number and records its truth; once the exposure is over in real time
+  (every LED pulse inside it has happened) its thread drives the strobe output and hands
+  the frame to the host queue. It never waits for pixels;
+- the **host queue** (``host_queue_frames`` frames, bounded) feeds a render worker that
+  renders the frame at the physical times the edge dictates (docs/timing-model.md, Anchor
+  formula) and delivers it with its true timestamps, however late. A frame that finds the
+  queue full is lost there, and delivered as a notice (``Frame.lost = "host_behind"``,
+  no pixels) counted in ``host_behind_drops``: the one place a busy host loses frames.
+
+The simulated world runs on the MCU's clock: scene time is device microseconds.
 
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
   ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
@@ -60,6 +70,7 @@ from rig.backends.sim.scene import Scene
 from rig.backends.sim.trajectory import Trajectory
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
+HOST_BEHIND = "host_behind"  # Frame.lost of a frame the full host queue lost
 NO_FRAMES_TIMEOUT_S = 1.5
 MAX_WAIT_S = 0.5  # longer than any exposure plus delivery the simulator models
 TRUTH_FRAMES = 600  # frames whose truth a camera keeps (the newest), 20 s at 30 fps
@@ -116,7 +127,7 @@ class SimRsConfig:
     strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
     sensor_name: str = "SIM-IMX378"
     stamp_truth: bool = False  # write the trigger edge's truth into row 0 (see stamp_truth)
-    max_render_lag_us: float = 0.0  # skip triggers rendering fell this far behind; 0 = never
+    host_queue_frames: int = 16  # exposed frames awaiting render; more: host_behind; 0 = no bound
     faults: CameraFaults = CameraFaults()
 
 
@@ -139,7 +150,7 @@ class SimGsConfig:
     strobe_input: int = 1
     sensor_name: str = "SIM-OV9282"
     stamp_truth: bool = False
-    max_render_lag_us: float = 0.0  # as SimRsConfig.max_render_lag_us
+    host_queue_frames: int = 16  # as SimRsConfig.host_queue_frames
     faults: CameraFaults = CameraFaults()
 
 
@@ -176,6 +187,21 @@ class FrameTruth:
     edge_time_us: float
     exposure_start_us: float
     delivered: bool
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """A frame the sensor exposed: its edge, window, sequence and what its faults decided."""
+
+    edge: EdgeOnLine
+    sequence: int
+    start_us: float
+    end_us: float
+    bad: bool
+    delivered: bool  # False: a configured drop, stop or disconnect loses it
+    disconnects: bool  # the camera disconnects after this frame
+    jitter_ns: int
+    extra_delay_s: float
 
 
 def render_config(config: SimRsConfig | SimGsConfig) -> RenderConfig:
@@ -250,11 +276,13 @@ class SimCamera(ABC):
         self.stamp = config.stamp_truth
         # The newest TRUTH_FRAMES frames' truth (a daemon on the simulated rig runs for days).
         self.truth: collections.deque[FrameTruth] = collections.deque(maxlen=TRUTH_FRAMES)
-        self.skipped_edges = 0  # triggers skipped because rendering fell behind (_behind)
+        self.host_behind_drops = 0  # frames lost in the full host queue
         self.config: CameraConfig | None = None
         self._rng = random.Random(config.faults.seed)
-        self._jobs: queue.Queue[EdgeOnLine | None] = queue.Queue()
+        self._exposures: queue.Queue[Exposure | None] = queue.Queue()
+        self._host_queue: queue.Queue[Exposure | None] = queue.Queue(config.host_queue_frames)
         self._frames: queue.Queue[Frame] = queue.Queue()
+        self._lock = threading.Lock()  # the sensor's state: edges come from the MCU's thread
         self._armed = False
         self._opened = False
         self._sequence = 0
@@ -263,6 +291,7 @@ class SimCamera(ABC):
         self._last_frame_s: float | None = None
         self._disconnected_until_s: float | None = None
         self._worker: threading.Thread | None = None
+        self._renderer: threading.Thread | None = None
         mcu.add_trigger_listener(self._on_edge)
 
     # -- CameraBackend -----------------------------------------------------------------
@@ -316,9 +345,13 @@ class SimCamera(ABC):
         self._frames_since_start = 0
         if self._worker is None:
             self._worker = threading.Thread(
-                target=self._work, name=f"sim-{self.sensor_name}", daemon=True
+                target=self._sense, name=f"sim-{self.sensor_name}", daemon=True
+            )
+            self._renderer = threading.Thread(
+                target=self._render_queued, name=f"sim-{self.sensor_name}-render", daemon=True
             )
             self._worker.start()
+            self._renderer.start()
 
     def get_frame(self, timeout_s: float) -> Frame | None:
         """Next delivered frame, None on timeout; NoFramesError / DisconnectedError on faults."""
@@ -352,96 +385,119 @@ class SimCamera(ABC):
         self._armed = False
 
     def close(self) -> None:
-        """Stop the worker. Safe to call twice."""
+        """Stop the sensor and render threads. Safe to call twice."""
         self._armed = False
         if self._worker is not None:
-            self._jobs.put(None)
+            self._exposures.put(None)
             self._worker.join(timeout=2.0)
             self._worker = None
+        if self._renderer is not None:
+            self._host_queue.put(None)
+            self._renderer.join(timeout=2.0)
+            self._renderer = None
 
     # -- internals -----------------------------------------------------------------------
 
     def _on_edge(self, edge: EdgeOnLine) -> None:
         self.world.on_edge(edge)
         if edge.channel == self.line and self._armed:
-            self._jobs.put(edge)
+            self._expose(edge)
 
-    def _work(self) -> None:
-        while (edge := self._jobs.get()) is not None:
-            if self._behind(edge):
-                # A host too loaded to render in time: the frame would arrive after every
-                # pairing deadline. Skip it (the trigger still counts for the sensor).
-                assert self.config is not None
-                self._accept(edge, self.config)
-                self.skipped_edges += 1
+    def _expose(self, edge: EdgeOnLine) -> None:
+        """The sensor at the trigger edge: expose or not, and the frame's fate (no pixels)."""
+        config = self.config
+        assert config is not None
+        with self._lock:
+            accepted, bad = self._accept(edge, config)
+            if not accepted:
+                return
+            start_us, end_us = self._exposure_window_us(edge, config)
+            sequence = self._sequence
+            self._sequence += 1
+            self._frames_since_start += 1
+            faults = self.faults
+            drop = self._rng.random() < faults.drop_rate
+            stopped = bool(faults.stop_after_frames and sequence >= faults.stop_after_frames)
+            disconnects = bool(
+                faults.disconnect_after_frames and sequence + 1 == faults.disconnect_after_frames
+            )
+            jitter_ns = int(self._rng.uniform(-1, 1) * self.timestamp_jitter_us * 1000)
+            delayed = self._rng.random() < faults.delay_rate
+            self.truth.append(
+                FrameTruth(
+                    sequence,
+                    edge.frame_index,
+                    edge.slot,
+                    edge.edge_counter,
+                    edge.device_time_us,
+                    start_us,
+                    not (drop or stopped),
+                )
+            )
+        self._exposures.put(
+            Exposure(
+                edge,
+                sequence,
+                start_us,
+                end_us,
+                bad,
+                not (drop or stopped),
+                disconnects,
+                jitter_ns,
+                faults.delay_ms / 1000 if delayed else 0.0,
+            )
+        )
+
+    def _sense(self) -> None:
+        """After each exposure: the strobe, faults, and the hand-off to the host queue."""
+        while (exposure := self._exposures.get()) is not None:
+            self._wait_until_device_us(exposure.end_us + RENDER_MARGIN_US)
+            self._strobe(exposure.start_us, exposure.end_us)
+            if exposure.disconnects:
+                back = self.faults.reconnect_after_s or float("inf")
+                self._disconnected_until_s = time.monotonic() + back
+            if not exposure.delivered or self._disconnected_until_s is not None:
                 continue
-            self._produce(edge)
+            try:
+                self._host_queue.put_nowait(exposure)
+            except queue.Full:
+                self.host_behind_drops += 1
+                self._frames.put(self._frame(exposure, np.zeros((0, 0), np.uint8), HOST_BEHIND))
 
-    def _behind(self, edge: EdgeOnLine) -> bool:
-        """True if rendering has fallen more than ``max_render_lag_us`` behind ``edge``."""
-        max_lag_us = self.sim_config.max_render_lag_us
-        if max_lag_us <= 0:
-            return False
-        lag_ns = time.monotonic_ns() - self.mcu.host_ns_at(edge.device_time_us)
-        return lag_ns > max_lag_us * 1000
+    def _render_queued(self) -> None:
+        """The host side: render each queued frame and deliver it, late if need be."""
+        while (exposure := self._host_queue.get()) is not None:
+            config = self.config
+            assert config is not None
+            image = self._render(exposure.edge, config, exposure.start_us)
+            if self.stamp:
+                stamp_truth(image, exposure.edge)
+            self._wait_until_device_us(exposure.end_us + self.delivery_latency_us)
+            if exposure.extra_delay_s:
+                time.sleep(exposure.extra_delay_s)
+            self._frames.put(self._frame(exposure, image))
+
+    def _frame(self, exposure: Exposure, image: np.ndarray, lost: str = "") -> Frame:
+        """The delivered frame (or lost-frame notice) of an exposure, true timestamps."""
+        assert self.config is not None
+        host_ns = self.mcu.host_ns_at(exposure.start_us) + exposure.jitter_ns
+        return Frame(
+            image=image,
+            sequence=exposure.sequence,
+            device_time_ns=host_ns,  # camera clock synced to the host, like depthai
+            host_time_ns=host_ns,
+            exposure_us=self.config.exposure_us,
+            sensor=self.sensor_info,
+            timestamp_reference="exposure_start",
+            bad=exposure.bad,
+            lost=lost,
+        )
 
     def _wait_until_device_us(self, device_us: float) -> None:
         delay_s = (self.mcu.host_ns_at(device_us) - time.monotonic_ns()) / 1e9
         # An MCU reset restarts its clock: a time of the old clock must not block the worker.
         if delay_s > 0:
             time.sleep(min(delay_s, MAX_WAIT_S))
-
-    def _produce(self, edge: EdgeOnLine) -> None:
-        config = self.config
-        assert config is not None
-        accepted, bad = self._accept(edge, config)
-        if not accepted:
-            return
-        start_us, end_us = self._exposure_window_us(edge, config)
-        self._wait_until_device_us(end_us + RENDER_MARGIN_US)
-        image = self._render(edge, config, start_us)
-        if self.stamp:
-            stamp_truth(image, edge)
-        sequence = self._sequence
-        self._sequence += 1
-        self._frames_since_start += 1
-        faults = self.faults
-        drop = self._rng.random() < faults.drop_rate
-        stopped = faults.stop_after_frames and sequence >= faults.stop_after_frames
-        self.truth.append(
-            FrameTruth(
-                sequence,
-                edge.frame_index,
-                edge.slot,
-                edge.edge_counter,
-                edge.device_time_us,
-                start_us,
-                not (drop or stopped),
-            )
-        )
-        self._strobe(start_us, end_us)
-        if faults.disconnect_after_frames and sequence + 1 == faults.disconnect_after_frames:
-            back = faults.reconnect_after_s or float("inf")
-            self._disconnected_until_s = time.monotonic() + back
-        if drop or stopped or self._disconnected_until_s is not None:
-            return
-        host_ns = self.mcu.host_ns_at(start_us)
-        jitter_ns = int(self._rng.uniform(-1, 1) * self.timestamp_jitter_us * 1000)
-        self._wait_until_device_us(end_us + self.delivery_latency_us)
-        if self._rng.random() < faults.delay_rate:
-            time.sleep(faults.delay_ms / 1000)
-        self._frames.put(
-            Frame(
-                image=image,
-                sequence=sequence,
-                device_time_ns=host_ns + jitter_ns,  # camera clock synced to the host, like depthai
-                host_time_ns=host_ns + jitter_ns,
-                exposure_us=config.exposure_us,
-                sensor=self.sensor_info,
-                timestamp_reference="exposure_start",
-                bad=bad,
-            )
-        )
 
     def _strobe(self, start_us: float, end_us: float) -> None:
         if self.strobe_input < 0:
@@ -503,7 +559,7 @@ class SimRsCamera(SimCamera):
             self._wait_until_device_us(next_us)
             if self._armed:
                 ticks = int(next_us * ticks_per_us)
-                self._jobs.put(EdgeOnLine(Channel.RS, 0, frame, frame, ticks, next_us, 0.0, 0))
+                self._expose(EdgeOnLine(Channel.RS, 0, frame, frame, ticks, next_us, 0.0, 0))
                 frame += 1
             next_us += period_us
 

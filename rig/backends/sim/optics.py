@@ -105,13 +105,16 @@ def pixel_rays(
     width: int,
     height: int,
     rows: np.ndarray | None = None,
+    columns: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Unit ray directions (len(rows), width, 3) in the camera frame for pixel centres.
+    """Unit ray directions (len(rows), len(columns), 3) in the camera frame for pixel centres.
 
-    ``rows`` defaults to all ``height`` rows; distortion is inverted to convergence.
+    ``rows`` defaults to all ``height`` rows, ``columns`` to all ``width`` columns (they may
+    lie past the image); distortion is inverted to convergence.
     """
     rows = np.arange(height) if rows is None else np.asarray(rows)
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), rows.astype(np.float64))
+    columns = np.arange(width) if columns is None else np.asarray(columns)
+    u, v = np.meshgrid(columns.astype(np.float64), rows.astype(np.float64))
     xy = undistort_to_normalised(k, dist, np.stack([u, v], axis=-1))
     rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)

@@ -1,4 +1,4 @@
-"""Rays through a camera's pixel grid, with the bounds that cull planes a pixel cannot see."""
+"""Rays through a camera's pixel grid and its coarse columns, with the bounds that cull planes."""
 
 from __future__ import annotations
 
@@ -6,55 +6,118 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.distortion import distort_normalised, normalised_to_pixels
+
+COARSE_STEP_PX = 8  # columns between the samples at which every plane is evaluated
+
+
+def coarse_columns(width: int, step: int) -> np.ndarray:
+    """Column positions of the coarse samples: ``j * step - (step + 1) / 2``, j = 0..C-1.
+
+    They sit where ``cv2.resize`` by ``step`` puts its source samples once the first
+    ``step`` output columns are dropped (:func:`rig.backends.sim.raster.rasterise`), and
+    reach past both image edges. Span ``j`` (between samples ``j`` and ``j + 1``) holds
+    the ``step`` pixels ``j * step - step / 2 .. j * step + step / 2 - 1``.
+    """
+    count = int(np.ceil((width - 1 + step + 0.5) / step + 0.5))
+    return np.arange(count) * step - (step + 1) / 2
+
 
 @dataclass(frozen=True, eq=False)
 class RayGrid:
-    """Rays through a pixel grid, with bounds that make plane culling exact.
+    """Rays through a pixel grid, at every pixel and at every ``coarse_step_px``-th column.
 
     ``dirs`` (rows, 3, W) float32 are directions in the posed frame (what ``r_wc`` maps
-    to world). ``cam_from_frame`` rotates them into the camera frame, where every ray
-    has z > 0 and ``(x/z, y/z)`` are its undistorted normalized coordinates; the per-row
-    and per-column min/max of those coordinates bound which pixels can see a plane.
+    to world); ``coarse_dirs`` (rows, 3, C) the same at the columns :func:`coarse_columns`
+    (between pixels, from before the first to past the last). ``cam_from_frame`` rotates
+    them into the camera frame, where every ray has z > 0 and ``(x/z, y/z)`` are its
+    undistorted normalized coordinates; the per-row and per-column min/max of those
+    coordinates bound which pixels can see a plane. ``dirs_by_pixel`` (rows * W, 3) holds
+    ``dirs`` pixel by pixel, row-major, for gathering.
+    ``k`` and ``dist`` project camera-frame points to pixels (polygon corners, for culling).
     """
 
     dirs: np.ndarray
+    dirs_by_pixel: np.ndarray
+    coarse_dirs: np.ndarray
+    coarse_step_px: int
     cam_from_frame: np.ndarray
+    k: np.ndarray
+    dist: np.ndarray
     row_bounds: np.ndarray  # (rows, 4): min x, max x, min y, max y (normalized)
     col_bounds: np.ndarray  # (W, 4)
 
     @classmethod
-    def from_camera_rays(cls, rays_cam: np.ndarray, cam_from_frame: np.ndarray) -> RayGrid:
-        """Grid from camera-frame rays (rows, W, 3) with z > 0 and the frame rotation."""
-        if not np.all(rays_cam[..., 2] > 0):
+    def from_camera_rays(
+        cls,
+        rays_cam: np.ndarray,
+        coarse_rays_cam: np.ndarray,
+        coarse_step_px: int,
+        cam_from_frame: np.ndarray,
+        k: np.ndarray,
+        dist: np.ndarray,
+    ) -> RayGrid:
+        """Grid from camera-frame rays (rows, W, 3) and (rows, C, 3), z > 0, and the rotation."""
+        if not (np.all(rays_cam[..., 2] > 0) and np.all(coarse_rays_cam[..., 2] > 0)):
             raise ValueError("RayGrid needs every ray in front of the camera (z > 0)")
+        width = rays_cam.shape[1]
+        if coarse_rays_cam.shape[1] != coarse_columns(width, coarse_step_px).size:
+            raise ValueError("coarse rays must be at coarse_columns(width, coarse_step_px)")
         xy = rays_cam[..., :2] / rays_cam[..., 2:3]
 
         def bounds(axis: int) -> np.ndarray:
             lo, hi = xy.min(axis=axis), xy.max(axis=axis)
             return np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], axis=1)
 
-        frame_rays = rays_cam @ cam_from_frame  # cam_from_frame.T @ d, row-vector form
+        def posed(rays: np.ndarray) -> np.ndarray:
+            frame_rays = rays @ cam_from_frame  # cam_from_frame.T @ d, row-vector form
+            return np.ascontiguousarray(frame_rays.transpose(0, 2, 1), dtype=np.float32)
+
+        dirs = posed(rays_cam)
         return cls(
-            dirs=np.ascontiguousarray(frame_rays.transpose(0, 2, 1), dtype=np.float32),
+            dirs=dirs,
+            dirs_by_pixel=np.ascontiguousarray(dirs.transpose(0, 2, 1).reshape(-1, 3)),
+            coarse_dirs=posed(coarse_rays_cam),
+            coarse_step_px=coarse_step_px,
             cam_from_frame=np.asarray(cam_from_frame, dtype=np.float64),
+            k=np.asarray(k, dtype=np.float64),
+            dist=np.asarray(dist, dtype=np.float64),
             row_bounds=bounds(1),
             col_bounds=bounds(0),
         )
 
-    def blocks_seeing(
-        self, corners_w: np.ndarray, r_wc: np.ndarray, c_w: np.ndarray
-    ) -> list[tuple[slice, slice] | None]:
-        """Per convex polygon (P, 4, 3), the rows and columns of the pixels that can see it.
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, W) of the pixel grid."""
+        return self.dirs.shape[0], self.dirs.shape[2]
 
-        In front of the camera a polygon's image is the hull of its corners' images, so a
-        pixel whose normalized coordinates fall outside the corners' box at its row's pose
-        cannot see it. None: no pixel can; a corner at or behind the camera plane: all.
-        """
+    def corners_in_camera(
+        self, corners_w: np.ndarray, r_wc: np.ndarray, c_w: np.ndarray
+    ) -> np.ndarray:
+        """Camera-frame positions (N, P, 4, 3) of polygon corners (P, 4, 3) at N poses."""
         n_polygons = corners_w.shape[0]
         to_cam = np.asarray(r_wc).reshape(-1, 3, 3) @ self.cam_from_frame.T  # (N, 3, 3)
         c_cam = np.asarray(c_w).reshape(-1, 1, 3) @ to_cam  # (N, 1, 3)
-        cam = (corners_w.reshape(-1, 3) @ to_cam - c_cam).reshape(-1, n_polygons, 4, 3)
-        n_rows, width = self.dirs.shape[0], self.dirs.shape[2]
+        return (corners_w.reshape(-1, 3) @ to_cam - c_cam).reshape(-1, n_polygons, 4, 3)
+
+    def corner_pixels(self, corners_cam: np.ndarray) -> np.ndarray:
+        """Distorted pixels (..., 2) of corners (..., 3) in front of the camera; nan behind."""
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            z = np.where(corners_cam[..., 2:3] > 1e-9, corners_cam[..., 2:3], np.nan)
+            xy = np.clip(corners_cam[..., :2] / z, -1e3, 1e3)
+            return normalised_to_pixels(self.k, distort_normalised(self.dist, xy))
+
+    def blocks_seeing(self, corners_cam: np.ndarray) -> list[tuple[slice, slice] | None]:
+        """Per convex polygon, the rows and columns of the pixels that can see it.
+
+        ``corners_cam`` (N, P, 4, 3) from :meth:`corners_in_camera`, N = 1 or rows. In
+        front of the camera a polygon's image is the hull of its corners' images, so a
+        pixel whose normalized coordinates fall outside the corners' box at its row's pose
+        cannot see it. None: no pixel can; a corner at or behind the camera plane: all.
+        """
+        cam = corners_cam
+        n_polygons = cam.shape[1]
+        n_rows, width = self.shape
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2]
         box = np.stack([x.min(-1), x.max(-1), y.min(-1), y.max(-1)], axis=-1)  # (N, P, 4)

@@ -11,11 +11,13 @@ Timing follows docs/timing-model.md, Anchor formula, all in MCU microseconds:
   row ``H - 1 - r``.
 - The LED is integrated exactly over each row's (or sub-frame's) exposure window.
 
-A :class:`Camera` holds the per-pixel ray table (distortion inverted to convergence),
-rotated into the rig frame once, so a frame costs one small matmul per pose, the plane
-z-buffer and one ``cv2.remap``. Output is uint8, RGB for colour cameras; intensity 1.0
-is 255 DN; noise is additive Gaussian, seeded by the camera seed and the frame time, so
-the same call always gives the same image.
+A :class:`Camera` holds the ray tables (distortion inverted to convergence), rotated
+into the rig frame once; a frame's geometry is :mod:`rig.backends.sim.raster` (planes
+evaluated at coarse columns, exact at every pixel where that could miss something) and its
+texture one ``cv2.remap`` of the uint8 atlas. Output is uint8, RGB for colour cameras;
+intensity 1.0 is 255 DN; noise is additive Gaussian (rounded to whole DN), a window of a
+pre-drawn bank chosen by the camera seed and the frame time, so the same call always gives
+the same image.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 
 from calibration.timing_model import ReadoutDirection
 from rig.backends.sim.optics import BeamSplitter, Intrinsics, pixel_rays
-from rig.backends.sim.rays import RayGrid
+from rig.backends.sim.rays import COARSE_STEP_PX, RayGrid, coarse_columns
 from rig.backends.sim.scene import Scene
 from rig.backends.sim.trajectory import Trajectory
 from strictdata import from_dict as config_from_dict
@@ -77,7 +79,16 @@ class Camera:
         self.cam_from_rig = np.eye(3) if splitter is None else splitter.cam_from_rig()
         self.centre_in_rig_m = np.zeros(3) if splitter is None else splitter.centre_in_rig_m()
         rays_cam = pixel_rays(self.K, self.dist, self.width_px, self.height_px)
-        self.grid = RayGrid.from_camera_rays(rays_cam, self.cam_from_rig)
+        step = COARSE_STEP_PX
+        columns = coarse_columns(self.width_px, step)
+        coarse_cam = pixel_rays(self.K, self.dist, self.width_px, self.height_px, columns=columns)
+        self.grid = RayGrid.from_camera_rays(
+            rays_cam, coarse_cam, step, self.cam_from_rig, self.K, self.dist
+        )
+        channels = 1 if not config.colour else 3
+        self.noise = NoiseBank(
+            config.seed, config.noise_sigma_dn, self.height_px, self.width_px, channels
+        )
 
     @classmethod
     def from_config(cls, cfg: CameraConfig | Mapping[str, Any]) -> Camera:
@@ -133,13 +144,17 @@ def render_gs(
     r_wc, origin_w = cam.poses_at(trajectory, mid_us)
     led_fraction = scene.led_on_fraction(edges_us[:-1], edges_us[1:])
     mono = not cam.config.colour
-    total = None
+    dither = cam.noise.dither(t_start_us)
+    if n_subframes == 1:
+        image = scene.render_rows(r_wc, origin_w, cam.grid, led_fraction, mono, dither)
+        return cam.noise.add(image, t_start_us)
+    total = np.zeros(cam.grid.shape + (() if mono else (3,)), dtype=np.float32)
     for i in range(n_subframes):
-        image = scene.shade_rows(
-            r_wc[i : i + 1], origin_w[i : i + 1], cam.grid, led_fraction[i : i + 1], mono
+        image = scene.render_rows(
+            r_wc[i : i + 1], origin_w[i : i + 1], cam.grid, led_fraction[i : i + 1], mono, dither
         )
-        total = image if total is None else total + image
-    return _to_dn(cam, total / np.float32(n_subframes), t_start_us)
+        total += image
+    return cam.noise.add(np.rint(total / n_subframes).astype(np.uint8), t_start_us)
 
 
 def render_rs(
@@ -159,22 +174,52 @@ def render_rs(
     )
     r_wc, origin_w = cam.poses_at(trajectory, start_us + 0.5 * exposure_us)
     led_fraction = scene.led_on_fraction(start_us, start_us + exposure_us)
-    image = scene.shade_rows(r_wc, origin_w, cam.grid, led_fraction, not cam.config.colour)
-    return _to_dn(cam, image, t_first_row_start_us)
+    dither = cam.noise.dither(t_first_row_start_us)
+    mono = not cam.config.colour
+    image = scene.render_rows(r_wc, origin_w, cam.grid, led_fraction, mono, dither)
+    return cam.noise.add(image, t_first_row_start_us)
 
 
-def _to_dn(cam: Camera, intensity: np.ndarray, frame_time_us: float) -> np.ndarray:
-    """Scale to DN, add seeded Gaussian noise, round and saturate to uint8."""
-    dn = np.multiply(intensity, np.float32(FULL_SCALE_DN), dtype=np.float32)
-    sigma = cam.config.noise_sigma_dn
-    if sigma > 0:
-        # cv2's generator is per thread; seeding it per frame makes the noise a pure
-        # function of (camera seed, frame time). It is ~3x faster than numpy's normal.
+class NoiseBank:
+    """Additive Gaussian noise of ``sigma_dn``, rounded to whole DN, drawn once per camera.
+
+    A frame takes a window of the bank at an offset that is a pure function of (seed,
+    frame time); the noise is split into its positive and negative parts so that two
+    saturating uint8 operations add it (as rounding the noisy intensity would saturate).
+    """
+
+    OFFSETS = 1 << 16  # distinct windows
+
+    def __init__(self, seed: int, sigma_dn: float, height: int, width: int, channels: int) -> None:
+        self.seed, self.sigma_dn = seed, sigma_dn
+        self.shape = (height, width) if channels == 1 else (height, width, channels)
+        self.size = height * width * channels
+        if sigma_dn <= 0:
+            return
+        rng = np.random.default_rng(seed)
+        noise = np.rint(rng.standard_normal(self.size + self.OFFSETS, dtype=np.float32) * sigma_dn)
+        noise = np.clip(noise, -255, 255)
+        self._positive = np.maximum(noise, 0).astype(np.uint8)
+        self._negative = np.maximum(-noise, 0).astype(np.uint8)
+
+    def _frame_state(self, frame_time_us: float) -> int:
+        """A 32-bit state that is a pure function of (seed, frame time)."""
         time_key = int(np.float64(frame_time_us).view(np.uint64))
-        state = np.random.SeedSequence([cam.config.seed, time_key]).generate_state(1)[0]
-        cv2.setRNGSeed(int(state) & 0x7FFFFFFF)
-        noise = np.empty_like(dn)
-        cv2.randn(noise, 0.0, (sigma,) * 4)
-        dn += noise
-    np.maximum(dn, 0.0, out=dn)
-    return cv2.convertScaleAbs(dn)
+        return int(np.random.SeedSequence([self.seed, time_key]).generate_state(1)[0])
+
+    def dither(self, frame_time_us: float) -> np.random.Generator | None:
+        """The frame's generator for rounding fractional light (None without noise)."""
+        if self.sigma_dn <= 0:
+            return None
+        return np.random.default_rng(self._frame_state(frame_time_us))
+
+    def add(self, image: np.ndarray, frame_time_us: float) -> np.ndarray:
+        """``image`` (uint8, this camera's shape) with the frame's noise, saturated."""
+        if self.sigma_dn <= 0:
+            return image
+        offset = self._frame_state(frame_time_us) % self.OFFSETS
+        window = slice(offset, offset + self.size)
+        positive = self._positive[window].reshape(self.shape)
+        negative = self._negative[window].reshape(self.shape)
+        out = cv2.add(image, positive)
+        return cv2.subtract(out, negative, dst=out)

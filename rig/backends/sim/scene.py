@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rig.backends.sim.atlas import build_tables, lookup, sample_atlas
+from rig.backends.sim.atlas import build_tables, sample_atlas
 from rig.backends.sim.charuco_board import (
     CharucoConfig,
     charuco_board,
@@ -33,11 +33,10 @@ from rig.backends.sim.charuco_board import (
 )
 from rig.backends.sim.led import LedConfig, led_on_fraction, led_plane
 from rig.backends.sim.planes import Plane, plane_axes
+from rig.backends.sim.raster import NO_HIT_Q3, FrameMaps, rasterise
 from rig.backends.sim.rays import RayGrid
 from rig.backends.sim.textures import procedural_texture
 from strictdata import from_dict as config_from_dict
-
-NO_HIT_Q3 = np.float32(1e-30)  # below any real 1/range; keeps q1/q3 finite for misses
 
 
 @dataclass(frozen=True)
@@ -108,35 +107,48 @@ class Scene:
         g = np.stack([h1, h2, h3], axis=2)  # (N, P, 3, 3)
         return g.reshape(r_wc.shape[0], -1, 3).astype(np.float32)
 
-    def shade_rows(
+    def render_rows(
         self,
         r_wc: np.ndarray,
         c_w: np.ndarray,
         grid: RayGrid,
         led_on_fraction: np.ndarray,
         mono: bool,
+        dither: np.random.Generator | None = None,
     ) -> np.ndarray:
-        """Shade a pixel grid whose rows share a pose: the fast path of :meth:`shade`.
+        """uint8 DN image (rows, W) or (rows, W, 3) of a posed pixel grid, LED lit, no noise.
 
         ``r_wc`` (N, 3, 3) and ``c_w`` (N, 3) pose the grid's frame, with N = 1 (one pose
         for all rows) or N = rows (one per row); ``led_on_fraction`` broadcasts to (rows,).
-        Each plane is only evaluated over the pixel block that can see it (exact bounds,
-        see :class:`RayGrid`). Returns intensity (rows, W) or (rows, W, 3).
+        The geometry is :func:`rig.backends.sim.raster.rasterise`; the texture is one
+        ``cv2.remap`` of the uint8 atlas. The LED's light is added in fractions of a DN and
+        rounded with ``dither`` (uniform, as sensor noise would) if given, else to nearest.
         """
-        g_all = self.plane_homographies(r_wc, c_w)
-        visible = grid.blocks_seeing(self._tables["corners"], r_wc, c_w)
-        blocks = []
-        for i, block in enumerate(visible):
-            if block is None:
-                continue
-            rows, cols = block
-            g = g_all[:, 3 * i : 3 * i + 3]
-            q = (g if g.shape[0] == 1 else g[rows]) @ grid.dirs[rows, :, cols]
-            blocks.append((i, block, q[:, 0], q[:, 1], q[:, 2]))
-        shape = grid.dirs[:, 0].shape
-        fraction = np.broadcast_to(np.asarray(led_on_fraction)[..., None], shape)
-        image, _, _ = self._shade_hits(shape, blocks, fraction, mono)
+        maps = self.frame_maps(r_wc, c_w, grid)
+        atlas = self._tables["mono_u8" if mono else "rgb_u8"]
+        image = cv2.remap(
+            atlas,
+            maps.map_x,
+            maps.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(float(np.rint(self.background_level * 255.0)),) * 4,
+        )
+        if self.led is not None and maps.led_rows.size:
+            rows = np.broadcast_to(np.asarray(led_on_fraction), (grid.shape[0],))
+            add_dn = self.led.on_level * 255.0 * rows[maps.led_rows]
+            lit = image[maps.led_rows, maps.led_cols].astype(np.float64)
+            lit += add_dn.reshape((-1,) + (1,) * (lit.ndim - 1))
+            lit = np.floor(lit + (0.5 if dither is None else dither.random(lit.shape)))
+            image[maps.led_rows, maps.led_cols] = np.clip(lit, 0, 255).astype(np.uint8)
         return image
+
+    def frame_maps(self, r_wc: np.ndarray, c_w: np.ndarray, grid: RayGrid) -> FrameMaps:
+        """Atlas coordinates of every pixel of a posed grid (see :meth:`render_rows`)."""
+        g_all = self.plane_homographies(r_wc, c_w)
+        corners_cam = grid.corners_in_camera(self._tables["corners"], r_wc, c_w)
+        discs = tuple(p.disc for p in self.planes)
+        return rasterise(self._tables, discs, g_all, grid, corners_cam)
 
     def shade(
         self,
@@ -147,13 +159,41 @@ class Scene:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Intensity (N,) or (N, 3) in [0, 1] and depth (N,) m for world rays (N, 3).
 
-        Nearest positive hit over all planes; ``background_level`` and depth inf for a
-        miss. Depth is the ray parameter (range in metres for unit ``ray_dirs``).
+        The reference ray caster: every plane at every ray, float32 atlas. Nearest
+        positive hit over all planes; ``background_level`` and depth inf for a miss. Depth
+        is the ray parameter (range in metres for unit ``ray_dirs``).
         """
         dirs = np.asarray(ray_dirs, dtype=np.float64).reshape(-1, 3)
+        index, map_x, map_y, best_q3 = self._reference_hits(ray_origins, dirs)
+        image = sample_atlas(
+            self._tables["mono" if mono else "rgb"], map_x, map_y, self.background_level
+        )
+        led = self._tables["led_index"]
+        if led is not None and self.led is not None:
+            fraction = np.broadcast_to(np.asarray(led_on_fraction), dirs.shape[:1])
+            lit = index == led
+            per_pixel = (self.led.on_level * fraction[lit]).astype(np.float32)
+            image[lit] += per_pixel.reshape((-1,) + (1,) * (image.ndim - 1))
+        with np.errstate(divide="ignore"):
+            return image, np.where(index == 0, np.inf, 1.0 / best_q3.astype(np.float64))
+
+    def atlas_coordinates(
+        self, ray_origins: np.ndarray, ray_dirs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference plane index + 1 (0 = miss), atlas x and y (N,) of world rays (N, 3)."""
+        dirs = np.asarray(ray_dirs, dtype=np.float64).reshape(-1, 3)
+        index, map_x, map_y, _ = self._reference_hits(ray_origins, dirs)
+        return index, map_x, map_y
+
+    def _reference_hits(
+        self, ray_origins: np.ndarray, dirs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every plane at every ray: nearest index, atlas coordinates and ``q3``."""
         origins = np.broadcast_to(np.asarray(ray_origins, dtype=np.float64), dirs.shape)
-        everything = (slice(None),)
-        blocks = []
+        best_q3 = np.full(dirs.shape[:1], NO_HIT_Q3, dtype=np.float64)
+        best_q1 = np.zeros(dirs.shape[:1])
+        best_q2 = np.zeros(dirs.shape[:1])
+        index = np.zeros(dirs.shape[:1], dtype=np.uint8)
         with np.errstate(divide="ignore", invalid="ignore"):
             for i, plane in enumerate(self.planes):
                 a, b, n = plane.axes.T
@@ -161,54 +201,21 @@ class Scene:
                 offset = origins - plane.centre_m
                 q1 = ((offset @ a) * q3 + dirs @ a) / plane.half_size_m[0]
                 q2 = ((offset @ b) * q3 + dirs @ b) / plane.half_size_m[1]
-                blocks.append((i, everything, *(_finite_f32(x) for x in (q1, q2, q3))))
-        fraction = np.broadcast_to(np.asarray(led_on_fraction, dtype=np.float64), dirs.shape[:1])
-        image, index, best_q3 = self._shade_hits(dirs.shape[:1], blocks, fraction, mono)
-        with np.errstate(divide="ignore"):
-            return image, np.where(index == 0, np.inf, 1.0 / best_q3.astype(np.float64))
-
-    def _shade_hits(
-        self,
-        shape: tuple[int, ...],
-        blocks: list[tuple[int, tuple[slice, ...], np.ndarray, np.ndarray, np.ndarray]],
-        led_on_fraction: np.ndarray,
-        mono: bool,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Z-buffer per-plane ``q`` blocks (plane, region, q1, q2, q3), sample, add the LED.
-
-        Returns the image, the winning plane index + 1 (0 = miss) and its ``q3``.
-        Selection uses ``cv2.copyTo`` with a mask (exact copies, ~15x faster than np.where).
-        """
-        best_q3 = np.full(shape, NO_HIT_Q3, dtype=np.float32)
-        best_q1 = np.zeros(shape, dtype=np.float32)
-        best_q2 = np.zeros(shape, dtype=np.float32)
-        index = np.zeros(shape, dtype=np.uint8)  # 0 = background, i + 1 = plane i
-        led_region = None
-        for i, region, q1, q2, q3 in blocks:
-            if i + 1 == self._tables["led_index"]:
-                led_region = region
-            if self.planes[i].disc:
-                inside = q1 * q1 + q2 * q2 <= q3 * q3
-            else:
-                inside = np.maximum(np.abs(q1), np.abs(q2)) <= q3
-            take = (inside & (q3 > best_q3[region])).view(np.uint8)
-            for source, target in ((q3, best_q3), (q1, best_q1), (q2, best_q2)):
-                _copy_where(source, take, target[region])
-            _copy_where(np.full(take.shape, i + 1, dtype=np.uint8), take, index[region])
-        atlas = self._tables
-        map_x = lookup(index, atlas["scale_x"]) * (best_q1 / best_q3) + lookup(
-            index, atlas["offset_x"]
-        )
-        map_y = lookup(index, atlas["scale_y"]) * (best_q2 / best_q3) + lookup(
-            index, atlas["offset_y"]
-        )
-        image = sample_atlas(atlas["mono" if mono else "rgb"], map_x, map_y, self.background_level)
-        if led_region is not None and self.led is not None:
-            lit = index[led_region] == atlas["led_index"]
-            fraction = led_on_fraction[led_region][lit].astype(np.float32)
-            per_pixel = self.led.on_level * fraction
-            image[led_region][lit] += per_pixel.reshape((-1,) + (1,) * (image.ndim - lit.ndim))
-        return image, index, best_q3
+                q1, q2, q3 = (
+                    np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0) for x in (q1, q2, q3)
+                )
+                if plane.disc:
+                    inside = q1 * q1 + q2 * q2 <= q3 * q3
+                else:
+                    inside = np.maximum(np.abs(q1), np.abs(q2)) <= q3
+                take = inside & (q3 > best_q3)
+                best_q3[take], best_q1[take], best_q2[take] = q3[take], q1[take], q2[take]
+                index[take] = i + 1
+        t = self._tables
+        with np.errstate(divide="ignore", invalid="ignore"):
+            map_x = t["scale_x"][index] * (best_q1 / best_q3) + t["offset_x"][index]
+            map_y = t["scale_y"][index] * (best_q2 / best_q3) + t["offset_y"][index]
+        return index, map_x, map_y, best_q3
 
     def charuco_board(self) -> cv2.aruco.CharucoBoard:
         """The OpenCV board object (for detection and ``matchImagePoints``)."""
@@ -222,18 +229,6 @@ class Scene:
             raise ValueError("scene has no ChArUco board (set [scene.charuco] in the config)")
         plane = next(p for p in self.planes if p.name == "charuco")
         return charuco_corners_world(self.charuco, plane)
-
-
-def _copy_where(source: np.ndarray, mask: np.ndarray, target: np.ndarray) -> None:
-    """``target[mask] = source[mask]`` in place (target may be a strided view)."""
-    if source.ndim == 1:  # cv2 sees 1-D arrays as columns; keep the same view of all three
-        source, mask, target = source[:, None], mask[:, None], target[:, None]
-    cv2.copyTo(source, mask, target)
-
-
-def _finite_f32(x: np.ndarray) -> np.ndarray:
-    """float32 copy with nan and inf (a ray in or parallel to a plane) set to 0: no hit."""
-    return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
 
 
 def _textured_plane(

@@ -1,0 +1,253 @@
+"""Rasterise a posed pixel grid into atlas coordinates: exact planes, few evaluations.
+
+Every row of a frame has its own pose (an RS row's mid-exposure; one pose for a GS frame),
+so each row is computed on its own, which keeps an RS row bit-identical to a GS frame
+rendered at that row's time. Within a row, the homogeneous texture coordinates of a plane,
+``Q = A_i @ G_i @ d`` (the scene module's ``G``, the atlas scale and offset ``A_i``), are
+linear in the ray direction ``d``; ``d`` varies smoothly along the row (the lens), so:
+
+1. every plane is evaluated and z-buffered only at the coarse columns ``0, s, 2s, ...``;
+2. a span between two coarse samples that see the same plane, with no narrow polygon
+   chord and no disc in it, takes ``Q`` interpolated linearly between them and its coordinates as
+   ``Q1 / Q3, Q2 / Q3`` (exact in an undistorted camera, within ~0.005 texel through the
+   default lenses);
+3. every other span (an occlusion edge, a thin plane or corner, the LED) is evaluated
+   exactly at every pixel, as the reference ray caster :meth:`Scene.shade` does.
+
+A plane can only hide between two samples where its chord in a row is shorter than ``s``
+(a thin plane, or next to its top or bottom corner): such spans are exact too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rig.backends.sim.atlas import lookup
+from rig.backends.sim.rays import RayGrid
+
+NO_HIT_Q3 = np.float32(1e-30)  # below any real 1/range; keeps q1/q3 finite for misses
+CORNER_ROW_STRIDE = 4  # rows between the poses at which an RS frame's corners are projected
+
+
+@dataclass(frozen=True)
+class FrameMaps:
+    """Atlas coordinates of every pixel and the pixels that see the LED.
+
+    ``map_x``, ``map_y`` (rows, W) float32 index the scene's atlas (a miss points far
+    outside it, at the background); ``led_rows``, ``led_cols`` are the pixels whose
+    nearest hit is the LED disc.
+    """
+
+    map_x: np.ndarray
+    map_y: np.ndarray
+    led_rows: np.ndarray
+    led_cols: np.ndarray
+
+
+def rasterise(
+    tables: dict,
+    disc: tuple[bool, ...],
+    g_all: np.ndarray,
+    grid: RayGrid,
+    corners_cam: np.ndarray,
+) -> FrameMaps:
+    """Atlas coordinates for a grid posed by ``g_all`` (N, 3 * planes, 3), N = 1 or rows.
+
+    ``tables`` are the atlas tables (:func:`rig.backends.sim.atlas.build_tables`), ``disc``
+    which planes are discs, ``corners_cam`` (N, P, 4, 3) the planes' corners in the camera
+    frame at the same poses (:meth:`RayGrid.corners_in_camera`).
+    """
+    n_rows, width = grid.shape
+    step = grid.coarse_step_px
+    n_coarse = grid.coarse_dirs.shape[2]
+    visible = grid.blocks_seeing(corners_cam)
+    # 1. Every plane at the coarse columns (a pixel block's samples: the spans holding it).
+    coarse = _Hits((n_rows, n_coarse))
+    for i, block in enumerate(visible):
+        if block is None:
+            continue
+        rows, cols = block
+        c0 = span_of(cols.start, step)
+        c1 = min(n_coarse, span_of(cols.stop - 1, step) + 2)
+        g = g_all[:, 3 * i : 3 * i + 3]
+        q = (g if g.shape[0] == 1 else g[rows]) @ grid.coarse_dirs[rows, :, c0:c1]
+        coarse.add(i, disc[i], (rows, slice(c0, c1)), q[:, 0], q[:, 1], q[:, 2])
+    # 2. Spans to evaluate at every pixel, against every plane: the two ends see different
+    #    planes, or a plane could hide between them (a narrow chord, a disc).
+    exact = coarse.index[:, 1:] != coarse.index[:, :-1]
+    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, disc, grid, corners_cam)
+    # 3. The homogeneous coordinates interpolated along each row (module docstring).
+    q_coarse = coarse.atlas_q(tables)
+    full = [
+        cv2.resize(q_coarse[k], (n_coarse * step, n_rows), interpolation=cv2.INTER_LINEAR)[
+            :, step : step + width
+        ]
+        for k in range(3)
+    ]
+    map_x = cv2.divide(full[0], full[2])
+    map_y = cv2.divide(full[1], full[2])
+    # 4. The exact spans, pixel by pixel.
+    span_rows, span_index = np.nonzero(exact)
+    cols = (span_index[:, None] * step - step // 2 + np.arange(step)[None]).ravel()
+    rows_px = np.repeat(span_rows, step)
+    inside_image = (cols >= 0) & (cols < width)
+    rows_px, cols = rows_px[inside_image], cols[inside_image]
+    if rows_px.size == 0:
+        return FrameMaps(map_x, map_y, rows_px, cols)
+    fine_x, fine_y, fine_led = _exact_pixels(tables, disc, g_all, grid, visible, rows_px, cols)
+    map_x[rows_px, cols] = fine_x
+    map_y[rows_px, cols] = fine_y
+    # Coarse samples sit between pixels and a disc's spans are all exact: these are all.
+    return FrameMaps(map_x, map_y, rows_px[fine_led], cols[fine_led])
+
+
+def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
+    """The span (between coarse samples ``j`` and ``j + 1``) that holds pixel ``column``."""
+    return np.floor((np.asarray(column) + step // 2) / step).astype(np.int64)
+
+
+def _exact_pixels(
+    tables: dict,
+    disc: tuple[bool, ...],
+    g_all: np.ndarray,
+    grid: RayGrid,
+    visible: list[tuple[slice, slice] | None],
+    rows_px: np.ndarray,
+    cols: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Atlas x, y and LED flag of pixels (row-major order), every plane at every pixel.
+
+    The pixels of a row go side by side into a (rows, k) array padded with column 0, so
+    each plane is one batched matmul over its rows, as in the coarse pass.
+    """
+    n_rows = grid.shape[0]
+    counts = np.bincount(rows_px, minlength=n_rows)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    position = np.arange(rows_px.size) - first[rows_px]
+    padded_cols = np.zeros((n_rows, int(counts.max())), dtype=np.int64)
+    padded_cols[rows_px, position] = cols
+    pixel = np.arange(n_rows)[:, None] * grid.shape[1] + padded_cols
+    dirs = np.ascontiguousarray(grid.dirs_by_pixel[pixel].transpose(0, 2, 1))
+    hits = _Hits(padded_cols.shape)
+    for i, block in enumerate(visible):
+        if block is None:
+            continue
+        rows = block[0]
+        g = g_all[:, 3 * i : 3 * i + 3]
+        q = (g if g.shape[0] == 1 else g[rows]) @ dirs[rows]
+        hits.add(i, disc[i], (rows, slice(None)), q[:, 0], q[:, 1], q[:, 2])
+    q_atlas = hits.atlas_q(tables)[:, rows_px, position]
+    led = tables["led_index"]
+    is_led = hits.index[rows_px, position] == (led if led is not None else -1)
+    return q_atlas[0] / q_atlas[2], q_atlas[1] / q_atlas[2], is_led
+
+
+class _Hits:
+    """A z-buffer of per-plane hits: the nearest plane's ``q`` and index per sample."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.q3 = np.full(shape, NO_HIT_Q3, dtype=np.float32)
+        self.q1 = np.zeros(shape, dtype=np.float32)
+        self.q2 = np.zeros(shape, dtype=np.float32)
+        self.index = np.zeros(shape, dtype=np.uint8)  # 0 = background, i + 1 = plane i
+
+    def add(
+        self,
+        plane: int,
+        disc: bool,
+        region: tuple,
+        q1: np.ndarray,
+        q2: np.ndarray,
+        q3: np.ndarray,
+    ) -> None:
+        """Take plane ``plane``'s hits over ``region`` where they are inside and nearest."""
+        inside = q1 * q1 + q2 * q2 <= q3 * q3 if disc else np.maximum(np.abs(q1), np.abs(q2)) <= q3
+        take = inside & (q3 > self.q3[region])
+        for source, target in ((q3, self.q3), (q1, self.q1), (q2, self.q2)):
+            _copy_where(source, take, target, region)
+        _copy_where(np.full(take.shape, plane + 1, dtype=np.uint8), take, self.index, region)
+
+    def atlas_q(self, tables: dict) -> np.ndarray:
+        """Homogeneous atlas coordinates (3, ...) float32: ``sx q1 + ox q3, sy q2 + oy q3, q3``.
+
+        A miss gets ``q3 = 1`` and the background's offset, far outside the atlas.
+        """
+        q3 = np.where(self.index == 0, np.float32(1.0), self.q3)
+        out = np.empty((3,) + self.index.shape, dtype=np.float32)
+        for axis, q in ((0, self.q1), (1, self.q2)):
+            name = "xy"[axis]
+            scale = lookup(self.index, tables[f"scale_{name}"])
+            out[axis] = scale * q + lookup(self.index, tables[f"offset_{name}"]) * q3
+        out[2] = q3
+        return out
+
+
+def _copy_where(source: np.ndarray, mask: np.ndarray, target: np.ndarray, region: tuple) -> None:
+    """``target[region][mask] = source[mask]`` in place."""
+    if len(region) == 1:  # a fancy index: gather, select, scatter
+        index = region[0]
+        selected = target[index]
+        np.copyto(selected, source, where=mask)
+        target[index] = selected
+        return
+    cv2.copyTo(source, mask.view(np.uint8), target[region])
+
+
+def _spans_a_plane_could_hide_in(
+    n_spans: int,
+    visible: list[tuple[slice, slice] | None],
+    disc: tuple[bool, ...],
+    grid: RayGrid,
+    corners_cam: np.ndarray,
+) -> np.ndarray:
+    """(rows, spans) True where a plane could fall between a span's two samples.
+
+    That needs its chord in that row to be narrower than two spans (a thin plane, or next
+    to its top or bottom corner). Each polygon's chord in each row comes from its projected
+    corners (the outline's edges taken straight): the spans a narrow chord covers, one more
+    on each side, and the rows next to them are marked; so is a disc's whole block.
+    """
+    n_rows = grid.shape[0]
+    step = grid.coarse_step_px
+    marked = np.zeros((n_rows, n_spans), dtype=bool)
+    polygons = []
+    for i, block in enumerate(visible):
+        if block is None:
+            continue
+        if not disc[i]:
+            polygons.append(i)
+            continue
+        rows, cols = block
+        marked[rows, span_of(cols.start, step) : span_of(cols.stop - 1, step) + 1] = True
+    if not polygons:
+        return marked
+    # Corner pixels at every CORNER_ROW_STRIDE-th row's pose (they move little in between).
+    cam = corners_cam[:, polygons]
+    if cam.shape[0] > 1:
+        cam = np.repeat(cam[::CORNER_ROW_STRIDE], CORNER_ROW_STRIDE, axis=0)[:n_rows]
+    px = grid.corner_pixels(cam)  # (N, P', 4, 2); nan behind the camera
+    x0, y0 = px[..., 0], px[..., 1]
+    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each corner's edge to the next one
+    row_of = np.arange(n_rows, dtype=np.float64).reshape(-1, 1, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (row_of - y0) / (y1 - y0)  # (rows, P', 4)
+        crosses = (t >= 0) & (t <= 1)
+        x = x0 + t * (x1 - x0)
+    lo = np.where(crosses, x, np.inf).min(-1)  # (rows, P')
+    hi = np.where(crosses, x, -np.inf).max(-1)
+    seen = np.isfinite(lo) & np.isfinite(hi) & (hi > -step) & (lo < (n_spans + 1) * step)
+    # Narrow chords: the spans from lo to hi, one more either side.
+    narrow = seen & (hi - lo < 2 * step)
+    narrow[1:] |= narrow[:-1]
+    narrow[:-1] |= narrow[1:]
+    r_idx, p_idx = np.nonzero(narrow & np.isfinite(lo) & np.isfinite(hi))
+    first = span_of(lo[r_idx, p_idx], step) - 1
+    last = span_of(hi[r_idx, p_idx], step) + 1
+    for offset in range(5):  # a chord under two spans covers at most three, plus the margins
+        span = first + offset
+        ok = (span <= last) & (span >= 0) & (span < n_spans)
+        marked[r_idx[ok], span[ok]] = True
+    return marked
