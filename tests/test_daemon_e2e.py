@@ -15,6 +15,7 @@ import os
 import random
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -223,6 +224,30 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
     assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
+
+
+def test_a_busy_host_loses_triggers_only_as_named_drops(sim_rig_factory) -> None:
+    # Two processes that take both cores: the simulated cameras still expose on every
+    # trigger; what the host cannot render in time is lost in its queue, and says so.
+    sim_rig = sim_rig_factory(*STAMPS)
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        session_dir = sim_rig.record("--scene", "busy", "--anchors", "0,0.5", "--pairs", "60")
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+    session = json.loads((session_dir / "session.json").read_text())
+    drops = session["stop"]["drops_by_reason"]
+    # A pair, or a drop the host's queue named, or the RS frame whose FSIN interval a
+    # schedule start made irregular (two slots a segment), or a slot past the pair count:
+    # nothing lost without a name.
+    assert set(drops) <= {"host_behind", "bad_rs_frame", "pairs_reached"}, drops
+    segments = [e for e in _events(session_dir) if e["kind"] == "segment_end"]
+    assert drops.get("bad_rs_frame", 0) <= 2 * len(segments), (drops, len(segments))
+    records = _pairs(session_dir)
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    _check_against_stamps(session_dir, records)
 
 
 def test_kill_9_mid_session_leaves_a_verifiable_session(sim_rig_factory) -> None:

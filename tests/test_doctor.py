@@ -19,7 +19,11 @@ from rig.testing.sim_rig import SimRig
 
 # The simulator renders every frame however late a loaded host makes it (an unbounded host
 # queue): no frame is lost, and the doctor waits for the backlog.
-LOSSLESS = ("sim.rs.host_queue_frames=0", "sim.gs.host_queue_frames=0")
+LOSSLESS = tuple(
+    f"sim.{camera}.{key}=0"
+    for camera in ("rs", "gs")
+    for key in ("host_queue_frames", "host_queue_max_age_us")
+)
 # A still rig (the LED check compares lit and dark frames) with the mono simulated GS: probe A
 # triggers the GS at twice the capture rate, which the colour GS renderer cannot do in real
 # time on a 2-core machine (the GS is then late, not miswired).

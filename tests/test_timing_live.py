@@ -16,7 +16,11 @@ PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
 ]
 # The simulator renders every frame however late a loaded host makes it (it skips none: the
 # verification needs a GS frame of each of its pulses); the sweep waits for them.
-EVERY_FRAME = ["sim.rs.host_queue_frames=0", "sim.gs.host_queue_frames=0"]
+EVERY_FRAME = [
+    f"sim.{camera}.{key}=0"
+    for camera in ("rs", "gs")
+    for key in ("host_queue_frames", "host_queue_max_age_us")
+]
 TRUTH = [
     "sim.rs.line_time_us=37.3",
     "sim.rs.trigger_latency_us=83.0",

@@ -120,8 +120,9 @@ class _FrameCollector(ClientBase):
         self._started_s = time.monotonic()
 
     def on_frame(self, camera: str, frame: Frame) -> None:
-        """Keep the frame; count it when it belongs to this run."""
-        self.frames.append((camera, frame))
+        """Keep the frame (not a lost one's notice); count either when it is this run's."""
+        if not frame.lost:
+            self.frames.append((camera, frame))
         self._last_frame_s = time.monotonic()
         device_us = self._ports.sync.device_us_at(frame.host_time_ns)
         if device_us is not None and device_us >= self._start_us:

@@ -67,7 +67,7 @@ class ScheduleClient(Protocol):
         ...
 
     def on_frame(self, camera: str, frame: Frame) -> None:
-        """A camera frame of this run (also given to the pairer)."""
+        """A camera frame of this run (also given to the pairer); ``frame.lost``: no pixels."""
         ...
 
     def on_results(self, results: list[Pair | Drop]) -> None:
@@ -205,15 +205,11 @@ def _feed(
     on_rs_frame: Callable[[Frame], None] = lambda _: None,
 ) -> None:
     for topic, item in subscription.drain():
-        if topic is Topic.FRAME:
+        # A LOST item is a frame exposed whose pixels were lost: the pairer names its drop.
+        if topic in (Topic.FRAME, Topic.LOST):
             assert isinstance(item, CameraFrame)
             pairer.add_frame(item.camera, item.frame)
             client.on_frame(item.camera, item.frame)
-            if item.camera == "rs":
-                on_rs_frame(item.frame)
-        elif topic is Topic.LOST:  # exposed, its pixels lost: the pairer names the drop
-            assert isinstance(item, CameraFrame)
-            pairer.add_frame(item.camera, item.frame)
             if item.camera == "rs":
                 on_rs_frame(item.frame)
         elif isinstance(item, TriggerEdge):

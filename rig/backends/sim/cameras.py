@@ -12,8 +12,10 @@ real camera has a sensor and a link to the host:
 - the **host queue** (``host_queue_frames`` frames, bounded) feeds a render worker that
   renders the frame at the physical times the edge dictates (docs/timing-model.md, Anchor
   formula) and delivers it with its true timestamps, however late. A frame that finds the
-  queue full is lost there, and delivered as a notice (``Frame.lost = "host_behind"``,
-  no pixels) counted in ``host_behind_drops``: the one place a busy host loses frames.
+  queue full, or waited in it longer than ``host_queue_max_age_us`` (its pixels would come
+  after the daemon's pairing deadline), is lost there and delivered as a notice
+  (``Frame.lost = "host_behind"``, no pixels) counted in ``host_behind_drops``: the one
+  place a busy host loses frames.
 
 The simulated world runs on the MCU's clock: scene time is device microseconds.
 
@@ -128,6 +130,7 @@ class SimRsConfig:
     sensor_name: str = "SIM-IMX378"
     stamp_truth: bool = False  # write the trigger edge's truth into row 0 (see stamp_truth)
     host_queue_frames: int = 16  # exposed frames awaiting render; more: host_behind; 0 = no bound
+    host_queue_max_age_us: float = 300_000.0  # older when its render would start: host_behind
     faults: CameraFaults = CameraFaults()
 
 
@@ -151,6 +154,7 @@ class SimGsConfig:
     sensor_name: str = "SIM-OV9282"
     stamp_truth: bool = False
     host_queue_frames: int = 16  # as SimRsConfig.host_queue_frames
+    host_queue_max_age_us: float = 300_000.0  # as SimRsConfig.host_queue_max_age_us
     faults: CameraFaults = CameraFaults()
 
 
@@ -461,14 +465,23 @@ class SimCamera(ABC):
             try:
                 self._host_queue.put_nowait(exposure)
             except queue.Full:
-                self.host_behind_drops += 1
-                self._frames.put(self._frame(exposure, np.zeros((0, 0), np.uint8), HOST_BEHIND))
+                self._lose(exposure)
+
+    def _lose(self, exposure: Exposure) -> None:
+        """The host queue lost this frame: count it and deliver its notice."""
+        self.host_behind_drops += 1
+        self._frames.put(self._frame(exposure, np.zeros((0, 0), np.uint8), HOST_BEHIND))
 
     def _render_queued(self) -> None:
         """The host side: render each queued frame and deliver it, late if need be."""
+        max_age_ns = self.sim_config.host_queue_max_age_us * 1000
         while (exposure := self._host_queue.get()) is not None:
             config = self.config
             assert config is not None
+            age_ns = time.monotonic_ns() - self.mcu.host_ns_at(exposure.end_us)
+            if max_age_ns > 0 and age_ns > max_age_ns:
+                self._lose(exposure)
+                continue
             image = self._render(exposure.edge, config, exposure.start_us)
             if self.stamp:
                 stamp_truth(image, exposure.edge)
