@@ -425,3 +425,19 @@ def test_configs_reject_unknown_keys():
     assert cfg.intrinsics.fx_px == 700.0 and cfg.intrinsics.dist == (0, 0, 0, 0, 0)
     assert cfg.beam_splitter == BeamSplitter()
     assert HandheldConfig.from_dict({"band_hz": [1, 2]}).band_hz == (1, 2)
+
+
+def test_a_large_lit_led_disc_matches_the_reference_everywhere(rs_cam):
+    # A disc 250 px across: most of its pixels lie in spans the fast renderer interpolates.
+    led = {"centre_m": [0.2, -0.1, 2.0], "radius_m": 0.5, "on_level": 0.6}
+    lit = scene_from_config({"seed": 3, "led": led}).with_led_on_intervals([(0.0, 2 * T0_US)])
+    traj = trajectory_from_config({"kind": "static"})
+    image = render_gs(lit, traj, rs_cam, T0_US, EXPOSURE_US).astype(np.float64)
+    dirs = pixel_rays(rs_cam.K, rs_cam.dist, 640, 400).reshape(-1, 3)
+    intensity, _ = lit.shade(np.zeros(3), dirs, led_on_fraction=1.0)
+    expected = intensity.reshape(400, 640, 3) * 255.0
+    index, _, _ = lit.atlas_coordinates(np.zeros(3), dirs)
+    on_disc = (index == len(lit.planes)).reshape(400, 640)  # the LED is the last plane
+    assert 0.1 < on_disc.mean() < 0.5
+    assert np.abs(image - expected).max() <= 2.5
+    assert np.all(image[on_disc] > 0.6 * 255)  # lit: its own level plus the LED's

@@ -91,6 +91,7 @@ def build_tables(planes: Sequence[Plane]) -> dict[str, Any]:
         "axes": np.stack([p.axes for p in planes]),
         "half_sizes": np.array([p.half_size_m for p in planes]),
         "corners": np.stack([p.corners_m() for p in planes]),
+        "outline": np.stack([p.outline_m() for p in planes]),
         "rgb": rgb,
         "mono": mono,
         "rgb_u8": to_u8(rgb),

@@ -26,6 +26,20 @@ class Plane:
     texture: np.ndarray  # (h, w, 3) float32 RGB in [0, 1]; u along columns, v along rows
     disc: bool = False
 
+    def outline_m(self, points: int = 32) -> np.ndarray:
+        """World points (points, 3) around the outline, in order: the rectangle's edges cut
+        evenly (``points`` a multiple of 4), or a polygon around the disc (circumscribed)."""
+        hu, hv = self.half_size_m
+        if self.disc:
+            angle = 2 * np.pi * (np.arange(points) + 0.5) / points
+            scale = 1.0 / np.cos(np.pi / points)  # the polygon holds the disc
+            local = np.stack([hu * np.cos(angle), hv * np.sin(angle)], axis=-1) * scale
+            return self.centre_m + local @ self.axes[:, :2].T
+        corners = self.corners_m()
+        t = (np.arange(points // 4) / (points // 4))[:, None, None]
+        edges = corners[None] + t * (np.roll(corners, -1, axis=0) - corners)[None]
+        return np.swapaxes(edges, 0, 1).reshape(-1, 3)
+
     def corners_m(self) -> np.ndarray:
         """World corners (4, 3) of the rectangle (of the disc's bounding square)."""
         hu, hv = self.half_size_m

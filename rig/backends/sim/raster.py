@@ -37,14 +37,13 @@ class FrameMaps:
     """Atlas coordinates of every pixel and the pixels that see the LED.
 
     ``map_x``, ``map_y`` (rows, W) float32 index the scene's atlas (a miss points far
-    outside it, at the background); ``led_rows``, ``led_cols`` are the pixels whose
-    nearest hit is the LED disc.
+    outside it, at the background); ``led_mask`` (rows, W) is True where the nearest hit
+    is the LED disc (None: the scene has no LED).
     """
 
     map_x: np.ndarray
     map_y: np.ndarray
-    led_rows: np.ndarray
-    led_cols: np.ndarray
+    led_mask: np.ndarray | None
 
 
 def rasterise(
@@ -53,12 +52,14 @@ def rasterise(
     g_all: np.ndarray,
     grid: RayGrid,
     corners_cam: np.ndarray,
+    outline_cam: np.ndarray,
 ) -> FrameMaps:
     """Atlas coordinates for a grid posed by ``g_all`` (N, 3 * planes, 3), N = 1 or rows.
 
     ``tables`` are the atlas tables (:func:`rig.backends.sim.atlas.build_tables`), ``disc``
     which planes are discs, ``corners_cam`` (N, P, 4, 3) the planes' corners in the camera
-    frame at the same poses (:meth:`RayGrid.corners_in_camera`).
+    frame at the same poses (:meth:`RayGrid.corners_in_camera`), ``outline_cam``
+    (N', P, K, 3) their outlines at every ``CORNER_ROW_STRIDE``-th pose.
     """
     n_rows, width = grid.shape
     step = grid.coarse_step_px
@@ -76,9 +77,9 @@ def rasterise(
         q = (g if g.shape[0] == 1 else g[rows]) @ grid.coarse_dirs[rows, :, c0:c1]
         coarse.add(i, disc[i], (rows, slice(c0, c1)), q[:, 0], q[:, 1], q[:, 2])
     # 2. Spans to evaluate at every pixel, against every plane: the two ends see different
-    #    planes, or a plane could hide between them (a narrow chord, a disc).
+    #    planes, or a plane could hide between them (a narrow chord).
     exact = coarse.index[:, 1:] != coarse.index[:, :-1]
-    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, disc, grid, corners_cam)
+    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, grid, outline_cam)
     # 3. The homogeneous coordinates interpolated along each row (module docstring).
     q_coarse = coarse.atlas_q(tables)
     full = [
@@ -95,13 +96,19 @@ def rasterise(
     rows_px = np.repeat(span_rows, step)
     inside_image = (cols >= 0) & (cols < width)
     rows_px, cols = rows_px[inside_image], cols[inside_image]
+    led = tables["led_index"]
+    led_mask = None
+    if led is not None:  # the LED's pixels: its uniform spans, then its exact pixels
+        uniform = (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
+        led_mask = np.repeat(uniform, step, axis=1)[:, step // 2 : step // 2 + width]
     if rows_px.size == 0:
-        return FrameMaps(map_x, map_y, rows_px, cols)
+        return FrameMaps(map_x, map_y, led_mask)
     fine_x, fine_y, fine_led = _exact_pixels(tables, disc, g_all, grid, visible, rows_px, cols)
     map_x[rows_px, cols] = fine_x
     map_y[rows_px, cols] = fine_y
-    # Coarse samples sit between pixels and a disc's spans are all exact: these are all.
-    return FrameMaps(map_x, map_y, rows_px[fine_led], cols[fine_led])
+    if led_mask is not None:
+        led_mask[rows_px, cols] = fine_led
+    return FrameMaps(map_x, map_y, led_mask)
 
 
 def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
@@ -199,41 +206,34 @@ def _copy_where(source: np.ndarray, mask: np.ndarray, target: np.ndarray, region
 def _spans_a_plane_could_hide_in(
     n_spans: int,
     visible: list[tuple[slice, slice] | None],
-    disc: tuple[bool, ...],
     grid: RayGrid,
-    corners_cam: np.ndarray,
+    outline_cam: np.ndarray,
 ) -> np.ndarray:
     """(rows, spans) True where a plane could fall between a span's two samples.
 
     That needs its chord in that row to be narrower than two spans (a thin plane, or next
-    to its top or bottom corner). Each polygon's chord in each row comes from its projected
-    corners (the outline's edges taken straight): the spans a narrow chord covers, one more
-    on each side, and the rows next to them are marked; so is a disc's whole block.
+    to its top or bottom). Each plane's chord in each row comes from its projected outline
+    (a rectangle's edges in 8 straight pieces each, a polygon around a disc): the spans a
+    narrow chord covers, one more on each side, and the rows next to them are marked.
+    A plane reaching behind the camera is large and is left out.
     """
     n_rows = grid.shape[0]
     step = grid.coarse_step_px
     marked = np.zeros((n_rows, n_spans), dtype=bool)
-    polygons = []
-    for i, block in enumerate(visible):
-        if block is None:
-            continue
-        if not disc[i]:
-            polygons.append(i)
-            continue
-        rows, cols = block
-        marked[rows, span_of(cols.start, step) : span_of(cols.stop - 1, step) + 1] = True
-    if not polygons:
+    px = grid.corner_pixels(outline_cam)  # (N', P, K, 2); nan behind the camera
+    planes = [
+        i for i, block in enumerate(visible) if block is not None and np.all(np.isfinite(px[:, i]))
+    ]
+    if not planes:
         return marked
-    # Corner pixels at every CORNER_ROW_STRIDE-th row's pose (they move little in between).
-    cam = corners_cam[:, polygons]
-    if cam.shape[0] > 1:
-        cam = np.repeat(cam[::CORNER_ROW_STRIDE], CORNER_ROW_STRIDE, axis=0)[:n_rows]
-    px = grid.corner_pixels(cam)  # (N, P', 4, 2); nan behind the camera
+    px = px[:, planes]
+    if px.shape[0] > 1:  # the outlines at every CORNER_ROW_STRIDE-th row's pose
+        px = np.repeat(px, CORNER_ROW_STRIDE, axis=0)[:n_rows]
     x0, y0 = px[..., 0], px[..., 1]
-    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each corner's edge to the next one
+    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
     row_of = np.arange(n_rows, dtype=np.float64).reshape(-1, 1, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (row_of - y0) / (y1 - y0)  # (rows, P', 4)
+        t = (row_of - y0) / (y1 - y0)  # (rows, P', K)
         crosses = (t >= 0) & (t <= 1)
         x = x0 + t * (x1 - x0)
     lo = np.where(crosses, x, np.inf).min(-1)  # (rows, P')

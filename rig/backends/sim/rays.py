@@ -94,11 +94,11 @@ class RayGrid:
     def corners_in_camera(
         self, corners_w: np.ndarray, r_wc: np.ndarray, c_w: np.ndarray
     ) -> np.ndarray:
-        """Camera-frame positions (N, P, 4, 3) of polygon corners (P, 4, 3) at N poses."""
-        n_polygons = corners_w.shape[0]
+        """Camera-frame positions (N, P, K, 3) of polygon points (P, K, 3) at N poses."""
+        n_polygons, n_points = corners_w.shape[:2]
         to_cam = np.asarray(r_wc).reshape(-1, 3, 3) @ self.cam_from_frame.T  # (N, 3, 3)
         c_cam = np.asarray(c_w).reshape(-1, 1, 3) @ to_cam  # (N, 1, 3)
-        return (corners_w.reshape(-1, 3) @ to_cam - c_cam).reshape(-1, n_polygons, 4, 3)
+        return (corners_w.reshape(-1, 3) @ to_cam - c_cam).reshape(-1, n_polygons, n_points, 3)
 
     def corner_pixels(self, corners_cam: np.ndarray) -> np.ndarray:
         """Distorted pixels (..., 2) of corners (..., 3) in front of the camera; nan behind."""

@@ -33,7 +33,7 @@ from rig.backends.sim.charuco_board import (
 )
 from rig.backends.sim.led import LedConfig, led_on_fraction, led_plane
 from rig.backends.sim.planes import Plane, plane_axes
-from rig.backends.sim.raster import NO_HIT_Q3, FrameMaps, rasterise
+from rig.backends.sim.raster import CORNER_ROW_STRIDE, NO_HIT_Q3, FrameMaps, rasterise
 from rig.backends.sim.rays import RayGrid
 from rig.backends.sim.textures import procedural_texture
 from strictdata import from_dict as config_from_dict
@@ -134,21 +134,29 @@ class Scene:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=(float(np.rint(self.background_level * 255.0)),) * 4,
         )
-        if self.led is not None and maps.led_rows.size:
-            rows = np.broadcast_to(np.asarray(led_on_fraction), (grid.shape[0],))
-            add_dn = self.led.on_level * 255.0 * rows[maps.led_rows]
-            lit = image[maps.led_rows, maps.led_cols].astype(np.float64)
-            lit += add_dn.reshape((-1,) + (1,) * (lit.ndim - 1))
-            lit = np.floor(lit + (0.5 if dither is None else dither.random(lit.shape)))
-            image[maps.led_rows, maps.led_cols] = np.clip(lit, 0, 255).astype(np.uint8)
+        fraction = np.broadcast_to(np.asarray(led_on_fraction), (grid.shape[0],))
+        on_rows = np.flatnonzero(fraction > 0)
+        if self.led is None or maps.led_mask is None or on_rows.size == 0:
+            return image
+        mask = maps.led_mask[on_rows]
+        if not mask.any():
+            return image
+        add_dn = (self.led.on_level * 255.0 * fraction[on_rows])[:, None] * mask
+        lit = image[on_rows] + (add_dn if image.ndim == 2 else add_dn[..., None])
+        # floor(x + u) leaves an unlit pixel's whole DN as it is.
+        lit = np.floor(lit + (0.5 if dither is None else dither.random(lit.shape)))
+        image[on_rows] = np.clip(lit, 0, 255).astype(np.uint8)
         return image
 
     def frame_maps(self, r_wc: np.ndarray, c_w: np.ndarray, grid: RayGrid) -> FrameMaps:
         """Atlas coordinates of every pixel of a posed grid (see :meth:`render_rows`)."""
         g_all = self.plane_homographies(r_wc, c_w)
-        corners_cam = grid.corners_in_camera(self._tables["corners"], r_wc, c_w)
+        t = self._tables
+        corners_cam = grid.corners_in_camera(t["corners"], r_wc, c_w)
+        stride = CORNER_ROW_STRIDE  # the outlines move little between these poses
+        outline_cam = grid.corners_in_camera(t["outline"], r_wc[::stride], c_w[::stride])
         discs = tuple(p.disc for p in self.planes)
-        return rasterise(self._tables, discs, g_all, grid, corners_cam)
+        return rasterise(t, discs, g_all, grid, corners_cam, outline_cam)
 
     def shade(
         self,
