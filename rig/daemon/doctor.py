@@ -69,8 +69,6 @@ HOST_LATE_FRACTION = 0.1  # of a camera's frames received late: the host fell be
 PROC_STAT = "/proc/stat"
 HOST_FIX = "close other programs (or lower capture.fps) and re-run rig doctor"
 CAMERAS = (("rs", Channel.RS), ("gs", Channel.GS))
-# Notices of frames a camera exposed but lost on the way to the host (``Frame.lost``), on a
-# bus that carries them; their count is the host's queue drops of the probe.
 
 
 @dataclass(frozen=True)
