@@ -31,9 +31,8 @@ micropython-vm: $(MPY_VM)
 firmware-build: $(STAMP)
 	$(BIN)/rig firmware build --out build/firmware
 
-# Two workers: most tests wait on the simulated rig's real time (docs/testing.md).
 test: lint micropython-vm
-	$(BIN)/python -m pytest -q -n 2 --dist worksteal
+	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "# $$b"; $(BIN)/python $$b || exit 1; done

@@ -239,10 +239,11 @@ def test_a_busy_host_loses_triggers_only_as_named_drops(sim_rig_factory) -> None
             process.wait()
     session = json.loads((session_dir / "session.json").read_text())
     drops = session["stop"]["drops_by_reason"]
-    # A pair, or a drop the host's queue named, or the RS frame whose FSIN interval a
-    # schedule start made irregular (two slots a segment), or a slot past the pair count:
-    # nothing lost without a name.
-    assert set(drops) <= {"host_behind", "bad_rs_frame", "pairs_reached"}, drops
+    # A pair, or a drop the host's queue named, or a frame that came after the pairing
+    # deadline (late: rendered, but the host took over half a second), or the RS frame whose
+    # FSIN interval a schedule start made irregular (two slots a segment), or a slot past the
+    # pair count: nothing lost without a name, and nothing the rig lost.
+    assert set(drops) <= {"host_behind", "late", "bad_rs_frame", "pairs_reached"}, drops
     segments = [e for e in _events(session_dir) if e["kind"] == "segment_end"]
     assert drops.get("bad_rs_frame", 0) <= 2 * len(segments), (drops, len(segments))
     records = _pairs(session_dir)

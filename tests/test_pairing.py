@@ -103,6 +103,18 @@ def test_frames_the_host_queue_lost_are_named_host_behind() -> None:
     assert p.drop_reasons[HOST_BEHIND] == 3
 
 
+def test_a_lost_frames_notice_does_not_make_an_older_late_frame_lost() -> None:
+    # The notice comes at once; frame 0's pixels are still being rendered at its deadline.
+    p = pairer()
+    p.add_frame("rs", dataclasses.replace(rs_frame(1), lost=HOST_BEHIND))
+    for f in (0, 1):
+        for slot in (0, 1):
+            p.add_frame("gs", gs_frame(f, slot))
+    by_key = {(r.frame_index, r.slot): r for r in p.poll(end_us(2))}
+    assert by_key[(0, 0)] == Drop(0, 0, LATE)  # not no_rs_frame: nothing newer came
+    assert by_key[(1, 0)] == Drop(1, 0, HOST_BEHIND)
+
+
 def test_missing_and_bad_frames_become_drops_with_reasons() -> None:
     p = pairer()
     p.add_frame("rs", rs_frame(0))

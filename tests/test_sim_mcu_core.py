@@ -52,7 +52,7 @@ def _session(sim: SimMcu, period: int, gs_offsets: tuple[int, ...], run_s: float
         while (item := link.get_event(0.3)) is not None:
             if isinstance(item, EventRecord):
                 events.append(item.message)
-        return link.info, start, counts, events
+        return link.info, start, counts, events, link.stats.retransmits
     finally:
         link.close()
 
@@ -63,7 +63,7 @@ def test_both_engines_serve_the_firmware_at_the_boards_tick_rate(engine: str) ->
     with SimMcu(config) as sim:
         sim.add_trigger_listener(lines.append)
         period = 1_250_000  # 10 ms at 125 MHz
-        info, start, counts, events = _session(sim, period, (0, 250_000), 0.3)
+        info, start, counts, events, retransmits = _session(sim, period, (0, 250_000), 0.3)
         truth = sim.truth
     assert (info.capabilities.tick_hz, info.capabilities.min_pulse_ticks) == (125_000_000, 125)
     assert info.firmware_version == "0.1.0"
@@ -80,13 +80,16 @@ def test_both_engines_serve_the_firmware_at_the_boards_tick_rate(engine: str) ->
     # event was still on its way when the host stopped reading (seen on a loaded machine).
     assert seen[: len(told)] == told and len(seen) <= len(told) + 1
     assert {seq for seq, _ in truth.events_emitted} >= {1, len(edges)}
-    assert sum(truth.applied.values()) == 5 and truth.duplicates == 0
+    # Each of the five commands applied once; a command the host sent again because a slow
+    # turn (the MicroPython VM on a loaded machine) answered late is answered from the cache.
+    assert sorted(truth.applied.values()) == [1] * 5
+    assert truth.duplicates == retransmits
 
 
 def test_loopback_selftest_analysis_on_the_simulated_mcu() -> None:
     config = SimMcuConfig(strobe_loopback={"rs": 0, "gs": 1}, seed=5)
     with SimMcu(config) as sim:
-        info, _, counts, events = _session(sim, 100_000, (25_000,), 0.4)
+        info, _, counts, events, _ = _session(sim, 100_000, (25_000,), 0.4)
     triggers = [m for m in events if isinstance(m, TriggerEdge)]
     strobes = [m for m in events if isinstance(m, StrobeEdge)]
     assert len(strobes) == 2 * len(triggers)  # rising and falling edge of every pulse

@@ -254,7 +254,8 @@ class Pairer:
         self._miss_offsets_us[camera].clear()
         _, trigger, slot = best
         edge_time_us = trigger.rs_time_us if camera == "rs" else trigger.gs_times_us[slot]
-        self._newest_edge_us[camera] = max(self._newest_edge_us[camera], edge_time_us)
+        if not frame.lost:  # a lost frame's notice overtakes the frames still being delivered
+            self._newest_edge_us[camera] = max(self._newest_edge_us[camera], edge_time_us)
         if camera == "rs":
             if trigger.rs_frame is not None:
                 self.stats.unmatched_frames += 1

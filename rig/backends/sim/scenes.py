@@ -49,7 +49,7 @@ BOARD_POSES = (
     ((250, 220), NEAR_M, (10, 10, 30)),
     ((390, 180), FAR_M, (-15, 15, -20)),
 )
-HOLD_S = 1.5  # long enough for a few pairs per pose on a loaded host
+HOLD_S = 0.8  # long enough for a few pairs per pose on a loaded host
 LED_PANEL = {"centre_m": (0.0, 0.0, 1.0), "radius_m": 3.0}
 
 
