@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 from .errors import MessageError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 HEADER = struct.Struct("<BBI")
 HEADER_SIZE = HEADER.size
 MAX_GS_OFFSETS = 8
@@ -56,6 +56,13 @@ class Flags(enum.IntFlag):
     DUPLICATE = 0x02  # MCU: reply to a command already applied; nothing was applied again
 
 
+class StopFlags(enum.IntFlag):
+    """STOP ``stop_flags`` bits."""
+
+    NONE = 0
+    KEEP_RS_TRAIN = 0x01  # the RS line keeps pulsing on its grid; the next START aligns to it
+
+
 class Channel(enum.IntEnum):
     """Trigger output channels of the sync MCU."""
 
@@ -92,14 +99,16 @@ class NackCode(enum.IntEnum):
     LED_UNSUPPORTED = 20
     NO_SCHEDULE = 21
     START_TIME_IN_PAST = 22
+    TRAIN_MISMATCH = 23  # START while a kept RS train runs at another period or pulse
 
 
 class McuErrorCode(enum.IntEnum):
     """Codes of unsolicited ERROR_EVENT messages."""
 
     EVENT_OVERRUN = 1  # the event queue overflowed; ``detail`` events were lost
-    SCHEDULE_UNDERFLOW = 2  # an edge deadline was missed; ``detail`` edges skipped
+    SCHEDULE_UNDERFLOW = 2  # the outputs started ``detail`` us late: the run was stopped
     RX_OVERFLOW = 3  # the receive buffer overflowed; bytes were lost
+    FIRMWARE_FAULT = 4  # an exception in the main loop: outputs low, loop restarted
 
 
 @dataclass(frozen=True)
@@ -223,8 +232,12 @@ class Start(Message):
 @dataclass(frozen=True)
 class Stop(Message):
     TYPE = MessageType.STOP
-    DOC = "Stop producing edges (lines go low); the schedule stays loaded, disarmed."
-    SPEC = ()
+    DOC = (
+        "Stop producing edges (lines go low); the schedule stays loaded, disarmed. With "
+        "KEEP_RS_TRAIN the RS line keeps pulsing on its grid (not reported) for the next START."
+    )
+    SPEC = (_f("stop_flags", "I", "", "StopFlags: bit 0 KEEP_RS_TRAIN"),)
+    stop_flags: int = 0
 
 
 @dataclass(frozen=True)
@@ -416,7 +429,7 @@ class ErrorEvent(Message):
     SPEC = (
         _f("code", "H", "", "McuErrorCode"),
         _f("reserved", "H", "", "0"),
-        _f("detail", "I", "", "count of lost events / skipped edges / lost bytes"),
+        _f("detail", "I", "", "lost events / start lateness in us / lost bytes / faults"),
         _f("device_time_ticks", "Q", "ticks", "when it happened"),
     )
     code: int

@@ -7,11 +7,16 @@ keep durations short). The FIFO words come from the firmware's ``pio_plan``; DMA
 modelled by topping the TX FIFO up to its 4 words before every instruction.
 
 Each state machine runs alone from cycle 0 (the common start): the firmware's state
-machines only count from that start, so running them one by one is exact.
+machines only count from that start, so running them one by one is exact. A GS/LED
+sequencer that counts from the RS pin's rising edge (:func:`trace_aligned`) reads the RS
+train traced before it, through a modelled 2-cycle input synchroniser (the emulator has
+none).
 """
 
+import bisect
 import importlib
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -19,7 +24,8 @@ from typing import Any
 
 FIRMWARE_DIR = Path(__file__).resolve().parent / "firmware" / "rp2040"
 TX_FIFO_DEPTH = 4
-OUTPUT_PIN = 0
+RS_INPUT_PIN = 0  # pulse_sequence's ``wait pin 0`` (the emulator reads pin indexes as GPIOs)
+OUTPUT_PIN = 1  # the side-set pin of an output program
 STROBE_PIN = 0
 
 
@@ -67,9 +73,17 @@ class Pulse:
 
 
 def run_output(
-    program: AssembledProgram, prologue: list[int], ring: list[int], duration_cycles: int
+    program: AssembledProgram,
+    prologue: list[int],
+    ring: list[int],
+    duration_cycles: int,
+    rs_level: Callable[[int], int] | None = None,
 ) -> list[Pulse]:
-    """Run an output program fed ``prologue`` then ``ring`` forever; its pulses so far."""
+    """Run an output program fed ``prologue`` then ``ring`` forever; its pulses so far.
+
+    ``rs_level(cycle)`` is the level the program's input pin 0 shows at ``cycle`` (from its
+    start; the synchroniser already applied); without it the pin stays low.
+    """
     import pioemu
 
     words = list(program.words)
@@ -83,10 +97,14 @@ def run_output(
         feed.top_up(s.transmit_fifo)
         return s.clock >= duration_cycles
 
+    def input_source(clock: int) -> int:
+        return (rs_level(clock) if rs_level else 0) << RS_INPUT_PIN
+
     for before, after in pioemu.emulate(
         words,
         stop_when=stop_when,
         initial_state=state,
+        input_source=input_source,
         side_set_base=OUTPUT_PIN,
         side_set_count=program.side_set_count,
         wrap_target=program.wrap_target,
@@ -175,14 +193,11 @@ class TracedPulse:
 
 def trace_schedule(schedule: dict[str, Any], duration_cycles: int) -> list[TracedPulse]:
     """Every pulse the firmware's PIO programs produce for ``schedule`` (a SET_SCHEDULE
-    field dict) that rises within ``duration_cycles`` of the first RS edge, time-sorted."""
+    field dict) on a fresh start that rises within ``duration_cycles`` of the first RS
+    edge, time-sorted."""
     plan = firmware_module("pio_plan")
     first = plan.min_first_rise_cycle(schedule)
-    ticks = firmware_module("ticks")
-    longest = max(
-        schedule["rs_pulse_ticks"], schedule["gs_pulse_ticks"], schedule["led_pulse_ticks"]
-    )
-    run_until = first + duration_cycles + ticks.ticks_to_cycles(longest) + 1
+    run_until = first + duration_cycles + _longest_pulse_cycles(schedule) + 1
     lines = (
         ("rs", "rs_pulse_train", (plan.rs_words(schedule, first), [])),
         ("gs", "pulse_sequence", plan.gs_words(schedule, first)),
@@ -197,6 +212,64 @@ def trace_schedule(schedule: dict[str, Any], duration_cycles: int) -> list[Trace
             if pulse.rising_cycle - first < duration_cycles:
                 pulses.append(
                     TracedPulse(line, pulse.rising_cycle - first, pulse.falling_cycle - first)
+                )
+    return sorted(pulses, key=lambda p: (p.rising_cycle, p.line))
+
+
+def _longest_pulse_cycles(schedule: dict[str, Any]) -> int:
+    ticks = firmware_module("ticks")
+    longest = max(
+        schedule["rs_pulse_ticks"], schedule["gs_pulse_ticks"], schedule["led_pulse_ticks"]
+    )
+    return ticks.ticks_to_cycles(longest)
+
+
+def trace_aligned(
+    schedule: dict[str, Any], duration_cycles: int, train_frames: int, enable_cycle: int
+) -> list[TracedPulse]:
+    """The GS and LED pulses of a run started on an RS train that is already running.
+
+    The train started fresh (as :func:`trace_schedule` starts it) ``train_frames`` periods
+    before the run's first RS edge; the GS/LED sequencers are enabled at ``enable_cycle``
+    of the train and count from the RS pin's rising edge (``COUNT_FROM_RS_EDGE``). Pulses
+    are in cycles from the run's first RS edge, time-sorted, rising within
+    ``duration_cycles`` of it; RS pulses of the run are included.
+    """
+    plan = firmware_module("pio_plan")
+    ticks = firmware_module("ticks")
+    train_first = plan.min_first_rise_cycle(schedule)
+    period = ticks.ticks_to_cycles(schedule["rs_period_ticks"])
+    run_first = train_first + train_frames * period
+    run_until = run_first + duration_cycles + _longest_pulse_cycles(schedule) + 1
+    train = run_output(
+        assemble("rs_pulse_train"), plan.rs_words(schedule, train_first), [], run_until
+    )
+    rises = [p.rising_cycle for p in train]
+    falls = [p.falling_cycle for p in train]
+
+    def rs_level(clock: int) -> int:
+        seen = enable_cycle + clock - plan.INPUT_SYNC_CYCLES
+        return int(bisect.bisect_right(rises, seen) > bisect.bisect_right(falls, seen))
+
+    lead = plan.reference_lead_cycles(schedule)
+    pulses = [
+        TracedPulse("rs", p.rising_cycle - run_first, p.falling_cycle - run_first)
+        for p in train
+        if 0 <= p.rising_cycle - run_first < duration_cycles
+    ]
+    for line, words in (
+        ("gs", plan.gs_words(schedule, lead, plan.COUNT_FROM_RS_EDGE)),
+        ("led", plan.led_words(schedule, lead, plan.COUNT_FROM_RS_EDGE)),
+    ):
+        if words is None:
+            continue
+        prologue, ring = words
+        program = assemble("pulse_sequence")
+        for pulse in run_output(program, prologue, ring, run_until - enable_cycle, rs_level):
+            rise = pulse.rising_cycle + enable_cycle - run_first
+            if rise < duration_cycles:
+                pulses.append(
+                    TracedPulse(line, rise, pulse.falling_cycle + enable_cycle - run_first)
                 )
     return sorted(pulses, key=lambda p: (p.rising_cycle, p.line))
 

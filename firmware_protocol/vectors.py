@@ -36,6 +36,7 @@ from .messages import (
     StartAck,
     Stop,
     StopAck,
+    StopFlags,
     StrobeEdge,
     TriggerEdge,
     encode_payload,
@@ -65,6 +66,7 @@ _EXAMPLES: list[tuple[str, int, Flags, Message]] = [
     ("start_asap", 6, Flags.NONE, Start(0)),
     ("start_at", 7, Flags.NONE, Start(98_765_432_109)),
     ("stop", 8, Flags.NONE, Stop()),
+    ("stop_keep_rs_train", 9, Flags.NONE, Stop(StopFlags.KEEP_RS_TRAIN)),
     ("reset_counters", 9, Flags.NONE, ResetCounters()),
     (
         "info",
@@ -107,6 +109,7 @@ _EXAMPLES: list[tuple[str, int, Flags, Message]] = [
     ("trigger_edge_gs", 101, Flags.NONE, TriggerEdge(1, 2, 0, 41, 123, 5_014_686_653)),
     ("strobe_edge", 102, Flags.NONE, StrobeEdge(0, 1, 0, 7, 5_013_670_000)),
     ("error_event_overrun", 103, Flags.NONE, ErrorEvent(1, 0, 12, 5_020_000_000)),
+    ("error_event_underflow", 104, Flags.NONE, ErrorEvent(2, 0, 230, 5_021_000_000)),
     ("boot", 0, Flags.NONE, Boot(0x0BADCAFE, 153)),
 ]
 

@@ -29,6 +29,7 @@ GROUPS = {
     "report",
     "synth",
     "doctor",
+    "hardware",
 }
 HEAVY_MODULES = ("depthai", "rerun", "cv2")
 

@@ -27,8 +27,8 @@ def test_info_json_over_a_noisy_link() -> None:
         result = run_rig("mcu", "info", "--port", port, "--json")
     assert result.returncode == 0, result.stderr
     info = json.loads(result.stdout)
-    assert info["protocol_version"] == 1
-    assert info["firmware_version"] == "0.1.0"
+    assert info["protocol_version"] == 2
+    assert info["firmware_version"] == "0.2.0"
     assert len(info["boot_id"]) == 8
     assert info["capabilities"]["tick_hz"] == 10_000_000
     assert info["capabilities"]["has_led"] is True

@@ -145,6 +145,17 @@ def test_session_records_pairs_that_match_the_truth(sim_rig: SimRig) -> None:
     assert session["tags"] == {"motion": "handheld"} and session["stop"]["ended_normally"]
 
 
+def test_the_rs_trigger_train_runs_on_between_sessions(sim_rig: SimRig) -> None:
+    """A train stopped or restarted at another phase makes the RS re-lock: bad frames."""
+    for anchors in ("0", "0.5", "1"):
+        session_dir = sim_rig.record("--scene", "kitchen", "--anchors", anchors, "--pairs", "20")
+        stop = json.loads((session_dir / "session.json").read_text())["stop"]
+        assert stop["pairs_recorded"] >= 20
+        assert stop["drops_by_reason"].get("bad_rs_frame", 0) == 0, stop["drops_by_reason"]
+    train = json.loads(sim_rig.rig("status", "--json").stdout)["mcu"]["rs_train"]
+    assert train == {"period_us": pytest.approx(1e6 / 30, abs=0.1), "restarts": 0}  # a tick
+
+
 def test_anchor_check_catches_a_calibration_with_the_wrong_rs_latency(sim_rig_factory) -> None:
     # The rig's RS latency is 60 us; the calibration in force says 100 us (one line time).
     sim_rig = sim_rig_factory(*STAMPS, calibration_overrides=("sim.rs.trigger_latency_us=100.0",))
@@ -224,6 +235,17 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
     assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
+
+
+def test_a_late_start_is_a_named_fault_and_the_run_is_repeated(sim_rig_factory) -> None:
+    """START 1 is the bring-up's RS train; the session's first run starts 500 us late."""
+    rig = sim_rig_factory(*STAMPS, "sim.mcu.late_start=2", "sim.mcu.late_start_us=500")
+    session_dir = rig.record("--scene", "kitchen", "--anchors", "0.5", "--pairs", "20")
+    pause = next(e for e in _events(session_dir) if e["kind"] == "pause")
+    assert "500 us late (SCHEDULE_UNDERFLOW)" in pause["reason"]
+    records = _pairs(session_dir)
+    assert len(records) >= 20
+    _check_against_stamps(session_dir, records)  # every pair from the repeated run, on time
 
 
 def test_a_busy_host_loses_triggers_only_as_named_drops(sim_rig_factory) -> None:

@@ -1,5 +1,6 @@
 """Tests of the depthai backend: pure parts run against the installed depthai; hardware tests
-run only with ``--hardware``."""
+run only with ``--hardware``. The device path on a fake depthai held to the wheel's stubs is
+``tests/test_oak_device_path.py``."""
 
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ from rig.backends.oak.fsin import (
 )
 from rig.backends.oak.planning import apply_plan_to_control, plan_camera
 from rig.backends.oak.sensors import SENSORS, SensorMode, sensor_info
+from tests.depthai_fake import stub_surface
 
 dai = pytest.importorskip("depthai")
 
@@ -74,6 +76,11 @@ def _resolve(path: str) -> object:
 @pytest.mark.parametrize("path", DEPTHAI_ATTRIBUTES_USED)
 def test_every_used_depthai_attribute_exists(path: str) -> None:
     assert _resolve(path) is not None
+
+
+@pytest.mark.parametrize("path", DEPTHAI_ATTRIBUTES_USED)
+def test_every_used_depthai_attribute_is_in_the_stubs(path: str) -> None:
+    assert stub_surface().has_path(path)  # what the fake of test_oak_device_path holds to
 
 
 def test_attribute_list_covers_every_dai_reference_in_the_source() -> None:
@@ -118,7 +125,7 @@ def test_rs_continuous_plan() -> None:
     assert (plan.sensor, plan.socket, plan.width, plan.height, plan.fps) == (
         "IMX378", "CAM_A", 1920, 1080, 30.0,
     )  # fmt: skip
-    assert plan.frame_sync_mode == "INPUT"
+    assert (plan.frame_sync_mode, plan.frame_type) == ("INPUT", "NV12")
     assert (plan.sensor_fps, plan.output_fps) == (30.0, 30.0)
     assert (plan.trigger_burst_frames, plan.trigger_discard_frames) == (0, 0)
     assert plan.host_discard_frames == 2
@@ -128,7 +135,7 @@ def test_rs_continuous_plan() -> None:
 
 def test_gs_snapshot_plan_bursts_discard_plus_one_frame() -> None:
     plan = plan_camera(GS_SNAPSHOT, "OV9282", "CAM_B")
-    assert plan.frame_sync_mode == "INPUT"
+    assert (plan.frame_sync_mode, plan.frame_type) == ("INPUT", "GRAY8")  # mono: no NV12
     assert (plan.trigger_burst_frames, plan.trigger_discard_frames) == (2, 1)
     assert plan.host_discard_frames == 0
 
@@ -143,7 +150,8 @@ def test_free_run_with_zero_exposure_is_auto_exposure() -> None:
     ("sensor", "config", "socket", "expected"),
     [
         ("IMX378", _config(RS_CONTINUOUS, trigger_mode=TriggerMode.SNAPSHOT), "CAM_A",
-         r"IMX378 .*only continuous.*CONTINUOUS_SYNC.*OV9282 / AR0234"),
+         r"IMX378 \(rolling shutter\) supports only continuous_sync and free_run, not snapshot"
+         r".*CONTINUOUS_SYNC.*OV9282 / AR0234"),
         ("IMX477", _config(RS_CONTINUOUS, trigger_mode=TriggerMode.SNAPSHOT), "CAM_A",
          r"IMX477 .*only continuous"),
         ("IMX378", _config(RS_CONTINUOUS, exposure_us=40000), "CAM_A",
@@ -152,9 +160,6 @@ def test_free_run_with_zero_exposure_is_auto_exposure() -> None:
          r"1920x1080 is not a OV9282 sensor mode; use one of 1280x800, 1280x720, 640x400"),
         ("OV9282", _config(GS_SNAPSHOT, fps=200.0), "CAM_B",
          r"fps 200 is out of range for OV9282 at 1280x800; use 1..120 fps"),
-        ("AR0234", _config(GS_SNAPSHOT, width=1920, height=1200,
-                           trigger_mode=TriggerMode.CONTINUOUS_SYNC), "CAM_B",
-         r"AR0234 does not support continuous_sync.*use trigger_mode=SNAPSHOT"),
         ("OV9282", _config(GS_SNAPSHOT, width=640, height=400), "CAM_B",
          r"640x400 \(luxonis/depthai-core#897\); use 1280x800"),
         ("OV9282", _config(GS_SNAPSHOT, exposure_us=0), "CAM_B",
@@ -175,6 +180,14 @@ def test_impossible_configurations_are_refused_with_value_and_fix(
 ) -> None:
     with pytest.raises(ConfigurationRefusedError, match=expected):
         plan_camera(config, sensor, socket)
+
+
+@pytest.mark.parametrize("mode", list(TriggerMode))
+def test_ar0234_takes_every_trigger_mode(mode: TriggerMode) -> None:
+    """Luxonis' "Frame Synchronization" table: AR0234 FSYNC input, continuous and snapshot."""
+    config = _config(GS_SNAPSHOT, width=1920, height=1200, trigger_mode=mode)
+    plan = plan_camera(config, "AR0234", "CAM_B")
+    assert plan.trigger_mode is mode and plan.frame_type == "NV12"  # a colour sensor
 
 
 def test_device_reported_modes_take_precedence() -> None:
@@ -306,6 +319,22 @@ def test_frame_from_mono_imgframe() -> None:
         "frames_discarded_per_trigger": 1,
         "fsync": "NONE",  # a host-built frame; a frame taken under FSIN reports INPUT
     }
+
+
+def test_frame_from_gray8_imgframe_reads_rows_at_the_stride() -> None:
+    """A real ImgFrame padded to 16 bytes a row: the 10-wide image, a view of its buffer."""
+    grey = np.arange(4 * 10, dtype=np.uint8).reshape(4, 10)
+    padded = np.zeros((4, 16), np.uint8)
+    padded[:, :10] = grey
+    img = dai.ImgFrame()
+    img.setType(dai.ImgFrame.Type.GRAY8)
+    img.setWidth(10)
+    img.setHeight(4)
+    img.setStride(16)
+    img.setData(padded.reshape(-1))
+    frame = frame_from_imgframe(img, sensor_info("OV9282", 10, 4), ExposurePoint.END, 0)
+    assert np.array_equal(frame.image, grey)
+    assert np.shares_memory(frame.image, img.getData())
 
 
 def test_frame_from_colour_imgframe_is_bgr() -> None:

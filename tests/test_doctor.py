@@ -57,7 +57,8 @@ def test_doctor_passes_on_a_healthy_rig(sim_rig_factory) -> None:
     assert report["ok"] and code == 0
     assert [check["name"] for check in report["checks"]] == CHECKS
     by_name = {check["name"]: check for check in report["checks"]}
-    assert by_name["rs_follows_fsin"]["measured"]["frames_after_triggers_stopped"] == 0
+    # Its trigger train stopped, the RS free-runs on its own clock (not held against it).
+    assert by_name["rs_follows_fsin"]["measured"]["frames_after_triggers_stopped"] >= 10
     measured = by_name["rs_follows_fsin"]["measured"]
     assert measured["changed_interval_us"] == pytest.approx(measured["changed_period_us"], rel=0.01)
     assert by_name["mcu"]["measured"]["clock_converged"]
@@ -187,7 +188,7 @@ def test_lines_not_swapped_reads_the_rs_interval() -> None:
     assert not gs.ok and gs.measured["frames_per_edge"] == pytest.approx(0.5)
 
 
-def test_a_free_running_rs_keeps_delivering_after_the_stop() -> None:
+def test_a_free_running_rs_is_named_by_its_interval_at_a_changed_period() -> None:
     from rig.daemon.doctor import rs_follows_fsin
 
     period = 33_333.3
@@ -430,7 +431,7 @@ def test_the_probe_times_each_frame_from_its_exposure_end(monkeypatch) -> None:
             gs_backend.host_behind_drops += 3  # lost while the probe runs
             return time.monotonic_ns() // 1000
 
-        def stop(self) -> None:
+        def stop_rs_train(self) -> None:
             pass
 
         def device_us_at(self, host_ns: int) -> float:

@@ -18,6 +18,7 @@ from cobs import cobs as reference_cobs
 
 from firmware_protocol.framing import decode_frame_body, encode_frame
 from firmware_protocol.messages import (
+    PROTOCOL_VERSION,
     Arm,
     Boot,
     Channel,
@@ -38,6 +39,7 @@ from firmware_protocol.messages import (
     StartAck,
     Stop,
     StopAck,
+    StopFlags,
     StrobeEdge,
     decode_payload,
     encode_body,
@@ -102,8 +104,9 @@ def _run_micropython(function: str, data) -> dict:
 def run_script(request):
     """Run a device script in one interpreter; returns the decoded drains."""
 
-    def run(steps):
+    def run(steps, stop_delay_ticks=0):
         script = {"boot_id": BOOT_ID, "boot_ticks": BOOT_TICKS, "steps": steps}
+        script["stop_delay_ticks"] = stop_delay_ticks
         if request.param == "cpython":
             result = _driver().run(json.loads(json.dumps(script)))
         else:
@@ -139,7 +142,11 @@ def test_boot_event_then_handshake_and_ping(run_script):
         1,
         5_000,
     )
-    assert (i.tick_hz, i.min_pulse_ticks, i.protocol_version) == (125_000_000, 125, 1)
+    assert (i.tick_hz, i.min_pulse_ticks, i.protocol_version) == (
+        125_000_000,
+        125,
+        PROTOCOL_VERSION,
+    )
     assert (pong.seq, pong.message) == (2, Pong(BOOT_ID, 123456789, 9_000))
 
 
@@ -181,7 +188,7 @@ def test_schedule_arm_start_edges_stop(run_script):
     past = replies[5].message
     one_ms = fw_ticks.TICK_HZ // 1_000
     assert past.limit == now + one_ms + 1_000 and past.value == now + 5_000  # 1 ms + the lead
-    assert result["hal"] == [["start", start_at], ["stop"]]
+    assert result["hal"] == [["start", start_at], ["stop", False, start_at + 27_000]]
     events = drained[2]
     expected = sorted(
         e
@@ -300,6 +307,129 @@ def test_schedule_validation_agrees_with_the_host(run_script, schedule):
             violation.value,
             violation.limit,
         )
+
+
+def _edges(drained_frames) -> list[tuple[int, int]]:
+    return [
+        (p.message.channel, p.message.device_time_ticks)
+        for p in drained_frames
+        if p.message.TYPE.name == "TRIGGER_EDGE"
+    ]
+
+
+def test_a_kept_rs_train_runs_on_and_the_next_start_lands_on_its_grid(run_script):
+    """STOP with KEEP_RS_TRAIN keeps the RS line; START moves onto its grid, else refuses."""
+    start_at = 200_000
+    period = SCHEDULE.rs_period_ticks
+    other = SetSchedule(**{**SCHEDULE.__dict__, "rs_period_ticks": 12_000})
+    asked = start_at + 53 * period + 3_333  # off the grid
+    drained, result = run_script(
+        [
+            rx(0, Hello(1, 5), 1),
+            rx(0, SCHEDULE, 2),
+            rx(0, Arm(), 3),
+            rx(0, Start(start_at), 4),
+            rx(start_at + 25_000, Stop(StopFlags.KEEP_RS_TRAIN), 5),
+            rx(start_at + 30_000, other, 6),
+            rx(start_at + 30_000, Arm(), 7),
+            rx(start_at + 30_000, Start(asked), 8),  # another period: refused
+            rx(start_at + 30_000, SCHEDULE, 9),
+            rx(start_at + 30_000, Arm(), 10),
+            rx(start_at + 30_000, ResetCounters(), 11),
+            rx(start_at + 30_000, Start(asked), 12),
+            drain(),
+            ["poll", asked + 2 * period],
+            drain(),
+            rx(asked + 2 * period, Stop(), 13),
+            drain(),
+        ]
+    )
+    replies = {r.seq: r.message for r in drained[0] if r.message.TYPE.name != "TRIGGER_EDGE"}
+    assert NackCode(replies[8].code) == NackCode.TRAIN_MISMATCH
+    assert (replies[8].value, replies[8].limit) == (12_000, period)
+    on_grid = start_at + 54 * period
+    assert replies[12] == StartAck(BOOT_ID, on_grid)
+    assert result["hal"][1] == ["stop", True, start_at + 25_000]  # the train kept
+    assert result["hal"][2] == ["start", on_grid]
+    assert result["hal"][3] == ["stop", False, asked + 2 * period]
+    expected = sorted(
+        (
+            (int(e.channel), e.device_time_ticks)
+            for f in range(3)
+            for e in frame_edges(SCHEDULE, on_grid, f)
+            if e.device_time_ticks <= asked + 2 * period
+        ),
+        key=lambda edge: edge[1],
+    )
+    assert _edges(drained[1]) == expected
+
+
+def test_stop_reports_every_edge_up_to_when_the_outputs_stopped(run_script):
+    """An edge between the STOP's arrival and the outputs' actual stop is reported."""
+    start_at = 200_000
+    stop_rx = start_at + 2 * SCHEDULE.rs_period_ticks - 100  # 100 ticks before an RS edge
+    drained, result = run_script(
+        [
+            rx(0, SCHEDULE, 1),
+            rx(0, Arm(), 2),
+            rx(0, Start(start_at), 3),
+            rx(stop_rx, Stop(), 4),
+            drain(),
+        ],
+        stop_delay_ticks=300,
+    )
+    stop_ack = next(p.message for p in drained[0] if isinstance(p.message, StopAck))
+    assert stop_ack.stop_time_ticks == stop_rx + 300
+    rs_times = [t for c, t in _edges(drained[0]) if c == Channel.RS]
+    assert rs_times[-1] == start_at + 2 * SCHEDULE.rs_period_ticks
+    assert stop_ack.rs_edges == 3
+
+
+@pytest.mark.parametrize("late_us", [4, 16])
+def test_a_late_start_stops_the_run_and_reports_schedule_underflow(run_script, late_us):
+    """Started later than the tolerance: no edge reported, SCHEDULE_UNDERFLOW with the us."""
+    start_at = 200_000
+    late_ticks = late_us * fw_ticks.TICK_HZ // 1_000_000
+    tolerance = fw_device.START_LATE_TOLERANCE_TICKS
+    drained, result = run_script(
+        [
+            rx(0, SCHEDULE, 1),
+            rx(0, Arm(), 2),
+            rx(0, Start(start_at), 3),
+            ["started", start_at - 100_000, late_ticks],
+            ["poll", start_at + 15_000],
+            drain(),
+            rx(start_at + 16_000, Arm(), 4),
+            drain(),
+        ]
+    )
+    errors = [p.message for p in drained[0] if isinstance(p.message, ErrorEvent)]
+    if late_ticks <= tolerance:
+        assert errors == [] and len(_edges(drained[0])) > 0
+        assert NackCode(drained[1][0].message.code) == NackCode.BAD_STATE  # still running
+        return
+    assert errors == [ErrorEvent(McuErrorCode.SCHEDULE_UNDERFLOW, 0, late_us, start_at - 100_000)]
+    assert _edges(drained[0]) == []
+    assert result["hal"][-1][0] == "stop"
+    assert drained[1][0].message.TYPE.name == "ARM_ACK"  # stopped: the schedule stays loaded
+
+
+def test_a_recovered_fault_is_reported_and_ends_the_run(run_script):
+    drained, result = run_script(
+        [
+            rx(0, SCHEDULE, 1),
+            rx(0, Arm(), 2),
+            rx(0, Start(200_000), 3),
+            ["fault", 150_000],
+            ["poll", 300_000],
+            rx(300_000, Start(400_000), 4),
+            drain(),
+        ]
+    )
+    errors = [p.message for p in drained[0] if isinstance(p.message, ErrorEvent)]
+    assert errors == [ErrorEvent(McuErrorCode.FIRMWARE_FAULT, 0, 1, 150_000)]
+    assert _edges(drained[0]) == []
+    assert NackCode(drained[0][-1].message.code) == NackCode.BAD_STATE  # disarmed
 
 
 def test_both_interpreters_give_identical_frames_and_codec_results():

@@ -6,6 +6,7 @@ every call); the handshake goes to a simulated MCU. The real board is a hardware
 
 from __future__ import annotations
 
+import ast
 import os
 import shlex
 import stat
@@ -14,33 +15,49 @@ from pathlib import Path
 import click
 import pytest
 
+from firmware_protocol.pio_trace import FIRMWARE_DIR
 from rig.cli.firmware import (
     BOARD_PROBE,
+    SUPPORTED_CHIP,
     check_board,
     install_commands,
     parse_board_probe,
 )
 from rig.testing.cli import rig_sim_mcu, run_rig
 
-PICO_PROBE = "rp2\n3.4.0; MicroPython v1.24.1 on 2024-11-29\n"
+PICO = "Raspberry Pi Pico with RP2040"
+PICO_PROBE = f"rp2\n3.4.0; MicroPython v1.24.1 on 2024-11-29\n{PICO}\n"
 
 
-def test_probe_output_gives_platform_and_version() -> None:
-    assert parse_board_probe(PICO_PROBE) == ("rp2", (1, 24, 1))
-    assert parse_board_probe("rp2\n3.4.0; MicroPython v1.22 on 2024-02-22\n") == (
+def test_probe_output_gives_platform_version_and_machine() -> None:
+    assert parse_board_probe(PICO_PROBE) == ("rp2", (1, 24, 1), PICO)
+    assert parse_board_probe(f"rp2\n3.4.0; MicroPython v1.22 on 2024-02-22\n{PICO}\n") == (
         "rp2",
         (1, 22, 0),
+        PICO,
     )
     with pytest.raises(click.ClickException, match="did not answer like MicroPython"):
         parse_board_probe("Traceback (most recent call last):\n")
 
 
 def test_old_micropython_and_other_boards_are_refused() -> None:
-    check_board("rp2", (1, 22, 0))
+    check_board("rp2", (1, 22, 0), PICO)
     with pytest.raises(click.ClickException, match=r"v1\.20\.0; the firmware needs v1\.22\.0"):
-        check_board("rp2", (1, 20, 0))
+        check_board("rp2", (1, 20, 0), PICO)
     with pytest.raises(click.ClickException, match="not 'rp2'"):
-        check_board("esp32", (1, 24, 1))
+        check_board("esp32", (1, 24, 1), "ESP32 module with ESP32")
+    with pytest.raises(click.ClickException, match="RP2350"):
+        check_board("rp2", (1, 24, 1), "Raspberry Pi Pico 2 with RP2350")
+
+
+def test_the_install_check_names_the_chip_the_firmware_accepts() -> None:
+    source = (FIRMWARE_DIR / "hal_rp2.py").read_text()
+    (value,) = [
+        node.value.value
+        for node in ast.parse(source).body
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "SUPPORTED_CHIP"
+    ]
+    assert value == SUPPORTED_CHIP
 
 
 def test_install_copies_main_py_and_resets() -> None:
@@ -87,7 +104,7 @@ def test_install_runs_mpremote_then_confirms_with_a_handshake(
     with rig_sim_mcu() as port:
         result = run_rig("firmware", "install", "--port", port, "--wait-s", "5")
     assert result.returncode == 0, result.stderr
-    assert "MicroPython v1.24.1" in result.stdout and "firmware 0.1.0 answers" in result.stdout
+    assert "MicroPython v1.24.1" in result.stdout and "firmware 0.2.0 answers" in result.stdout
     calls = log.read_text().splitlines()
     assert [c.split()[2] for c in calls] == ["exec", "fs", "reset"]
     assert all(c.split()[1] == port for c in calls)
@@ -96,7 +113,7 @@ def test_install_runs_mpremote_then_confirms_with_a_handshake(
 def test_install_refuses_an_old_micropython_before_copying(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    env, log = _fake_mpremote(tmp_path, "rp2\n3.4.0; MicroPython v1.19.1 on 2022-06-18\n")
+    env, log = _fake_mpremote(tmp_path, f"rp2\n3.4.0; MicroPython v1.19.1 on 2022-06-18\n{PICO}\n")
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     result = run_rig("firmware", "install", "--port", "/dev/ttyACM0")

@@ -15,11 +15,13 @@ from firmware_protocol.pio_trace import (
     assemble,
     firmware_module,
     run_strobe,
+    trace_aligned,
     trace_schedule,
 )
 from firmware_protocol.schedule import frame_edges
 
 fw_programs = firmware_module("pio_programs")
+fw_plan = firmware_module("pio_plan")
 fw_ticks = firmware_module("ticks")
 CYCLES = fw_ticks.CYCLES_PER_TICK
 LINE = {Channel.RS: "rs", Channel.GS: "gs", Channel.LED: "led"}
@@ -51,6 +53,9 @@ SCHEDULES = {
     "led-sweep-with-gs": SetSchedule(
         1_500, 200, 125, 125, GsMode.PER_FRAME, 1, 3, 0, (-300,), (0, 325, -750)
     ),
+    "late-offsets": SetSchedule(
+        1_500, 200, 125, 125, GsMode.PER_FRAME, 2, 2, 0, (400, 1_000), (300, 900)
+    ),
 }
 
 
@@ -65,6 +70,40 @@ def test_every_edge_on_its_exact_cycle(name):
     ]
     assert traced == _expected(schedule, frames + 1, duration)
     assert traced[0][1] <= 0 and any(p[0] == "rs" and p[1] == 0 for p in traced)
+
+
+ALIGNED = [name for name in SCHEDULES if SCHEDULES[name].gs_count or SCHEDULES[name].led_count]
+
+
+@pytest.mark.parametrize("name", ALIGNED)
+def test_sequencers_started_on_a_running_rs_train_land_on_the_exact_cycles(name):
+    """GS/LED enabled anywhere in the window before their reference RS edge: the same
+    edges, to the cycle, as a fresh start of the whole schedule (2-cycle synchroniser)."""
+    schedule = SCHEDULES[name]
+    fields = _fields(schedule)
+    frames = 4 if schedule.gs_mode == GsMode.PER_FRAME else 6
+    period = schedule.rs_period_ticks * CYCLES
+    duration = frames * period
+    train_frames = 2
+    run_first = fw_plan.min_first_rise_cycle(fields) + train_frames * period
+    reference = run_first - fw_plan.reference_lead_cycles(fields)
+    expected = _expected(schedule, frames + 1, duration)
+    for enable in (reference - period - 1, reference - period // 2, reference - 2):
+        traced = [
+            (p.line, p.rising_cycle, p.falling_cycle)
+            for p in trace_aligned(fields, duration, train_frames, enable)
+        ]
+        assert traced == expected, enable
+    # One cycle later the sequencers count from the next RS edge: one period late.
+    late = trace_aligned(fields, duration, train_frames, reference - 1)
+    first_gs_or_led = min(p.rising_cycle for p in late if p.line != "rs")
+    assert first_gs_or_led == min(p[1] for p in expected if p[0] != "rs") + period
+
+
+def test_the_reference_rs_edge_precedes_every_early_pulse():
+    per_frame = _fields(SCHEDULES["per-frame-negative-offset"])
+    assert fw_plan.reference_lead_cycles(per_frame) == per_frame["rs_period_ticks"] * CYCLES
+    assert fw_plan.reference_lead_cycles(_fields(SCHEDULES["late-offsets"])) == 0
 
 
 def test_strobe_timestamps_within_one_cycle_of_the_edge():
@@ -128,7 +167,8 @@ def _pioasm_from_asm_pio(source: str) -> str:
             src = f"~{source_arg.args[0].id}" if isinstance(source_arg, ast.Call) else source_arg.id
             lines.append(f"mov {args[0].id}, {src}{side}")
         else:
-            lines.append(f"{name} {', '.join(a.id for a in args)}{side}")
+            operands = [str(a.value) if isinstance(a, ast.Constant) else a.id for a in args]
+            lines.append(f"{name} {', '.join(operands)}{side}")
     return "\n".join(lines)
 
 

@@ -19,6 +19,7 @@ from firmware_protocol.errors import (
 )
 from firmware_protocol.link import EventRecord, McuLink, ResetNotice, open_link
 from firmware_protocol.messages import (
+    PROTOCOL_VERSION,
     Arm,
     Boot,
     Channel,
@@ -54,7 +55,7 @@ def test_handshake_reports_info() -> None:
         link = open_link(sim.port)
         try:
             assert link.info.boot_id == sim.boot_id
-            assert link.info.protocol_version == 1
+            assert link.info.protocol_version == PROTOCOL_VERSION == 2
             assert link.info.capabilities.tick_hz == 10_000_000
         finally:
             link.close()
@@ -208,8 +209,8 @@ def test_event_numbering_restart_means_reset() -> None:
 
 def test_incompatible_protocol_version_is_refused() -> None:
     with (
-        SimMcu(SimMcuConfig(protocol_version=2, seed=9)) as sim,
-        pytest.raises(IncompatibleProtocolError, match="version 2.*version 1"),
+        SimMcu(SimMcuConfig(protocol_version=1, seed=9)) as sim,
+        pytest.raises(IncompatibleProtocolError, match="version 1.*version 2"),
     ):
         open_link(sim.port)
 

@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from firmware_protocol.link import EventRecord, open_link
-from firmware_protocol.messages import Arm, GsMode, SetSchedule, Start, Stop, StrobeEdge
+from firmware_protocol.messages import (
+    Arm,
+    GsMode,
+    SetSchedule,
+    Start,
+    Stop,
+    StopFlags,
+    StrobeEdge,
+)
 from rig.backends.base import (
     CameraConfig,
     ConfigurationRefusedError,
@@ -19,7 +27,7 @@ from rig.backends.base import (
     NoFramesError,
     TriggerMode,
 )
-from rig.backends.sim.cameras import CameraFaults
+from rig.backends.sim.cameras import CameraFaults, SimWiringConfig
 from rig.backends.sim.rig import SimRig, SimRigConfig
 
 FPS = 30.0
@@ -61,13 +69,16 @@ def _run(
                 if (frame := camera.get_frame(0.002)) is not None:
                     frames[name].append(frame)
         counts = link.request(Stop()).message
+        stop_ns = rig.mcu.host_ns_at(counts.stop_time_ticks * 1e6 / rig.mcu.config.tick_hz)
         # The frames of the last edges, however late a loaded host renders them: until none
-        # has come for QUIET_S (at most 30 s).
+        # has come for QUIET_S (at most 30 s). The RS free-runs once its pulses stopped: its
+        # frames starting after the stop are not the schedule's.
         last_frame_s = time.monotonic()
         give_up_s = last_frame_s + 30.0
         while time.monotonic() - last_frame_s < QUIET_S and time.monotonic() < give_up_s:
             for name, camera in (("rs", rig.rs_camera), ("gs", rig.gs_camera)):
-                if (frame := camera.get_frame(0.01)) is not None:
+                frame = camera.get_frame(0.01)
+                if frame is not None and frame.host_time_ns <= stop_ns:
                     frames[name].append(frame)
                     last_frame_s = time.monotonic()
         events = []
@@ -86,7 +97,8 @@ def test_frames_follow_edges_with_matching_timestamps() -> None:
     assert len(frames["gs"]) == counts.gs_edges
     assert [f.sequence for f in frames["rs"]] == list(range(len(frames["rs"])))
     # Each frame's host timestamp is its exposure start: edge + latency, within the jitter.
-    rs_truth = rig.rs_camera.truth
+    stop_us = counts.stop_time_ticks / 10
+    rs_truth = [t for t in rig.rs_camera.truth if t.exposure_start_us <= stop_us]  # not free
     for frame, truth in zip(frames["rs"], rs_truth, strict=True):
         assert truth.edge_time_us == pytest.approx(
             (start + truth.frame_index * PERIOD_TICKS) / 10,
@@ -294,3 +306,61 @@ def test_a_host_too_slow_to_render_loses_frames_only_in_its_queue_and_says_so() 
     for frame, truth in zip(gs, rig.gs_camera.truth, strict=True):
         expected_ns = rig.mcu.host_ns_at(truth.exposure_start_us)
         assert abs(frame.host_time_ns - expected_ns) <= 21_000
+
+
+def _rs_frames_of_runs(rig: SimRig, runs: list[int], seconds: float) -> tuple[list, float]:
+    """RS frames over runs of one schedule, each stopped with its flags; the last stop (us)."""
+    link = open_link(rig.port)
+    frames = []
+    try:
+        rig.rs_camera.open()
+        rig.rs_camera.configure(RS_CONFIG)
+        rig.rs_camera.start()
+        schedule = SetSchedule(PERIOD_TICKS, 1000, 1000, 0, GsMode.PER_FRAME, 0, 0, 0, (), ())
+        for stop_flags in runs:
+            link.request(schedule)
+            link.request(Arm())
+            link.request(Start(0))
+            deadline = time.monotonic() + seconds
+            while time.monotonic() < deadline:
+                if (frame := rig.rs_camera.get_frame(0.01)) is not None:
+                    frames.append(frame)
+            stop_us = link.request(Stop(stop_flags)).message.stop_time_ticks / 10
+            time.sleep(0.2)  # the gap between runs
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            if (frame := rig.rs_camera.get_frame(0.01)) is not None:
+                frames.append(frame)
+    finally:
+        link.close()
+    return frames, stop_us
+
+
+def test_a_kept_rs_train_keeps_the_sensor_locked_across_runs() -> None:
+    with _rig() as rig:
+        frames, stop_us = _rs_frames_of_runs(rig, [StopFlags.KEEP_RS_TRAIN] * 3 + [0], 0.5)
+        truth = [t for t in rig.rs_camera.truth if t.exposure_start_us <= stop_us]
+    assert rig.rs_camera.relocks == 0
+    assert not any(frame.bad for frame in frames)
+    latency_us = rig.config.rs.trigger_latency_us
+    assert [t.exposure_start_us - t.edge_time_us for t in truth] == pytest.approx(
+        [latency_us] * len(truth)
+    )
+    assert len(truth) >= 3 * 0.5 * FPS
+    # One train through the runs and the gaps between them: no gap, no phase jump.
+    assert np.diff([t.exposure_start_us for t in truth]) == pytest.approx(PERIOD_TICKS / 10)
+
+
+def test_a_stopped_rs_train_makes_the_sensor_free_run_then_relock() -> None:
+    with _rig() as rig:
+        frames, _ = _rs_frames_of_runs(rig, [0, 0], 0.6)
+        truth = list(rig.rs_camera.truth)
+    relock = rig.config.rs.relock_frames
+    assert rig.rs_camera.relocks == 1
+    assert sum(frame.bad for frame in frames) == relock  # the first frames of the second run
+    latency_us = rig.config.rs.trigger_latency_us
+    off = [t for t in truth if abs(t.exposure_start_us - t.edge_time_us - latency_us) > 1.0]
+    assert len(off) == relock  # re-locking frames start off their edges
+    own_period_us = (1 + SimWiringConfig().rs_free_run_period_error) * 1e6 / RS_CONFIG.fps
+    intervals = np.diff([t.exposure_start_us for t in truth])
+    assert np.sum(np.isclose(intervals, own_period_us, atol=1e-3)) >= 4  # free-run in the gap

@@ -66,7 +66,7 @@ def test_both_engines_serve_the_firmware_at_the_boards_tick_rate(engine: str) ->
         info, start, counts, events, retransmits = _session(sim, period, (0, 250_000), 0.3)
         truth = sim.truth
     assert (info.capabilities.tick_hz, info.capabilities.min_pulse_ticks) == (125_000_000, 125)
-    assert info.firmware_version == "0.1.0"
+    assert info.firmware_version == "0.2.0"
     edges = [m for m in events if isinstance(m, TriggerEdge)]
     assert counts.rs_edges >= 10 and len(edges) == counts.rs_edges + counts.gs_edges
     rs = [e for e in edges if e.channel == Channel.RS]
@@ -138,7 +138,7 @@ def test_rig_mcu_info_ping_and_selftest_against_rig_sim_mcu(engine_name: str) ->
         ping = run_rig("mcu", "ping", "--port", port, "--count", "10", "--json")
         selftest = run_rig("mcu", "selftest", "--port", port, "--duration-s", "0.5", "--json")
     assert info.returncode == 0, info.stderr
-    assert json.loads(info.stdout)["firmware_version"] == "0.1.0"
+    assert json.loads(info.stdout)["firmware_version"] == "0.2.0"
     assert ping.returncode == 0, ping.stderr
     assert json.loads(ping.stdout)["answered"] == 10
     assert selftest.returncode == 0, selftest.stderr

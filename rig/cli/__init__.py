@@ -10,6 +10,7 @@ from rig.cli.calibrate import calibrate
 from rig.cli.doctor import doctor
 from rig.cli.export import export
 from rig.cli.firmware import firmware
+from rig.cli.hardware import hardware
 from rig.cli.mcu import mcu
 from rig.cli.preview import preview
 from rig.cli.qa import qa
@@ -44,6 +45,7 @@ for command in (
     report,
     synth,
     doctor,
+    hardware,
 ):
     main.add_command(command)
 

@@ -173,29 +173,36 @@ def build_firmware(out_dir: Path) -> list[Path]:
 
 
 MIN_MICROPYTHON = (1, 22, 0)  # rp2.DMA, .mpy version 6
-BOARD_PROBE = "import sys; print(sys.platform); print(sys.version)"
+SUPPORTED_CHIP = "RP2040"  # as hal_rp2.SUPPORTED_CHIP, which refuses other chips at boot
+BOARD_PROBE = "import os, sys; print(sys.platform); print(sys.version); print(os.uname().machine)"
 _VERSION = re.compile(r"MicroPython v(\d+)\.(\d+)(?:\.(\d+))?")
 
 
-def parse_board_probe(text: str) -> tuple[str, tuple[int, int, int]]:
-    """Platform and MicroPython version from the output of BOARD_PROBE on the board."""
+def parse_board_probe(text: str) -> tuple[str, tuple[int, int, int], str]:
+    """Platform, MicroPython version and machine (board and chip) from the output of
+    BOARD_PROBE on the board."""
     lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
     match = _VERSION.search(text)
-    if len(lines) < 2 or match is None:
+    if len(lines) < 3 or match is None:
         raise click.ClickException(
             f"the board did not answer like MicroPython: {text.strip()!r}. Flash the "
             "MicroPython UF2 for the Raspberry Pi Pico first (docs/firmware.md)."
         )
     major, minor, patch = (int(g or 0) for g in match.groups())
-    return lines[0], (major, minor, patch)
+    return lines[0], (major, minor, patch), lines[2]
 
 
-def check_board(platform: str, version: tuple[int, int, int]) -> None:
+def check_board(platform: str, version: tuple[int, int, int], machine: str) -> None:
     """Refuse a board that is not an RP2040 on a recent enough MicroPython."""
     if platform != "rp2":
         raise click.ClickException(
             f"the board's platform is {platform!r}, not 'rp2': this firmware is for the "
             "RP2040 (Raspberry Pi Pico)."
+        )
+    if not machine.endswith(SUPPORTED_CHIP):
+        raise click.ClickException(
+            f"the board is a {machine!r}: this firmware drives the {SUPPORTED_CHIP} only "
+            "(the RP2350 of a Pico 2 has another timer and DMA); it would refuse to start."
         )
     if version < MIN_MICROPYTHON:
         have = ".".join(map(str, version))
@@ -295,9 +302,9 @@ def firmware_install(port: str, dry_run: bool, build_dir: Path | None, wait_s: f
             for command in (probe, *commands):
                 click.echo(shlex.join(command))
             return
-        platform, version = parse_board_probe(_run(probe, "reading the board's version"))
-        check_board(platform, version)
-        click.echo(f"board: {platform}, MicroPython v{'.'.join(map(str, version))}")
+        platform, version, machine = parse_board_probe(_run(probe, "reading the board's version"))
+        check_board(platform, version, machine)
+        click.echo(f"board: {machine}, MicroPython v{'.'.join(map(str, version))}")
         for command, what in zip(commands, ("copying the firmware", "resetting"), strict=True):
             _run(command, what)
             click.echo(f"{what}: done")

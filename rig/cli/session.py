@@ -84,6 +84,12 @@ def status(socket_path: str | None, as_json: bool) -> None:
         f"{mcu['link']['retransmits']} retransmits, {mcu['link']['events_lost']} events "
         "lost"
     )
+    train = mcu.get("rs_train") or {}
+    if train.get("period_us"):
+        train_state = f"running at {train['period_us']:.1f} us"
+    else:
+        train_state = "stopped (the RS camera free-runs)"
+    click.echo(f"rs train:     {train_state}, {train.get('restarts', 0)} restarts")
     click.echo(
         f"clock:        {clock['reason']}; offset {clock['offset_us']:.1f} us, drift "
         f"{clock['drift_ppm']:.2f} ppm, +-{clock['uncertainty_us']:.1f} us"

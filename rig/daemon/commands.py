@@ -105,6 +105,17 @@ class Doctor:
 
 
 @dataclass(frozen=True)
+class HardwareCheck:
+    """The first-day hardware checks on the live rig (see rig.daemon.hardware_check)."""
+
+    duration_s: float = 30.0
+    loopback: bool = False
+    rs_input: int = 0
+    gs_input: int = 1
+    pings: int = 200
+
+
+@dataclass(frozen=True)
 class ReloadCalibration:
     """Load the calibration in force again (after rig calibrate put a new one in force)."""
 
@@ -139,6 +150,7 @@ REQUESTS: dict[str, type] = {
     "verify_timing": VerifyTiming,
     "capture_views": CaptureViews,
     "doctor": Doctor,
+    "hardware_check": HardwareCheck,
     "reload_calibration": ReloadCalibration,
     "calibration_status": CalibrationStatusRequest,
     "sim_scene": SimScene,
@@ -267,6 +279,21 @@ class DoctorReport:
     checks: list[dict] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class HardwareCheckReport:
+    """The MCU and camera checks of rig hardware check, and what its report needs."""
+
+    checks: list[dict]
+    mcu: dict
+    window: dict
+    capture_write: dict  # the write rate the configured capture needs
+    data_root: str
+    calibration_id: str
+    software: dict  # host and versions
+    backend: str
+    config: dict  # the config in force
+
+
 Reply = (
     Empty
     | StatusReply
@@ -279,6 +306,7 @@ Reply = (
     | TimingCalibrated
     | ViewsCaptured
     | DoctorReport
+    | HardwareCheckReport
     | CalibrationReloaded
     | CalibrationStatus
     | SceneSwitched

@@ -15,6 +15,7 @@ loads the calibration in force again (the calibrate commands call it).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import shutil
@@ -30,8 +31,7 @@ from calibration.nominal import nominal_intrinsics, nominal_timing, working_cali
 from calibration.parts import CameraIdentity, missing_message, part_status, require_complete
 from capture_sessions.store import list_sessions
 from firmware_protocol.link import EventRecord
-from firmware_protocol.messages import TriggerEdge
-from firmware_protocol.schedule import build_schedule
+from firmware_protocol.messages import ErrorEvent, McuErrorCode, TriggerEdge
 from rig.backends.base import (
     CameraBackend,
     CameraConfig,
@@ -46,6 +46,7 @@ from rig.config import RigConfig
 from rig.daemon import commands as cmd
 from rig.daemon.control import ControlServer
 from rig.daemon.doctor import DoctorInputs, StrobeTap, run_doctor
+from rig.daemon.hardware_check import Options, run_hardware_check
 from rig.daemon.sync import SyncController
 from rig.engine.bus import CameraFrame, FrameBus, Topic
 from rig.engine.context import RigContext
@@ -57,9 +58,9 @@ from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionS
 from rig.engine.view_capture import capture_views
 from rig.preview.hub import DEFAULT_RATE_HZ, PreviewHub
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY
-from strictdata import ConfigError
+from strictdata import ConfigError, to_dict
 
-WAKE_PULSE_US = 10.0
+RS_TRAIN_PULSE_US = 10.0  # FSIN takes the rising edge; every run keeps the train's width
 
 
 class CalibrationMismatchError(ConfigError):
@@ -92,6 +93,22 @@ def bring_up_cameras(
     for camera, _ in cameras:
         camera.start()
     start_pulses()
+
+
+def mcu_fault(event: ErrorEvent) -> str:
+    """The device fault an MCU ERROR_EVENT stands for ("" for losses the host counts)."""
+    if event.code == McuErrorCode.SCHEDULE_UNDERFLOW:
+        return (
+            f"the MCU started a run {event.detail} us late (SCHEDULE_UNDERFLOW), so none of "
+            "its edges were produced; the run is repeated. If it recurs, the firmware's loop "
+            "is stalled (USB writes, garbage collection): update the firmware"
+        )
+    if event.code == McuErrorCode.FIRMWARE_FAULT:
+        return (
+            f"the MCU firmware recovered from an exception ({event.detail} so far): it drove "
+            "every output low and ended the run; report it with the firmware version"
+        )
+    return ""
 
 
 def load_in_force(path: Path) -> RigCalibration | None:
@@ -198,7 +215,7 @@ class RigDaemon:
                 self.devices.mcu_port, self._on_event, self._on_reset, self.devices.find_mcu_port
             )
             try:
-                bring_up_cameras(self._camera_configs(), self._wake_pulses)
+                bring_up_cameras(self._camera_configs(), self._start_rs_train)
             except BaseException:
                 self.sync.close()
                 raise
@@ -229,6 +246,7 @@ class RigDaemon:
                 cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
                 cmd.Doctor: lambda _: self.doctor(),
+                cmd.HardwareCheck: self.hardware_check,
                 cmd.ReloadCalibration: lambda _: self.reload_calibration(),
                 cmd.CalibrationStatusRequest: lambda _: self.calibration_status(),
                 cmd.SimScene: lambda r: self.sim_scene(r.scene),
@@ -326,30 +344,26 @@ class RigDaemon:
             )
         ]
 
-    def _wake_pulses(self) -> None:
-        """Pulse both trigger lines at the capture rate as long as the backend asks, then stop."""
-        if self.devices.wake_pulses_s <= 0:
-            return
-        period_us = 1e6 / self.config.capture.fps
-        self.sync.run_schedule(
-            build_schedule(
-                tick_hz=self.sync.info.capabilities.tick_hz,
-                period_us=period_us,
-                rs_pulse_us=WAKE_PULSE_US,
-                gs_pulse_us=WAKE_PULSE_US,
-                gs_offsets_us=(period_us / 2,),
-            )
+    def _start_rs_train(self) -> None:
+        """Start the RS trigger train at the capture rate; it runs while the cameras are open.
+
+        The GS line is pulsed too for the backend's ``wake_pulses_s`` (sensors that fault
+        without a trigger soon after they start).
+        """
+        self.sync.start_rs_train(
+            1e6 / self.config.capture.fps, RS_TRAIN_PULSE_US, self.devices.wake_pulses_s
         )
-        time.sleep(self.devices.wake_pulses_s)
-        self.sync.stop()
 
     # -- device callbacks --------------------------------------------------------------
 
     def _on_event(self, event: EventRecord) -> None:
-        self.strobes.feed(event.message)
-        if isinstance(event.message, TriggerEdge):
+        message = event.message
+        self.strobes.feed(message)
+        if isinstance(message, TriggerEdge):
             # Counters are reset at every schedule start, so MCU frame indices are the run's.
-            self.bus.publish_edge(event.message)
+            self.bus.publish_edge(message)
+        elif isinstance(message, ErrorEvent) and (fault := mcu_fault(message)):
+            self.faults.report(fault)
 
     def _on_reset(self, reason: str) -> None:
         self._mcu_reset_pending.set()
@@ -367,6 +381,7 @@ class RigDaemon:
         if self._mcu_reset_pending.is_set():
             try:
                 self.sync.rehandshake()
+                self._start_rs_train()  # the reset stopped it
             except Exception:  # not back yet
                 return False
             self._mcu_reset_pending.clear()
@@ -519,18 +534,32 @@ class RigDaemon:
     def doctor(self) -> cmd.DoctorReport:
         """Run the bring-up checks (no session may be recording); see rig.daemon.doctor."""
         with self._mcu_run("rig doctor"):
-            checks = run_doctor(
-                DoctorInputs(
-                    self.ports,
-                    self.strobes,
-                    dict(self.sync.link.stats.__dict__),
-                    {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
-                    self.last_run_check,
-                    backends={r.name: r.camera for r in self.readers},
-                )
-            )
+            try:
+                checks = run_doctor(self._doctor_inputs())
+            finally:
+                self._start_rs_train()  # the probes stop it and change its period
         return cmd.DoctorReport(
             passed=all(c.ok for c in checks), checks=[dataclasses.asdict(c) for c in checks]
+        )
+
+    def _doctor_inputs(self) -> DoctorInputs:
+        """What the doctor's and the hardware check's probes drive and watch."""
+        return DoctorInputs(
+            self.ports,
+            self.strobes,
+            dict(self.sync.link.stats.__dict__),
+            {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
+            self.last_run_check,
+            backends={r.name: r.camera for r in self.readers},
+        )
+
+    def hardware_check(self, request: cmd.HardwareCheck) -> cmd.HardwareCheckReport:
+        """The MCU and camera checks of rig hardware check; see rig.daemon.hardware_check."""
+        options = Options(**dataclasses.asdict(request))
+        with self._mcu_run("rig hardware check"):
+            report = run_hardware_check(self._doctor_inputs(), lambda: self.sync.link, options)
+        return cmd.HardwareCheckReport(
+            **report, backend=self.devices.backend, config=to_dict(self.config)
         )
 
     # -- preview -------------------------------------------------------------------------
@@ -556,7 +585,11 @@ class RigDaemon:
         context = self.ports.context
         return cmd.StatusReply(
             backend=self.devices.backend,
-            mcu={**info.as_dict(), "link": dict(self.sync.link.stats.__dict__)},
+            mcu={
+                **info.as_dict(),
+                "link": dict(self.sync.link.stats.__dict__),
+                "rs_train": self.sync.rs_train_status(),
+            },
             clock=self.sync.estimate().as_dict(),
             cameras={
                 reader.name: {
@@ -619,6 +652,8 @@ class RigDaemon:
         self.closing.set()
         self.preview.close()
         try:
+            with contextlib.suppress(Exception):  # the MCU may be gone; closing goes on
+                self.sync.stop_rs_train()
             self.sync.close()
         finally:
             self.devices.close()

@@ -5,11 +5,13 @@ short probe schedules and watches the frame bus, the MCU's trigger edges and its
 inputs:
 
 - probe A: the RS line at the capture rate and the GS line at twice that (two GS edges per
-  RS frame), then a stop: the RS must deliver one frame per RS edge and none after the stop
-  (it follows FSIN, it does not free-run), at the RS line's interval (a half-period interval
-  means the lines are swapped); the GS one frame per GS edge at a plausible latency; each
-  frame's exposure window must come back on its strobe input; no sequence gaps.
-- probe B: a longer period; the RS frame interval must follow it.
+  RS frame), then a stop of every line: the RS must deliver one frame per RS edge at the RS
+  line's interval (a half-period interval means the lines are swapped); the GS one frame
+  per GS edge at a plausible latency; each frame's exposure window must come back on its
+  strobe input; no sequence gaps. (After the stop a sensor in continuous FSIN sync
+  free-runs on its own clock: frames then are counted, not held against it.)
+- probe B: a longer period; the RS frame interval must follow it (a free-running RS, one
+  that ignores FSIN, keeps its own).
 - probe C: the LED pulsed over the whole RS frame exposure (the GS exposing in its middle),
   against the same run without it: both cameras must see a lit spot (the LED is in view).
 
@@ -141,6 +143,15 @@ class Probe:
     clock_uncertainty_us: float = 0.0  # how far a frame's placement on the MCU clock may be off
     host: HostLoad = field(default_factory=HostLoad)
 
+    def under_trigger(self, camera: str) -> list[tuple[float, Frame]]:
+        """A camera's frames exposed while the RS line pulsed (an RS in continuous FSIN
+        sync free-runs before and after: those frames say nothing about the wiring)."""
+        edges = self.edges[Channel.RS]
+        if not edges:
+            return self.frames[camera]
+        first_us, last_us = min(edges), max(edges) + self.period_us
+        return [(t, frame) for t, frame in self.frames[camera] if first_us <= t <= last_us]
+
     def times(self, camera: str, *, until_us: float | None = None) -> list[float]:
         """Exposure-start times of a camera's frames (up to ``until_us``)."""
         return [t for t, _ in self.frames[camera] if until_us is None or t <= until_us]
@@ -255,7 +266,7 @@ def run_probe(inputs: DoctorInputs, schedule: SetSchedule, duration_s: float) ->
     try:
         start_us = sync.run_schedule(schedule) * tick_us
         _collect(drain, collected, duration_s)
-        sync.stop()
+        sync.stop_rs_train()  # every line: the RS frames must stop with the triggers
         stop_us = sync.device_us_at(time.monotonic_ns()) or start_us + duration_s * 1e6
         _collect(drain, collected, AFTER_STOP_S)
         _collect_backlog(drain, collected, sync, stop_us)
@@ -657,13 +668,13 @@ def camera_checks(inputs: DoctorInputs) -> list[Check]:
 
 
 def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Check:
-    """Frames stop when the triggers stop; the interval follows a changed period; FSYNC INPUT."""
+    """Frames come under trigger; the interval follows a changed period; FSYNC INPUT."""
     rs_edges = probe_a.edges[Channel.RS]
     last_edge_us = max(rs_edges) if rs_edges else probe_a.stop_us
     after = [
         t for t in probe_a.times("rs") if t > last_edge_us + rs_latency_us + probe_a.period_us / 2
     ]
-    interval_b = frame_interval_us(probe_b.frames["rs"])
+    interval_b = frame_interval_us(probe_b.under_trigger("rs"))
     follows_b = (
         interval_b is not None
         and abs(interval_b - probe_b.period_us) <= INTERVAL_TOLERANCE * probe_b.period_us
@@ -672,7 +683,7 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
     measured = {
         "frames": len(probe_a.frames["rs"]),
         "frames_after_triggers_stopped": len(after),
-        "interval_us": _round(frame_interval_us(probe_a.frames["rs"])),
+        "interval_us": _round(frame_interval_us(probe_a.under_trigger("rs"))),
         "period_us": round(probe_a.period_us, 1),
         "changed_period_us": round(probe_b.period_us, 1),
         "changed_interval_us": _round(interval_b),
@@ -690,20 +701,16 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
                 "no RS frames under trigger: check the FSIN wire to the RS module (1.8 V logic, "
                 "level shifter, common ground), and that the RS runs in continuous FSIN sync"
             )
-    elif (
-        len(after) <= 1
-        and not follows_b
-        and (evidence := host_explains_shortfall(probe_b, "rs", rs_latency_us))
-    ):
-        # Frames stop with the triggers and sit on the RS edges: the host lost the others.
+    elif not follows_b and (evidence := host_explains_shortfall(probe_b, "rs", rs_latency_us)):
+        # The frames that came sit on the RS edges: the host lost the others.
         what = (
             f"{len(probe_b.frames['rs'])} RS frames for {len(probe_b.edges[Channel.RS])} RS "
             "edges at the changed period, on the RS line's edges"
         )
         fix, host, figures = _shortfall(probe_b, "rs", what, evidence)
-    elif len(after) > 1 or not follows_b:
+    elif not follows_b:
         fix = (
-            "the RS free-runs: its frames go on without triggers or do not follow a changed "
+            "the RS free-runs: its frame interval does not follow a changed trigger "
             "period, so it ignores FSIN. Check the FSIN wire to the RS module (1.8 V, common "
             "ground), that the RS is on its own FSIN net (set rig.oak_ffc4p_board_revision on "
             "an OAK-FFC-4P), and that the sensor runs in continuous FSIN sync"
@@ -766,7 +773,7 @@ def lines_not_swapped(
     A GS frame count nearer the RS line's edge count is the host's, not swapped wires, when
     the host explains the GS shortfall (the GS frames that came sit on the GS line's edges).
     """
-    interval = frame_interval_us(probe.frames["rs"])
+    interval = frame_interval_us(probe.under_trigger("rs"))
     gs_frames = len(probe.frames["gs"])
     rs_edges, gs_edges = len(probe.edges[Channel.RS]), len(probe.edges[Channel.GS])
     rs_lines = line_matches(

@@ -4,6 +4,14 @@ It pings the MCU in the background to keep the clock model fresh, pumps the MCU'
 to a callback, and turns an MCU reset into a callback plus a fresh handshake and clock,
 so the daemon can pause, reload its schedule and go on.
 
+The RS trigger train runs whenever the cameras are open (:meth:`SyncController.start_rs_train`):
+an RS sensor in continuous FSIN sync expects an uninterrupted pulse train at its frame
+rate, and re-locks with unsynchronised frames when it stops or jumps phase. Runs stop
+with KEEP_RS_TRAIN, so the RS line goes on pulsing between them, and the firmware starts
+the next run on an edge of the running train. A run at another RS period restarts the
+train (counted in ``rs_train_restarts``); only :meth:`SyncController.stop_rs_train` (the
+doctor's probes, closing) stops it.
+
 A USB-CDC MCU that resets disappears and comes back, possibly under another device name:
 a lost link is reported like a reset, and :meth:`SyncController.rehandshake` finds the MCU
 again through a port finder (:func:`usb_port_finder`: the same USB serial number, else the
@@ -13,6 +21,8 @@ the new port.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -22,7 +32,16 @@ from serial.tools import list_ports
 from firmware_protocol.clock import ClockEstimate, ClockModel
 from firmware_protocol.errors import LinkError, McuResetError
 from firmware_protocol.link import DeviceInfo, EventRecord, McuLink, ResetNotice, open_link
-from firmware_protocol.messages import Arm, ResetCounters, SetSchedule, Start, Stop, StopAck
+from firmware_protocol.messages import (
+    Arm,
+    GsMode,
+    ResetCounters,
+    SetSchedule,
+    Start,
+    Stop,
+    StopAck,
+    StopFlags,
+)
 from rig.engine.pairing import PAIRING_TOLERANCE_US
 
 PING_INTERVAL_S = 0.1
@@ -31,6 +50,23 @@ LOST_AFTER_TIMEOUTS = 10  # consecutive failed pings before the link counts as l
 CLOCK_TARGET_UNCERTAINTY_US = PAIRING_TOLERANCE_US / 2  # a frame this far off still pairs
 
 PortFinder = Callable[[], str | None]  # the MCU's current port, None while it is gone
+log = logging.getLogger(__name__)
+
+
+RELOCK_PERIODS = 10  # a new RS train runs this many periods before a run starts on it
+
+
+def train_schedule(period_ticks: int, pulse_ticks: int) -> SetSchedule:
+    """A schedule of the RS line alone."""
+    return SetSchedule(period_ticks, pulse_ticks, 0, 0, GsMode.PER_FRAME, 0, 0, 0, (), ())
+
+
+@dataclasses.dataclass(frozen=True)
+class RsTrain:
+    """The RS trigger train the MCU keeps running between runs."""
+
+    period_ticks: int
+    pulse_ticks: int
 
 
 def usb_port_finder(port: str) -> PortFinder:
@@ -80,6 +116,11 @@ class SyncController:
         )
         self._clock_lock = threading.Lock()
         self._closing = threading.Event()
+        self.keep_rs_train = False  # set by start_rs_train: runs leave the RS train running
+        self.rs_train: RsTrain | None = None  # the train running between runs
+        self.rs_train_restarts = 0  # runs that had to restart the train (another period)
+        self._running = RsTrain(0, 0)  # the RS line of the run in progress
+        self._running_from_ticks = 0
         self._threads = [
             threading.Thread(target=self._ping_loop, name="mcu-ping", daemon=True),
             threading.Thread(target=self._event_loop, name="mcu-events", daemon=True),
@@ -119,20 +160,86 @@ class SyncController:
     # -- schedules ---------------------------------------------------------------------
 
     def run_schedule(self, schedule: SetSchedule, lead_us: float = 100_000.0) -> int:
-        """Load, arm and start ``schedule`` ``lead_us`` from now; return its start ticks.
+        """Load, arm and start ``schedule`` about ``lead_us`` from now; return its start ticks.
 
         Edge counters are reset first, so event frame indices count from 0 for this run.
+        With the RS train running, the run starts on its next edge after the lead and
+        takes the train's RS pulse width (FSIN sees only the rising edge); a run at another
+        RS period first restarts the train at that period and waits while the RS re-locks.
         """
+        train = self.rs_train
+        if train is not None and train.period_ticks != schedule.rs_period_ticks:
+            log.warning(
+                "RS period %d ticks differs from the running RS train's %d: restarting the "
+                "train (the RS sensor re-locks before the run)",
+                schedule.rs_period_ticks,
+                train.period_ticks,
+            )
+            self.rs_train_restarts += 1
+            self._start_train(train_schedule(schedule.rs_period_ticks, train.pulse_ticks))
+            train = self.rs_train
+        if train is not None:
+            schedule = dataclasses.replace(schedule, rs_pulse_ticks=train.pulse_ticks)
         self.link.request(schedule)
         self.link.request(ResetCounters())
         self.link.request(Arm())
         now_us = self.device_us_at(time.monotonic_ns())
         ticks_per_us = self.info.capabilities.tick_hz / 1e6
         start = 0 if now_us is None else round((now_us + lead_us) * ticks_per_us)
-        return self.link.request(Start(start)).message.start_time_ticks
+        start_ticks = self.link.request(Start(start)).message.start_time_ticks
+        self._running = RsTrain(schedule.rs_period_ticks, schedule.rs_pulse_ticks)
+        self._running_from_ticks = start_ticks
+        return start_ticks
 
     def stop(self) -> StopAck:
-        """Stop the trigger outputs; return the edge counts."""
+        """End the run; return the edge counts. The RS train runs on if it is kept."""
+        if not self.keep_rs_train:
+            return self.stop_rs_train()
+        ack = self.link.request(Stop(StopFlags.KEEP_RS_TRAIN)).message
+        if ack.stop_time_ticks >= self._running_from_ticks:  # the run's RS line had started
+            self.rs_train = self._running
+        return ack
+
+    def start_rs_train(self, period_us: float, pulse_us: float, wake_gs_s: float = 0.0) -> None:
+        """Start the RS train at ``period_us`` and keep it running between runs from now on.
+
+        ``wake_gs_s`` > 0 pulses the GS line too for that long (sensors that fault without
+        a trigger soon after they start), then only the RS train goes on. Returns once the
+        RS had ``RELOCK_PERIODS`` periods to lock to it.
+        """
+        ticks_per_us = self.info.capabilities.tick_hz / 1e6
+        schedule = train_schedule(round(period_us * ticks_per_us), round(pulse_us * ticks_per_us))
+        if wake_gs_s > 0:
+            schedule = dataclasses.replace(
+                schedule,
+                gs_pulse_ticks=schedule.rs_pulse_ticks,
+                gs_count=1,
+                gs_offsets_ticks=(schedule.rs_period_ticks // 2,),
+            )
+        self._start_train(schedule, round(wake_gs_s * 1e6 * ticks_per_us))
+
+    def _start_train(self, schedule: SetSchedule, wake_ticks: int = 0) -> None:
+        """Run ``schedule`` from a full stop, then keep only its RS train running."""
+        self.keep_rs_train = False
+        self.stop_rs_train()
+        start_ticks = self.run_schedule(schedule)
+        settled_ticks = start_ticks + max(wake_ticks, RELOCK_PERIODS * schedule.rs_period_ticks)
+        while self.link.ping().device_ticks <= settled_ticks:
+            time.sleep(0.01)
+        self.keep_rs_train = True
+        self.stop()
+
+    def rs_train_status(self) -> dict:
+        """The RS train for ``rig status``: its period (None: not running) and restarts."""
+        train, tick_us = self.rs_train, 1e6 / self.info.capabilities.tick_hz
+        return {
+            "period_us": None if train is None else round(train.period_ticks * tick_us, 3),
+            "restarts": self.rs_train_restarts,
+        }
+
+    def stop_rs_train(self) -> StopAck:
+        """Stop every trigger output, the RS train too (lines low)."""
+        self.rs_train = None
         return self.link.request(Stop()).message
 
     def rehandshake(self) -> DeviceInfo:
@@ -148,6 +255,7 @@ class SyncController:
             except LinkError:  # the port went away: the MCU re-enumerated
                 self._reopen()
         self._lost = False
+        self.rs_train = None  # a reset stopped it: the caller starts it again
         with self._clock_lock:
             self.clock.reset()
         return self.info

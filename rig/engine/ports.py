@@ -22,7 +22,11 @@ class SyncPort(Protocol):
         ...
 
     def stop(self) -> object:
-        """Stop the trigger outputs."""
+        """End the run (the RS trigger train may run on for the next run)."""
+        ...
+
+    def stop_rs_train(self) -> object:
+        """Stop every trigger output, the RS train too."""
         ...
 
     def device_us_at(self, host_ns: int) -> float | None:

@@ -94,6 +94,10 @@ class FakeRig:
             self._player.join()
         self._player = None
 
+    def stop_rs_train(self) -> None:
+        """The fake has no train between runs: the same as :meth:`stop`."""
+        self.stop()
+
     def device_us_at(self, host_ns: int) -> float | None:
         """MCU time is host monotonic time."""
         return host_ns / 1000

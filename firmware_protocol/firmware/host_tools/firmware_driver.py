@@ -24,31 +24,59 @@ def _hex(data):
 
 
 class RecordingHal:
-    """The outputs of a Device, recorded instead of driven."""
+    """The outputs of a Device, recorded instead of driven.
 
-    def __init__(self):
+    Outputs start at their start time and stop ``stop_delay_ticks`` after the step that
+    stops them (``now_ticks``, set by :func:`run`); a kept RS train runs until a full stop.
+    """
+
+    def __init__(self, stop_delay_ticks=0):
         self.calls = []
+        self.now_ticks = 0
+        self.stop_delay_ticks = stop_delay_ticks  # how long after a STOP the outputs stop
+        self._rs_since = None
 
     def start(self, schedule, start_ticks):
         """Record a start."""
         self.calls.append(["start", start_ticks])
+        if self._rs_since is None:
+            self._rs_since = start_ticks
 
-    def stop(self):
-        """Record a stop."""
-        self.calls.append(["stop"])
+    def stop(self, keep_rs_train):
+        """Record a stop; the outputs stopped now."""
+        keep = bool(keep_rs_train) and self.rs_train_running()
+        if not keep:
+            self._rs_since = None
+        stopped = self.now_ticks + self.stop_delay_ticks
+        self.calls.append(["stop", keep, stopped])
+        return stopped
+
+    def rs_train_running(self):
+        """Whether the RS line has started pulsing and not been stopped."""
+        return self._rs_since is not None and self._rs_since <= self.now_ticks
 
 
 def run(script):
-    """Run a device script; return the drained frames per drain step and the HAL calls."""
-    hal = RecordingHal()
+    """Run a device script; return the drained frames per drain step and the HAL calls.
+
+    Besides the steps of the module docstring, ``started`` late_ticks reports the outputs
+    started that late (``Device.outputs_started``) and ``fault`` a recovered exception;
+    ``stop_delay_ticks`` in the script delays the outputs' stop after a STOP.
+    """
+    hal = RecordingHal(script.get("stop_delay_ticks", 0))
     mcu = device.Device(hal, script["boot_id"], script["boot_ticks"])
     drained = []
     for step in script["steps"]:
         kind, now = step[0], step[1]
+        hal.now_ticks = now
         if kind == "rx":
             mcu.receive(binascii.unhexlify(step[2]), now)
         elif kind == "poll":
             mcu.poll(now)
+        elif kind == "started":
+            mcu.outputs_started(step[2], now)
+        elif kind == "fault":
+            mcu.recovered_from_fault(now)
         elif kind == "strobe":
             mcu.strobe_edge(step[2], step[3], now)
         elif kind == "strobe_lost":

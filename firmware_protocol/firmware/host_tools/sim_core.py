@@ -22,19 +22,47 @@ import wire_codec
 
 
 class _OutputRecorder:
-    """The ``hal`` of the device: records starts (with the counters then) and stops."""
+    """The ``hal`` of the device: records starts (with the counters then) and stops.
+
+    The simulated outputs start the moment the device starts them (``service`` reports
+    them late only when the simulator injects it); ``now_ticks`` is the time of the
+    message or poll being handled, the time a STOP stops the outputs at.
+    """
 
     def __init__(self):
         self.device = None
         self.calls = []
+        self.now_ticks = 0
+        self.late_start_ticks = 0  # the next start's lateness (a simulated fault)
+        self._start_due = False
+        self._rs_since = None  # ticks of the first RS edge of the line's current train
 
     def start(self, schedule, start_ticks):
         """Record a start of the trigger outputs; the edge counters are the bases."""
         self.calls.append(["start", schedule, start_ticks, self.device.edge_counters()])
+        if self._rs_since is None:
+            self._rs_since = start_ticks
+        self._start_due = True
 
-    def stop(self):
-        """Record a stop of the trigger outputs."""
-        self.calls.append(["stop"])
+    def service(self):
+        """The lateness of a start made since the last call (None: none made)."""
+        if not self._start_due:
+            return None
+        self._start_due = False
+        late, self.late_start_ticks = self.late_start_ticks, 0
+        return late
+
+    def stop(self, keep_rs_train):
+        """Record a stop of the trigger outputs (the RS train kept if it runs); its time."""
+        keep = bool(keep_rs_train) and self.rs_train_running()
+        if not keep:
+            self._rs_since = None
+        self.calls.append(["stop", keep, self.now_ticks])
+        return self.now_ticks
+
+    def rs_train_running(self):
+        """Whether the RS line has started pulsing and not been stopped."""
+        return self._rs_since is not None and self._rs_since <= self.now_ticks
 
 
 class _ObservedDevice(device.Device):
@@ -106,15 +134,24 @@ class SimCore:
                 mcu.strobe_edge(input_index, rising, ticks)
         self._strobes_waiting = sum(ring.waiting for ring in self._strobe_rings)
 
-    def step(self, received, strobes, now_ticks):
+    def step(self, received, strobes, now_ticks, late_start_ticks=0):
         """Feed ``received`` ``(ticks, bytes)`` and ``strobes``, poll; return the outcome.
 
         ``strobes`` are ``(input, rising, ticks)`` captured since the last turn, oldest
         first; the polarity comes from the ring's stream index, as on the board.
+        ``late_start_ticks``: a start made in this turn comes that late (a fault).
         """
         mcu = self.device
+        outputs = self._outputs
+        if late_start_ticks:
+            outputs.late_start_ticks = late_start_ticks
         for ticks, data in received:
+            outputs.now_ticks = ticks
             mcu.receive(data, ticks)
+            late = outputs.service()
+            if late is not None:
+                mcu.outputs_started(late, ticks)
+        outputs.now_ticks = now_ticks
         for input_index, _rising, ticks in strobes:
             if input_index < device.STROBE_INPUTS:
                 self._strobe_dma[input_index].write(ticks)
@@ -150,7 +187,8 @@ def serve_line(line):
         _core = SimCore(request["boot_id"], request["now_ticks"], request["protocol_version"])
         return json.dumps({"tick_hz": device.TICK_HZ})
     received = [(t, binascii.unhexlify(h)) for t, h in request["received"]]
-    outcome = _core.step(received, request["strobes"], request["now_ticks"])
+    late = request.get("late_start_ticks", 0)
+    outcome = _core.step(received, request["strobes"], request["now_ticks"], late)
     outcome["frames"] = [binascii.hexlify(f).decode() for f in outcome["frames"]]
     outcome["events"] = [[s, binascii.hexlify(f).decode()] for s, f in outcome["events"]]
     return json.dumps(outcome)

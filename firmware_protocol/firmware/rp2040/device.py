@@ -1,25 +1,46 @@
 """Command handling of the firmware: the protocol state machine, events and replies.
 
 :class:`Device` is pure: the hardware layer feeds it received bytes with their arrival
-time, polls it, reports strobe edges, and sends the frames it queues. Starting and
-stopping the trigger outputs go through a ``hal`` object with ``start(schedule,
-start_ticks)`` and ``stop()``. Behaviour follows docs/protocol.md: one-entry duplicate
-cache, one transmit queue for replies and events, event loss counted and reported as
-EVENT_OVERRUN once there is room. Pure MicroPython.
+time, polls it, reports strobe edges, and sends the frames it queues. Behaviour follows
+docs/protocol.md: one-entry duplicate cache, one transmit queue for replies and events,
+event loss counted and reported as EVENT_OVERRUN once there is room. Pure MicroPython.
+
+The trigger outputs go through a ``hal`` object:
+
+- ``start(schedule, start_ticks)``: the run's first RS edge at ``start_ticks``. When the
+  RS train of an earlier run is still running (kept by STOP with KEEP_RS_TRAIN), the
+  device has put ``start_ticks`` on that train's grid and the hal aligns the GS and LED
+  outputs to it without touching the RS line.
+- ``stop(keep_rs_train)``: stop the outputs (all, or all but the RS train) and return the
+  device ticks by which they had stopped; every edge up to then is reported.
+- ``rs_train_running()``: whether the RS line is pulsing now.
+- the main loop passes the lateness the hal measured when it started a run's outputs to
+  :meth:`Device.outputs_started`: beyond ``START_LATE_TOLERANCE_TICKS`` the run's edges
+  would not be where TRIGGER_EDGE says, so the run is stopped and SCHEDULE_UNDERFLOW sent.
 """
 
 import wire_codec as codec
-from schedule_rules import GS, LED, NO_INDEX, RS, earliest_offset_ticks, frame_edges, validate
-from ticks import TICK_HZ, us_to_ticks
+from schedule_rules import (
+    GS,
+    LED,
+    NO_INDEX,
+    RS,
+    earliest_offset_ticks,
+    frame_edges,
+    on_grid_at_or_after,
+    validate,
+)
+from ticks import TICK_HZ, TICKS_PER_US, us_to_ticks
 from wire_crc32 import crc32
 from wire_framing import BAD_FRAME, FrameReceiver, encode_frame
 
-FIRMWARE_VERSION = (0, 1, 0)
+FIRMWARE_VERSION = (0, 2, 0)
 MIN_PULSE_TICKS = us_to_ticks(1)
 STROBE_INPUTS = 2
 TRIGGER_CHANNELS = 3
 START_LEAD_TICKS = us_to_ticks(20_000)  # START with time 0: first RS edge this far ahead
 MIN_START_LEAD_TICKS = us_to_ticks(1_000)
+START_LATE_TOLERANCE_TICKS = us_to_ticks(10)  # outputs started later than this: no run
 TX_QUEUE_FRAMES = 64  # events beyond this are lost (counted)
 
 IDLE = 0
@@ -31,7 +52,10 @@ BAD_FRAME_CODE = 1
 BAD_STATE = 4
 NO_SCHEDULE = 21
 START_TIME_IN_PAST = 22
+TRAIN_MISMATCH = 23
 EVENT_OVERRUN = 1
+SCHEDULE_UNDERFLOW = 2
+FIRMWARE_FAULT = 4
 
 
 class Device:
@@ -51,6 +75,9 @@ class Device:
         self._next_frame = 0
         self._frame_base = 0
         self._pending_edges = []
+        self._train = None  # (an RS edge ticks, period, pulse) of the RS train kept running
+        self._train_before_run = False  # the running run was aligned to a kept train
+        self.faults = 0  # main-loop exceptions recovered from (FIRMWARE_FAULT)
         self._edge_counters = [0, 0, 0]
         self._strobe_counters = [0] * STROBE_INPUTS
         self._last_seq = None
@@ -183,18 +210,14 @@ class Device:
         if message_type == codec.START:
             return self._start(m["start_time_ticks"], now)
         if message_type == codec.STOP:
-            if self.state == RUNNING:
-                self._hal.stop()
-                self.poll(now)
-                self._pending_edges = []
-            self.state = LOADED if self._schedule is not None else IDLE
+            stopped = self._stop(m["stop_flags"] & codec.KEEP_RS_TRAIN, now)
             c = self._edge_counters
             return codec.STOP_ACK, {
                 "boot_id": boot,
                 "rs_edges": c[RS],
                 "gs_edges": c[GS],
                 "led_edges": c[LED],
-                "stop_time_ticks": now,
+                "stop_time_ticks": stopped,
             }
         if message_type == codec.RESET_COUNTERS:
             if self.state == RUNNING:
@@ -207,14 +230,29 @@ class Device:
     def _start(self, start, now):
         if self.state != ARMED:
             return self._nack(codec.START, BAD_STATE)
-        lead = -earliest_offset_ticks(self._schedule)
-        if start == 0:
+        s = self._schedule
+        train = self._train
+        if train is not None and (train[1], train[2]) != (
+            s["rs_period_ticks"],
+            s["rs_pulse_ticks"],
+        ):
+            return self._nack(
+                codec.START, TRAIN_MISMATCH, value=s["rs_period_ticks"], limit=train[1]
+            )
+        lead = -earliest_offset_ticks(s)
+        if train is not None:
+            if s["gs_count"] or s["led_count"]:
+                lead += train[1]  # the GS/LED outputs may count from the train edge before
+            earliest = now + (START_LEAD_TICKS if start == 0 else MIN_START_LEAD_TICKS) + lead
+            start = on_grid_at_or_after(max(start, earliest), train[0], train[1])
+        elif start == 0:
             start = now + START_LEAD_TICKS + lead
-        else:
-            earliest_ok = now + MIN_START_LEAD_TICKS + lead
-            if start < earliest_ok:
-                return self._nack(codec.START, START_TIME_IN_PAST, value=start, limit=earliest_ok)
-        self._hal.start(self._schedule, start)
+        elif start < now + MIN_START_LEAD_TICKS + lead:
+            limit = now + MIN_START_LEAD_TICKS + lead
+            return self._nack(codec.START, START_TIME_IN_PAST, value=start, limit=limit)
+        self._hal.start(s, start)
+        self._train_before_run = train is not None
+        self._train = None  # the run owns the RS line until its STOP
         self.state = RUNNING
         self._start_ticks = start
         self._next_frame = 0
@@ -222,6 +260,57 @@ class Device:
         self._pending_edges = []
         self._queue_next_frame()
         return codec.START_ACK, {"boot_id": self.boot_id, "start_time_ticks": start}
+
+    def _stop(self, keep_rs_train, now):
+        """Stop the outputs (the RS train too unless ``keep_rs_train``); their stop ticks."""
+        stopped = now
+        if self.state == RUNNING:
+            stopped = self._hal.stop(keep_rs_train)
+            self.poll(stopped)
+            self._pending_edges = []
+            s = self._schedule
+            if keep_rs_train and self._hal.rs_train_running():
+                self._train = (self._start_ticks, s["rs_period_ticks"], s["rs_pulse_ticks"])
+        elif self._train is not None and not keep_rs_train:
+            stopped = self._hal.stop(False)
+            self._train = None
+        self.state = LOADED if self._schedule is not None else IDLE
+        return stopped
+
+    def outputs_started(self, late_ticks, now_ticks):
+        """The hal started the run's outputs ``late_ticks`` after the planned time.
+
+        Beyond ``START_LATE_TOLERANCE_TICKS`` no edge is where TRIGGER_EDGE would put it:
+        the outputs stop (a train kept before the run keeps running), no edge of the run is
+        reported, and SCHEDULE_UNDERFLOW carries the lateness in microseconds.
+        """
+        if self.state != RUNNING or late_ticks <= START_LATE_TOLERANCE_TICKS:
+            return
+        keep = self._train_before_run
+        self._hal.stop(keep)
+        if keep and self._hal.rs_train_running():
+            s = self._schedule
+            self._train = (self._start_ticks, s["rs_period_ticks"], s["rs_pulse_ticks"])
+        self._pending_edges = []
+        self.state = LOADED
+        self._error_event(SCHEDULE_UNDERFLOW, late_ticks // TICKS_PER_US, now_ticks)
+
+    def recovered_from_fault(self, now_ticks):
+        """The main loop caught an exception and drove every output low: report it.
+
+        The run (and any kept RS train) is over; the schedule stays loaded, disarmed.
+        """
+        self.faults += 1
+        self._pending_edges = []
+        self._train = None
+        self.state = LOADED if self._schedule is not None else IDLE
+        self._error_event(FIRMWARE_FAULT, self.faults, now_ticks)
+
+    def _error_event(self, code, detail, now_ticks):
+        self.emit_event(
+            codec.ERROR_EVENT,
+            {"code": code, "reserved": 0, "detail": detail, "device_time_ticks": now_ticks},
+        )
 
     # -- edges -------------------------------------------------------------------------
     def edge_counters(self):

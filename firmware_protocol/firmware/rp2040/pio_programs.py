@@ -4,8 +4,10 @@
 the host assembles the same text with a pioasm assembler to emulate it and to check the
 translation. Cycle counts are stated per program; ``pio_plan`` computes the FIFO words.
 
-All state machines start in the same cycle and only count from that start: no
-signalling between them. Pure MicroPython (string handling only).
+The output state machines that start together in one CTRL write only count from that
+start; a GS/LED sequencer started next to an RS train that is already running waits for
+the RS pin's rising edge instead (no other signalling between state machines). Pure
+MicroPython (string handling only).
 """
 
 # RS trigger: a pulse train. FIFO words before start: lead (first rising edge at
@@ -30,12 +32,21 @@ low:
 .wrap
 """
 
-# GS trigger and LED: a pulse sequence fed by DMA as word pairs (gap - 4, high - 2): the
-# rising edge comes gap cycles after the previous falling edge (after the SM start for
-# the first pair) and stays high for high cycles.
+# GS trigger and LED: a pulse sequence. The first FIFO word picks where counting starts:
+# 0 at the SM start, else at the next rising edge of the RS pin (input pin 0: ``in_base``
+# is the RS pin; read through the 2-cycle input synchroniser). Then word pairs (gap - 4,
+# high - 2): the rising edge comes gap cycles after the previous falling edge and stays
+# high for high cycles. The first pair's gap counts from the start point instead, and the
+# first rising edge comes 7 cycles after its word on both paths (pio_plan).
 PULSE_SEQUENCE = """
 .program pulse_sequence
 .side_set 1
+    pull block      side 0
+    mov y, osr      side 0
+    jmp !y first    side 0
+    wait 0 pin 0    side 0
+    wait 1 pin 0    side 0
+first:
 .wrap_target
     pull block      side 0
     mov x, osr      side 0

@@ -94,6 +94,12 @@ def earliest_offset_ticks(s):
     return earliest
 
 
+def on_grid_at_or_after(ticks, grid_ticks, period_ticks):
+    """The first time at or after ``ticks`` on the grid ``grid_ticks + k * period_ticks``."""
+    periods = -((grid_ticks - ticks) // period_ticks)  # ceil((ticks - grid) / period)
+    return grid_ticks + periods * period_ticks
+
+
 def frame_edges(s, start_ticks, frame):
     """Rising edges of RS frame ``frame``: a time-sorted list of (ticks, channel, slot)."""
     rs_time = start_ticks + frame * s["rs_period_ticks"]

@@ -8,11 +8,12 @@ Pure MicroPython: signed fields go through struct, never int.from_bytes.
 
 import struct
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 HEADER_FORMAT = "<BBI"
 HEADER_SIZE = 6
 FLAG_RETRANSMIT = 0x01
 FLAG_DUPLICATE = 0x02
+KEEP_RS_TRAIN = 0x01  # STOP stop_flags bit
 
 HELLO = 0x01
 PING = 0x02
@@ -54,7 +55,7 @@ LAYOUTS = {
     ),
     ARM: ("ARM", "<", ()),
     START: ("START", "<Q", ("start_time_ticks",)),
-    STOP: ("STOP", "<", ()),
+    STOP: ("STOP", "<I", ("stop_flags",)),
     RESET_COUNTERS: ("RESET_COUNTERS", "<", ()),
     INFO: (
         "INFO",

@@ -24,7 +24,7 @@ from rig.backends.base import (
     TriggerMode,
 )
 from rig.backends.oak.device import DepthaiDevice
-from rig.backends.oak.errors import map_depthai_error, no_frames_message
+from rig.backends.oak.errors import depthai_errors, map_depthai_error, no_frames_message
 from rig.backends.oak.frames import ExposurePoint, frame_from_imgframe
 from rig.backends.oak.planning import DepthaiCameraPlan, apply_plan_to_control, plan_camera
 from rig.backends.oak.sensors import SensorMode, sensor_info, sensor_model
@@ -112,9 +112,8 @@ class DepthaiCameraBackend:
                 sensorFps=plan.sensor_fps,
             )
             apply_plan_to_control(node.initialControl, plan)
-            output = node.requestOutput(
-                (plan.width, plan.height), dai.ImgFrame.Type.NV12, fps=plan.output_fps
-            )
+            frame_type = getattr(dai.ImgFrame.Type, plan.frame_type)
+            output = node.requestOutput((plan.width, plan.height), frame_type, fps=plan.output_fps)
             self._queue = output.createOutputQueue(maxSize=OUTPUT_QUEUE_SIZE, blocking=False)
             self._control_queue = node.inputControl.createInputQueue()
         except RuntimeError as error:
@@ -143,13 +142,11 @@ class DepthaiCameraBackend:
     def _send_control(self, control: Any) -> None:
         try:
             self._control_queue.send(control)
-        except RuntimeError as error:
+        except depthai_errors() as error:
             raise map_depthai_error(error, f"controlling {self.socket}") from error
 
     def get_frame(self, timeout_s: float) -> Frame | None:
         """Next frame, None on timeout; NoFramesError / DisconnectedError as documented."""
-        import depthai as dai
-
         if self._armed_at_s is None or self.plan is None or self._info is None:
             raise CameraError(f"{self.socket}: start() before get_frame()")
         deadline = time.monotonic() + timeout_s
@@ -157,7 +154,7 @@ class DepthaiCameraBackend:
             remaining_s = max(0.0, deadline - time.monotonic())
             try:
                 img = self._queue.get(datetime.timedelta(seconds=remaining_s))
-            except (RuntimeError, dai.MessageQueue.QueueException) as error:
+            except depthai_errors() as error:
                 raise map_depthai_error(error, f"reading {self.socket}") from error
             if img is None:
                 if not self.device.running:

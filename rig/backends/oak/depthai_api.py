@@ -1,7 +1,9 @@
 """Every depthai attribute path the oak backend touches.
 
-``tests/test_depthai_backend.py`` resolves each one on the installed depthai and checks that
-the list covers every ``dai.`` reference in the modules of ``rig/backends/oak/``.
+``tests/test_depthai_backend.py`` resolves each one on the installed depthai and in its
+``.pyi`` stubs, and checks that the list covers every ``dai.`` reference in the modules of
+``rig/backends/oak/``; ``tests/test_oak_device_path.py`` runs the calls on a fake held to the
+stubs.
 """
 
 from __future__ import annotations
@@ -38,14 +40,16 @@ DEPTHAI_ATTRIBUTES_USED: tuple[str, ...] = (
     "CameraSensorConfig.maxFps",
     "DeviceInfo.getDeviceId",
     "DeviceInfo.state",
+    "ImgFrame.Type.GRAY8",
     "ImgFrame.Type.NV12",
+    "ImgFrame.getData",
     "ImgFrame.getExposureTime",
-    "ImgFrame.getFrame",
     "ImgFrame.getFsync",
     "ImgFrame.getCvFrame",
     "ImgFrame.getHeight",
     "ImgFrame.getSensitivity",
     "ImgFrame.getSequenceNum",
+    "ImgFrame.getStride",
     "ImgFrame.getTimestamp",
     "ImgFrame.getTimestampDevice",
     "ImgFrame.getType",

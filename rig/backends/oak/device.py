@@ -7,7 +7,7 @@ import logging
 from typing import Any, Protocol
 
 from rig.backends.base import CameraError, CameraNotFoundError, ConfigurationRefusedError
-from rig.backends.oak.errors import map_depthai_error
+from rig.backends.oak.errors import depthai_errors, map_depthai_error
 from rig.backends.oak.fsin import check_fsin_wiring, fsin_split_gpio, parse_board_revision
 from rig.backends.oak.planning import DepthaiCameraPlan
 
@@ -152,14 +152,17 @@ class DepthaiDevice:
             )
         try:
             self.pipeline.start()
-        except RuntimeError as error:
+        except depthai_errors() as error:
             raise map_depthai_error(error, "starting the pipeline") from error
 
     def stop(self, backend: DeviceUser) -> None:
         """Stop the pipeline once every attached backend has asked to stop."""
         self._stopped.add(id(backend))
         if self.running and all(id(u) in self._stopped for u in self._users):
-            self.pipeline.stop()
+            try:
+                self.pipeline.stop()
+            except depthai_errors() as error:
+                raise map_depthai_error(error, "stopping the pipeline") from error
 
     def detach(self, backend: DeviceUser) -> None:
         """Unregister a backend; close the device when none is left."""
@@ -170,10 +173,13 @@ class DepthaiDevice:
 
     def close(self) -> None:
         """Stop the pipeline and close the device. Safe to call twice, even if unplugged."""
-        with contextlib.suppress(RuntimeError):  # a vanished device cannot be closed cleanly
-            if self._pipeline is not None and self._pipeline.isRunning():
-                self._pipeline.stop()
-            if self._device is not None and not self._device.isClosed():
-                self._device.close()
+        if self._pipeline is not None or self._device is not None:
+            errors = depthai_errors()
+            with contextlib.suppress(*errors):  # a vanished device cannot be stopped cleanly,
+                if self._pipeline is not None and self._pipeline.isRunning():
+                    self._pipeline.stop()
+            with contextlib.suppress(*errors):  # but its connection is released all the same
+                if self._device is not None and not self._device.isClosed():
+                    self._device.close()
         self._device = self._pipeline = None
         self._stopped.clear()

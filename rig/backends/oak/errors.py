@@ -32,6 +32,15 @@ _DISCONNECT_MARKERS = (
 )
 
 
+def depthai_errors() -> tuple[type[Exception], ...]:
+    """What depthai raises at run time: RuntimeError (XLinkError and the other C++ errors)
+    and MessageQueue.QueueException, an Exception of its own (a queue closed under a read or
+    a send: the pipeline stopped, or the device went away)."""
+    import depthai as dai
+
+    return RuntimeError, dai.MessageQueue.QueueException
+
+
 def map_depthai_error(error: BaseException, context: str) -> CameraError:
     """Translate a depthai exception into the rig's error types, keeping the original text."""
     text = str(error)

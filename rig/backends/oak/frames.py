@@ -12,6 +12,8 @@ import datetime
 import enum
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from rig.backends.base import Frame, SensorInfo
 
 if TYPE_CHECKING:
@@ -47,6 +49,17 @@ def device_to_host_offset_ns(host_time_ns: int, device_time_ns: int) -> int:
     return host_time_ns - device_time_ns
 
 
+def luma_plane(img: depthai.ImgFrame) -> np.ndarray:
+    """The Y plane of a GRAY8 or NV12 frame as an (H, W) view of the frame's buffer.
+
+    Rows lie ``getStride()`` bytes apart, which exceeds the width when the device pads its
+    buffers. ``getData()`` is a view of the buffer, so nothing is copied (``getFrame()``
+    copies).
+    """
+    width, height, stride = img.getWidth(), img.getHeight(), img.getStride()
+    return img.getData()[: height * stride].reshape(height, stride)[:, :width]
+
+
 def frame_from_imgframe(
     img: depthai.ImgFrame, sensor: SensorInfo, point: ExposurePoint, discarded_per_trigger: int
 ) -> Frame:
@@ -62,10 +75,10 @@ def frame_from_imgframe(
     device_end_ns = timedelta_to_ns(img.getTimestampDevice(dai.CameraExposureOffset.END))
     host_ns = shift_exposure_point_ns(host_end_ns, exposure_us, ExposurePoint.END, point)
     device_ns = shift_exposure_point_ns(device_end_ns, exposure_us, ExposurePoint.END, point)
-    if img.getType() == dai.ImgFrame.Type.NV12 and not sensor.color:
-        image = img.getFrame()[: img.getHeight(), : img.getWidth()]  # the Y plane, a view
+    if not sensor.color and img.getType() in (dai.ImgFrame.Type.GRAY8, dai.ImgFrame.Type.NV12):
+        image = luma_plane(img)
     else:
-        image = img.getCvFrame()  # BGR (H, W, 3) for colour, or converted grey
+        image = img.getCvFrame()  # BGR (H, W, 3)
     return Frame(
         image=image,
         sequence=img.getSequenceNum(),

@@ -33,6 +33,7 @@ class DepthaiCameraPlan:
     output_fps: float | None  # the output's fps cap; None = uncapped (snapshot)
     trigger_mode: TriggerMode
     frame_sync_mode: str  # a CameraControl.FrameSyncMode name, always set explicitly
+    frame_type: str  # the ImgFrame.Type requested: GRAY8 from a mono sensor, NV12 from colour
     trigger_burst_frames: int  # setExternalTrigger(numFramesBurst, ...); 0 = not snapshot
     trigger_discard_frames: int  # setExternalTrigger(..., numFramesDiscard)
     host_discard_frames: int  # frames dropped on the host after start (non-snapshot modes)
@@ -94,6 +95,7 @@ def plan_camera(
         output_fps=None if snapshot else config.fps,
         trigger_mode=config.trigger_mode,
         frame_sync_mode=_frame_sync_mode(config.trigger_mode),
+        frame_type="NV12" if model.color else "GRAY8",
         trigger_burst_frames=1 + config.frames_to_discard if snapshot else 0,
         trigger_discard_frames=config.frames_to_discard if snapshot else 0,
         host_discard_frames=0 if snapshot else config.frames_to_discard,
@@ -125,17 +127,15 @@ def _find_mode(
 
 
 def _check_trigger(model: SensorModel, config: CameraConfig) -> None:
+    """Refuse a trigger mode the sensor's depthai driver lacks (here: snapshot on an RS)."""
     if config.trigger_mode in model.trigger_modes:
         return
-    if config.trigger_mode is TriggerMode.SNAPSHOT:
-        raise ConfigurationRefusedError(
-            f"{model.name} (rolling shutter) supports only continuous FSIN sync, not snapshot "
-            "triggering; use trigger_mode=CONTINUOUS_SYNC with FSIN pulses at the configured "
-            "fps, or put an OV9282 / AR0234 on this socket for snapshot mode"
-        )
+    supported = " and ".join(sorted(mode.value for mode in model.trigger_modes))
     raise ConfigurationRefusedError(
-        f"{model.name} does not support {config.trigger_mode.value} (continuous FSIN sync "
-        "misbehaves on AR0234 per Luxonis); use trigger_mode=SNAPSHOT"
+        f"{model.name} ({model.shutter.value} shutter) supports only {supported}, not "
+        f"{config.trigger_mode.value} triggering; use trigger_mode=CONTINUOUS_SYNC with FSIN "
+        "pulses at the configured fps, or put an OV9282 / AR0234 on this socket for snapshot "
+        "mode"
     )
 
 

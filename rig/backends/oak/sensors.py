@@ -60,7 +60,7 @@ SENSORS: dict[str, SensorModel] = {
         "AR0234",
         ShutterType.GLOBAL,
         True,
-        frozenset({TriggerMode.FREE_RUN, TriggerMode.SNAPSHOT}),  # continuous: "strange"
+        frozenset(TriggerMode),  # Luxonis "Frame Synchronization": continuous and snapshot
         (SensorMode(1920, 1200, 1.0, 60.0),),
     ),
 }

@@ -21,7 +21,14 @@ The simulated world runs on the MCU's clock: scene time is device microseconds.
 
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
   ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
-  than ``fsin_tolerance_us`` yields a frame flagged bad.
+  than ``fsin_tolerance_us`` yields a frame flagged bad. The sensor waits for its first
+  FSIN pulse; once it has run, it keeps its own frame clock: when a pulse does not come
+  by its own next frame start it free-runs on it (period ``(1 +
+  rs_free_run_period_error) / fps``), and when pulses come back off that clock's phase
+  (a train that stopped, or restarted at another phase) it re-locks: ``relock_frames``
+  frames flagged bad, their exposure starting off the edge by a shrinking phase error
+  (``relocks`` counts how often; a rig that keeps its train running re-locks once, at
+  bring-up, if ever).
 - GS (snapshot; mono and OV9282-like, or with ``colour`` AR0234-like as configs/sim.toml
   sets it): one frame per edge, exposed from ``t_gs + L_gs``; an edge
   closer than ``min_trigger_interval_us`` to the previous accepted one is ignored (the
@@ -75,6 +82,7 @@ RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's L
 HOST_BEHIND = "host_behind"  # Frame.lost of a frame the full host queue lost
 NO_FRAMES_TIMEOUT_S = 1.5
 MAX_WAIT_S = 0.5  # longer than any exposure plus delivery the simulator models
+FREE_RUN_POLL_S = 0.005  # how often a free-running sensor looks whether a pulse came
 TRUTH_FRAMES = 600  # frames whose truth a camera keeps (the newest), 20 s at 30 fps
 
 
@@ -124,6 +132,7 @@ class SimRsConfig:
     noise_sigma_dn: float = 2.0
     seed: int = 0
     fsin_tolerance_us: float = 200.0
+    relock_frames: int = 4  # unsynchronised (bad) frames after pulses resume off its phase
     delivery_latency_us: float = 3_000.0
     timestamp_jitter_us: float = 20.0
     strobe_input: int = 0  # MCU input its exposure-active output drives; -1 none
@@ -286,7 +295,7 @@ class SimCamera(ABC):
         self._exposures: queue.Queue[Exposure | None] = queue.Queue()
         self._host_queue: queue.Queue[Exposure | None] = queue.Queue(config.host_queue_frames)
         self._frames: queue.Queue[Frame] = queue.Queue()
-        self._lock = threading.Lock()  # the sensor's state: edges come from the MCU's thread
+        self._lock = threading.RLock()  # the sensor's state: edges come from the MCU's thread
         self._armed = False
         self._opened = False
         self._sequence = 0
@@ -407,12 +416,13 @@ class SimCamera(ABC):
         if edge.channel == self.line and self._armed:
             self._expose(edge)
 
-    def _expose(self, edge: EdgeOnLine) -> None:
-        """The sensor at the trigger edge: expose or not, and the frame's fate (no pixels)."""
+    def _expose(self, edge: EdgeOnLine, free_run: bool = False) -> None:
+        """The sensor at the trigger edge (or at a ``free_run`` frame start of its own
+        clock): expose or not, and the frame's fate (no pixels)."""
         config = self.config
         assert config is not None
         with self._lock:
-            accepted, bad = self._accept(edge, config)
+            accepted, bad = (True, False) if free_run else self._accept(edge, config)
             if not accepted:
                 return
             start_us, end_us = self._exposure_window_us(edge, config)
@@ -549,48 +559,97 @@ class SimRsCamera(SimCamera):
     ) -> None:
         super().__init__(mcu, world, config, wiring)
         self.readout_direction = config.readout_direction
+        self.relocks = 0  # times the sensor had to re-lock to a train off its own phase
         self._last_fsin_us: float | None = None
+        self._last_start_us: float | None = None  # the sensor's frame clock: its last start
+        self._relock_left = 0
+        self._free_ran = False  # the last frame started on the sensor's own clock
+        self._phase_error_us = 0.0  # the re-locking frame's start minus its synced start
         self._free_run: threading.Thread | None = None
 
     def start(self) -> None:
-        """Arm; without FSIN the sensor free-runs at its own rate from now on."""
+        """Arm; the sensor free-runs on its own frame clock whenever FSIN pulses stop."""
         super().start()
-        if self.line is None and self._free_run is None:
+        if self._free_run is None:
             self._free_run = threading.Thread(
                 target=self._free_running, name=f"sim-{self.sensor_name}-free-run", daemon=True
             )
             self._free_run.start()
 
-    def _free_running(self) -> None:
-        """Frame starts of a sensor with no FSIN: its own clock, unrelated to the MCU's."""
+    def _own_period_us(self) -> float:
         assert self.config is not None
-        period_us = (1 + self.wiring.rs_free_run_period_error) * 1e6 / self.config.fps
-        next_us = self.mcu.device_us_at(time.monotonic_ns()) + period_us
+        return (1 + self.wiring.rs_free_run_period_error) * 1e6 / self.config.fps
+
+    def _free_running(self) -> None:
+        """Frame starts on the sensor's own clock when no FSIN pulse came for one (none is
+        wired, or the train stopped), unrelated to the MCU's clock. It starts with the
+        first pulse, or at arming when FSIN is not connected. Whether a pulse came is
+        decided on device time: the slot is taken only once the MCU has driven its lines
+        past it, however late a loaded host runs this thread."""
         ticks_per_us = self.mcu.config.tick_hz / 1e6
+        latency_us = self.sim_config.trigger_latency_us
         frame = 0
         while self._worker is not None:
+            with self._lock:
+                last = self._last_start_us
+                if last is None and self.line is None and self._armed:
+                    now_us = self.mcu.device_us_at(time.monotonic_ns())
+                    last = self._last_start_us = now_us
+            if last is None or not self._armed:
+                time.sleep(FREE_RUN_POLL_S)
+                continue
+            next_us = last + self._own_period_us()
             self._wait_until_device_us(next_us)
-            if self._armed:
-                ticks = int(next_us * ticks_per_us)
-                self._expose(EdgeOnLine(Channel.RS, 0, frame, frame, ticks, next_us, 0.0, 0))
-                frame += 1
-            next_us += period_us
+            decided_us = next_us - latency_us + self.sim_config.fsin_tolerance_us
+            while self._last_start_us == last and self.mcu.lines_driven_until_us() < decided_us:
+                time.sleep(FREE_RUN_POLL_S)
+            with self._lock:
+                if self._last_start_us != last:
+                    continue  # a pulse came: the sensor followed it
+                self._last_start_us = next_us
+                self._free_ran = True
+                if self._armed:
+                    ticks = int((next_us - latency_us) * ticks_per_us)
+                    t_us = next_us - latency_us
+                    self._expose(EdgeOnLine(Channel.RS, 0, frame, frame, ticks, t_us, 0.0, 0), True)
+                    frame += 1
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:
+        """Lock to the pulse: exact, unless it comes off the phase the sensor free-ran on
+        (its train stopped and started again): then it re-locks, its frames bad."""
         previous, self._last_fsin_us = self._last_fsin_us, edge.device_time_us
+        synced_us = edge.device_time_us + self.sim_config.trigger_latency_us
+        last, self._last_start_us = self._last_start_us, synced_us
+        tolerance_us = self.sim_config.fsin_tolerance_us
+        free_ran, self._free_ran = self._free_ran, False
+        if last is not None and free_ran:
+            period_us = self._own_period_us()
+            error_us = (last - synced_us + period_us / 2) % period_us - period_us / 2
+            if abs(error_us) > tolerance_us:
+                self.relocks += 1
+                self._relock_left = self.sim_config.relock_frames
+                self._phase_error_us = error_us
+        if self._relock_left > 0:
+            fraction = self._relock_left / self.sim_config.relock_frames
+            self._relock_left -= 1
+            self._last_start_us = synced_us + self._phase_error_us * fraction
+            return True, True
         if previous is None:
             return True, False
         interval_us = edge.device_time_us - previous
-        return True, abs(interval_us - 1e6 / config.fps) > self.sim_config.fsin_tolerance_us
+        return True, abs(interval_us - 1e6 / config.fps) > tolerance_us
 
     def _exposure_window_us(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[float, float]:
+        """The window of the frame the sensor just started (synced, re-locking or free)."""
         c = self.sim_config
-        start = edge.device_time_us + c.trigger_latency_us
+        start = self._last_start_us
+        assert start is not None
         end = start + (self.camera.height_px - 1) * c.line_time_us + config.exposure_us
         return start, end
 
     def _render(self, edge: EdgeOnLine, config: CameraConfig, start_us: float) -> np.ndarray:
-        _, end_us = self._exposure_window_us(edge, config)
+        c = self.sim_config
+        end_us = start_us + (self.camera.height_px - 1) * c.line_time_us + config.exposure_us
         return render_rs(
             self.world.scene_at(start_us, end_us),
             self.world.trajectory,

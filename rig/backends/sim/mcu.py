@@ -21,7 +21,9 @@ Faults: :meth:`reset` (new boot id, state lost), :meth:`stall` (the firmware han
 replies, no events, USB input lost; the PIO keeps running and the strobe DMA keeps
 filling its rings, so strobe edges beyond a ring's 256 words per input are lost and
 reported as event loss), ``reset_after_s`` and
-``stall_after_s``, a different ``protocol_version`` in INFO.
+``stall_after_s``, a different ``protocol_version`` in INFO, ``late_start`` (the run of
+that START starts ``late_start_us`` late: the firmware stops it and sends
+SCHEDULE_UNDERFLOW).
 
 The simulator's truth (:class:`SimMcuTruth`) is measured at the core; production code
 only sees any of it through the protocol.
@@ -64,6 +66,8 @@ class SimMcuConfig:
     reset_after_s: float | None = None
     stall_after_s: float | None = None
     stall_s: float = 0.0
+    late_start: int = 0  # this START (1: the first of the boot) starts late (a GC pause) ...
+    late_start_us: float = 500.0  # ... by this much
     protocol_version: int = PROTOCOL_VERSION
     engine: str = "cpython"  # or "micropython": the core in the MicroPython VM
     strobe_loopback: dict[str, int] = field(default_factory=dict)  # "rs"/"gs"/"led" -> input
@@ -194,6 +198,10 @@ class SimMcu:
         """True device time in ticks at host monotonic time ``host_ns``."""
         return int(self.device_us_at(host_ns) * self.config.tick_hz // 1_000_000)
 
+    def lines_driven_until_us(self) -> float:
+        """Device time up to which every trigger edge has been handed to the listeners."""
+        return self._lines_driven_until_ticks * 1e6 / self.config.tick_hz
+
     def device_us_at(self, host_ns: int) -> float:
         """True device time in microseconds at host monotonic time ``host_ns``."""
         host_us = host_ns / 1000.0
@@ -230,7 +238,9 @@ class SimMcu:
         self._core.boot(self._boot_id, self.device_ticks_at(now_ns))
         frame_edges = self._core.modules["schedule_rules"].frame_edges
         self._outputs = TriggerOutputs(frame_edges, self.config.tick_hz, self._boot_id)
+        self._lines_driven_until_ticks = self.device_ticks_at(now_ns)  # a reset restarts it
         self._events_lost_seen = 0
+        self._starts = 0  # STARTs the core applied, this boot
         self._turn_due = True
 
     def _reboot(self, now_ns: int) -> None:
@@ -350,7 +360,9 @@ class SimMcu:
             due_ticks = self.device_ticks_at(due)
             self._drive_lines(due_ticks, strobes)
             self._turn_due = False
-            self._apply(self._core.step([(due_ticks, data)], [], due_ticks), now_ns)
+            late_ticks = self._late_start_ticks()
+            outcome = self._core.step([(due_ticks, data)], [], due_ticks, late_ticks)
+            self._apply(outcome, now_ns)
         edges = self._drive_lines(now_ticks, strobes)
         if strobes or edges or self._turn_due:
             self._turn_due = False
@@ -368,6 +380,8 @@ class SimMcu:
                 listener(edge)
             if edge.channel in self._loopback:
                 strobes.extend(self._looped_back(edge))
+        # Only now: a camera asking "did a pulse come by then?" has seen every one.
+        self._lines_driven_until_ticks = max(self._lines_driven_until_ticks, until_ticks)
         return len(edges)
 
     def _looped_back(self, edge: EdgeOnLine) -> list[tuple[int, int, int]]:
@@ -377,12 +391,19 @@ class SimMcu:
         rise = edge.device_time_ticks
         return [(index, 1, rise), (index, 0, rise + pulse_ticks)]
 
+    def _late_start_ticks(self) -> int:
+        """How late a run started in this turn starts (0 unless it is ``late_start``'s)."""
+        if self._starts + 1 != self.config.late_start:
+            return 0
+        return round(self.config.late_start_us * self.config.tick_hz / 1e6)
+
     def _apply(self, outcome: StepOutcome, now_ns: int) -> None:
         for call in outcome.outputs:
             if call[0] == "start":
                 self._outputs.start(call[1], call[2], call[3])
+                self._starts += 1
             else:
-                self._outputs.stop()
+                self._outputs.stop(keep_rs_train=call[1], stop_ticks=call[2])
         truth = self.truth
         truth.applied.update(outcome.applied)
         truth.duplicates += outcome.duplicates

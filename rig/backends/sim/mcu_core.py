@@ -133,9 +133,13 @@ class CpythonCore:
         received: list[tuple[int, bytes]],
         strobes: list[tuple[int, int, int]],
         now_ticks: int,
+        late_start_ticks: int = 0,
     ) -> StepOutcome:
-        """One loop turn: receive, capture strobes, poll at ``now_ticks``, drain."""
-        return StepOutcome(**self._core.step(received, strobes, now_ticks))
+        """One loop turn: receive, capture strobes, poll at ``now_ticks``, drain.
+
+        ``late_start_ticks``: a run started in this turn starts that late (a fault).
+        """
+        return StepOutcome(**self._core.step(received, strobes, now_ticks, late_start_ticks))
 
     def close(self) -> None:
         """Nothing to release."""
@@ -185,6 +189,7 @@ class MicropythonCore:
         received: list[tuple[int, bytes]],
         strobes: list[tuple[int, int, int]],
         now_ticks: int,
+        late_start_ticks: int = 0,
     ) -> StepOutcome:
         """One loop turn in the VM: receive, capture strobes, poll, drain."""
         request = {
@@ -192,6 +197,7 @@ class MicropythonCore:
             "received": [(ticks, data.hex()) for ticks, data in received],
             "strobes": strobes,
             "now_ticks": now_ticks,
+            "late_start_ticks": late_start_ticks,
         }
         self._send(json.dumps(request))
         result = json.loads(self._receive())
