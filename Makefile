@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint format vectors clean micropython-vm firmware-build
+.PHONY: demo test bench lint format vectors clean micropython-vm firmware-build install
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,6 +15,14 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/python -m rig.demo
+
+# `rig` on the PATH: a link to the venv's command in BINDIR (on most systems already on PATH).
+BINDIR ?= $(HOME)/.local/bin
+install: $(STAMP)
+	mkdir -p $(BINDIR)
+	ln -sf $(CURDIR)/$(BIN)/rig $(BINDIR)/rig
+	@echo "linked $(BINDIR)/rig -> $(CURDIR)/$(BIN)/rig"
+	@case ":$$PATH:" in *":$(BINDIR):"*) ;; *) echo "add $(BINDIR) to PATH (e.g. in ~/.profile: export PATH=\"$(BINDIR):\$$PATH\") to run rig";; esac
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -121,6 +121,10 @@ def main() -> None:
     report_dir = REPO / "data" / "demo" / f"{session_dir.name}_report"
     print(_rig("report", str(session_dir), "--out", str(report_dir)).stdout.strip())
     print(f"read the pairs: rig session pairs {session_dir} --json")
+    print(
+        "the rig command is .venv/bin/rig: `source .venv/bin/activate` puts it on the PATH in "
+        "this shell, `make install` links it into ~/.local/bin for every shell"
+    )
     print(f"session: {session_dir}")
 
 

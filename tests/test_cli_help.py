@@ -45,7 +45,8 @@ def _commands(command: click.Command, path: tuple[str, ...] = ()) -> Iterator[tu
 def _listed_commands(help_text: str) -> set[str]:
     """Names in the ``Commands:`` section of a help text."""
     section = help_text.split("Commands:", 1)[1]
-    return {line.split()[0] for line in section.splitlines() if line.strip()}
+    # a command's line starts two spaces in; its wrapped description further in
+    return {line.split()[0] for line in section.splitlines() if line[:3].strip() and line.strip()}
 
 
 def _description(help_text: str) -> str:
@@ -59,6 +60,7 @@ def test_top_level_help_lists_every_command_group() -> None:
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith("Usage: ")
     assert _listed_commands(result.stdout) == GROUPS
+    assert "..." not in result.stdout.split("Commands:", 1)[1]  # whole, wrapped, not cut
 
 
 def test_the_tree_reaches_nested_commands() -> None:

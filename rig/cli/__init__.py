@@ -12,6 +12,7 @@ from rig.cli.export import export
 from rig.cli.firmware import firmware
 from rig.cli.hardware import hardware
 from rig.cli.mcu import mcu
+from rig.cli.options import FullHelpGroup
 from rig.cli.preview import preview
 from rig.cli.qa import qa
 from rig.cli.report import report
@@ -20,7 +21,7 @@ from rig.cli.sim import sim
 from rig.cli.synth import synth
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=FullHelpGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(version=__version__)
 def main() -> None:
     """Capture-rig controller for collocated rolling-shutter / global-shutter cameras.

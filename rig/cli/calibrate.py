@@ -24,6 +24,7 @@ from rig.cli.options import (
     REPORT_OPTION,
     SET_OPTION,
     STORE_OPTION,
+    FullHelpGroup,
     board_options,
     call_daemon,
     config_option,
@@ -119,7 +120,7 @@ def _progress(total: int, description: str):
     return tqdm(total=total, desc=description, unit="view", disable=None, leave=False)
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def calibrate() -> None:
     """Calibrate the rig from images of a still ChArUco board, and manage calibrations.
 
@@ -128,6 +129,32 @@ def calibrate() -> None:
     of the calibration in force into a new rig calibration; rig calibrate use ID puts it
     in force. See docs/calibration.md.
     """
+
+
+@calibrate.command("board")
+@click.option(
+    "--out", "out_path", type=click.Path(dir_okay=False), required=True,
+    help="The file to write: board.pdf (vector PDF) or board.svg.",
+)  # fmt: skip
+@click.option(
+    "--paper", type=click.Choice(["A4", "A3", "letter"]), default="A4", show_default=True,
+    help="Paper size; the board is centred, portrait or landscape, whichever fits.",
+)  # fmt: skip
+@board_options
+def board(out_path, paper, board_file, board_squares, square_mm, marker_mm, dictionary,
+          legacy_pattern) -> None:  # fmt: skip
+    """Write the ChArUco board the calibration expects, at true scale, to print.
+
+    The board's parameters and the rig calibrate options to use with it are printed
+    beneath it. Print at 100 % (no fit-to-page) and measure one square before you use it.
+    """
+    from calibration.board_sheet import write_board_sheet
+
+    spec = _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    path = _guard(write_board_sheet, spec, Path(out_path), paper)
+    click.echo(f"wrote {path}: {spec.describe()} on {paper}")
+    click.echo("print at 100 % and check that one square measures "
+               f"{spec.square_mm:g} mm")  # fmt: skip
 
 
 @calibrate.command("intrinsics")

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import click
 
+from rig.cli.options import FullHelpGroup
+
 HARDWARE_MODULES = ("main.py",)  # MicroPython runs main.py as source
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def firmware() -> None:
     """The RP2040 reference firmware (MicroPython + PIO): edge traces, build."""
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import click
 
-from rig.cli.options import json_option, socket_option
+from rig.cli.options import FullHelpGroup, json_option, socket_option
 
 MARKS = {"pass": "PASS", "fail": "FAIL", "skip": "SKIP"}
 REPLY_SLACK_S = 180.0  # beyond the window: the clock model, the backlog, the pings
@@ -34,7 +34,7 @@ PAGE_STYLE = (
 )
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def hardware() -> None:
     """First-day checks of a new rig's MCU, cameras, USB link and disk."""
 

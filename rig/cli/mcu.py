@@ -7,10 +7,10 @@ import sys
 
 import click
 
-from rig.cli.options import PORT_OPTION, TIMEOUT_OPTION, json_option
+from rig.cli.options import PORT_OPTION, TIMEOUT_OPTION, FullHelpGroup, json_option
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def mcu() -> None:
     """Bring-up of a sync MCU, real or simulated: versions, capabilities, clock."""
 

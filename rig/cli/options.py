@@ -112,6 +112,24 @@ TIMEOUT_OPTION = click.option(
     show_default=True,
     help="Give up on a command after this long (retransmitting).",
 )
+
+
+class FullHelpGroup(click.Group):
+    """A command group whose --help gives each command's whole first sentence, wrapped
+    (click cuts it at about 45 characters with "...")."""
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """The Commands section: every visible command and its first sentence."""
+        rows = []
+        for name in self.list_commands(ctx):
+            command = self.get_command(ctx, name)
+            if command is not None and not command.hidden:
+                rows.append((name, command.get_short_help_str(limit=1_000)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
 BOARD_OPTIONS = (
     click.option(
         "--board",

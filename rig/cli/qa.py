@@ -12,10 +12,10 @@ from pathlib import Path
 
 import click
 
-from rig.cli.options import SESSION_IDS_ROOT_OPTION, workers_option
+from rig.cli.options import SESSION_IDS_ROOT_OPTION, FullHelpGroup, workers_option
 
 
-class _SessionsByDefault(click.Group):
+class _SessionsByDefault(FullHelpGroup):
     """``rig qa SESSION...`` means ``rig qa session SESSION...``."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:

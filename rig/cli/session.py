@@ -17,6 +17,7 @@ import click
 from rig.cli.options import (
     DATA_ROOT_OPTION,
     SET_OPTION,
+    FullHelpGroup,
     anchor_fractions,
     call_daemon,
     config_option,
@@ -118,7 +119,7 @@ def status(socket_path: str | None, as_json: bool) -> None:
         click.echo("session:      none")
 
 
-@click.group("session")
+@click.group("session", cls=FullHelpGroup)
 def session() -> None:
     """Record, stop, list, read and verify capture sessions."""
 

@@ -11,6 +11,7 @@ import click
 
 from rig.cli.options import (
     SET_OPTION,
+    FullHelpGroup,
     anchor_fractions,
     call_daemon,
     config_option,
@@ -20,7 +21,7 @@ from rig.cli.options import (
 )
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def sim() -> None:
     """The simulated rig: devices that behave like the real ones, for tests and demos."""
 

@@ -6,10 +6,10 @@ import sys
 
 import click
 
-from rig.cli.options import anchor_fractions
+from rig.cli.options import FullHelpGroup, anchor_fractions
 
 
-@click.group()
+@click.group(cls=FullHelpGroup)
 def synth() -> None:
     """Synthesise RS/GS pairs with known anchors from footage instead of the rig."""
 
