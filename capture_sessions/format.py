@@ -352,17 +352,26 @@ def session_document(
     }
 
 
+NOT_NEEDED_REASON = "pairs_reached"  # a slot after the session had its --pairs target
+
+
 def stop_document(
     end_reason: str, normal: bool, pairs_recorded: int, drops_by_reason: Mapping[str, int]
 ) -> dict[str, Any]:
-    """The stop record (``session.json`` ``stop`` and the manifest's ``stop`` event)."""
+    """The stop record (``session.json`` ``stop`` and the manifest's ``stop`` event).
+
+    Slots past the ``--pairs`` target (manifest drop rows of reason ``pairs_reached``) are
+    not drops: they are counted apart as ``slots_not_needed``.
+    """
+    drops = {k: n for k, n in drops_by_reason.items() if k != NOT_NEEDED_REASON}
     return {
         **_now(),
         "end_reason": end_reason,
         "ended_normally": bool(normal),
         "pairs_recorded": pairs_recorded,
-        "drops_total": sum(drops_by_reason.values()),
-        "drops_by_reason": dict(drops_by_reason),
+        "drops_total": sum(drops.values()),
+        "drops_by_reason": drops,
+        "slots_not_needed": drops_by_reason.get(NOT_NEEDED_REASON, 0),
     }
 
 

@@ -232,7 +232,11 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
     drops = session["stop"]["drops_by_reason"]
     assert drops.get("no_gs_frame", 0) > 0 and drops.get("no_rs_frame", 0) > 0
     # Every slot of every RS trigger is exactly one pair or one drop.
-    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    not_needed = session["stop"]["slots_not_needed"]  # after the --pairs target: not drops
+    assert "pairs_reached" not in drops
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values()) + (
+        not_needed
+    )
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
 
@@ -262,14 +266,16 @@ def test_a_busy_host_loses_triggers_only_as_named_drops(sim_rig_factory) -> None
     session = json.loads((session_dir / "session.json").read_text())
     drops = session["stop"]["drops_by_reason"]
     # A pair, or a drop the host's queue named, or a frame that came after the pairing
-    # deadline (late: rendered, but the host took over half a second), or the RS frame whose
-    # FSIN interval a schedule start made irregular (two slots a segment), or a slot past the
-    # pair count: nothing lost without a name, and nothing the rig lost.
-    assert set(drops) <= {"host_behind", "late", "bad_rs_frame", "pairs_reached"}, drops
+    # deadline (late: rendered, but the host took over half a second), or a slot past the
+    # pair count (not a drop): nothing lost without a name, and nothing the rig lost (the RS
+    # train runs on between segments, so no schedule start makes an RS frame bad).
+    assert set(drops) <= {"host_behind", "late"}, drops
     segments = [e for e in _events(session_dir) if e["kind"] == "segment_end"]
-    assert drops.get("bad_rs_frame", 0) <= 2 * len(segments), (drops, len(segments))
     records = _pairs(session_dir)
-    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    not_needed = session["stop"]["slots_not_needed"]
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values()) + (
+        not_needed
+    )
     _check_against_stamps(session_dir, records)
 
 
@@ -424,7 +430,7 @@ def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
     assert before and len(before) < len(records)  # pairs on both sides of the outage
     segments = [e for e in events if e["kind"] == "segment_end"]
     session = json.loads((session_dir / "session.json").read_text())
-    drops = sum(session["stop"]["drops_by_reason"].values())
+    drops = sum(session["stop"]["drops_by_reason"].values()) + session["stop"]["slots_not_needed"]
     assert sum(s["slot_results"] for s in segments) == len(records) + drops
 
 

@@ -66,7 +66,10 @@ def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
     segments = [e for e in events if e["kind"] == "segment_end"]
     session = json.loads((session_dir / "session.json").read_text())
     drops = session["stop"]["drops_by_reason"]
-    # Every slot of every RS trigger is exactly one pair or one drop.
-    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    # Every slot of every RS trigger is exactly one pair, one drop or not needed.
+    not_needed = session["stop"]["slots_not_needed"]
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values()) + (
+        not_needed
+    )
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0

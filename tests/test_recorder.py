@@ -291,14 +291,16 @@ def test_close_is_idempotent_and_refuses_later_pairs(tmp_path: Path) -> None:
     rec.append(timing(0), *images(0))
     rec.note_drop(5, 1, "gs_frame_missing", "no GS frame within 2 ms")
     rec.note_drop(6, None, "rs_frame_missing")
+    rec.note_drop(7, 0, "pairs_reached")  # after the --pairs target: not a drop
     rec.log_event("pause", {"by": "operator"})
     first = rec.close("stopped by user", normal=True)
     assert rec.close("duration reached", normal=True) == first
     assert first["drops_by_reason"] == {"gs_frame_missing": 1, "rs_frame_missing": 1}
+    assert (first["drops_total"], first["slots_not_needed"]) == (2, 1)
     with pytest.raises(RecorderError, match="closed"):
         rec.append(timing(1), *images(1))
     session = open_session(rec.session_dir)
-    assert [d["anchor_slot"] for d in session.drops()] == [1, None]
+    assert [d["anchor_slot"] for d in session.drops()] == [1, None, 0]  # every slot kept
     assert [e["kind"] for e in session.events()] == ["pause", "stop"]
     assert sorted(os.listdir(rec.session_dir)) == ["manifest.sqlite", "pairs", "session.json"]
 

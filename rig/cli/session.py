@@ -189,7 +189,8 @@ def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, sock
     stop = record.get("stop") or {}
     click.echo(
         f"ended: {stop.get('end_reason', 'unknown')}; {stop.get('pairs_recorded', 0)} "
-        f"pairs, drops {stop.get('drops_by_reason', {})}"
+        f"pairs, drops {stop.get('drops_by_reason', {})}, "
+        f"{stop.get('slots_not_needed', 0)} slots not needed after the --pairs target"
     )
     if not stop.get("ended_normally"):
         sys.exit(1)

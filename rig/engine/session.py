@@ -9,9 +9,9 @@ the writer thread (registration and the recorder) in a bounded queue
 (:mod:`rig.engine.writer_queue`): when the disk falls behind, the oldest waiting pair
 becomes a ``writer_behind`` drop instead of frames piling up in memory. ``pairs`` N records
 exactly N: the schedule stops once the pairs accepted plus the triggers in flight will make
-N, and a pair beyond N is a ``pairs_reached`` drop. Faults pause the
-session: an MCU reset (re-handshake, reload the schedule, go on) or a lost camera (stop
-triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
+N, and a pair beyond N is not needed (``pairs_reached``, counted apart from the drops).
+Faults pause the session: an MCU reset (re-handshake, reload the schedule, go on) or a lost
+camera (stop triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
 once with every committed pair kept.
 """
 
@@ -27,6 +27,7 @@ from enum import Enum
 import numpy as np
 
 from calibration.timing_model import anchor_from_trigger_times
+from capture_sessions.format import NOT_NEEDED_REASON
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
 from capture_sessions.timing import TimingPlan, plan_timing
 from rig.backends.base import Frame
@@ -43,7 +44,7 @@ WRITER_DRAIN_WAIT_S = 5.0  # a stopping segment's last pairs wait this long for 
 
 # Drop reasons of the session (identifiers: they are stored in the session manifest).
 WRITER_BEHIND = "writer_behind"  # the writer queue was full: the oldest waiting pair
-PAIRS_REACHED = "pairs_reached"  # a pair beyond the requested number
+PAIRS_REACHED = NOT_NEEDED_REASON  # a pair beyond the requested number: not a drop
 
 
 class SessionMode(Enum):
@@ -152,6 +153,7 @@ class SessionRun:
         self._drain_until: float | None = None
         self._writer_behind = False  # dropping; logged once until the queue is half empty
         self.drops = 0
+        self.not_needed = 0  # slots after the --pairs target (not drops)
         self.triggers = 0
         self.started_s = time.monotonic()
         self.end_reason = ""
@@ -323,7 +325,7 @@ class SessionRun:
         return None
 
     def on_results(self, results: list[Pair | Drop]) -> None:
-        """Queue the pairs for the writer (beyond the target: drops), note the drops."""
+        """Queue the pairs for the writer (beyond the target: not needed), note the drops."""
         self._segment_results += len(results)
         target = self.request.pairs
         for result in results:
@@ -331,7 +333,8 @@ class SessionRun:
             if isinstance(result, Drop):
                 self._note_drop(trigger_index, result.slot, result.reason)
             elif target is not None and self.pairs_accepted >= target:
-                self._note_drop(trigger_index, result.slot, PAIRS_REACHED)
+                self.not_needed += 1
+                self.recorder.note_drop(trigger_index, result.slot, PAIRS_REACHED)
             else:
                 self._queue_pair(trigger_index, result)
         pairer = self._pairer
