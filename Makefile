@@ -6,11 +6,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench lint format vectors clean micropython-vm firmware-build install
 
+# PIP: setuptools' notices about editable installs are not for the person running make demo.
+PIP := PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet
+
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(BIN)/python -m pip install --quiet --no-deps 'adafruit-circuitpython-pioasm==1.3.*'
+	$(PIP) --upgrade pip
+	$(PIP) -e '.[dev]'
+	$(PIP) --no-deps 'adafruit-circuitpython-pioasm==1.3.*'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -76,6 +76,15 @@ def test_doctor_prints_a_checklist(sim_rig_factory) -> None:
     assert "[pass] mcu:" in result.stdout
     assert "[FAIL] strobes_wired:" in result.stdout
     assert "fix: RS: 0 exposure windows on strobe input 0" in result.stdout
+    assert "{" not in result.stdout  # the figures as "name value", not JSON
+    assert "probing the rig" in result.stderr
+
+
+def test_measured_figures_read_as_names_and_values() -> None:
+    from rig.cli.doctor import measured_text
+
+    text = measured_text({"frames": 43, "host": {"cpu_busy": 0.5}, "latency_us": [-40, 40]})
+    assert text == "frames 43, host.cpu_busy 0.5, latency_us -40/40"
 
 
 @pytest.mark.parametrize(
@@ -492,9 +501,7 @@ def test_the_checklist_marks_the_host_apart_from_the_wiring(monkeypatch) -> None
     result = CliRunner().invoke(cli.doctor, [])
     assert result.exit_code == 1
     assert "[pass] mcu:" in result.output and "[FAIL]" not in result.output
-    assert '[HOST] gs_follows_trigger: {"frames": 34, "host": {"cpu_busy_percent": 97.0}}' in (
-        result.output
-    )
+    assert "[HOST] gs_follows_trigger: frames 34, host.cpu_busy_percent 97.0" in result.output
     assert "fix: the host could not keep up" in result.output
     assert "no wiring fault found, but the host could not keep up" in result.output
     checks.append({"name": "strobes_wired", "ok": False, "measured": {}, "fix": "wire it"})

@@ -19,6 +19,19 @@ def check_mark(check: dict) -> str:
     return "HOST" if check.get("host") else "FAIL"
 
 
+def measured_text(measured: dict, prefix: str = "") -> str:
+    """A check's figures as ``name value, name value``; nested figures as ``group.name``."""
+    parts = []
+    for name, value in measured.items():
+        if isinstance(value, dict):
+            parts.append(measured_text(value, f"{prefix}{name}."))
+        elif isinstance(value, list | tuple):
+            parts.append(f"{prefix}{name} {'/'.join(str(v) for v in value) or '-'}")
+        else:
+            parts.append(f"{prefix}{name} {value}")
+    return ", ".join(part for part in parts if part)
+
+
 def summary_line(checks: list[dict]) -> str:
     """The checklist's last line: all passed, only the host's failures, or rig faults."""
     failed = [check for check in checks if not check["ok"]]
@@ -45,13 +58,15 @@ def doctor(socket_path: str | None, as_json: bool) -> None:
     not because of the wiring. The daemon drives the MCU for a few seconds (no session may
     be recording).
     """
+    if not as_json:
+        click.echo("probing the rig (the MCU, both cameras, the LED: about 10 s)...", err=True)
     reply = call_daemon(socket_path, "doctor", timeout_s=DOCTOR_TIMEOUT_S)
     report = {"ok": reply["passed"], "checks": reply["checks"]}
     if as_json:
         click.echo(json.dumps(report))
     else:
         for check in report["checks"]:
-            click.echo(f"[{check_mark(check)}] {check['name']}: {json.dumps(check['measured'])}")
+            click.echo(f"[{check_mark(check)}] {check['name']}: {measured_text(check['measured'])}")
             if check["fix"]:
                 click.echo(f"       fix: {check['fix']}")
         click.echo(summary_line(report["checks"]))

@@ -55,6 +55,7 @@ BACKLOG_MAX_S = 15.0  # a loaded host may deliver a probe's frames this long aft
 BACKLOG_QUIET_S = 0.5  # no frame of the probe for this long: its backlog is delivered
 CHANGED_PERIOD_FACTOR = 1.25  # probe B's period against the capture period
 INTERVAL_TOLERANCE = 0.01  # a locked RS frame interval is within 1 % of its trigger period
+RELOCK_EDGES = 8  # probe B's first RS edges, while the RS re-locks to the new period
 FOLLOW_RATIO = (0.9, 1.1)  # frames per trigger edge of a camera that follows its line
 PLAUSIBLE_LATENCY_US = (0.0, 5_000.0)  # trigger edge to exposure start, before discards
 STROBE_AGREEMENT_US = 300.0  # strobe rising edge against the frame's exposure start
@@ -143,13 +144,15 @@ class Probe:
     clock_uncertainty_us: float = 0.0  # how far a frame's placement on the MCU clock may be off
     host: HostLoad = field(default_factory=HostLoad)
 
-    def under_trigger(self, camera: str) -> list[tuple[float, Frame]]:
+    def under_trigger(self, camera: str, settle_edges: int = 0) -> list[tuple[float, Frame]]:
         """A camera's frames exposed while the RS line pulsed (an RS in continuous FSIN
-        sync free-runs before and after: those frames say nothing about the wiring)."""
-        edges = self.edges[Channel.RS]
-        if not edges:
-            return self.frames[camera]
-        first_us, last_us = min(edges), max(edges) + self.period_us
+        sync free-runs before and after: those frames say nothing about the wiring), from
+        its ``settle_edges``-th RS edge on (a train that started at a new period or phase
+        gives unsynchronised frames while the sensor re-locks)."""
+        edges = sorted(self.edges[Channel.RS])
+        if len(edges) <= settle_edges:
+            return self.frames[camera] if not edges else []
+        first_us, last_us = edges[settle_edges], edges[-1] + self.period_us
         return [(t, frame) for t, frame in self.frames[camera] if first_us <= t <= last_us]
 
     def times(self, camera: str, *, until_us: float | None = None) -> list[float]:
@@ -674,7 +677,7 @@ def rs_follows_fsin(probe_a: Probe, probe_b: Probe, rs_latency_us: float) -> Che
     after = [
         t for t in probe_a.times("rs") if t > last_edge_us + rs_latency_us + probe_a.period_us / 2
     ]
-    interval_b = frame_interval_us(probe_b.under_trigger("rs"))
+    interval_b = frame_interval_us(probe_b.under_trigger("rs", RELOCK_EDGES))
     follows_b = (
         interval_b is not None
         and abs(interval_b - probe_b.period_us) <= INTERVAL_TOLERANCE * probe_b.period_us
