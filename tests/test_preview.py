@@ -210,3 +210,16 @@ def test_alignment_metrics_respond_to_a_rotation_since_calibration(
     metrics = _last_metrics(stdout)
     assert metrics["residual"] > 1.0 and metrics["board"] > 0.8
     assert metrics["parallax"] < 0.6
+
+
+def test_an_idle_preview_and_status_say_why_there_is_nothing(sim_rig: SimRig, tmp_path) -> None:
+    """No session and no --align: no images, and the idle GS is named as not triggered."""
+    result = sim_rig.rig("preview", "--save", str(tmp_path / "idle.rrd"), "--duration", "1")
+    assert result.returncode == 0, result.stderr
+    assert "preview: 0 images" in result.stdout
+    assert "they come from a recording session's pairs, or with --align" in result.stdout
+    status = sim_rig.rig("status")
+    gs_line = next(line for line in status.stdout.splitlines() if line.startswith("gs camera"))
+    assert "0.0 fps (not triggered: no run" in gs_line
+    rs_line = next(line for line in status.stdout.splitlines() if line.startswith("rs camera"))
+    assert "not triggered" not in rs_line  # the RS train runs between sessions

@@ -153,6 +153,11 @@ def preview(
         f"preview: {stopped['images']} images, {stopped['scalars']} scalars logged, "
         f"{stopped['queue_drops']} dropped by the preview queue"
     )
+    if stopped["images"] == 0 and not align and not stopped["error"]:
+        click.echo(
+            "preview: no images: they come from a recording session's pairs, or with --align "
+            "(triggers both cameras without recording); start a session or add --align"
+        )
     if stopped["error"]:
         raise click.ClickException(stopped["error"])
 

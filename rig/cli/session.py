@@ -97,6 +97,8 @@ def status(socket_path: str | None, as_json: bool) -> None:
     )
     for name, cam in reply["cameras"].items():
         state = f"LOST: {cam['lost']}" if cam["lost"] else f"{cam['fps']:.1f} fps"
+        if not cam["lost"] and cam["fps"] == 0:
+            state += " (not triggered: no run; the GS takes frames only during one)"
         if cam.get("host_behind"):
             state += f", {cam['host_behind']} frames lost: the host fell behind (host_behind)"
         click.echo(f"{name} camera:    {cam['sensor']} {cam['size']}, {state}")
@@ -237,11 +239,31 @@ def session_list(config_path, overrides, data_root, as_json) -> None:
         sessions = list_sessions(root)
     except SessionNotFoundError as error:
         raise click.ClickException(str(error)) from None
+    width = max((len(s.session_id) for s in sessions), default=0)
     for s in sessions:
         if as_json:
             click.echo(json.dumps({**s.__dict__, "path": str(s.path)}))
         else:
-            click.echo(f"{s.session_id}  {s.pairs:6d} pairs  {s.status}")
+            click.echo(f"{s.session_id:<{width}}  {s.pairs:6d} pairs  {s.status}")
+
+
+@session.command("info")
+@click.argument("session_ref")
+@config_option()
+@SET_OPTION
+@DATA_ROOT_OPTION
+@json_option()
+def session_info_command(session_ref, config_path, overrides, data_root, as_json) -> None:
+    """Summarise SESSION_REF: duration, pairs per anchor, drops, size, calibration, rig."""
+    from capture_sessions.info import info_lines, session_info
+
+    reader = _open(session_ref, config_path, overrides, data_root)
+    info = session_info(reader.session_dir)
+    if as_json:
+        click.echo(json.dumps(info))
+        return
+    for line in info_lines(info):
+        click.echo(line)
 
 
 @session.command("pairs")
