@@ -369,14 +369,20 @@ def test_bad_requests_are_refused_and_change_nothing(sim_rig: SimRig) -> None:
         "session", "start", "--scene", "x", "--pairs", "5", "--anchors", "1.5"
     )
     assert out_of_range.returncode != 0 and "1.5" in out_of_range.stderr
+    too_big = sim_rig.rig("session", "start", "--scene", "big", "--pairs", "100000000", "--raw")
+    assert too_big.returncode != 0 and "GB are free under" in too_big.stderr, too_big.stderr
+    assert "record at most" in too_big.stderr  # how many pairs would fit
     data_root = sim_rig.data_root
     assert not data_root.exists() or not any(data_root.iterdir())
     first = sim_rig.rig("session", "start", "--scene", "one", "--duration", "30")
     assert first.returncode == 0
     second = sim_rig.rig("session", "start", "--scene", "two", "--pairs", "5")
     assert second.returncode != 0 and "is recording; stop it first" in second.stderr
+    assert "size: up to" in first.stderr  # the plan's size, said before it records
     stopped = sim_rig.rig("session", "stop")
     assert stopped.returncode == 0
+    assert "ended: stopped by user" in stopped.stdout  # --wait: returns once it has ended
+    assert json.loads(sim_rig.rig("status", "--json").stdout)["session"] is None
 
 
 def test_daemon_refuses_a_calibration_for_other_cameras(tmp_path) -> None:

@@ -179,8 +179,15 @@ def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, sock
     reply = call_daemon(socket_path, "session_start", **args)
     click.echo(f"session: {reply['session_dir']}")
     sys.stdout.flush()
-    if not wait:
-        return
+    if reply.get("estimated_bytes"):
+        click.echo(f"size: up to {reply['estimated_bytes'] / 1e6:.0f} MB on disk", err=True)
+    if wait:
+        _wait_until_ended(socket_path, reply)
+
+
+def _wait_until_ended(socket_path: str | None, reply: dict) -> None:
+    """Wait until the session of ``reply`` has closed its files; print how it ended; exit 1
+    if it ended abnormally."""
     session_id = reply["session_id"]
     while True:
         current = call_daemon(socket_path, "status")["session"]
@@ -200,10 +207,16 @@ def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, sock
 
 @session.command("stop")
 @socket_option()
-def session_stop(socket_path: str | None) -> None:
+@click.option(
+    "--wait/--no-wait", default=True, show_default=True,
+    help="Return once the session has ended and its files are closed.",
+)  # fmt: skip
+def session_stop(socket_path: str | None, wait: bool) -> None:
     """Stop the session being recorded (keeps everything recorded so far)."""
     reply = call_daemon(socket_path, "session_stop")
     click.echo(f"stopping: {reply['session_dir']} ({reply['pairs']} pairs so far)")
+    if wait:
+        _wait_until_ended(socket_path, reply)
 
 
 def _data_root(config_path: str | None, overrides: tuple[str, ...], data_root: str | None):

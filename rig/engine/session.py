@@ -29,6 +29,7 @@ import numpy as np
 from calibration.timing_model import anchor_from_trigger_times
 from capture_sessions.format import NOT_NEEDED_REASON
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
+from capture_sessions.space import ImageSizes, bytes_per_pair, planned_pairs, require_room
 from capture_sessions.timing import TimingPlan, plan_timing
 from rig.backends.base import Frame
 from rig.engine.bus import PairEvent
@@ -85,6 +86,7 @@ class SessionSummary:
     writer_queue_depth: int  # pairs waiting for the writer (registration and the recorder)
     writer_queue_capacity: int
     writer_behind_drops: int
+    estimated_bytes: int | None = None  # the plan's size at most (None: until stopped)
 
 
 class SessionRun:
@@ -123,6 +125,7 @@ class SessionRun:
             calibration.calibration_id,
         )
         self.maps = self.geometry.maps
+        self.estimated_bytes = self._check_space(context)
         from rig import __version__
 
         self.recorder = create_recorder(
@@ -169,6 +172,25 @@ class SessionRun:
         )
         self._thread = threading.Thread(target=self._run, name="session", daemon=True)
 
+    def _check_space(self, context) -> int | None:
+        """The session's size at most; refused here, before anything is armed, if the
+        data root's disk cannot hold it (None: it runs until stopped)."""
+        crop, rs, gs = self.geometry.crop, context.rs_sensor, context.gs_sensor
+        raw = self.request.raw
+        sizes = ImageSizes(
+            crop.output_width_px,
+            crop.output_height_px,
+            3 if rs.color else 1,
+            3 if gs.color else 1,
+            raw_rs_px=rs.width * rs.height * (3 if rs.color else 1) if raw else 0,
+            raw_gs_px=gs.width * gs.height * (3 if gs.color else 1) if raw else 0,
+        )
+        per_trigger = len(self.plan.anchors) if self.plan.mode == "per_frame" else 1
+        pairs = planned_pairs(
+            self.request.pairs, self.request.duration_s, context.config.capture.fps, per_trigger
+        )
+        return require_room(context.config.data_root, pairs, bytes_per_pair(sizes, per_trigger))
+
     # -- control ---------------------------------------------------------------------------
 
     def start(self) -> None:
@@ -196,6 +218,7 @@ class SessionRun:
             writer_queue_depth=self._writer.depth,
             writer_queue_capacity=self._writer.capacity,
             writer_behind_drops=self.writer_behind_drops,
+            estimated_bytes=self.estimated_bytes,
         )
 
     # -- the session thread ----------------------------------------------------------------
