@@ -9,6 +9,7 @@ reference firmware is in ``firmware/rp2040`` (not imported by the host).
 
 from .clock import ClockEstimate, ClockModel
 from .errors import (
+    DeviceProtocolError,
     FrameError,
     IncompatibleProtocolError,
     LinkError,
@@ -29,6 +30,7 @@ __all__ = [
     "ClockEstimate",
     "ClockModel",
     "DeviceInfo",
+    "DeviceProtocolError",
     "EventRecord",
     "FrameDecoder",
     "FrameError",

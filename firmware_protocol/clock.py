@@ -89,6 +89,8 @@ class ClockModel:
         target_uncertainty_us: float = 250.0,
         asymmetry_fraction: float = 0.1,
     ) -> None:
+        if tick_hz <= 0:
+            raise ValueError(f"a clock model needs a positive tick rate, got {tick_hz} Hz")
         self.tick_hz = tick_hz
         self.rtt_gate = rtt_gate
         self.asymmetry_fraction = asymmetry_fraction

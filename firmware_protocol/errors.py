@@ -23,6 +23,10 @@ class LinkTimeoutError(LinkError):
     """A command was not acknowledged within its deadline despite retransmission."""
 
 
+class DeviceProtocolError(LinkError):
+    """The device answers, but not as the protocol says (wrong firmware, or a faulty device)."""
+
+
 class IncompatibleProtocolError(LinkError):
     """The MCU speaks a protocol version this host does not support."""
 

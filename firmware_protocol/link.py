@@ -8,6 +8,13 @@ reply from a reset MCU is never taken for a reply from the one we configured.
 
 Events are numbered by the MCU (header seq); gaps are counted as lost events, a restart
 of the numbering or a BOOT event with a new boot id is reported as an MCU reset.
+
+A device that answers, but not as the protocol says, is named as such
+(:class:`DeviceProtocolError`): a NACK to HELLO or PING (never refused), an INFO with
+impossible capabilities, a PONG that does not echo its PING or whose device time cannot
+follow the previous stamp, replies that are no valid message. Such replies never make the
+host resend at once, and garbled frames do so only a few times per command, so a
+misbehaving device cannot start a resend storm.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from dataclasses import dataclass, field
 import serial
 
 from .errors import (
+    DeviceProtocolError,
     FrameError,
     IncompatibleProtocolError,
     LinkError,
@@ -33,6 +41,8 @@ from .errors import (
 from .framing import FrameDecoder, encode_frame
 from .messages import (
     EVENT_TYPES,
+    MAX_GS_OFFSETS,
+    MAX_LED_PULSES,
     PROTOCOL_VERSION,
     REPLY_TYPE,
     Boot,
@@ -56,6 +66,9 @@ REPL_MARKS = (b">>> ", b"MicroPython v", b"raw REPL", b'Type "help()"')
 READ_CHUNK_BYTES = 4096
 WRITE_TIMEOUT_S = 1.0
 UNFRAMED_TAIL_BYTES = 512  # received bytes kept, before the first valid frame, to name them
+QUICK_RESENDS = 4  # resends at once (garbled frame, BAD_FRAME NACK) per command; then on timeout
+CLOCK_RATE_TOLERANCE = 0.01  # a device clock this far off its tick_hz is not a crystal's drift
+CLOCK_SLACK_TICKS = 2  # device-time quantisation allowed on top
 
 
 @dataclass(frozen=True)
@@ -96,6 +109,7 @@ class Reply:
     flags: Flags
     attempts: int
     received_ns: int
+    sent_ns: int  # the first send (a retransmission's reply may be the first one's)
 
 
 @dataclass(frozen=True)
@@ -156,7 +170,11 @@ class _Pending:
     command: MessageType
     done: threading.Event = field(default_factory=threading.Event)
     resend_now: bool = False  # the reader saw a garbled frame: send again at once
+    quick_resends: int = 0  # resends at once so far (at most QUICK_RESENDS)
+    unusable: int = 0  # replies that were no valid answer: undecodable, or of the wrong type
+    last_unusable: str = ""
     reply: Packet | None = None
+    sent_ns: int = 0
     received_ns: int = 0
 
 
@@ -191,6 +209,7 @@ class McuLink:
         self._closing = threading.Event()
         self._frames_ok = 0
         self._unframed_tail = bytearray()
+        self._last_stamp: PingSample | None = None  # the newest device time taken, bracketed
         try:
             self._serial = serial.serial_for_url(port, baudrate=baudrate)
         except (serial.SerialException, ValueError, OSError) as error:
@@ -215,7 +234,12 @@ class McuLink:
         Called on open and again after an McuResetError to resynchronise.
         """
         nonce = int.from_bytes(os.urandom(4), "little")
-        reply = self._transact(Hello(PROTOCOL_VERSION, nonce), check_boot=False, what="handshake")
+        try:
+            reply = self._transact(
+                Hello(PROTOCOL_VERSION, nonce), check_boot=False, what="handshake"
+            )
+        except NackError as error:
+            raise self._not_speaking("handshake", f"it refused HELLO ({error})") from None
         info = reply.message
         if not isinstance(info, Info) or info.host_nonce != nonce:
             raise LinkError(f"{self.port}: handshake answered by a stale or foreign INFO")
@@ -226,6 +250,8 @@ class McuLink:
                 f"protocol {PROTOCOL_VERSION}, or install the host version that matches "
                 "the firmware."
             )
+        if problem := _impossible_info(info):
+            raise self._not_speaking("handshake", f"its INFO reports {problem}")
         caps = Capabilities(
             tick_hz=info.tick_hz,
             min_pulse_ticks=info.min_pulse_ticks,
@@ -245,6 +271,7 @@ class McuLink:
             )
             self._expected_event_seq = info.next_event_seq
             self._reset = None
+            self._last_stamp = PingSample(reply.sent_ns, reply.received_ns, info.device_time_ticks)
         return self.info
 
     def request(self, command: Message, *, timeout_s: float | None = None) -> Reply:
@@ -261,11 +288,52 @@ class McuLink:
         return self._transact(command, check_boot=True, timeout_s=timeout_s)
 
     def ping(self) -> PingSample:
-        """Send one PING; return the exchange's host times and the device stamp."""
-        reply = self.request(Ping(time.monotonic_ns()))
+        """Send one PING; return the exchange's host times and the device stamp.
+
+        DeviceProtocolError for a NACK, a PONG that does not echo the PING, or a device
+        time that cannot follow the previous stamp (the sample is not taken).
+        """
+        command = Ping(time.monotonic_ns())
+        try:
+            reply = self.request(command)
+        except NackError as error:
+            raise self._not_speaking("PING", f"it refused PING ({error})") from None
         pong = reply.message
+        if pong.host_time_ns != command.host_time_ns:
+            raise self._not_speaking(
+                "PING", f"its PONG does not echo the PING's time ({pong.host_time_ns})"
+            )
         # The echoed send time is that of the PING the MCU stamped, even for a duplicate.
-        return PingSample(pong.host_time_ns, reply.received_ns, pong.device_time_ticks)
+        sample = PingSample(pong.host_time_ns, reply.received_ns, pong.device_time_ticks)
+        with self._state_lock:
+            if problem := self._impossible_stamp(sample):
+                raise self._not_speaking("PING", problem)
+            self._last_stamp = sample
+        return sample
+
+    def _impossible_stamp(self, sample: PingSample) -> str:
+        """Why ``sample``'s device time cannot follow the last stamp ("" if it can).
+
+        Each stamp was taken between its exchange's send and receive, so the device time
+        between two stamps is the host time between them within those brackets, at the
+        device's rate within CLOCK_RATE_TOLERANCE.
+        """
+        last, info = self._last_stamp, self.info
+        if last is None or info is None:
+            return ""
+        ticks_per_ns = info.capabilities.tick_hz / 1e9
+        shortest = (sample.host_send_ns - last.host_recv_ns) * ticks_per_ns
+        longest = (sample.host_recv_ns - last.host_send_ns) * ticks_per_ns
+        low = shortest - CLOCK_RATE_TOLERANCE * abs(shortest) - CLOCK_SLACK_TICKS
+        high = longest + CLOCK_RATE_TOLERANCE * abs(longest) + CLOCK_SLACK_TICKS
+        elapsed = sample.device_ticks - last.device_ticks
+        if low <= elapsed <= high:
+            return ""
+        hz = info.capabilities.tick_hz
+        return (
+            f"PONG device time {sample.device_ticks} ticks is {elapsed / hz:+.6f} s from the "
+            f"previous stamp, but {low / hz:.6f} to {high / hz:.6f} s passed on the host"
+        )
 
     def get_event(self, timeout_s: float) -> EventRecord | ResetNotice | None:
         """Return the next event or reset notice, or None after ``timeout_s``."""
@@ -309,6 +377,8 @@ class McuLink:
                 while True:
                     flags = Flags.RETRANSMIT if attempts else Flags.NONE
                     pending.resend_now = False
+                    if not attempts:
+                        pending.sent_ns = time.monotonic_ns()
                     self._write(encode_frame(encode_payload(command, seq, flags)))
                     attempts += 1
                     if attempts > 1:
@@ -322,7 +392,7 @@ class McuLink:
                     if self._reader_error is not None:
                         raise LinkError(f"{self.port}: link lost: {self._reader_error}")
                     if time.monotonic() >= deadline:
-                        raise self._timeout_error(command, attempts, what)
+                        raise self._timeout_error(command, pending, attempts, what)
             finally:
                 with self._state_lock:
                     self._pending = None
@@ -361,7 +431,7 @@ class McuLink:
             raise error
         if isinstance(packet.message, Nack):
             raise _nack_error(command, packet.message)
-        return Reply(packet.message, packet.flags, attempts, pending.received_ns)
+        return Reply(packet.message, packet.flags, attempts, pending.received_ns, pending.sent_ns)
 
     def _at_repl(self) -> bool:
         """True if what came back, and no valid frame, looks like the MicroPython REPL."""
@@ -375,7 +445,16 @@ class McuLink:
             "remove the safe-mode jumper (GP22 to GND) and reset the board."
         )
 
-    def _timeout_error(self, command: Message, attempts: int, what: str) -> LinkError:
+    def _not_speaking(self, label: str, problem: str) -> DeviceProtocolError:
+        return DeviceProtocolError(
+            f"{self.port}: {label}: {problem}. The device is not speaking the sync-MCU "
+            f"protocol {PROTOCOL_VERSION} correctly: check that it runs the rig firmware "
+            "(rig mcu info; rig firmware install --port PORT) and is not a faulty device."
+        )
+
+    def _timeout_error(
+        self, command: Message, pending: _Pending, attempts: int, what: str
+    ) -> LinkError:
         got = self.stats.bytes_received
         ok = self._frames_ok
         label = what or command.TYPE.name
@@ -386,6 +465,12 @@ class McuLink:
                 f"{self.port}: {label}: received {got} bytes but no valid frame. This port "
                 "is not speaking the sync-MCU protocol: wrong device, wrong firmware, or "
                 "a console is attached to it."
+            )
+        if pending.unusable:
+            return self._not_speaking(
+                label,
+                f"no valid reply in {attempts} attempts, but {pending.unusable} replies that "
+                f"were none (last: {pending.last_unusable})",
             )
         return LinkTimeoutError(
             f"{self.port}: {label} not acknowledged after {attempts} attempts in "
@@ -451,16 +536,24 @@ class McuLink:
             self._frames_ok = decoder.stats.frames_ok
             try:
                 packet = decode_payload(item)
-            except MessageError:
+            except MessageError as error:  # a valid frame: resending would get it again
                 self.stats.messages_bad += 1
-                self._request_resend()
+                self._note_unusable(str(error))
                 continue
             self._dispatch(packet, now)
 
     def _request_resend(self) -> None:
         pending = self._pending
-        if pending is not None:
+        if pending is not None and pending.quick_resends < QUICK_RESENDS:
+            pending.quick_resends += 1
             pending.resend_now = True
+
+    def _note_unusable(self, what: str) -> None:
+        """A reply that was no valid answer: named if the command times out."""
+        pending = self._pending
+        if pending is not None:
+            pending.unusable += 1
+            pending.last_unusable = what
 
     def _dispatch(self, packet: Packet, now_ns: int) -> None:
         mtype = packet.message.TYPE
@@ -485,6 +578,8 @@ class McuLink:
                 pending.done.set()
                 return
         self.stats.stale_replies += 1
+        if pending is not None and packet.seq == pending.seq:
+            self._note_unusable(f"{mtype.name} with the seq of {pending.command.name}")
 
     def _on_event(self, packet: Packet, now_ns: int) -> None:
         with self._state_lock:
@@ -532,6 +627,20 @@ class McuLink:
             self.events.put_nowait(item)
         except queue.Full:
             self.stats.events_dropped_host += 1
+
+
+def _impossible_info(info: Info) -> str:
+    """What in ``info`` no device can have ("" if nothing)."""
+    if info.tick_hz == 0:
+        return "tick_hz 0"
+    if info.min_pulse_ticks == 0:
+        return "min_pulse_ticks 0"
+    if info.max_gs_offsets > MAX_GS_OFFSETS or info.max_led_pulses > MAX_LED_PULSES:
+        return (
+            f"max_gs_offsets {info.max_gs_offsets} and max_led_pulses {info.max_led_pulses} "
+            f"(a schedule carries at most {MAX_GS_OFFSETS} and {MAX_LED_PULSES})"
+        )
+    return ""
 
 
 def _nack_error(command: Message, nack: Nack) -> NackError:

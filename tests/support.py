@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import select
+import threading
 import time
 
 
@@ -25,3 +27,67 @@ def pty_pair() -> tuple[int, str]:
     path = os.ttyname(slave)
     os.close(slave)
     return master, path
+
+
+class ScriptedDevice:
+    """A device on a raw pty that answers every command frame the host sends.
+
+    ``answer(packet)`` returns the bytes to write back (frames or anything else); a frame
+    that does not decode is answered with nothing. ``received`` holds every decoded
+    command, in order. Use as a context manager; ``port`` is the path to open.
+    """
+
+    def __init__(self, answer) -> None:
+        from firmware_protocol.framing import FrameDecoder
+
+        self.answer = answer
+        self.received: list = []
+        self.master, self.port = pty_pair()
+        self._decoder = FrameDecoder()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="scripted-device", daemon=True)
+
+    def __enter__(self) -> ScriptedDevice:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        os.close(self.master)
+
+    def _run(self) -> None:
+        from firmware_protocol.errors import ProtocolError
+        from firmware_protocol.messages import decode_payload
+
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.master], [], [], 0.02)
+            try:
+                data = os.read(self.master, 4096) if ready else b""
+            except OSError:  # nobody has the port open yet
+                time.sleep(0.01)
+                continue
+            for item in self._decoder.feed(data):
+                try:
+                    packet = decode_payload(item)
+                except (ProtocolError, TypeError):
+                    continue
+                self.received.append(packet)
+                reply = self.answer(packet)
+                if reply:
+                    os.write(self.master, reply)
+
+
+def info_frame(seq: int, nonce: int, **fields: int) -> bytes:
+    """A wire frame of a protocol-2 INFO reply (the simulated MCU's values unless given)."""
+    from firmware_protocol.framing import encode_frame
+    from firmware_protocol.messages import PROTOCOL_VERSION, Info, encode_payload
+
+    values = dict(
+        boot_id=0x1234, protocol_version=PROTOCOL_VERSION, fw_major=0, fw_minor=2, fw_patch=0,
+        trigger_channels=3, strobe_inputs=2, has_led=1, max_gs_offsets=8, max_led_pulses=16,
+        reserved=0, tick_hz=10_000_000, min_pulse_ticks=10, host_nonce=nonce,
+        next_event_seq=0, device_time_ticks=time.monotonic_ns() // 100,
+    )  # fmt: skip
+    values.update(fields)
+    return encode_frame(encode_payload(Info(**values), seq))

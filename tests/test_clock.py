@@ -5,6 +5,8 @@ from __future__ import annotations
 import random
 import time
 
+import pytest
+
 from firmware_protocol.clock import ClockModel
 from firmware_protocol.link import open_link
 from rig.backends.sim.mcu import SimMcu, SimMcuConfig
@@ -129,3 +131,8 @@ def test_converges_against_simulated_mcu_with_drift_and_jitter() -> None:
     # The drift is measured: within its uncertainty, which is at most half the 200 ppm (it
     # grows with the host's load: 37 to 83 ppm from 3 s of pings on a busy 2-core machine).
     assert abs(estimate.drift_ppm - 200.0) < max(estimate.drift_uncertainty_ppm, 5.0) < 100.0
+
+
+def test_a_tick_rate_of_zero_is_refused() -> None:
+    with pytest.raises(ValueError, match="positive tick rate"):
+        ClockModel(0)

@@ -16,12 +16,12 @@ def mcu() -> None:
 
 
 def _open(port: str, timeout_s: float):
-    from firmware_protocol.errors import LinkError
+    from firmware_protocol.errors import ProtocolError
     from firmware_protocol.link import open_link
 
     try:
         return open_link(port, command_timeout_s=timeout_s)
-    except LinkError as error:
+    except ProtocolError as error:
         raise click.ClickException(str(error)) from None
 
 
@@ -69,7 +69,7 @@ def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json
     import time
 
     from firmware_protocol.clock import ClockModel
-    from firmware_protocol.errors import LinkError, McuResetError
+    from firmware_protocol.errors import McuResetError, ProtocolError
 
     link = _open(port, timeout_s)
     clock = ClockModel(link.info.capabilities.tick_hz)
@@ -78,11 +78,11 @@ def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json
         for i in range(count):
             try:
                 sample = link.ping()
-            except LinkError as error:
+            except ProtocolError as error:
                 lost += 1
                 error_text = str(error)
                 if isinstance(error, McuResetError):
-                    link.handshake()
+                    _handshake_again(link)
                     clock.reset()
                 continue
             rtts.append(sample.rtt_us)
@@ -127,6 +127,16 @@ def mcu_ping(port: str, count: int, interval_s: float, timeout_s: float, as_json
             click.echo(f"last error: {error_text}", err=True)
     if lost:
         sys.exit(1)
+
+
+def _handshake_again(link) -> None:
+    """Handshake after an MCU reset; ClickException if the MCU does not answer it."""
+    from firmware_protocol.errors import ProtocolError
+
+    try:
+        link.handshake()
+    except ProtocolError as error:
+        raise click.ClickException(f"the MCU reset and then: {error}") from None
 
 
 def _summary(values: list[float]) -> dict:

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from serial.tools import list_ports
 
 from firmware_protocol.clock import ClockEstimate, ClockModel
-from firmware_protocol.errors import LinkError, McuResetError
+from firmware_protocol.errors import DeviceProtocolError, LinkError, McuResetError
 from firmware_protocol.link import DeviceInfo, EventRecord, McuLink, ResetNotice, open_link
 from firmware_protocol.messages import (
     Arm,
@@ -285,6 +285,8 @@ class SyncController:
                 time.sleep(0.05)  # the event loop handles the reset notice
                 continue
             except LinkError as error:
+                if isinstance(error, DeviceProtocolError):
+                    log.warning("clock sample refused: %s", error)
                 failures += 1
                 if not self._lost and (
                     "link lost" in str(error) or failures >= LOST_AFTER_TIMEOUTS
