@@ -68,7 +68,7 @@ def main() -> None:
     """Run the demo."""
     demo_dir = REPO / "data" / "demo"
     demo_dir.mkdir(parents=True, exist_ok=True)
-    socket = demo_dir / "rig.sock"
+    socket = demo_dir / "control" / "rig.sock"  # a directory the daemon makes 0700
     print(_rig("sim", "calibration", "--config", str(CONFIG)).stdout.strip())
     daemon = subprocess.Popen(
         [*RIG, "daemon", "--config", str(CONFIG), "--socket", str(socket)],

@@ -108,7 +108,7 @@ def start_sim_rig(
     )  # fmt: skip
     assert made.returncode == 0, made.stderr
     sets = [*overrides, f'rig.data_root="{data_root}"', f'rig.calibration="{calibration}"']
-    socket_path = directory / "rig.sock"
+    socket_path = directory / "control" / "rig.sock"  # a directory the daemon makes 0700
     log_path = directory / "daemon.log"
     with log_path.open("w") as log:
         process = subprocess.Popen(
