@@ -91,3 +91,18 @@ def info_frame(seq: int, nonce: int, **fields: int) -> bytes:
     )  # fmt: skip
     values.update(fields)
     return encode_frame(encode_payload(Info(**values), seq))
+
+
+def send_and_read(path, data: bytes, timeout_s: float = 10.0) -> bytes:
+    """Send ``data`` on the Unix socket ``path``, end it (half-close) and read to the end."""
+    import socket
+
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as conn:
+        conn.settimeout(timeout_s)
+        conn.connect(str(path))
+        conn.sendall(data)
+        conn.shutdown(socket.SHUT_WR)
+        answer = b""
+        while chunk := conn.recv(65536):
+            answer += chunk
+    return answer

@@ -32,6 +32,7 @@ from rig.cli.options import (
     socket_option,
     socket_path_or_default,
 )
+from rig.daemon import commands as cmd
 
 LIVE_SOCKET_HELP = "Control socket of the daemon (with --live; as for rig status)."
 
@@ -416,7 +417,7 @@ def homography_command(
 )
 @click.option(
     "--pulse-us",
-    type=click.FloatRange(1.0),
+    type=click.FloatRange(cmd.MIN_PULSE_US),
     default=200.0,
     show_default=True,
     help="LED pulse width; long enough to see, shorter than the exposures.",

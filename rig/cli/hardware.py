@@ -19,6 +19,7 @@ from typing import Any
 import click
 
 from rig.cli.options import json_option, socket_option
+from rig.daemon import commands as cmd
 
 MARKS = {"pass": "PASS", "fail": "FAIL", "skip": "SKIP"}
 REPLY_SLACK_S = 180.0  # beyond the window: the clock model, the backlog, the pings
@@ -48,7 +49,8 @@ def hardware() -> None:
     "MCU checks run.",
 )
 @click.option(
-    "--duration-s", type=click.FloatRange(1.0), default=30.0, show_default=True,
+    "--duration-s", type=click.FloatRange(cmd.MIN_CHECK_DURATION_S), default=30.0,
+    show_default=True,
     help="The measuring window: RS FSIN lock and jitter, GS latency, the strobes or loopback.",
 )  # fmt: skip
 @click.option(
@@ -65,7 +67,7 @@ def hardware() -> None:
     help="With --loopback: the strobe input the GS trigger output is wired back to.",
 )  # fmt: skip
 @click.option(
-    "--pings", type=click.IntRange(1), default=200, show_default=True,
+    "--pings", type=click.IntRange(cmd.MIN_PINGS), default=200, show_default=True,
     help="Pings of the USB round-trip check.",
 )  # fmt: skip
 @click.option(
@@ -102,10 +104,10 @@ def check(
 
     if port is not None and socket_path is not None:
         raise click.UsageError("--port checks the MCU without a daemon: give --port or --socket")
-    if loopback and rs_input == gs_input:
-        raise click.UsageError(
-            f"--rs-input and --gs-input are both {rs_input}: each line loops back to its own input"
-        )
+    try:  # the daemon's rules, for --port too
+        cmd.HardwareCheck(duration_s, loopback, rs_input, gs_input, pings)
+    except ValueError as error:
+        raise click.UsageError(str(error)) from None
     options = Options(duration_s, loopback, rs_input, gs_input, pings)
     started = _utc_now()
     reply = _run_port(port, options) if port is not None else _run_daemon(socket_path, options)

@@ -12,6 +12,8 @@ from typing import Any
 
 import click
 
+from rig.daemon import commands as cmd
+
 JSON_HELP = "Print one JSON object."
 SOCKET_HELP = (
     "Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
@@ -87,14 +89,14 @@ REPORT_OPTION = click.option(
 LIVE_OPTION = click.option(
     "--live",
     "live_views",
-    type=click.IntRange(3),
+    type=click.IntRange(cmd.MIN_VIEWS),
     default=None,
     help="Capture N still board views on the rig through the running daemon instead of "
     "reading folders (hold the board still in each pose, then move it).",
 )
 LIVE_TIMEOUT_OPTION = click.option(
     "--live-timeout-s",
-    type=click.FloatRange(1.0),
+    type=click.FloatRange(cmd.MIN_CAPTURE_TIMEOUT_S),
     default=120.0,
     show_default=True,
     help="With --live: give up when the views are not all captured by then.",
@@ -168,12 +170,22 @@ def socket_path_or_default(socket_path: str | None) -> Path:
     return Path(socket_path) if socket_path else default_socket_path()
 
 
-def call_daemon(socket_path: str | None, command: str, **args: Any) -> dict:
-    """Send ``command`` to the daemon and return its reply; ClickException on errors."""
+def call_daemon(
+    socket_path: str | None, command: str, *, timeout_s: float = 30.0, **args: Any
+) -> dict:
+    """Send ``command`` to the daemon and return its reply; ClickException on errors.
+
+    The request is checked first as the daemon checks it (:func:`cmd.parse_request`): a
+    bad one is a UsageError with the daemon's message, with or without a daemon.
+    """
     from rig.daemon.control import ControlError, request
 
     try:
-        return request(socket_path_or_default(socket_path), command, **args)
+        cmd.parse_request(command, args)
+    except ValueError as error:
+        raise click.UsageError(str(error)) from None
+    try:
+        return request(socket_path_or_default(socket_path), command, timeout_s, **args)
     except ControlError as error:
         raise click.ClickException(str(error)) from None
 

@@ -25,6 +25,7 @@ from rig.cli.options import (
     socket_option,
     socket_path_or_default,
 )
+from rig.daemon import commands as cmd
 
 
 @click.command("daemon")
@@ -38,17 +39,19 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
     """
     from firmware_protocol.errors import ProtocolError
     from rig.backends.base import CameraError
+    from rig.daemon.control import ControlError, prepare_socket_path
     from rig.daemon.daemon import RigDaemon
     from strictdata import ConfigError
 
     config = load_config(config_path, overrides)
+    path = socket_path_or_default(socket_path)
     try:
+        prepare_socket_path(path)  # before the devices: a second daemon must not open them
         rig = RigDaemon(config)
-    except (ConfigError, OSError, ValueError, CameraError, ProtocolError) as error:
+    except (ConfigError, OSError, ValueError, CameraError, ProtocolError, ControlError) as error:
         raise click.ClickException(
             f"the rig daemon could not start: {error} (config {config_path})"
         ) from None
-    path = socket_path_or_default(socket_path)
     info = rig.sync.info
 
     def ready() -> None:
@@ -63,7 +66,10 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
         click.echo(f"socket: {path}")
         sys.stdout.flush()
 
-    rig.serve(path, on_ready=ready)
+    try:
+        rig.serve(path, on_ready=ready)
+    except (ControlError, OSError) as error:  # another daemon took the socket meanwhile
+        raise click.ClickException(f"the rig daemon could not serve: {error}") from None
     click.echo("rig daemon: stopped")
 
 
@@ -134,11 +140,13 @@ def session() -> None:
 @click.option(
     "--duration",
     "duration_s",
-    type=click.FloatRange(0.1),
+    type=click.FloatRange(cmd.MIN_DURATION_S),
     default=None,
     help="Stop after this many seconds.",
 )
-@click.option("--pairs", type=click.IntRange(1), default=None, help="Stop after N pairs.")
+@click.option(
+    "--pairs", type=click.IntRange(cmd.MIN_PAIRS), default=None, help="Stop after N pairs."
+)
 @click.option("--raw", is_flag=True, default=None, help="Also keep the raw full-size frames.")
 @click.option(
     "--mode",
@@ -154,8 +162,6 @@ def session() -> None:
 @socket_option()
 def session_start(scene, anchors, tags, duration_s, pairs, raw, mode, wait, socket_path) -> None:
     """Start recording a session; prints `session: <directory>` once recording has begun."""
-    if duration_s is None and pairs is None:
-        raise click.UsageError("give --duration S or --pairs N (or both)")
     tag_dict = {}
     for item in tags:
         key, sep, value = item.partition("=")

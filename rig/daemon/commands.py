@@ -2,19 +2,43 @@
 
 The wire format is one JSON object per request (``command`` plus its arguments) and per
 reply (the reply's fields); :mod:`rig.daemon.control` carries it. Arguments are checked
-against the request type (unknown arguments and wrong types are refused with a message).
+against the request type (unknown arguments and wrong types are refused with a message),
+then by the request's own rules (bounds, arguments that go together): the daemon checks
+every request with :func:`parse_request`, and the CLI checks with it too before sending,
+so a raw client and the CLI get the same message. The CLI's option ranges use the bounds
+declared here. The module imports nothing heavy: the CLI imports it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import PurePath
+from typing import TYPE_CHECKING, Any
 
-from rig.engine.session import SessionSummary
-from rig.preview.hub import PreviewStarted, PreviewStatus, PreviewStopped
 from strictdata import ConfigError, from_dict
+
+if TYPE_CHECKING:
+    from rig.engine.session import SessionSummary
+    from rig.preview.hub import PreviewStarted, PreviewStatus, PreviewStopped
+
+MIN_PAIRS = 1
+MIN_DURATION_S = 0.1
+MIN_VIEWS = 3
+MIN_CAPTURE_TIMEOUT_S = 1.0
+MIN_PULSE_US = 1.0
+MIN_CHECK_DURATION_S = 1.0
+MIN_PINGS = 1
+PREVIEW_SUFFIX = ".rrd"
+
+
+def at_least(what: str, value: float | None, minimum: float) -> None:
+    """ValueError unless ``value`` (None: not given) is a finite number >= ``minimum``."""
+    if value is not None and not (math.isfinite(value) and value >= minimum):
+        raise ValueError(f"{what} must be at least {minimum:g}, got {value!r}")
+
 
 # -- requests ---------------------------------------------------------------------------------
 
@@ -41,6 +65,22 @@ class SessionStart:
     raw: bool | None = None
     mode: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.duration_s is None and self.pairs is None:
+            raise ValueError(
+                "a session needs an end: give pairs or duration_s, or both "
+                "(rig session start --pairs N / --duration S)"
+            )
+        at_least("pairs", self.pairs, MIN_PAIRS)
+        at_least("duration_s", self.duration_s, MIN_DURATION_S)
+        if self.anchors is not None:
+            if not self.anchors:
+                raise ValueError(
+                    "anchors needs at least one fraction (leave it out for the config's)"
+                )
+            if not all(math.isfinite(a) for a in self.anchors):
+                raise ValueError(f"anchors must be finite fractions, got {list(self.anchors)}")
+
 
 @dataclass(frozen=True)
 class SessionStop:
@@ -62,6 +102,19 @@ class PreviewStart:
     grpc_port: int | None = None
     marker_dictionary: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.save_path is not None:
+            path = PurePath(self.save_path)
+            if not path.is_absolute() or path.suffix != PREVIEW_SUFFIX:
+                raise ValueError(
+                    f"save_path must be an absolute path to a {PREVIEW_SUFFIX} file, "
+                    f"got {self.save_path!r}"
+                )
+        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be a positive number, got {self.rate_hz!r}")
+        if self.grpc_port is not None and not 1 <= self.grpc_port <= 65535:
+            raise ValueError(f"grpc_port must be 1..65535, got {self.grpc_port}")
+
 
 @dataclass(frozen=True)
 class PreviewStatusRequest:
@@ -78,17 +131,23 @@ class PreviewStop:
 
 
 @dataclass(frozen=True)
-class CalibrateTiming:
-    """Run the LED timing sweep, fit and verify."""
+class _LedPulse:
+    """The LED pulse width an LED run fires."""
 
     pulse_us: float = 200.0
+
+    def __post_init__(self) -> None:
+        at_least("pulse_us", self.pulse_us, MIN_PULSE_US)
 
 
 @dataclass(frozen=True)
-class VerifyTiming:
-    """Verify the timing of the calibration in force with the LED (no sweep)."""
+class CalibrateTiming(_LedPulse):
+    """Run the LED timing sweep, fit and verify."""
 
-    pulse_us: float = 200.0
+
+@dataclass(frozen=True)
+class VerifyTiming(_LedPulse):
+    """Verify the timing of the calibration in force with the LED (no sweep)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +156,10 @@ class CaptureViews:
 
     views: int
     capture_timeout_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        at_least("views", self.views, MIN_VIEWS)
+        at_least("capture_timeout_s", self.capture_timeout_s, MIN_CAPTURE_TIMEOUT_S)
 
 
 @dataclass(frozen=True)
@@ -113,6 +176,17 @@ class HardwareCheck:
     rs_input: int = 0
     gs_input: int = 1
     pings: int = 200
+
+    def __post_init__(self) -> None:
+        at_least("duration_s", self.duration_s, MIN_CHECK_DURATION_S)
+        at_least("rs_input", self.rs_input, 0)
+        at_least("gs_input", self.gs_input, 0)
+        at_least("pings", self.pings, MIN_PINGS)
+        if self.loopback and self.rs_input == self.gs_input:
+            raise ValueError(
+                f"rs_input and gs_input are both {self.rs_input}: with loopback each line "
+                "loops back to its own input"
+            )
 
 
 @dataclass(frozen=True)
@@ -294,35 +368,36 @@ class HardwareCheckReport:
     config: dict  # the config in force
 
 
-Reply = (
-    Empty
-    | StatusReply
-    | SessionSummary
-    | SessionList
-    | PreviewStarted
-    | PreviewStatus
-    | PreviewStopped
-    | TimingVerified
-    | TimingCalibrated
-    | ViewsCaptured
-    | DoctorReport
-    | HardwareCheckReport
-    | CalibrationReloaded
-    | CalibrationStatus
-    | SceneSwitched
-)
+if TYPE_CHECKING:
+    Reply = (
+        Empty
+        | StatusReply
+        | SessionSummary
+        | SessionList
+        | PreviewStarted
+        | PreviewStatus
+        | PreviewStopped
+        | TimingVerified
+        | TimingCalibrated
+        | ViewsCaptured
+        | DoctorReport
+        | HardwareCheckReport
+        | CalibrationReloaded
+        | CalibrationStatus
+        | SceneSwitched
+    )
 
 # -- the table --------------------------------------------------------------------------------
 
 
 def parse_request(command: str, args: dict[str, Any]) -> object:
     """The typed request of ``command``; ValueError for an unknown command or bad arguments."""
-    request_type = REQUESTS.get(command)
+    request_type = REQUESTS.get(command) if isinstance(command, str) else None
     if request_type is None:
         raise ValueError(f"unknown command {command!r}")
     try:
         return from_dict(request_type, args, command)
-    except ConfigError as error:
+    except (ConfigError, OverflowError) as error:  # Overflow: an integer beyond a float
         raise ValueError(f"bad request: {error}") from None
 
 

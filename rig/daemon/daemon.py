@@ -397,7 +397,7 @@ class RigDaemon:
         return self.start_session(
             SessionRequest(
                 scene=request.scene,
-                anchors=tuple(request.anchors or capture.anchors),
+                anchors=capture.anchors if request.anchors is None else request.anchors,
                 tags=dict(request.tags or {}),
                 duration_s=request.duration_s,
                 pairs=request.pairs,
@@ -622,8 +622,15 @@ class RigDaemon:
         return cmd.Empty()
 
     def serve(self, socket_path: Path, on_ready: Callable[[], None] | None = None) -> None:
-        """Serve the control socket until shutdown (SIGTERM/SIGINT or a shutdown request)."""
-        server = ControlServer(socket_path, self.handle)
+        """Serve the control socket until shutdown (SIGTERM/SIGINT or a shutdown request).
+
+        ControlError (the devices closed) when the socket cannot be served.
+        """
+        try:
+            server = ControlServer(socket_path, self.handle)
+        except BaseException:
+            self.close()
+            raise
         self._server = server
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(
