@@ -2,7 +2,8 @@
 
 :func:`session_info` reads session.json and the manifest (never the images) and returns
 plain data: when and how long, pairs per anchor, size on disk, drops by reason and the
-slots not needed, pauses, the calibration and the rig it was recorded with.
+slots not needed, pauses, the calibration and the rig it was recorded with, and what
+``rig qa`` last stored about its pairs.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from capture_sessions.qa.results import read_qa
 from capture_sessions.store import open_session
 
 
@@ -33,6 +35,20 @@ def _size_bytes(session_dir: Path) -> int:
             if not path.is_symlink():
                 total += path.stat().st_size
     return total
+
+
+def _qa_state(session_dir: Path) -> dict[str, Any] | None:
+    """What ``rig qa`` last stored in the manifest (None: it never ran on this session)."""
+    rows = read_qa(session_dir)
+    if not rows:
+        return None
+    flags = Counter(flag for row in rows.values() for flag in row["flags"])
+    return {
+        "pairs_measured": len(rows),
+        "measured_utc": max(row["measured_utc"] for row in rows.values()),
+        "pairs_flagged": sum(1 for row in rows.values() if row["flags"]),
+        "flags": dict(flags.most_common()),
+    }
 
 
 def session_info(session_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -73,8 +89,18 @@ def session_info(session_dir: str | os.PathLike[str]) -> dict[str, Any]:
             if isinstance(cameras.get(name), dict)
         },
         "software_version": record.get("software_version", ""),
-        "qa": "not stored in the session: run `rig qa SESSION` (its flags, per pair)",
+        "qa": _qa_state(session.session_dir),
     }
+
+
+def _qa_text(qa: dict[str, Any] | None) -> str:
+    if qa is None:
+        return "not measured: rig qa SESSION measures every pair and names the flagged ones"
+    flags = ", ".join(f"{flag} {n}" for flag, n in qa["flags"].items()) or "no flags"
+    return (
+        f"{qa['pairs_measured']} pairs measured {qa['measured_utc']}, "
+        f"{qa['pairs_flagged']} flagged ({flags})"
+    )
 
 
 def _timing_text(info: dict[str, Any]) -> str:
@@ -113,7 +139,7 @@ def info_lines(info: dict[str, Any]) -> list[str]:
         ("cameras", cameras or "not recorded"),
         ("tags", ", ".join(f"{k}={v}" for k, v in info["tags"].items()) or "none"),
         ("software", info["software_version"]),
-        ("qa", info["qa"]),
+        ("qa", _qa_text(info["qa"])),
     ]
     width = max(len(name) for name, _ in rows)
     return [f"{name + ':':<{width + 1}} {value}" for name, value in rows]

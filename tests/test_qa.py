@@ -217,8 +217,23 @@ def test_session_qa_on_a_recorded_session(tmp_path: Path, sim_rig) -> None:
     db.close()
     flagged = run_rig("qa", "session", str(tampered), "--json", timeout=120)
     assert flagged.returncode == 1
-    total = json.loads(flagged.stdout)["total"]
+    tampered_report = json.loads(flagged.stdout)
+    total = tampered_report["total"]
     assert total["anchor_mismatches"] >= summary["anchor_compared"] // 2
+    # the mismatched pairs by name: recorded (the tampered, mirrored row) against the pixels
+    mismatched = [
+        p for p in tampered_report["sessions"][0]["flagged"] if "anchor_mismatch" in p["flags"]
+    ]
+    assert len(mismatched) == total["anchor_mismatches"]
+    height = records_before[0]["height"]
+    by_index = {r["pair_index"]: r for r in records_before}
+    for pair in mismatched:
+        assert pair["anchor_row_recorded"] == pytest.approx(
+            height - 1 - by_index[pair["pair_index"]]["anchor_row_output"], abs=1e-6
+        )
+    text = run_rig("qa", "session", str(tampered), timeout=120)
+    first = mismatched[0]
+    assert f"  pair {first['pair_index']}: anchor_mismatch; anchor row recorded" in text.stdout
 
 
 def test_session_qa_on_a_local_dask_cluster(tmp_path: Path, recorded_session: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from collections import Counter
 from pathlib import Path
 
@@ -29,6 +30,18 @@ def test_info_summarises_the_session_from_its_files(recorded_session: Path) -> N
     assert info["status"] == stop["end_reason"] and info["ended_normally"] is True
     assert 0 < info["duration_s"] < 120
     assert info["calibration_id"] == session.record["calibration_id"]
+    assert info["qa"] is None  # rig qa never ran on it
+
+
+def test_info_shows_what_qa_stored(recorded_session: Path, tmp_path: Path) -> None:
+    copy = tmp_path / recorded_session.name
+    shutil.copytree(recorded_session, copy)
+    measured = run_rig("qa", "session", str(copy), "--workers", "1", "--json", timeout=120)
+    summary = json.loads(measured.stdout)["sessions"][0]
+    info = json.loads(run_rig("session", "info", str(copy), "--json").stdout)
+    assert info["qa"]["pairs_measured"] == summary["pairs"]
+    assert info["qa"]["pairs_flagged"] == len(summary["flagged"])
+    assert info["qa"]["flags"] == {k: v for k, v in summary["flags"].items() if v}
 
 
 def test_info_as_text_lines_up_its_names(recorded_session: Path) -> None:

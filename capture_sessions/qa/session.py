@@ -241,6 +241,26 @@ class SessionQA:
         return {"session_id": self.session_id, **summarise(self.rows, self.height_px)}
 
 
+def flagged_pairs(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The pairs QA flagged: index, flags, recorded and estimated anchor row, confidence."""
+    flagged = []
+    for r in rows:
+        if not r["flags"]:
+            continue
+        estimated, error = r["anchor_row_pixels"], r["anchor_error_rows"]
+        flagged.append(
+            {
+                "pair_index": r["pair_index"],
+                "flags": list(r["flags"]),
+                "anchor_row_recorded": None if error is None else estimated - error,
+                "anchor_row_pixels": estimated,
+                "anchor_error_rows": error,
+                "anchor_confidence": r["anchor_confidence"],
+            }
+        )
+    return flagged
+
+
 def summarise(rows: list[dict[str, Any]], height_px: int | None) -> dict[str, Any]:
     """Pairs, estimates, mismatches, anchor error (rows, share of height), motion, flags."""
     errors = [abs(r["anchor_error_rows"]) for r in rows if r["anchor_error_rows"] is not None]

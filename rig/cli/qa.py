@@ -62,6 +62,27 @@ def qa_anchor(rs_path: str, gs_path: str, as_json: bool) -> None:
         )
 
 
+FLAGGED_SHOWN = 20  # flagged pairs listed per session in the text output (--json: all)
+
+
+def _flagged_lines(flagged: list[dict]) -> list[str]:
+    """One line per flagged pair (the first ``FLAGGED_SHOWN``), then how many more."""
+    lines = []
+    for pair in flagged[:FLAGGED_SHOWN]:
+        anchor = ""
+        if pair["anchor_error_rows"] is not None:
+            anchor = (
+                f"; anchor row recorded {pair['anchor_row_recorded']:.1f}, from the pixels "
+                f"{pair['anchor_row_pixels']:.1f} (confidence {pair['anchor_confidence']:.2f})"
+            )
+        lines.append(f"  pair {pair['pair_index']}: {', '.join(pair['flags'])}{anchor}")
+    if len(flagged) > FLAGGED_SHOWN:
+        lines.append(
+            f"  ... and {len(flagged) - FLAGGED_SHOWN} more flagged pairs (--json lists all)"
+        )
+    return lines
+
+
 @qa.command("session")
 @click.argument("session_refs", nargs=-1, required=True)
 @SESSION_IDS_ROOT_OPTION
@@ -89,13 +110,14 @@ def qa_session(
     of the height), the share of pixels moving more than 2/6/10 % of the width, and flags
     for saturation, underexposure, blur and missing texture. A second run replaces the
     first; the recorded records are never changed. Prints a summary per session and over
-    all of them. Exit status 1 if a pair's anchor disagrees with its record.
+    all of them, and the pairs it flagged (index, flags, recorded and estimated anchor
+    row; --json: every one). Exit status 1 if a pair's anchor disagrees with its record.
     """
     import os
 
     from tqdm import tqdm
 
-    from capture_sessions.qa.session import run_qa, summarise
+    from capture_sessions.qa.session import flagged_pairs, run_qa, summarise
     from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
 
     if workers is not None and dask_address is not None:
@@ -112,7 +134,10 @@ def qa_session(
             )
         except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
             raise click.ClickException(str(error)) from None
-    sessions = [{"session_dir": str(r.session_dir), **r.summary()} for r in results]
+    sessions = [
+        {"session_dir": str(r.session_dir), **r.summary(), "flagged": flagged_pairs(r.rows)}
+        for r in results
+    ]
     heights = {r.height_px for r in results}
     total = summarise(
         [row for r in results for row in r.rows], heights.pop() if len(heights) == 1 else None
@@ -129,5 +154,7 @@ def qa_session(
                 f"mismatches {summary['anchor_mismatches']}, median |error| "
                 f"{'-' if median is None else f'{median:.1f}'} rows; flags: {flags}"
             )
+            for line in _flagged_lines(summary.get("flagged", [])):
+                click.echo(line)
     if total["anchor_mismatches"]:
         sys.exit(1)
