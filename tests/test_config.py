@@ -12,7 +12,17 @@ import pytest
 
 from rig.backends.registry import BACKENDS, backend_named
 from rig.config_file import load_rig_config, rig_config_from_dict
-from strictdata import ConfigError, apply_overrides, from_dict, load_toml, parse_override, to_dict
+from strictdata import (
+    MAX_FILE_BYTES,
+    ConfigError,
+    apply_overrides,
+    from_dict,
+    limited,
+    load_json,
+    load_toml,
+    parse_override,
+    to_dict,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,6 +45,16 @@ class Outer:
     direction: Direction = Direction.UP
     anchors: tuple[float, ...] = (0.0, 0.5)
     limit_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Strict:
+    rows: int
+    exposure_us: float = limited(1000.0, low=1.0, high=1e6, unit="us")
+    point: tuple[float, float] = (0.0, 0.0)
+    coefficients: tuple[float, ...] = limited((0.0,) * 4, counts=(4, 5))
+    extra: dict = field(default_factory=dict)
+    name: str = ""
 
 
 def test_overrides_parse_toml_literals_and_nest() -> None:
@@ -79,6 +99,50 @@ def test_from_dict_converts_and_round_trips() -> None:
 def test_from_dict_names_the_bad_key(data: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         from_dict(Outer, data, "rig")
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({}, "missing key s.rows"),
+        ({"rows": 2**63}, r"s.rows = 9223372036854775808 is out of range for an integer"),
+        ({"rows": 1, "exposure_us": 0.5}, r"s.exposure_us = 0.5 is out of range: set it between"),
+        ({"rows": 1, "exposure_us": float("inf")}, "s.exposure_us = inf is not a finite number"),
+        ({"rows": 1, "point": [1, 2, 3]}, r"s.point must be a list of 2, got \[1, 2, 3\]"),
+        ({"rows": 1, "coefficients": [0.1]}, "s.coefficients = .* has 1 items; give 4 or 5"),
+        ({"rows": 1, "coefficients": [float("nan")] * 4}, r"s.coefficients\[0\] = nan is not"),
+        ({"rows": 1, "extra": {"a": [1, float("nan")]}}, r"s.extra.a\[1\] = nan is not a finite"),
+        ({"rows": 1, "name": "a\0b"}, "s.name = 'a.x00b' contains a NUL character"),
+        ({"rows": "x" * 1000}, r"s.rows must be an integer, got 'xxxx.*\.\.\..*'$"),
+    ],
+)
+def test_from_dict_refuses_what_later_code_could_not_use(data: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as error:
+        from_dict(Strict, data, "s")
+    assert len(str(error.value)) < 200
+
+
+def test_loaders_refuse_large_deep_and_non_object_files(tmp_path) -> None:
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * MAX_FILE_BYTES + "\n")
+    with pytest.raises(ConfigError, match="larger than 1024 KiB"):
+        load_toml(big)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 33 + "]" * 33)
+    with pytest.raises(
+        ConfigError, match=r"deep.json: \[0\]\[0\].* nests .* more than 32 deep; flatten it"
+    ):
+        load_json(deep)
+    digits = tmp_path / "digits.json"
+    digits.write_text('{"a": ' + "1" * 5000 + "}")
+    with pytest.raises(ConfigError, match="not valid JSON: a number too long"):
+        load_json(digits)
+    array = tmp_path / "array.json"
+    array.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match=r"must hold a JSON object \{...\}, got \[1, 2\]"):
+        load_json(array, "calibration file")
+    with pytest.raises(ConfigError, match="cannot be read"):
+        load_json(tmp_path)
 
 
 def test_load_toml_errors(tmp_path) -> None:
