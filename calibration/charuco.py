@@ -12,8 +12,6 @@ Board object points are in millimetres, so board poses come out in millimetres t
 
 from __future__ import annotations
 
-import json
-import tomllib
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
@@ -21,6 +19,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from strictdata import from_dict, load_json, load_toml
 
 DEFAULT_DICTIONARY = "DICT_5X5_250"
 MIN_MARKERS_UNMIRRORED = 4  # fewer decoded markers: try the mirrored image (mirrored=None)
@@ -86,17 +86,12 @@ class BoardSpec:
         """Read a board file (JSON or TOML) with keys squares ("11x8" or [11, 8]), square_mm,
         marker_mm and optionally dictionary and legacy_pattern."""
         path = Path(path)
-        try:
-            text = path.read_text()
-            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-        except FileNotFoundError:
-            raise BoardError(f"board file {path} does not exist") from None
-        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
-            raise BoardError(f"board file {path} is not valid: {error}") from None
+        load = load_toml if path.suffix == ".toml" else load_json
+        data = load(path, "board file")  # ConfigError if unreadable
         try:
             squares = data.pop("squares")
             cols, rows = parse_squares(squares) if isinstance(squares, str) else squares
-            return cls(cols, rows, **data)
+            return from_dict(cls, {"squares_x": cols, "squares_y": rows, **data}, "")
         except (KeyError, TypeError, ValueError) as error:
             raise BoardError(
                 f"board file {path}: {error}; expected keys squares, square_mm, marker_mm, "

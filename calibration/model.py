@@ -13,29 +13,37 @@ cameras each part was made (:mod:`calibration.parts`).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from strictdata import ConfigError, from_dict, to_dict
+from strictdata import ConfigError, from_dict, in_file, limited, load_json, show, to_dict
 
 SCHEMA_VERSION = 1
 PARTS = ("rs_intrinsics", "gs_intrinsics", "homography", "timing")
+CALIBRATION_FILE = "calibration file"  # how messages name a file of the store
+MAX_IMAGE_PX = 16_384  # the widest or tallest image a sensor mode, output or crop may have
+MAX_US = 1e6  # a latency or uncertainty of a second is no rig's
+DIST_NOTE = (
+    " (the lens model is radial-tangential: k1, k2, p1, p2[, k3]; OpenCV's 8-, 12- and "
+    "14-coefficient models are not supported)"
+)
 
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
     """Pinhole + radial-tangential (OpenCV order k1, k2, p1, p2, k3) model of one camera."""
 
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    width_px: int = limited(low=16, high=MAX_IMAGE_PX, unit="px")
+    height_px: int = limited(low=16, high=MAX_IMAGE_PX, unit="px")
+    fx_px: float = limited(low=1.0, high=1e6, unit="px")
+    fy_px: float = limited(low=1.0, high=1e6, unit="px")
+    cx_px: float = limited(low=-1e6, high=1e6, unit="px")
+    cy_px: float = limited(low=-1e6, high=1e6, unit="px")
+    dist: tuple[float, ...] = limited((0.0, 0.0, 0.0, 0.0, 0.0), counts=(4, 5), note=DIST_NOTE)
     serial: str = ""  # camera serial or socket; "" = unknown
     sensor_mode: str = ""  # e.g. "IMX378 1920x1080"
 
@@ -54,10 +62,12 @@ class TimingCalibration:
     Zero uncertainty means "not measured". Which image row is read first is the camera's
     (SensorInfo), not this."""
 
-    line_time_us: float  # tau: between exposure starts of consecutive sensor rows
-    rs_latency_us: float  # L_rs: RS trigger edge to exposure start of readout row 0
-    gs_latency_us: float  # L_gs: GS trigger edge to exposure start
-    rows_read_out: int  # R, in sensor rows
+    # tau: between exposure starts of consecutive sensor rows
+    line_time_us: float = limited(low=0.1, high=1000.0, unit="us")
+    # L_rs: RS trigger edge to exposure start of readout row 0; L_gs: to the GS exposure start
+    rs_latency_us: float = limited(low=-MAX_US, high=MAX_US, unit="us")
+    gs_latency_us: float = limited(low=-MAX_US, high=MAX_US, unit="us")
+    rows_read_out: int = limited(low=1, high=MAX_IMAGE_PX, unit="rows")  # R, in sensor rows
 
     def __post_init__(self) -> None:
         if not self.line_time_us > 0:
@@ -65,9 +75,9 @@ class TimingCalibration:
         if self.rows_read_out < 1:
             raise ValueError(f"rows_read_out must be at least 1, got {self.rows_read_out}")
 
-    line_time_uncertainty_us: float = 0.0  # 0 = not measured
-    rs_latency_uncertainty_us: float = 0.0
-    gs_latency_uncertainty_us: float = 0.0
+    line_time_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")  # 0: none
+    rs_latency_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")
+    gs_latency_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")
 
 
 @dataclass(frozen=True)
@@ -79,7 +89,9 @@ class RigCalibration:
     method: str  # "simulator truth", "charuco+led sweep", ...
     rs: CameraIntrinsics | None
     gs: CameraIntrinsics | None
-    homography_gs_to_rs: tuple[tuple[float, float, float], ...] | None
+    homography_gs_to_rs: tuple[tuple[float, float, float], ...] | None = limited(
+        counts=(3,), note=" rows of 3 (a 3x3 matrix)"
+    )
     timing: TimingCalibration | None
     software_version: str = ""
     residuals: dict = field(default_factory=dict)  # e.g. {"homography_rms_px": 0.12}
@@ -113,33 +125,70 @@ class RigCalibration:
         return {"schema_version": SCHEMA_VERSION, **to_dict(self)}
 
     def save(self, path: str | Path) -> Path:
-        """Write to ``path`` (refuses to overwrite an existing calibration)."""
-        path = Path(path)
-        if path.exists():
-            raise FileExistsError(f"{path} exists; calibrations are never overwritten")
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.as_dict(), indent=1) + "\n")
-        tmp.rename(path)
-        return path
+        """Write to ``path``; refuses to overwrite, and to write what would not load."""
+        return write_new_file(Path(path), self, RigCalibration.from_data)
 
     @classmethod
     def load(cls, path: str | Path) -> RigCalibration:
-        """Read a calibration file; ConfigError naming the file and the problem."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"calibration file {path} does not exist") from None
-        except json.JSONDecodeError as error:
-            raise ConfigError(f"calibration file {path} is not valid JSON: {error}") from None
-        version = data.pop("schema_version", None)
-        if version != SCHEMA_VERSION:
-            raise ConfigError(
-                f"calibration file {path} has schema version {version}, expected "
-                f"{SCHEMA_VERSION}; recalibrate or convert it"
-            )
-        calibration = from_dict(cls, data, "calibration")
-        h = calibration.homography_gs_to_rs
-        if h is not None and np.asarray(h).shape != (3, 3):
-            raise ConfigError(f"calibration file {path}: homography_gs_to_rs must be 3x3")
+        """Read a calibration file; ConfigError naming the file, the key, the value, the fix."""
+        data = load_json(path, CALIBRATION_FILE)
+        with in_file(CALIBRATION_FILE, path):
+            return cls.from_data(data)
+
+    @classmethod
+    def from_data(cls, data: dict[str, Any]) -> RigCalibration:
+        """A calibration from its file form (one parsed JSON object); ConfigError naming the key."""
+        check_schema_version(data)
+        fields = {key: value for key, value in data.items() if key != "schema_version"}
+        calibration = from_dict(cls, fields, "")
+        for name, record in calibration.parts.items():
+            if name not in PARTS:
+                raise ConfigError(f"unknown key parts.{name}; known keys: {', '.join(PARTS)}")
+            from_dict(PartRecord, record, f"parts.{name}")
         return calibration
+
+
+@dataclass(frozen=True)
+class PartCamera:
+    """``parts.PART.cameras.CAMERA`` of a file: the camera a part was made on."""
+
+    serial: str = ""
+    sensor_mode: str = ""
+
+
+@dataclass(frozen=True)
+class PartRecord:
+    """``parts.PART`` of a file (the schema :mod:`calibration.parts` reads it by)."""
+
+    calibration_id: str = ""
+    created_utc: str = ""
+    cameras: dict[str, PartCamera] = field(default_factory=dict)
+
+
+def write_new_file(path: Path, calibration: Any, load: Callable[[dict[str, Any]], Any]) -> Path:
+    """Write ``calibration.as_dict()`` to the new file ``path``; refuses to overwrite, and
+    (ConfigError) to write what ``load``, the loader of its file form, would refuse."""
+    if path.exists():
+        raise FileExistsError(f"{path} exists; calibrations are never overwritten")
+    data = calibration.as_dict()
+    with in_file("calibration", f"{calibration.calibration_id} not saved, as it would not load"):
+        load(json.loads(json.dumps(data)))
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.rename(path)
+    return path
+
+
+def check_schema_version(data: dict[str, Any]) -> None:
+    """ConfigError unless the file form ``data`` is of :data:`SCHEMA_VERSION`."""
+    if "schema_version" not in data:
+        raise ConfigError(
+            f"missing key schema_version (expected {SCHEMA_VERSION}): not a calibration "
+            "file, or one from before schema versions; recalibrate, or move it out of the store"
+        )
+    version = data["schema_version"]
+    if version != SCHEMA_VERSION or isinstance(version, bool):
+        raise ConfigError(
+            f"schema version {show(version)} (schema_version), expected {SCHEMA_VERSION}; "
+            "recalibrate or convert it"
+        )

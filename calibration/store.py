@@ -11,31 +11,34 @@ A store is a directory (by default the directory of the config's ``rig.calibrati
 - ``reports/<id>/``: the pictures and report.md of each calibration run.
 
 A calibration made for other cameras (serials) or another sensor mode (image size, mode
-name) is refused by :meth:`CalibrationStore.use` and when intrinsics are combined.
+name) is refused by :meth:`CalibrationStore.use` and when intrinsics are combined. A file
+the loader refuses (not UTF-8, not JSON, a wrong type, a value out of range) is listed as
+unreadable with the reason, and does not hide the others.
 """
 
 from __future__ import annotations
 
 import datetime
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calibration.model import PARTS, SCHEMA_VERSION, CameraIntrinsics, RigCalibration
-from strictdata import ConfigError, from_dict, to_dict
+from calibration.model import (
+    CALIBRATION_FILE,
+    SCHEMA_VERSION,
+    CameraIntrinsics,
+    RigCalibration,
+    check_schema_version,
+    write_new_file,
+)
+from strictdata import ConfigError, from_dict, in_file, load_json, show, to_dict
 
 CURRENT_NAME = "current.json"
 REPORTS_DIR = "reports"
-_PART_KEYS = {  # the field of a rig calibration file that holds each part
-    "rs_intrinsics": "rs",
-    "gs_intrinsics": "gs",
-    "homography": "homography_gs_to_rs",
-    "timing": "timing",
-}
 INTRINSICS_KIND = "intrinsics"
 RIG_KIND = "rig"
+UNREADABLE_KIND = "unreadable"  # a file the loader refuses (StoreEntry.error says why)
 
 
 class StoreError(ConfigError):
@@ -60,6 +63,13 @@ class IntrinsicsCalibration:
         """JSON-ready form with the schema version and kind."""
         return {"schema_version": SCHEMA_VERSION, "kind": INTRINSICS_KIND, **to_dict(self)}
 
+    @classmethod
+    def from_data(cls, data: dict[str, Any]) -> IntrinsicsCalibration:
+        """Intrinsics from their file form; ConfigError naming the key."""
+        check_schema_version(data)
+        fields = {k: v for k, v in data.items() if k not in ("schema_version", "kind")}
+        return from_dict(cls, fields, "")
+
 
 Calibration = RigCalibration | IntrinsicsCalibration
 
@@ -68,13 +78,14 @@ Calibration = RigCalibration | IntrinsicsCalibration
 class StoreEntry:
     """One calibration file, as ``rig calibrate list`` shows it."""
 
-    calibration_id: str
-    kind: str  # "rig" or "intrinsics"
+    calibration_id: str  # an unreadable file's name without .json
+    kind: str  # "rig", "intrinsics" or "unreadable"
     created_utc: str
     method: str
     path: Path
     summary: str
     in_force: bool
+    error: str = ""  # why an unreadable file was refused
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -111,28 +122,47 @@ def check_same_camera(expected: CameraIntrinsics, candidate: CameraIntrinsics, n
         raise StoreError(f"{name} was made for other cameras: " + "; ".join(problems))
 
 
-def _parse_utc(text: str) -> datetime.datetime:
-    """``created_utc`` as a datetime (the oldest possible one if it does not parse)."""
+def _age_order(created_utc: str, calibration_id: str) -> tuple[datetime.datetime, str]:
+    """Sort key, oldest first: ``created_utc`` (the oldest possible if it does not parse), id."""
     try:
-        return datetime.datetime.fromisoformat(text).astimezone(datetime.UTC)
+        created = datetime.datetime.fromisoformat(created_utc).astimezone(datetime.UTC)
     except ValueError:
-        return datetime.datetime.min.replace(tzinfo=datetime.UTC)
+        created = datetime.datetime.min.replace(tzinfo=datetime.UTC)
+    return created, calibration_id
 
 
-def _summary(data: dict[str, Any]) -> str:
-    residuals = data.get("residuals") or {}
-    if data.get("kind") == INTRINSICS_KIND:
-        camera = str(data.get("camera", "?")).upper()
-        rms = residuals.get("rms_px")
-        views = residuals.get("n_views")
-        return f"{camera} intrinsics, {rms} px RMS over {views} views"
+def _summary(calibration: Calibration) -> str:
+    residuals = calibration.residuals
+    if isinstance(calibration, IntrinsicsCalibration):
+        rms, views = residuals.get("rms_px"), residuals.get("n_views")
+        return (
+            f"{calibration.camera.upper()} intrinsics, {show(rms)} px RMS over {show(views)} views"
+        )
     rms = residuals.get("homography_rms_px")
-    missing = [name for name in PARTS if data.get(_PART_KEYS[name]) is None]
+    missing = calibration.missing_parts()
     kind = "partial rig calibration" if missing else "rig calibration"
     return (
         kind
-        + (f", homography {rms} px RMS" if rms is not None else "")
+        + (f", homography {show(rms)} px RMS" if rms is not None else "")
         + (f" (no {', '.join(missing)})" if missing else "")
+    )
+
+
+def _entry(path: Path, loaded: Calibration | ConfigError, in_force: bool) -> StoreEntry:
+    if isinstance(loaded, ConfigError):
+        reason = str(loaded)
+        return StoreEntry(
+            path.stem, UNREADABLE_KIND, "", "", path, f"unreadable: {reason}", in_force, reason
+        )
+    kind = INTRINSICS_KIND if isinstance(loaded, IntrinsicsCalibration) else RIG_KIND
+    return StoreEntry(
+        loaded.calibration_id,
+        kind,
+        loaded.created_utc,
+        loaded.method,
+        path,
+        _summary(loaded),
+        in_force,
     )
 
 
@@ -152,54 +182,54 @@ class CalibrationStore:
         """Where the report of ``calibration_id`` goes."""
         return self.root / REPORTS_DIR / calibration_id
 
-    def _files(self) -> list[tuple[Path, dict[str, Any]]]:
-        """Every calibration file (not the pointer) with its parsed JSON."""
+    def _files(self) -> list[tuple[Path, Calibration | ConfigError]]:
+        """Every calibration file (not the pointer): loaded, or why the loader refused it."""
         if not self.root.is_dir():
             return []
-        found = []
+        found: list[tuple[Path, Calibration | ConfigError]] = []
         for path in sorted(self.root.glob("*.json")):
             if path.name == CURRENT_NAME or path.is_symlink():
                 continue
             try:
-                data = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError):
-                continue
-            if isinstance(data, dict) and "calibration_id" in data:
-                found.append((path, data))
+                found.append((path, load_calibration(path)))
+            except ConfigError as error:
+                found.append((path, error))
         return found
 
     def in_force_id(self) -> str | None:
-        """Id of the calibration the daemon would load, None if there is none."""
+        """Id of the calibration the daemon would load, None if there is none (or unreadable)."""
         try:
-            return json.loads(self.in_force_path.read_text()).get("calibration_id")
-        except (OSError, json.JSONDecodeError):
+            return RigCalibration.load(self.in_force_path).calibration_id
+        except ConfigError:
             return None
 
     def entries(self) -> list[StoreEntry]:
-        """All calibrations, oldest first."""
-        in_force = self.in_force_id()
+        """All calibrations, oldest first (unreadable files first of all)."""
+        in_force_id = self.in_force_id()
+        in_force_file = self.in_force_path.resolve()
         entries = [
-            StoreEntry(
-                calibration_id=data["calibration_id"],
-                kind=data.get("kind", RIG_KIND),
-                created_utc=data.get("created_utc", ""),
-                method=data.get("method", ""),
-                path=path,
-                summary=_summary(data),
-                in_force=data["calibration_id"] == in_force,
+            _entry(
+                path,
+                loaded,
+                path.resolve() == in_force_file
+                or getattr(loaded, "calibration_id", None) == in_force_id,
             )
-            for path, data in self._files()
+            for path, loaded in self._files()
         ]
-        return sorted(entries, key=lambda e: (_parse_utc(e.created_utc), e.calibration_id))
+        return sorted(entries, key=lambda e: _age_order(e.created_utc, e.calibration_id))
 
     def path_of(self, calibration_id: str) -> Path:
-        """The file of ``calibration_id``; StoreError listing the known ids if absent."""
-        for path, data in self._files():
-            if data["calibration_id"] == calibration_id:
+        """The file of ``calibration_id``; StoreError with the reason or the known ids."""
+        files = self._files()
+        for path, loaded in files:
+            if getattr(loaded, "calibration_id", None) == calibration_id:
                 return path
-        known = ", ".join(e.calibration_id for e in self.entries()) or "none"
+        for path, loaded in files:
+            if isinstance(loaded, ConfigError) and path.stem == calibration_id:
+                raise StoreError(str(loaded))
+        known = ", ".join(e.calibration_id for e in self.entries() if e.kind != UNREADABLE_KIND)
         raise StoreError(
-            f"no calibration {calibration_id!r} in {self.root} (known: {known}); "
+            f"no calibration {calibration_id!r} in {self.root} (known: {known or 'none'}); "
             "see rig calibrate list"
         )
 
@@ -236,19 +266,18 @@ class CalibrationStore:
             )
         if isinstance(calibration, RigCalibration):
             return calibration.save(path)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(calibration.as_dict(), indent=1) + "\n")
-        tmp.rename(path)
-        return path
+        return write_new_file(path, calibration, IntrinsicsCalibration.from_data)
 
     def newest_intrinsics(self, camera: str) -> IntrinsicsCalibration | None:
         """The most recent intrinsics of ``camera`` ("rs" or "gs"), None if there are none."""
-        for entry in reversed(self.entries()):
-            if entry.kind == INTRINSICS_KIND:
-                calibration = load_calibration(entry.path)
-                if calibration.camera == camera:
-                    return calibration
-        return None
+        intrinsics = [
+            loaded
+            for _, loaded in self._files()
+            if isinstance(loaded, IntrinsicsCalibration) and loaded.camera == camera
+        ]
+        return max(
+            intrinsics, key=lambda c: _age_order(c.created_utc, c.calibration_id), default=None
+        )
 
     def use(self, calibration_id: str, expected: RigCalibration | None = None) -> RigCalibration:
         """Point ``current.json`` at rig calibration ``calibration_id``.
@@ -278,20 +307,12 @@ class CalibrationStore:
 
 
 def load_calibration(path: str | Path) -> Calibration:
-    """Read a calibration file of either kind; ConfigError naming the file and problem."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise StoreError(f"calibration file {path} does not exist") from None
-    except json.JSONDecodeError as error:
-        raise StoreError(f"calibration file {path} is not valid JSON: {error}") from None
-    if data.get("kind") != INTRINSICS_KIND:
-        return RigCalibration.load(path)
-    version = data.pop("schema_version", None)
-    data.pop("kind")
-    if version != SCHEMA_VERSION:
-        raise StoreError(
-            f"calibration file {path} has schema version {version}, expected {SCHEMA_VERSION}"
-        )
-    return from_dict(IntrinsicsCalibration, data, "calibration")
+    """Read a calibration file of either kind; ConfigError naming the file, key and fix."""
+    data = load_json(path, CALIBRATION_FILE)
+    with in_file(CALIBRATION_FILE, path):
+        kind = data.get("kind", RIG_KIND)
+        if kind == INTRINSICS_KIND:
+            return IntrinsicsCalibration.from_data(data)
+        if kind != RIG_KIND:
+            raise ConfigError(f"kind = {show(kind)}, expected {INTRINSICS_KIND!r} or none")
+        return RigCalibration.from_data({k: v for k, v in data.items() if k != "kind"})

@@ -24,6 +24,7 @@ from rig.cli.options import (
     REPORT_OPTION,
     SET_OPTION,
     STORE_OPTION,
+    BadInput,
     board_options,
     call_daemon,
     config_option,
@@ -94,13 +95,15 @@ class _Context:
 
 
 def _guard(function, *args, **kwargs):
-    """Call ``function``; the calibration package's errors become ClickExceptions."""
+    """Call ``function``; bad input (files, images, options) exits with status 2."""
     from calibration.charuco import CalibrationInputError
     from strictdata import ConfigError
 
     try:
         return function(*args, **kwargs)
-    except (CalibrationInputError, ConfigError, FileExistsError) as error:
+    except (CalibrationInputError, ConfigError) as error:
+        raise BadInput(str(error)) from None
+    except FileExistsError as error:
         raise click.ClickException(str(error)) from None
 
 

@@ -20,6 +20,12 @@ SOCKET_HELP = (
 CONFIG_HELP = "Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults."
 
 
+class BadInput(click.ClickException):
+    """A file or value the user must fix (a ConfigError): exit status 2, as for usage errors."""
+
+    exit_code = 2
+
+
 def config_option(required: bool = False, help: str = CONFIG_HELP):
     """``--config FILE`` (as ``config_path``): the rig config file."""
     return click.option(
@@ -149,7 +155,7 @@ def board_options(command):
 
 
 def load_config(config_path: str | None, overrides: tuple[str, ...]):
-    """The rig config from a file or the defaults, with overrides; ClickException on errors."""
+    """The rig config from a file or the defaults, with overrides; BadInput on errors."""
     from rig.config_file import load_rig_config, rig_config_from_dict
     from strictdata import ConfigError, apply_overrides
 
@@ -158,7 +164,7 @@ def load_config(config_path: str | None, overrides: tuple[str, ...]):
             return rig_config_from_dict(apply_overrides({}, list(overrides)))
         return load_rig_config(config_path, overrides)
     except (ConfigError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+        raise BadInput(str(error)) from None
 
 
 def socket_path_or_default(socket_path: str | None) -> Path:

@@ -17,6 +17,7 @@ import click
 from rig.cli.options import (
     DATA_ROOT_OPTION,
     SET_OPTION,
+    BadInput,
     anchor_fractions,
     call_daemon,
     config_option,
@@ -45,9 +46,8 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
     try:
         rig = RigDaemon(config)
     except (ConfigError, OSError, ValueError, CameraError, ProtocolError) as error:
-        raise click.ClickException(
-            f"the rig daemon could not start: {error} (config {config_path})"
-        ) from None
+        failure = BadInput if isinstance(error, ConfigError) else click.ClickException
+        raise failure(f"the rig daemon could not start: {error} (config {config_path})") from None
     path = socket_path_or_default(socket_path)
     info = rig.sync.info
 

@@ -1,0 +1,189 @@
+"""Issue 19: every bad config or calibration file is one clear error, never a traceback.
+
+Each error is a ConfigError (or its StoreError) whose one-line message names the file, the
+key, the value and the fix; the CLI prints it and exits with status 2. A bad file in the
+calibration store is listed as unreadable and does not hide the others.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from calibration.charuco import BoardSpec
+from calibration.model import RigCalibration, TimingCalibration
+from calibration.store import CalibrationStore
+from rig.backends.sim.rig import SimRigConfig, truth_calibration
+from rig.cli import main
+from strictdata import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rig(*args: object):
+    """``rig ARGS`` in-process; a traceback would be ``result.exception``, not SystemExit."""
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_bad_input(result, *words: str) -> None:
+    """Exit status 2 with one line on stderr naming every one of ``words``."""
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit), result.exception
+    message = result.stderr.strip()
+    assert message.startswith("Error: ") and "\n" not in message, message
+    for word in words:
+        assert word in message, (word, message)
+
+
+def one_line(error: pytest.ExceptionInfo, *words: str) -> str:
+    message = str(error.value)
+    assert "\n" not in message, message
+    for word in words:
+        assert word in message, (word, message)
+    return message
+
+
+# -- the config ---------------------------------------------------------------------------
+
+
+def write_config(directory: Path, capture: str = "fps = 30.0", extra: str = "") -> Path:
+    path = directory / "rig.toml"
+    path.write_text(
+        f'[rig]\nbackend = "sim"\ncalibration = "store/current.json"\n\n[capture]\n{capture}\n'
+        + extra
+    )
+    return path
+
+
+# -- the calibration store ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def truth() -> RigCalibration:
+    return truth_calibration(SimRigConfig.from_dict({}))
+
+
+@pytest.fixture()
+def store(tmp_path, truth) -> CalibrationStore:
+    """The store of the config of :func:`write_config`, with the truth in force."""
+    write_config(tmp_path)
+    store = CalibrationStore(tmp_path / "store")
+    store.save(truth)
+    store.use(truth.calibration_id)
+    return store
+
+
+def write_mutated(store: CalibrationStore, name: str, change) -> Path:
+    """A copy of the calibration in force as ``name``.json, ``change``d (a dict -> None)."""
+    data = json.loads(store.current_link.read_text())
+    data["calibration_id"] = name
+    change(data)
+    path = store.root / f"{name}.json"
+    path.write_text(json.dumps(data))  # NaN and Infinity as Python's json writes them
+    return path
+
+
+def test_bad_files_in_the_store_are_listed_as_unreadable(tmp_path, store, truth) -> None:
+    # Before: UnicodeDecodeError / TypeError tracebacks from `rig calibrate list` and `show`.
+    (store.root / "binary.json").write_bytes(b"\xff\xfe\x00garbage")
+    write_mutated(store, "typed", lambda d: d.update(created_utc=7))
+    config = tmp_path / "rig.toml"
+    listed = rig("calibrate", "list", "--config", config)
+    assert listed.exit_code == 0, listed.output
+    lines = {line.lstrip("* ").split()[0]: line for line in listed.output.splitlines()}
+    assert lines[truth.calibration_id].startswith("* ")  # in force, and still listed
+    assert "unreadable: " in lines["binary"] and "not UTF-8" in lines["binary"]
+    assert "created_utc must be a string, got 7" in lines["typed"]
+    entries = json.loads(rig("calibrate", "list", "--config", config, "--json").output)
+    by_id = {e["calibration_id"]: e for e in entries["calibrations"]}
+    assert by_id["typed"]["kind"] == "unreadable" and "typed.json" in by_id["typed"]["error"]
+    assert by_id[truth.calibration_id]["in_force"] and by_id[truth.calibration_id]["kind"] == "rig"
+    assert_bad_input(rig("calibrate", "show", "binary", "--config", config), "binary.json")
+    assert_bad_input(rig("calibrate", "show", "typed", "--config", config), "created_utc")
+    shown = rig("calibrate", "show", truth.calibration_id, "--config", config)
+    assert shown.exit_code == 0, shown.output
+
+
+def test_a_non_finite_calibration_is_refused_where_it_is_loaded(tmp_path, store) -> None:
+    # Before: the daemon loaded it; session start then failed with "not JSON-serialisable".
+    path = write_mutated(store, "nan", lambda d: d["timing"].update(gs_latency_us=float("nan")))
+    with pytest.raises(ConfigError) as error:
+        RigCalibration.load(path)
+    one_line(error, str(path), "timing.gs_latency_us = nan", "between -1000000 and 1000000 us")
+    store.current_link.unlink()
+    store.current_link.symlink_to(path.name)
+    config = tmp_path / "rig.toml"
+    assert_bad_input(rig("calibrate", "show", "--config", config), "timing.gs_latency_us = nan")
+    assert_bad_input(
+        rig("daemon", "--config", config), "could not start", str(store.current_link), "nan"
+    )
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        # Before: "cannot convert float infinity to integer" when a schedule was planned.
+        pytest.param(
+            lambda d: d["timing"].update(gs_latency_us=1e308),
+            ["timing.gs_latency_us = 1e+308 is out of range", "between -1000000 and 1000000"],
+            id="latency-1e308",
+        ),
+        # Before: a misleading anchor error when the lens rows were mapped.
+        pytest.param(
+            lambda d: d["rs"].update(dist=[0.1]),
+            ["rs.dist = [0.1] has 1 items; give 4 or 5", "k1, k2, p1, p2[, k3]"],
+            id="dist-one-coefficient",
+        ),
+        pytest.param(
+            lambda d: d["residuals"].update(rms_px=float("inf")),
+            ["residuals.rms_px = inf"],
+            id="residual-inf",
+        ),
+        pytest.param(
+            lambda d: d["gs"].update(width_px=0),
+            ["gs.width_px = 0", "between 16 and 16384 px"],
+            id="width-0",
+        ),
+        pytest.param(
+            lambda d: d["timing"].update(line_time_us=0),
+            ["timing.line_time_us = 0"],
+            id="line-time-0",
+        ),
+        pytest.param(
+            lambda d: d.update(homography_gs_to_rs=[[1, 0, 0], [0, 1], [0, 0, 1]]),
+            ["homography_gs_to_rs[1] must be a list of 3"],
+            id="homography-ragged",
+        ),
+        pytest.param(
+            lambda d: d.update(parts={"timing": {"cameras": []}}),
+            ["parts.timing.cameras must be a table"],
+            id="parts-cameras-list",
+        ),
+        pytest.param(lambda d: d.pop("timing"), ["missing key timing"], id="no-timing"),
+    ],
+)
+def test_calibration_values_are_checked_at_load(store, change, words) -> None:
+    path = write_mutated(store, "bad", change)
+    with pytest.raises(ConfigError) as error:
+        RigCalibration.load(path)
+    one_line(error, str(path), *words)
+
+
+def test_a_calibration_that_would_not_load_is_not_saved(store, truth) -> None:
+    timing = TimingCalibration(40.0, 60.0, float("nan"), 400)
+    bad = RigCalibration(**{**truth.__dict__, "calibration_id": "fit-nan", "timing": timing})
+    with pytest.raises(ConfigError) as error:
+        store.save(bad)
+    one_line(error, "fit-nan not saved", "timing.gs_latency_us = nan")
+    assert not (store.root / "fit-nan.json").exists()
+
+
+def test_a_board_file_that_is_not_utf8_is_refused(tmp_path) -> None:
+    path = tmp_path / "board.json"
+    path.write_bytes(b'{"squares": "11x8", "square_mm": 20, "marker_mm": 15, "x": "\xff"}')
+    with pytest.raises(ConfigError) as error:
+        BoardSpec.from_file(path)
+    one_line(error, str(path), "not UTF-8")
