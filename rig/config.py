@@ -1,7 +1,8 @@
 """The rig config file (``configs/*.toml``): backend, cameras, capture defaults, simulator.
 
 Relative paths in the file are relative to the file's own directory, so a config works
-from any working directory. ``--set key=value`` overrides apply before validation.
+from any working directory. ``--set key=value`` overrides apply before validation. Numbers
+are refused outside physically sensible ranges (:func:`strictdata.limited`), at load.
 """
 
 from __future__ import annotations
@@ -9,6 +10,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from calibration.model import MAX_IMAGE_PX
+from strictdata import limited
 
 
 @dataclass(frozen=True)
@@ -21,7 +25,7 @@ class RigSection:
     calibration: str = "data/calibrations/current.json"
     mcu_port: str = ""  # serial port / pyserial URL of the sync MCU (oak backend)
     oak_device_id: str = ""  # "" = the first OAK found
-    oak_ffc4p_board_revision: int = 0  # an OAK-FFC-4P's revision (R7 -> 7); 0 = not set
+    oak_ffc4p_board_revision: int = limited(0, low=0, high=99)  # OAK-FFC-4P R7 -> 7; 0 = not set
     rs_socket: str = "CAM_A"
     gs_socket: str = "CAM_B"
 
@@ -31,12 +35,12 @@ class CameraSection:
     """``[cameras.rs]`` / ``[cameras.gs]``: sensor mode and exposure."""
 
     sensor: str = ""  # e.g. "IMX378", "OV9282"; "" = as the backend reports
-    width: int = 640
-    height: int = 400
-    exposure_us: float = 2_000.0
-    iso_gain: float = 100.0
-    min_trigger_interval_us: float = 4_000.0  # GS: shortest time between triggers
-    frames_to_discard: int = 0
+    width: int = limited(640, low=16, high=MAX_IMAGE_PX, unit="px")
+    height: int = limited(400, low=16, high=MAX_IMAGE_PX, unit="px")
+    exposure_us: float = limited(2_000.0, low=1.0, high=1e6, unit="us")
+    iso_gain: float = limited(100.0, low=1.0, high=1e5)
+    min_trigger_interval_us: float = limited(4_000.0, low=0.0, high=1e6, unit="us")  # GS
+    frames_to_discard: int = limited(0, low=0, high=1000)
 
 
 @dataclass(frozen=True)
@@ -51,15 +55,20 @@ class CamerasSection:
 class CaptureSection:
     """``[capture]``: session defaults (each overridable per session)."""
 
-    fps: float = 30.0
-    anchors: tuple[float, ...] = (0.0, 0.25, 0.5)
+    fps: float = limited(30.0, low=0.1, high=1000.0, unit="fps")
+    anchors: tuple[float, ...] = limited((0.0, 0.25, 0.5), low=0.0, high=1.0)  # of the height
     mode: str = "auto"  # "auto" | "per_frame" | "round_robin"
-    output_size: int = 300  # square output, pixels
-    crop: tuple[float, ...] = ()  # (x, y, width, height) in undistorted RS pixels; () = centred
+    output_size: int = limited(300, low=16, high=MAX_IMAGE_PX, unit="px")  # square output
+    # (x, y, width, height) in undistorted RS pixels; () = centred
+    crop: tuple[float, ...] = limited(
+        (), low=-MAX_IMAGE_PX, high=MAX_IMAGE_PX, counts=(0, 4), note=" ([x, y, width, height])"
+    )
     raw: bool = False  # also keep the raw full-size frames
     compress_pairs: bool = False  # deflate the output pairs: 27 % smaller, ~3x slower writes
-    pair_timeout_ms: float = 500.0  # a trigger whose frames have not arrived by then is a drop
-    device_timeout_s: float = 10.0  # a lost device that stays lost this long ends the session
+    # A trigger whose frames have not arrived by then is a drop; a lost device that stays
+    # lost for device_timeout_s ends the session.
+    pair_timeout_ms: float = limited(500.0, low=1.0, high=60_000.0, unit="ms")
+    device_timeout_s: float = limited(10.0, low=0.1, high=3600.0, unit="s")
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from calibration.model import RigCalibration, TimingCalibration
 from calibration.store import CalibrationStore
 from rig.backends.sim.rig import SimRigConfig, truth_calibration
 from rig.cli import main
+from rig.config_file import load_rig_config
 from strictdata import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,6 +57,67 @@ def write_config(directory: Path, capture: str = "fps = 30.0", extra: str = "") 
         + extra
     )
     return path
+
+
+def test_fps_zero_is_refused_at_load(tmp_path) -> None:
+    # Before: loaded, and the daemon died in the simulated camera with ZeroDivisionError.
+    path = write_config(tmp_path, "fps = 0.0")
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(path)
+    one_line(error, str(path), "capture.fps = 0.0", "between 0.1 and 1000 fps")
+    assert_bad_input(rig("daemon", "--config", path), "capture.fps = 0.0", str(path))
+
+
+def test_a_toml_nested_100000_deep_is_refused(tmp_path) -> None:
+    # Before: RecursionError from tomllib.
+    path = tmp_path / "deep.toml"
+    path.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(path)
+    one_line(error, str(path), "more than 32 deep")
+    assert_bad_input(rig("calibrate", "list", "--config", path), "more than 32 deep")
+
+
+def test_dotted_keys_nested_deep_are_refused(tmp_path) -> None:
+    # Before: RecursionError copying the table for the --set overrides.
+    path = tmp_path / "dotted.toml"
+    path.write_text(".".join(["a"] * 5000) + " = 1\n")
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(path, ["capture.fps=15"])
+    one_line(error, str(path), "a.a.a", "more than 32 deep")
+
+
+@pytest.mark.parametrize(
+    ("capture", "words"),
+    [
+        ("fps = nan", ["capture.fps = nan is not a finite number", "between 0.1 and 1000"]),
+        ("fps = inf", ["capture.fps = inf"]),
+        ("pair_timeout_ms = -1", ["capture.pair_timeout_ms = -1 is out of range"]),
+        ("output_size = 100000000000000000000000", ["capture.output_size", "out of range"]),
+        ("anchors = [0.5, 2.0]", ["capture.anchors[1] = 2.0", "between 0 and 1"]),
+        ("crop = [0, 0, 100]", ["capture.crop = [0, 0, 100] has 3 items; give 0 or 4"]),
+    ],
+)
+def test_numbers_out_of_range_name_key_value_and_range(tmp_path, capture, words) -> None:
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(write_config(tmp_path, capture))
+    one_line(error, *words)
+
+
+def test_camera_and_override_values_are_checked_too(tmp_path) -> None:
+    path = write_config(tmp_path, extra="[cameras.rs]\nexposure_us = 0.0\n")
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(path)
+    one_line(error, str(path), "cameras.rs.exposure_us = 0.0", "between 1 and 1000000 us")
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(write_config(tmp_path), ["cameras.gs.width=0"])
+    one_line(error, "cameras.gs.width = 0", "between 16 and 16384 px")
+
+
+def test_a_config_that_is_not_utf8_is_refused(tmp_path) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_bytes(b"[rig]\nname = '\xff\xfe'\n")
+    assert_bad_input(rig("calibrate", "list", "--config", path), str(path), "not UTF-8")
 
 
 # -- the calibration store ------------------------------------------------------------------
