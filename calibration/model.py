@@ -26,7 +26,13 @@ SCHEMA_VERSION = 1
 PARTS = ("rs_intrinsics", "gs_intrinsics", "homography", "timing")
 CALIBRATION_FILE = "calibration file"  # how messages name a file of the store
 MAX_IMAGE_PX = 16_384  # the widest or tallest image a sensor mode, output or crop may have
-MAX_US = 1e6  # a latency or uncertainty of a second is no rig's
+# The physically sensible ranges (strictdata.limited), shared with the config and simulator.
+IMAGE_PX = {"low": 16, "high": MAX_IMAGE_PX, "unit": "px"}  # an image's width or height
+FOCAL_PX = {"low": 1.0, "high": 1e6, "unit": "px"}
+CENTRE_PX = {"low": -1e6, "high": 1e6, "unit": "px"}  # a principal point coordinate
+LINE_TIME_US = {"low": 0.1, "high": 1000.0, "unit": "us"}
+LATENCY_US = {"low": -1e6, "high": 1e6, "unit": "us"}  # a trigger latency, either way
+UNCERTAINTY_US = {"low": 0.0, "high": 1e6, "unit": "us"}
 DIST_NOTE = (
     " (the lens model is radial-tangential: k1, k2, p1, p2[, k3]; OpenCV's 8-, 12- and "
     "14-coefficient models are not supported)"
@@ -37,12 +43,12 @@ DIST_NOTE = (
 class CameraIntrinsics:
     """Pinhole + radial-tangential (OpenCV order k1, k2, p1, p2, k3) model of one camera."""
 
-    width_px: int = limited(low=16, high=MAX_IMAGE_PX, unit="px")
-    height_px: int = limited(low=16, high=MAX_IMAGE_PX, unit="px")
-    fx_px: float = limited(low=1.0, high=1e6, unit="px")
-    fy_px: float = limited(low=1.0, high=1e6, unit="px")
-    cx_px: float = limited(low=-1e6, high=1e6, unit="px")
-    cy_px: float = limited(low=-1e6, high=1e6, unit="px")
+    width_px: int = limited(**IMAGE_PX)
+    height_px: int = limited(**IMAGE_PX)
+    fx_px: float = limited(**FOCAL_PX)
+    fy_px: float = limited(**FOCAL_PX)
+    cx_px: float = limited(**CENTRE_PX)
+    cy_px: float = limited(**CENTRE_PX)
     dist: tuple[float, ...] = limited((0.0, 0.0, 0.0, 0.0, 0.0), counts=(4, 5), note=DIST_NOTE)
     serial: str = ""  # camera serial or socket; "" = unknown
     sensor_mode: str = ""  # e.g. "IMX378 1920x1080"
@@ -62,11 +68,9 @@ class TimingCalibration:
     Zero uncertainty means "not measured". Which image row is read first is the camera's
     (SensorInfo), not this."""
 
-    # tau: between exposure starts of consecutive sensor rows
-    line_time_us: float = limited(low=0.1, high=1000.0, unit="us")
-    # L_rs: RS trigger edge to exposure start of readout row 0; L_gs: to the GS exposure start
-    rs_latency_us: float = limited(low=-MAX_US, high=MAX_US, unit="us")
-    gs_latency_us: float = limited(low=-MAX_US, high=MAX_US, unit="us")
+    line_time_us: float = limited(**LINE_TIME_US)  # tau: between consecutive rows' starts
+    rs_latency_us: float = limited(**LATENCY_US)  # L_rs: RS trigger to readout row 0's start
+    gs_latency_us: float = limited(**LATENCY_US)  # L_gs: GS trigger to its exposure start
     rows_read_out: int = limited(low=1, high=MAX_IMAGE_PX, unit="rows")  # R, in sensor rows
 
     def __post_init__(self) -> None:
@@ -75,9 +79,9 @@ class TimingCalibration:
         if self.rows_read_out < 1:
             raise ValueError(f"rows_read_out must be at least 1, got {self.rows_read_out}")
 
-    line_time_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")  # 0: none
-    rs_latency_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")
-    gs_latency_uncertainty_us: float = limited(0.0, low=0.0, high=MAX_US, unit="us")
+    line_time_uncertainty_us: float = limited(0.0, **UNCERTAINTY_US)  # 0 = not measured
+    rs_latency_uncertainty_us: float = limited(0.0, **UNCERTAINTY_US)
+    gs_latency_uncertainty_us: float = limited(0.0, **UNCERTAINTY_US)
 
 
 @dataclass(frozen=True)

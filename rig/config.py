@@ -11,7 +11,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from calibration.model import MAX_IMAGE_PX
+from calibration.model import IMAGE_PX, MAX_IMAGE_PX
 from strictdata import limited
 
 
@@ -35,8 +35,8 @@ class CameraSection:
     """``[cameras.rs]`` / ``[cameras.gs]``: sensor mode and exposure."""
 
     sensor: str = ""  # e.g. "IMX378", "OV9282"; "" = as the backend reports
-    width: int = limited(640, low=16, high=MAX_IMAGE_PX, unit="px")
-    height: int = limited(400, low=16, high=MAX_IMAGE_PX, unit="px")
+    width: int = limited(640, **IMAGE_PX)
+    height: int = limited(400, **IMAGE_PX)
     exposure_us: float = limited(2_000.0, low=1.0, high=1e6, unit="us")
     iso_gain: float = limited(100.0, low=1.0, high=1e5)
     min_trigger_interval_us: float = limited(4_000.0, low=0.0, high=1e6, unit="us")  # GS
@@ -58,7 +58,7 @@ class CaptureSection:
     fps: float = limited(30.0, low=0.1, high=1000.0, unit="fps")
     anchors: tuple[float, ...] = limited((0.0, 0.25, 0.5), low=0.0, high=1.0)  # of the height
     mode: str = "auto"  # "auto" | "per_frame" | "round_robin"
-    output_size: int = limited(300, low=16, high=MAX_IMAGE_PX, unit="px")  # square output
+    output_size: int = limited(300, **IMAGE_PX)  # square output
     # (x, y, width, height) in undistorted RS pixels; () = centred
     crop: tuple[float, ...] = limited(
         (), low=-MAX_IMAGE_PX, high=MAX_IMAGE_PX, counts=(0, 4), note=" ([x, y, width, height])"

@@ -8,14 +8,16 @@ the whole file converted. What is refused, and where:
   than :data:`MAX_FILE_BYTES`, bytes that are not UTF-8, bad syntax, and tables or arrays
   nested deeper than :data:`MAX_NESTING`;
 - converting (:func:`from_dict`): unknown and missing keys, wrong types, numbers that are
-  not finite (NaN, inf) anywhere, integers beyond 64 bits, strings with a NUL character,
-  and values outside a field's :func:`limited` range or count.
+  not finite (NaN, inf) anywhere, dates in free-form tables, integers beyond 64 bits,
+  strings with a NUL character, and values outside a field's :func:`limited` range or
+  count.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import enum
 import json
 import math
@@ -119,6 +121,7 @@ def _load(path: Path, what: str, syntax: str, parse: Callable[[str], Any]) -> An
 
 
 def _nesting_error(what: str, path: Path, where: str) -> ConfigError:
+    where = where if len(where) <= 80 else where[:77] + "..."
     return ConfigError(
         f"{what} {path}: {where} nests tables or arrays more than {MAX_NESTING} deep; flatten it"
     )
@@ -371,12 +374,17 @@ def _convert_scalar(hint: Any, value: Any, key: str) -> Any:
 
 
 def _plain(value: Any, key: str) -> Any:
-    """``value`` (free-form data) if every number in it is finite; else ConfigError."""
+    """``value`` (free-form data) if it is plain JSON data with finite numbers; else ConfigError.
+
+    Free-form tables are recorded with the session (JSON), so TOML's dates are refused too.
+    """
     stack = [(value, key)]
     while stack:
         item, where = stack.pop()
         if isinstance(item, float) and not math.isfinite(item):
             raise ConfigError(f"{where} = {show(item)} is not a finite number; give a number")
+        if isinstance(item, datetime.date | datetime.time):
+            raise ConfigError(f"{where} = {item} is a date or time; give it as a string")
         stack.extend((child, child_key) for child_key, child in _children(item, where))
     return value
 

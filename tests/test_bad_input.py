@@ -114,6 +114,24 @@ def test_camera_and_override_values_are_checked_too(tmp_path) -> None:
     one_line(error, "cameras.gs.width = 0", "between 16 and 16384 px")
 
 
+@pytest.mark.parametrize(
+    ("backend", "sim", "words"),
+    [  # found by tests/test_input_properties.py
+        ("sim", "[sim.trajectory]\nkind = []\n", ["sim.trajectory", "unknown kind []"]),
+        ("oak", "[sim]\nwhen = 1979-05-27\n", ["sim.when = 1979-05-27 is a date"]),
+        ("sim", "[sim.rs]\nline_time_us = 0.01\n", ["sim.rs.line_time_us = 0.01 is out of"]),
+    ],
+)
+def test_the_simulator_table_is_checked_too(tmp_path, backend, sim, words) -> None:
+    # Before: a TypeError; a date the session record could not write as JSON; a truth
+    # calibration that `rig sim calibration` could not save.
+    path = tmp_path / "rig.toml"
+    path.write_text(f'[rig]\nbackend = "{backend}"\n{sim}')
+    with pytest.raises(ConfigError) as error:
+        load_rig_config(path)
+    one_line(error, str(path), *words)
+
+
 def test_a_config_that_is_not_utf8_is_refused(tmp_path) -> None:
     path = tmp_path / "rig.toml"
     path.write_bytes(b"[rig]\nname = '\xff\xfe'\n")

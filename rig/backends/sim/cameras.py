@@ -54,6 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.model import LATENCY_US, LINE_TIME_US
 from calibration.timing_model import ReadoutDirection
 from rig.backends.base import (
     CameraConfig,
@@ -77,6 +78,7 @@ from rig.backends.sim.render import (
 from rig.backends.sim.render import CameraConfig as RenderConfig
 from rig.backends.sim.scene import Scene
 from rig.backends.sim.trajectory import Trajectory
+from strictdata import limited
 
 RENDER_MARGIN_US = 3_000  # wait this long past the exposure end for the MCU's LED edges
 HOST_BEHIND = "host_behind"  # Frame.lost of a frame the full host queue lost
@@ -124,8 +126,8 @@ class SimWiringConfig:
 class SimRsConfig:
     """Physical truth of the simulated RS camera (IMX378-like)."""
 
-    line_time_us: float = 40.0
-    trigger_latency_us: float = 60.0
+    line_time_us: float = limited(40.0, **LINE_TIME_US)
+    trigger_latency_us: float = limited(60.0, **LATENCY_US)
     readout_direction: ReadoutDirection = ReadoutDirection.TOP_DOWN
     intrinsics: Intrinsics = RS_CAMERA_DEFAULT.intrinsics
     colour: bool = True
@@ -148,7 +150,7 @@ class SimGsConfig:
     """Physical truth of the simulated GS camera, seen through the splitter: mono
     (OV9282-like) unless ``colour`` (AR0234-like; what configs/sim.toml sets)."""
 
-    trigger_latency_us: float = 25.0
+    trigger_latency_us: float = limited(25.0, **LATENCY_US)
     min_trigger_interval_us: float = 4_000.0
     intrinsics: Intrinsics = GS_CAMERA_DEFAULT.intrinsics
     beam_splitter: BeamSplitter = BeamSplitter()

@@ -26,7 +26,9 @@ import cv2
 import numpy as np
 
 from calibration.distortion import distort_normalised, normalised_to_pixels, undistort_to_normalised
+from calibration.model import CENTRE_PX, FOCAL_PX, IMAGE_PX
 from strictdata import from_dict as config_from_dict
+from strictdata import limited
 
 MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 
@@ -35,12 +37,12 @@ MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 class Intrinsics:
     """Resolution, pinhole parameters (pixels) and distortion ``(k1, k2, p1, p2, k3)``."""
 
-    width_px: int = 640
-    height_px: int = 400
-    fx_px: float = 500.0
-    fy_px: float = 500.0
-    cx_px: float = 319.5
-    cy_px: float = 199.5
+    width_px: int = limited(640, **IMAGE_PX)
+    height_px: int = limited(400, **IMAGE_PX)
+    fx_px: float = limited(500.0, **FOCAL_PX)
+    fy_px: float = limited(500.0, **FOCAL_PX)
+    cx_px: float = limited(319.5, **CENTRE_PX)
+    cy_px: float = limited(199.5, **CENTRE_PX)
     dist: tuple[float, float, float, float, float] = (-0.12, 0.05, 4e-4, -3e-4, 0.0)
 
     @classmethod

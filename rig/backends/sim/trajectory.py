@@ -31,6 +31,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from strictdata import from_dict as config_from_dict
+from strictdata import show
 
 T = TypeVar("T")
 Vec3 = tuple[float, float, float]
@@ -249,9 +250,9 @@ def trajectory_from_config(cfg: Mapping[str, Any]) -> Trajectory:
     if "kind" not in cfg:
         raise ValueError(f"trajectory: missing key 'kind' (one of {', '.join(TRAJECTORY_KINDS)})")
     kind = cfg["kind"]
-    if kind not in TRAJECTORY_KINDS:
+    if not isinstance(kind, str) or kind not in TRAJECTORY_KINDS:
         raise ValueError(
-            f"trajectory: unknown kind {kind!r} (one of {', '.join(TRAJECTORY_KINDS)})"
+            f"trajectory: unknown kind {show(kind)} (one of {', '.join(TRAJECTORY_KINDS)})"
         )
     rest = {k: v for k, v in cfg.items() if k != "kind"}
     return Trajectory(TRAJECTORY_KINDS[kind].from_dict(rest))
