@@ -190,6 +190,9 @@ class CalibrationStore:
         for path in sorted(self.root.glob("*.json")):
             if path.name == CURRENT_NAME or path.is_symlink():
                 continue
+            if not path.is_file():  # reading a FIFO would wait for a writer
+                found.append((path, StoreError(f"{CALIBRATION_FILE} {path} is not a file")))
+                continue
             try:
                 found.append((path, load_calibration(path)))
             except ConfigError as error:

@@ -164,7 +164,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     key = key.strip()
     if not sep or not key or any(not part for part in key.split(".")):
         raise ConfigError(
-            f"--set {text!r}: expected KEY=VALUE with a dotted key, "
+            f"--set {show(text)}: expected KEY=VALUE with a dotted key, "
             "e.g. --set sim.rs.line_time_us=18.7"
         )
     try:
@@ -184,7 +184,7 @@ def apply_overrides(config: dict[str, Any], overrides: list[str]) -> dict[str, A
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
                 where = ".".join(path[: depth + 1])
-                raise ConfigError(f"--set {text!r}: {where} is a value, not a section")
+                raise ConfigError(f"--set {show(text)}: {where} is a value, not a section")
             node = child
         node[path[-1]] = value
     return result

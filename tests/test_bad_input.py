@@ -8,6 +8,7 @@ calibration store is listed as unreadable and does not hide the others.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -185,6 +186,14 @@ def test_bad_files_in_the_store_are_listed_as_unreadable(tmp_path, store, truth)
     assert_bad_input(rig("calibrate", "show", "typed", "--config", config), "created_utc")
     shown = rig("calibrate", "show", truth.calibration_id, "--config", config)
     assert shown.exit_code == 0, shown.output
+
+
+@pytest.mark.timeout(20)
+def test_a_fifo_in_the_store_does_not_hang_the_listing(store, truth) -> None:
+    os.mkfifo(store.root / "pipe.json")  # before: read_text waited for a writer
+    entries = {e.calibration_id: e for e in store.entries()}
+    assert entries["pipe"].kind == "unreadable" and "is not a file" in entries["pipe"].error
+    assert entries[truth.calibration_id].in_force
 
 
 def test_a_non_finite_calibration_is_refused_where_it_is_loaded(tmp_path, store) -> None:
