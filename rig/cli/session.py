@@ -17,6 +17,7 @@ import click
 from rig.cli.options import (
     DATA_ROOT_OPTION,
     SET_OPTION,
+    BadInput,
     FullHelpGroup,
     anchor_fractions,
     call_daemon,
@@ -50,9 +51,8 @@ def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None
         prepare_socket_path(path)  # before the devices: a second daemon must not open them
         rig = RigDaemon(config)
     except (ConfigError, OSError, ValueError, CameraError, ProtocolError, ControlError) as error:
-        raise click.ClickException(
-            f"the rig daemon could not start: {error} (config {config_path})"
-        ) from None
+        failure = BadInput if isinstance(error, ConfigError) else click.ClickException
+        raise failure(f"the rig daemon could not start: {error} (config {config_path})") from None
     info = rig.sync.info
 
     def ready() -> None:
