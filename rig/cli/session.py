@@ -8,6 +8,7 @@ crash too): give a session directory, or an id with ``--config``/``--data-root``
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +29,8 @@ from rig.cli.options import (
     socket_path_or_default,
 )
 from rig.daemon import commands as cmd
+
+REPLAY_WEB_PORT = 9091  # the replay's web viewer (rig preview --web takes 9090)
 
 
 @click.command("daemon")
@@ -283,6 +286,69 @@ def session_info_command(session_ref, config_path, overrides, data_root, as_json
         return
     for line in info_lines(info):
         click.echo(line)
+
+
+@session.command("replay")
+@click.argument("session_ref")
+@click.option(
+    "--save", "save_path", type=click.Path(dir_okay=False), default=None,
+    help="Write the replay to FILE.rrd (open it with `rerun FILE.rrd`) instead of a viewer.",
+)  # fmt: skip
+@click.option("--web", is_flag=True, help="Serve the web viewer on localhost (Ctrl-C ends).")
+@click.option(
+    "--flagged", is_flag=True,
+    help="Only the pairs rig qa flagged (run rig qa SESSION first).",
+)  # fmt: skip
+@config_option()
+@SET_OPTION
+@DATA_ROOT_OPTION
+def session_replay(session_ref, save_path, web, flagged, config_path, overrides, data_root):
+    """Play SESSION_REF back into rerun: its pairs, anchor rows and QA flags, pair by pair.
+
+    The preview's layout and timelines (trigger_index, mcu_time): scrub the viewer's own
+    time line from pair to pair; each pair's flags are in the replay/flags text log.
+    """
+    import rerun as rr
+
+    from rig.preview.paths import blueprint
+    from rig.preview.replay import APPLICATION_ID, replay_session
+
+    if save_path and web:
+        raise click.UsageError("--save writes a file without a viewer; drop --web")
+    if (
+        not save_path
+        and not web
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    ):
+        raise click.UsageError("no display for the native viewer: use --web or --save FILE.rrd")
+    reader = _open(session_ref, config_path, overrides, data_root)
+    recording = None
+    if not save_path:
+        recording = rr.RecordingStream(APPLICATION_ID, recording_id=reader.session_id)
+        if web:
+            target = recording.serve_grpc(default_blueprint=blueprint())
+            rr.serve_web_viewer(web_port=REPLAY_WEB_PORT, open_browser=False, connect_to=target)
+            click.echo(f"replay: web viewer at http://localhost:{REPLAY_WEB_PORT}/?url={target}")
+        else:
+            recording.spawn(default_blueprint=blueprint())
+    try:
+        replayed = replay_session(
+            reader.session_dir,
+            save_path=Path(save_path) if save_path else None,
+            flagged_only=flagged,
+            recording=recording,
+        )
+    except (ValueError, OSError) as error:
+        raise click.ClickException(str(error)) from None
+    where = save_path or ("the web viewer" if web else "the viewer")
+    click.echo(f"replay: {replayed.pairs} pairs ({replayed.flagged} flagged) to {where}")
+    if web:
+        click.echo("Ctrl-C ends the replay's web viewer")
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
 
 
 @session.command("pairs")
