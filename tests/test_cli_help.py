@@ -101,3 +101,18 @@ def test_help_does_not_import_the_heavy_libraries() -> None:
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.splitlines()[-1])
     assert report == {"code": 0, "loaded": []}
+
+
+def test_rig_config_in_the_environment_is_every_commands_config(tmp_path) -> None:
+    """One config for every command: $RIG_CONFIG stands in for --config."""
+    config = tmp_path / "rig.toml"
+    store = tmp_path / "store"
+    config.write_text(f'[rig]\ncalibration = "{store / "current.json"}"\n')
+    env = {"RIG_CONFIG": str(config)}
+    listed = run_rig("calibrate", "list", "--json", env=env)
+    assert listed.returncode == 0, listed.stderr
+    made = run_rig("sim", "calibration", env=env)
+    assert made.returncode == 0, made.stderr
+    assert str(store) in made.stdout  # written to the store of $RIG_CONFIG's rig.calibration
+    shown = run_rig("calibrate", "show", "--json", env=env)
+    assert shown.returncode == 0, shown.stderr

@@ -19,7 +19,11 @@ SOCKET_HELP = (
     "Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
     "else /tmp/rig-$UID/rig.sock)."
 )
-CONFIG_HELP = "Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults."
+CONFIG_ENV = "RIG_CONFIG"  # the config file every command takes when --config is not given
+CONFIG_HELP = (
+    "Rig config file (e.g. configs/sim.toml); default: $RIG_CONFIG, else built-in simulator "
+    "defaults."
+)
 
 
 class BadInput(click.ClickException):
@@ -36,6 +40,7 @@ def config_option(required: bool = False, help: str = CONFIG_HELP):
         type=click.Path(dir_okay=False),
         required=required,
         default=None,
+        envvar=CONFIG_ENV,
         help=help,
     )
 

@@ -34,7 +34,10 @@ REPLAY_WEB_PORT = 9091  # the replay's web viewer (rig preview --web takes 9090)
 
 
 @click.command("daemon")
-@config_option(required=True, help="Rig config file (configs/sim.toml runs the simulated rig).")
+@config_option(
+    required=True,
+    help="Rig config file (configs/sim.toml runs the simulated rig); default $RIG_CONFIG.",
+)
 @SET_OPTION
 @socket_option()
 def daemon(config_path: str, overrides: tuple[str, ...], socket_path: str | None) -> None:

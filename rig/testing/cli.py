@@ -16,15 +16,25 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # the directory that holds t
 
 
 def rig_env() -> dict[str, str]:
-    """The environment for ``rig`` subprocesses: they import the same rig package as the tests."""
+    """The environment for ``rig`` subprocesses: they import the same rig package as the
+    tests, and a ``RIG_CONFIG`` of the person running them does not reach them."""
     path = [str(PACKAGE_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    env.pop("RIG_CONFIG", None)
+    return env
 
 
-def run_rig(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    """Run ``rig ARGS`` in a fresh interpreter and return the completed process (text)."""
+def run_rig(
+    *args: str, timeout: float = 60.0, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    """Run ``rig ARGS`` in a fresh interpreter (``env`` added to :func:`rig_env`) and return
+    the completed process (text)."""
     return subprocess.run(
-        [*RIG, *args], capture_output=True, text=True, timeout=timeout, env=rig_env()
+        [*RIG, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**rig_env(), **(env or {})},
     )
 
 
