@@ -33,8 +33,19 @@ def _rig(*args: str, ok_codes: tuple[int, ...] = (0,)) -> subprocess.CompletedPr
     return result
 
 
+SHEET_PAD_PX = 12  # margin around each image: an anchor row at the edge stays visible
+SHEET_HEADER_PX = 26
+SHEET_COLUMNS = ("RS (output)", "GS registered onto RS", "|RS - GS| x3")
+
+
+def _label(image: np.ndarray, text: str, origin: tuple[int, int]) -> None:
+    cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+
+
 def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
-    """One row per anchor: RS output, registered GS, |difference| with the anchor row."""
+    """One row per anchor: RS output, registered GS, |difference|, each with the anchor row
+    (drawn across the image and marked in its margin), under a header naming the columns."""
+    pad = SHEET_PAD_PX
     rows = []
     for fraction in sorted({r["anchor_fraction"] for r in records}):
         record = next(r for r in records if r["anchor_fraction"] == fraction)
@@ -44,23 +55,29 @@ def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
             cv2.cvtColor(rs, cv2.COLOR_BGR2GRAY), cv2.cvtColor(gs, cv2.COLOR_BGR2GRAY)
         )
         diff = cv2.cvtColor(cv2.convertScaleAbs(diff, alpha=3.0), cv2.COLOR_GRAY2BGR)
-        y = int(round(record["anchor_row_output"]))
+        y = int(round(record["anchor_row_output"])) + pad
+        cells = []
         for image in (rs, gs, diff):
-            cv2.line(image, (0, y), (image.shape[1] - 1, y), (0, 0, 255), 1)
-        row = np.hstack([rs, gs, diff])
-        cv2.putText(
-            row,
-            f"anchor {fraction:g}: row {record['anchor_row_output']:.1f}",
-            (6, 18),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.5,
-            (0, 255, 255),
-            1,
-            cv2.LINE_AA,
+            cell = cv2.copyMakeBorder(
+                image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(40, 40, 40)
+            )
+            width = cell.shape[1]
+            cv2.line(cell, (pad, y), (width - pad - 1, y), (0, 0, 255), 1)
+            for x0, x1 in ((0, pad - 2), (width - pad + 1, width - 1)):  # ticks in the margins
+                cv2.line(cell, (x0, y), (x1, y), (0, 0, 255), 3)
+            cells.append(cell)
+        row = np.hstack(cells)
+        _label(
+            row, f"anchor {fraction:g}: row {record['anchor_row_output']:.1f}", (pad + 4, pad + 16)
         )
         rows.append(row)
+    sheet = np.vstack(rows)
+    header = np.full((SHEET_HEADER_PX, sheet.shape[1], 3), 40, np.uint8)
+    cell_width = sheet.shape[1] // len(SHEET_COLUMNS)
+    for i, name in enumerate(SHEET_COLUMNS):
+        _label(header, name, (i * cell_width + pad, SHEET_HEADER_PX - 8))
     out = REPO / "data" / "demo" / f"{session_dir.name}_contact_sheet.png"
-    cv2.imwrite(str(out), np.vstack(rows))
+    cv2.imwrite(str(out), np.vstack([header, sheet]))
     return out
 
 
