@@ -42,7 +42,7 @@ def _label(image: np.ndarray, text: str, origin: tuple[int, int]) -> None:
     cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
 
 
-def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
+def contact_sheet(session_dir: Path, records: list[dict], out_dir: Path) -> Path:
     """One row per anchor: RS output, registered GS, |difference|, each with the anchor row
     (drawn across the image and marked in its margin), under a header naming the columns."""
     pad = SHEET_PAD_PX
@@ -76,7 +76,7 @@ def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
     cell_width = sheet.shape[1] // len(SHEET_COLUMNS)
     for i, name in enumerate(SHEET_COLUMNS):
         _label(header, name, (i * cell_width + pad, SHEET_HEADER_PX - 8))
-    out = REPO / "data" / "demo" / f"{session_dir.name}_contact_sheet.png"
+    out = out_dir / f"{session_dir.name}_contact_sheet.png"
     cv2.imwrite(str(out), np.vstack([header, sheet]))
     return out
 
@@ -125,7 +125,7 @@ def main() -> None:
     print(_rig("session", "verify", str(session_dir)).stdout.strip().splitlines()[-1])
     pairs = _rig("session", "pairs", str(session_dir), "--json").stdout.splitlines()
     records = [json.loads(line) for line in pairs]
-    sheet = contact_sheet(session_dir, records)
+    sheet = contact_sheet(session_dir, records, demo_dir)
     print(f"{len(records)} pairs; one per anchor with its anchor row drawn: {sheet}")
     qa = _rig("qa", "session", str(session_dir), "--json", ok_codes=(0, 1))  # 1: mismatches
     qa_path = REPO / "data" / "demo" / f"{session_dir.name}_qa.json"
