@@ -14,7 +14,8 @@ from pathlib import Path
 
 TIFF_OVERHEAD_BYTES = 8_192  # tags and the ImageDescription JSON of one file
 MANIFEST_BYTES_PER_PAIR = 1_024  # the pair's row in manifest.sqlite (and its WAL)
-FREE_MARGIN_BYTES = 512 * 1024**2  # left free for the system and the manifest's growth
+FREE_MARGIN_BYTES = 512 * 1024**2  # left free for the system and the manifest's growth ...
+FREE_MARGIN_SHARE = 0.05  # ... or this share of a smaller filesystem
 
 
 class InsufficientSpaceError(ValueError):
@@ -64,13 +65,15 @@ def require_room(data_root: Path, pairs: int | None, pair_bytes: int) -> int | N
     probe = data_root
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
-    free = shutil.disk_usage(probe).free - FREE_MARGIN_BYTES
+    usage = shutil.disk_usage(probe)
+    margin = min(FREE_MARGIN_BYTES, int(FREE_MARGIN_SHARE * usage.total))
+    free = usage.free - margin
     if needed > free:
         fits = max(0, free // pair_bytes)
         raise InsufficientSpaceError(
             f"this session needs up to {needed / 1e9:.2f} GB ({pairs} pairs of "
             f"{pair_bytes / 1e6:.2f} MB) but {max(free, 0) / 1e9:.2f} GB are free under "
-            f"{data_root} (keeping {FREE_MARGIN_BYTES / 1e9:.1f} GB spare): record at most "
+            f"{data_root} (keeping {margin / 1e9:.2f} GB spare): record at most "
             f"{fits} pairs (--pairs) or a shorter --duration, leave out --raw, or free space"
         )
     return needed

@@ -87,7 +87,7 @@ def test_requests_the_cli_would_refuse_are_refused_by_the_daemon(rig: SimRig) ->
     assert "at least one fraction" in _raw(
         rig, command="session_start", scene="t2", pairs=5, anchors=[]
     )
-    assert "duration_s must be at least 0.1, got nan" in _raw(
+    assert "duration_s = nan is not a finite number" in _raw(
         rig, command="session_start", scene="t2", duration_s=float("nan")
     )
     assert "views must be at least 3, got -1" in _raw(rig, command="capture_views", views=-1)

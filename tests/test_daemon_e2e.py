@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,7 +32,7 @@ from rig.backends.sim.cameras import read_truth_stamp
 from rig.backends.sim.mcu import SimMcuConfig
 from rig.backends.sim.optics import Intrinsics, project
 from rig.backends.sim.render import rs_row_exposure_start_us
-from rig.testing.cli import run_rig, session_dir_of
+from rig.testing.cli import RIG, rig_env, run_rig, session_dir_of
 from rig.testing.plugin import RECORDED_OVERRIDES
 from rig.testing.sim_rig import SIM_CONFIG, SimRig
 
@@ -336,22 +337,32 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 
 
 def test_full_disk_stops_cleanly(sim_rig_factory, tmp_path) -> None:
+    """The session fits when it starts; then another program fills the disk under it."""
     small = tmp_path / "sim_rig0" / "sessions"  # the first daemon's data root
-    if os.geteuid() != 0 or not _mount_tmpfs(small, "3M"):
+    if os.geteuid() != 0 or not _mount_tmpfs(small, "24M"):
         pytest.skip("needs root to mount a small tmpfs for a real ENOSPC")
     try:
         sim_rig = sim_rig_factory()
         assert sim_rig.data_root == small
-        result = sim_rig.rig(
-            "session", "start", "--scene", "full", "--pairs", "100000", "--wait", timeout=120
-        )
+        refused = sim_rig.rig("session", "start", "--scene", "big", "--pairs", "1000")
+        assert refused.returncode != 0 and "record at most" in refused.stderr  # cannot fit
+        session = subprocess.Popen(
+            [*RIG, "session", "start", "--socket", str(sim_rig.socket_path), "--scene", "full",
+             "--pairs", "30", "--wait"],
+            env=rig_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        first = session.stdout.readline()  # "session: DIR" once recording has begun
+        assert first.startswith("session: "), first + session.stderr.read()
+        filler = small / "another-programs-file"
+        filler.write_bytes(bytes(max(0, shutil.disk_usage(small).free - 1_500_000)))
+        rest, errors = session.communicate(timeout=120)
         status = json.loads(sim_rig.rig("status", "--json").stdout)
-        assert result.returncode == 1, result.stdout + result.stderr
-        assert "disk full" in result.stdout
+        assert session.returncode == 1, first + rest + errors
+        assert "disk full" in rest
         assert status["session"] is None  # the daemon is idle again, not wedged
-        session_dir = session_dir_of(result)
+        session_dir = Path(first.split(": ", 1)[1].strip())
         records = _pairs(session_dir)
-        assert len(records) > 3
+        assert 0 < len(records) < 30
         assert run_rig("session", "verify", str(session_dir)).returncode == 0
     finally:
         subprocess.run(["umount", "-l", str(small)], capture_output=True)

@@ -326,7 +326,7 @@ def _rs_frames_of_runs(rig: SimRig, runs: list[int], seconds: float) -> tuple[li
                 if (frame := rig.rs_camera.get_frame(0.01)) is not None:
                     frames.append(frame)
             stop_us = link.request(Stop(stop_flags)).message.stop_time_ticks / 10
-            time.sleep(0.2)  # the gap between runs
+            time.sleep(0.3)  # the gap between runs
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:
             if (frame := rig.rs_camera.get_frame(0.01)) is not None:

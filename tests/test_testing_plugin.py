@@ -91,7 +91,7 @@ def test_marker_overrides_reach_the_daemon_and_its_calibration(sim_rig: SimRig) 
     calibration = RigCalibration.load(sim_rig.calibration_path)
     assert status["calibration_id"] == calibration.calibration_id
     assert calibration.timing.line_time_us == 30.0
-    assert sim_rig.data_root.parent == sim_rig.socket_path.parent  # one directory per rig
+    assert sim_rig.data_root.parent == sim_rig.socket_path.parent.parent  # one per rig
 
 
 def test_factory_calibration_can_differ_from_the_rig(sim_rig_factory) -> None:

@@ -22,9 +22,9 @@ The simulated world runs on the MCU's clock: scene time is device microseconds.
 - RS (IMX378-like, continuous FSIN sync): row ``r`` starts exposing at
   ``t_rs + L_rs + r * tau``; an FSIN interval off the configured frame period by more
   than ``fsin_tolerance_us`` yields a frame flagged bad. The sensor waits for its first
-  FSIN pulse; once it has run, it keeps its own frame clock: when a pulse does not come
-  by its own next frame start it free-runs on it (period ``(1 +
-  rs_free_run_period_error) / fps``), and when pulses come back off that clock's phase
+  FSIN pulse; once it has run, it keeps its own frame clock: when no pulse comes for two
+  of its frame times it free-runs on it (period ``(1 + rs_free_run_period_error) /
+  fps``), and when pulses come back off that clock's phase
   (a train that stopped, or restarted at another phase) it re-locks: ``relock_frames``
   frames flagged bad, their exposure starting off the edge by a shrinking phase error
   (``relocks`` counts how often; a rig that keeps its train running re-locks once, at
@@ -583,11 +583,12 @@ class SimRsCamera(SimCamera):
         return (1 + self.wiring.rs_free_run_period_error) * 1e6 / self.config.fps
 
     def _free_running(self) -> None:
-        """Frame starts on the sensor's own clock when no FSIN pulse came for one (none is
-        wired, or the train stopped), unrelated to the MCU's clock. It starts with the
-        first pulse, or at arming when FSIN is not connected. Whether a pulse came is
-        decided on device time: the slot is taken only once the MCU has driven its lines
-        past it, however late a loaded host runs this thread."""
+        """Frame starts on the sensor's own clock when no FSIN pulse came for two of its
+        frame times (none is wired, or the train stopped), unrelated to the MCU's clock;
+        a train at a longer period than the sensor's own keeps it following the pulses. It
+        starts with the first pulse, or at arming when FSIN is not connected. Whether a
+        pulse came is decided on device time: the slot is taken only once the MCU has driven
+        its lines past it, however late a loaded host runs this thread."""
         ticks_per_us = self.mcu.config.tick_hz / 1e6
         latency_us = self.sim_config.trigger_latency_us
         frame = 0
@@ -600,7 +601,8 @@ class SimRsCamera(SimCamera):
             if last is None or not self._armed:
                 time.sleep(FREE_RUN_POLL_S)
                 continue
-            next_us = last + self._own_period_us()
+            # A locked sensor waits out one missed pulse before it runs on its own clock.
+            next_us = last + (1 if self._free_ran else 2) * self._own_period_us()
             self._wait_until_device_us(next_us)
             decided_us = next_us - latency_us + self.sim_config.fsin_tolerance_us
             while self._last_start_us == last and self.mcu.lines_driven_until_us() < decided_us:
