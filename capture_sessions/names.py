@@ -13,6 +13,7 @@ from collections.abc import Mapping
 
 MAX_NAME_CHARS = 64
 MAX_TAG_VALUE_CHARS = 256
+MAX_SHOWN_CHARS = 80  # a value quoted in a message is cut to about this many characters
 _NAME_CHARS = re.compile(r"[A-Za-z0-9._-]+")
 NAME_RULE = (
     f"1-{MAX_NAME_CHARS} characters from A-Z a-z 0-9 . _ -, not starting with a dot, without '..'"
@@ -30,15 +31,31 @@ class BadNameError(ValueError):
         self.what = what
         self.value = value
         self.problem = problem
-        super().__init__(f"bad {what} {value!r}: {problem}; allowed: {rule}")
+        super().__init__(f"bad {what} {shown(value)}: {problem}; allowed: {rule}")
 
 
-def _first_control_char(value: str) -> str | None:
+def first_control_char(value: str) -> str | None:
     """The first control/format character in ``value`` (C0, C1, DEL, zero-width...), if any."""
     for char in value:
         if unicodedata.category(char) in ("Cc", "Cf", "Zl", "Zp"):
             return char
     return None
+
+
+def shown(value: object) -> str:
+    """``repr(value)`` for a one-line message: control characters escaped, long values cut."""
+    text = repr(value)
+    if len(text) <= MAX_SHOWN_CHARS:
+        return text
+    size = f" ({len(value)} characters)" if isinstance(value, str) else ""
+    return f"{text[:MAX_SHOWN_CHARS]}...{size}"
+
+
+def printable(text: str) -> str:
+    """``text`` safe to print on a terminal: every non-printable character as an escape."""
+    if text.isprintable():
+        return text
+    return "".join(char if char.isprintable() else repr(char)[1:-1] for char in text)
 
 
 def _check_common(value: object, what: str, max_chars: int, rule: str) -> str:
@@ -49,7 +66,7 @@ def _check_common(value: object, what: str, max_chars: int, rule: str) -> str:
         raise BadNameError(what, value, "is empty", rule)
     if len(value) > max_chars:
         raise BadNameError(what, value, f"has {len(value)} characters (max {max_chars})", rule)
-    control = _first_control_char(value)
+    control = first_control_char(value)
     if control is not None:
         raise BadNameError(
             what, value, f"contains the control character U+{ord(control):04X}", rule
