@@ -3,7 +3,8 @@
 The pairs are what `rig qa session` reads: a session recorded through the real daemon on
 the simulated rig (300x300 pairs, hand-held motion, anchors 0..1, uncompressed TIFF: the
 recorder's default), its jobs cycled to ``--pairs``. Each set is measured (read both
-files, anchor from the pixels, motion, exposure, focus:
+files and check them against the manifest's size and crc32, anchor from the pixels,
+motion, exposure, focus:
 ``capture_sessions.qa.session.measure_jobs``) once in this process, the baseline, and once
 with ``--workers`` processes. Two more sets are measured the same way: a session recorded
 with ``capture.compress_pairs = true`` (deflated TIFF) and PNG pairs from `rig sim render`
@@ -25,9 +26,10 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
-from capture_sessions import open_session
+from capture_sessions import RecordedFile, open_session
 from capture_sessions.qa.session import PairJob, measure_jobs, session_jobs
 from rig.testing.sim_rig import start_sim_rig
 
@@ -61,9 +63,15 @@ def rendered_jobs(directory: Path, pairs: int) -> list[PairJob]:
         check=True, capture_output=True, cwd=REPO,
     )  # fmt: skip
     records = [json.loads(line) for line in (directory / "pairs.jsonl").read_text().splitlines()]
+
+    def recorded(record: dict, role: str) -> RecordedFile:  # as a manifest would record it
+        data = (directory / record[f"{role}_path"]).read_bytes()
+        return RecordedFile(record["pair_index"], role, record[f"{role}_path"], len(data),
+                            zlib.crc32(data))  # fmt: skip
+
     return [
-        (r["pair_index"], str(directory / r["rs_path"]), str(directory / r["gs_path"]),
-         r["anchor_row_output"])
+        PairJob(str(directory), recorded(r, "rs"), recorded(r, "gs"), (r["width"], r["height"]),
+                r["anchor_row_output"])
         for r in records
     ]  # fmt: skip
 

@@ -22,6 +22,7 @@ _SHORT, _LONG, _ASCII = 3, 4, 2
 _TYPE_BYTES = {_SHORT: 2, _LONG: 4, _ASCII: 1}
 _UNCOMPRESSED, _DEFLATE = 1, 8
 _HORIZONTAL_PREDICTOR = 2
+MAX_DECODED_BYTES = 1 << 28  # 256 MB: ten times a 4K RGB frame; a larger claim is refused
 
 
 def encode_tiff(
@@ -78,7 +79,8 @@ def encode_tiff(
 
 def _ifd_values(data: bytes) -> dict[int, int] | None:
     """Tag -> value of the first IFD's single-valued SHORT/LONG entries (None: not one of
-    ours: not little-endian TIFF, a second image, or a tag with several values)."""
+    ours: not little-endian TIFF, a second image, or a tag with several values). Values
+    that lie past the end of the file raise ``ValueError``."""
     if len(data) < 8 or data[:4] != b"II*\0":
         return None
     (offset,) = struct.unpack_from("<I", data, 4)
@@ -93,6 +95,11 @@ def _ifd_values(data: bytes) -> dict[int, int] | None:
         tag, type_, n, value = struct.unpack_from("<HHII", data, offset + 2 + 12 * entry)
         if type_ in (_SHORT, _LONG):
             if tag == 258:  # BitsPerSample: one value per channel, all must be 8
+                if n > 2 and value + 2 * n > len(data):
+                    raise ValueError(
+                        f"its BitsPerSample values ({n} at {value}) run past the end of the "
+                        f"file ({len(data)} bytes: truncated?)"
+                    )
                 bits = data[value : value + 2 * n] if n > 2 else struct.pack("<I", value)
                 if any(b != 8 for b in struct.unpack_from(f"<{n}H", bits)):
                     return None
@@ -129,6 +136,10 @@ def decode_tiff(data: bytes) -> np.ndarray | None:
     ):
         return None
     size = width * height * channels
+    if size > MAX_DECODED_BYTES:
+        raise ValueError(
+            f"it claims {width}x{height}x{channels} pixels, over {MAX_DECODED_BYTES} B"
+        )
     if offset + length > len(data):
         raise ValueError(f"the strip ({length} bytes at {offset}) runs past the end of the file")
     if compression == _UNCOMPRESSED:
@@ -138,8 +149,8 @@ def decode_tiff(data: bytes) -> np.ndarray | None:
             )
         pixels = np.frombuffer(data, np.uint8, size, offset)
     else:
-        try:
-            inflated = zlib.decompress(data[offset : offset + length])
+        try:  # at most one byte more than the image needs: no inflating a small strip to GBs
+            inflated = zlib.decompressobj().decompress(data[offset : offset + length], size + 1)
         except zlib.error as error:
             raise ValueError(f"the deflated strip is corrupt: {error}") from None
         if len(inflated) != size:

@@ -10,11 +10,14 @@ it was measured with.
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 from pathlib import Path
 from typing import Any
 
 from capture_sessions.format import MANIFEST_FILE
+from capture_sessions.names import shown
+from capture_sessions.store import SessionFormatError
 
 QA_VERSION = "qa-1"  # bump when a measurement or a flag rule changes
 
@@ -67,23 +70,52 @@ def write_qa(session_dir: Path, rows: list[dict[str, Any]]) -> None:
         db.close()
 
 
-def read_qa(session_dir: Path) -> dict[int, dict[str, Any]]:
-    """The session's QA rows by pair index (``flags`` decoded); empty if QA never ran."""
-    path = session_dir / MANIFEST_FILE
-    db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+def _row_problem(row: dict[str, Any]) -> str | None:
+    """What no QA run writes in a ``qa`` row (a non-finite number, flags not a list of
+    names), or None; decodes ``flags_json`` into ``flags`` on the way."""
+    for name, kind in QA_COLUMNS:
+        value = row[name]
+        if kind.startswith("REAL") and value is not None and not math.isfinite(value):
+            return f"{name} is {value}"
     try:
-        has_table = db.execute(
-            "SELECT 1 FROM sqlite_master WHERE type='table' AND name='qa'"
-        ).fetchone()
-        if not has_table:
+        flags = json.loads(row.pop("flags_json"))
+    except (ValueError, RecursionError):
+        flags = None
+    if not isinstance(flags, list) or not all(isinstance(f, str) for f in flags):
+        return f"flags_json is not a list of flags: {shown(flags)}"
+    row["flags"] = flags
+    return None
+
+
+def read_qa(session_dir: Path) -> dict[int, dict[str, Any]]:
+    """The session's QA rows by pair index (``flags`` decoded); empty if QA never ran.
+
+    A ``qa`` table no QA run wrote (other columns, not STRICT, bad values) raises
+    ``SessionFormatError``: a new ``rig qa session`` run replaces it.
+    """
+    path = session_dir / MANIFEST_FILE
+    names = [name for name, _ in QA_COLUMNS]
+    fix = f"run `rig qa session {session_dir}` again to replace it"
+    try:
+        db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as error:
+        raise SessionFormatError(f"cannot open the manifest {path}: {error}") from None
+    try:
+        tables = {row[1]: row[5] for row in db.execute("PRAGMA table_list")}
+        if "qa" not in tables:
             return {}
-        cursor = db.execute("SELECT * FROM qa ORDER BY pair_index")
-        names = [d[0] for d in cursor.description]
+        columns = [row[1] for row in db.execute("PRAGMA table_info(qa)")]
+        if columns != names or not tables["qa"]:
+            raise SessionFormatError(f"{path}: the qa table is not one QA writes; {fix}")
         out = {}
-        for values in cursor:
+        for values in db.execute(f"SELECT {', '.join(names)} FROM qa ORDER BY pair_index"):
             row = dict(zip(names, values, strict=True))
-            row["flags"] = json.loads(row.pop("flags_json"))
+            problem = _row_problem(row)
+            if problem:
+                raise SessionFormatError(f"{path}: qa row {row['pair_index']}: {problem}; {fix}")
             out[row["pair_index"]] = row
         return out
+    except sqlite3.Error as error:
+        raise SessionFormatError(f"{path}: cannot read the qa table: {error}; {fix}") from None
     finally:
         db.close()

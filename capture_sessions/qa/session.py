@@ -17,6 +17,8 @@ the width), and exposure and focus measures. Flags:
 ``run_qa`` measures the sessions' pairs in this process, a local process pool, or on a
 dask.distributed cluster (``measure_jobs``), and writes each session's ``qa`` table
 (``capture_sessions.qa.results``); the recorded records are only read, through the store.
+Each file is read as the manifest recorded it (``read_pair_images``: inside the session,
+size and crc32); a pair whose file fails is skipped with the reason, and has no QA row.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import sys
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -37,15 +39,22 @@ from typing import Any
 import cv2
 import numpy as np
 
+from capture_sessions.paths import SessionFileError
 from capture_sessions.qa.anchor import (
     TOO_LITTLE_MOTION,
     TOO_LITTLE_TEXTURE,
     analyse_pair,
     to_luma,
 )
-from capture_sessions.qa.images import read_image
+from capture_sessions.qa.images import read_pair_images
 from capture_sessions.qa.results import QA_VERSION, write_qa
-from capture_sessions.store import SessionInUseError, SessionReader, is_running, open_session
+from capture_sessions.store import (
+    RecordedFile,
+    SessionInUseError,
+    SessionReader,
+    is_running,
+    open_session,
+)
 
 ANCHOR_TOLERANCE = 0.03  # of the height
 MIN_CONFIDENCE = 0.25  # estimates below are reported, not compared (see docs/qa-and-export.md)
@@ -127,16 +136,27 @@ def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> 
     }
 
 
-PairJob = tuple[int, str, str, float]  # pair index, RS file, GS file, recorded anchor row
+@dataclass(frozen=True)
+class PairJob:
+    """What a QA process needs to measure one pair: its files as recorded, the record's
+    image size and anchor row."""
+
+    session_dir: str
+    rs: RecordedFile
+    gs: RecordedFile
+    size_px: tuple[int, int]  # width, height
+    recorded_anchor_row: float
 
 
 def session_jobs(reader: SessionReader, records: Iterable[dict[str, Any]]) -> list[PairJob]:
-    """The QA job of each of a session's pair ``records`` (files as absolute paths)."""
+    """The QA job of each of a session's pair ``records``."""
+    files = reader.files()
     return [
-        (
-            r["pair_index"],
-            str(reader.session_dir / r["rs_path"]),
-            str(reader.session_dir / r["gs_path"]),
+        PairJob(
+            str(reader.session_dir),
+            files[r["pair_index"]]["rs"],
+            files[r["pair_index"]]["gs"],
+            (r["width"], r["height"]),
             r["anchor_row_output"],
         )
         for r in records
@@ -144,10 +164,14 @@ def session_jobs(reader: SessionReader, records: Iterable[dict[str, Any]]) -> li
 
 
 def measure_files(job: PairJob) -> dict[str, Any]:
-    """Read one pair's files and measure it (``measure_pair`` plus ``pair_index``)."""
-    pair_index, rs_path, gs_path, recorded_anchor_row = job
-    row = measure_pair(read_image(Path(rs_path)), read_image(Path(gs_path)), recorded_anchor_row)
-    row["pair_index"] = pair_index
+    """Read one pair's files and measure it (``measure_pair`` plus ``pair_index``); a pair
+    whose files fail their checks gives ``{"pair_index": ..., "skipped": reason}``."""
+    try:
+        rs, gs = read_pair_images(Path(job.session_dir), job.rs, job.gs, job.size_px)
+    except SessionFileError as error:
+        return {"pair_index": job.rs.pair_index, "skipped": str(error)}
+    row = measure_pair(rs, gs, job.recorded_anchor_row)
+    row["pair_index"] = job.rs.pair_index
     return row
 
 
@@ -235,10 +259,15 @@ class SessionQA:
     session_id: str
     height_px: int | None
     rows: list[dict[str, Any]]
+    skipped: dict[int, str] = field(default_factory=dict)  # pair index: why it was not measured
 
     def summary(self) -> dict[str, Any]:
         """Counts and statistics over the session's pairs (see ``summarise``)."""
-        return {"session_id": self.session_id, **summarise(self.rows, self.height_px)}
+        return {
+            "session_id": self.session_id,
+            **summarise(self.rows, self.height_px),
+            "skipped": len(self.skipped),
+        }
 
 
 def summarise(rows: list[dict[str, Any]], height_px: int | None) -> dict[str, Any]:
@@ -283,7 +312,8 @@ def run_qa(
     through one pool of ``workers`` processes (1: in this process), or to the dask
     scheduler at ``dask_address`` (its workers need this package and the session files at
     the same paths). ``on_total`` learns the number of pairs before the work starts;
-    ``progress`` is called with 1 per pair measured. A session a recorder is still writing
+    ``progress`` is called with 1 per pair measured. A pair whose files fail their checks
+    is skipped (``SessionQA.skipped``: the reasons). A session a recorder is still writing
     raises ``SessionInUseError``, a cluster that cannot be used ``ClusterUnavailableError``,
     before anything is written.
     """
@@ -301,15 +331,16 @@ def run_qa(
     try:
         for reader, records, jobs in plans:
             measured_utc = datetime.now(UTC).isoformat(timespec="seconds")
-            rows = []
+            rows, skipped = [], {}
             for row in itertools.islice(measured, len(jobs)):
-                row["qa_version"] = QA_VERSION
-                row["measured_utc"] = measured_utc
-                rows.append(row)
+                if "skipped" in row:
+                    skipped[row["pair_index"]] = row["skipped"]
+                else:
+                    rows.append({**row, "qa_version": QA_VERSION, "measured_utc": measured_utc})
                 progress(1)
             write_qa(reader.session_dir, rows)
             height = records[0]["height"] if records else None
-            results.append(SessionQA(reader.session_dir, reader.session_id, height, rows))
+            results.append(SessionQA(reader.session_dir, reader.session_id, height, rows, skipped))
     finally:
         measured.close()
     return results

@@ -5,7 +5,9 @@ measured first when a session has none), the anchor error histogram, per-row dis
 curves of sample pairs with their anchor rows marked, the motion histogram, drops and
 pauses over time (the manifest's ``drops`` and ``events``), the RS trigger jitter (from the
 recorded RS trigger times), and sample pairs with their anchor rows drawn. Plots are inline
-SVG (``capture_sessions.report.svg``); images are inline PNG data URIs.
+SVG (``capture_sessions.report.svg``); images are inline PNG data URIs. Every file the
+report reads is checked against the manifest first (``read_pair_images``); a pair that
+fails is left out and listed with the reason.
 """
 
 from __future__ import annotations
@@ -23,8 +25,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from capture_sessions.durable import TMP_SUFFIX, unlink_quietly, write_atomic
+from capture_sessions.paths import SessionFileError
 from capture_sessions.qa.anchor import analyse_pair
-from capture_sessions.qa.images import as_rgb8, read_image
+from capture_sessions.qa.images import as_rgb8, png_rgb, read_pair_images
 from capture_sessions.qa.results import read_qa
 from capture_sessions.qa.session import run_qa, summarise
 from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
@@ -33,6 +37,7 @@ from capture_sessions.store import SessionReader, open_session
 REPORT_FILE = "index.html"
 SAMPLE_PAIRS = 4  # pairs shown with their displacement curves and images
 SAMPLE_IMAGE_WIDTH_PX = 320
+SKIPPED_LISTED = 20  # skipped pairs listed by reason, per session (the rest counted)
 JITTER_MIN_SPAN_US = 2.0  # the jitter histogram spans this much at least
 RECORDED, ESTIMATED = COLOURS[2], COLOURS[1]
 PAGE_STYLE = (
@@ -45,6 +50,15 @@ PAGE_STYLE = (
 
 
 @dataclass(frozen=True)
+class Sample:
+    """A sample pair: its record and images."""
+
+    record: dict[str, Any]
+    rs: np.ndarray
+    gs: np.ndarray
+
+
+@dataclass(frozen=True)
 class SessionData:
     """What the report shows of one session, read from its files."""
 
@@ -53,17 +67,36 @@ class SessionData:
     qa: dict[int, dict[str, Any]]
     drops: list[dict[str, Any]]
     events: list[dict[str, Any]]
+    samples: list[Sample]
+    skipped: dict[int, str]  # pair index: why its files were not used
 
 
 def load_session(ref: str | os.PathLike[str], data_root: str | os.PathLike[str] | None,
                  workers: int) -> SessionData:  # fmt: skip
-    """Read a session's records, drops, events and QA rows (running QA if it never ran)."""
+    """Read a session's records, drops, events, QA rows (running QA if it never ran) and
+    sample pairs; pairs whose files fail their checks are skipped, with the reason."""
     reader = open_session(ref, data_root)
     qa = read_qa(reader.session_dir)
+    skipped: dict[int, str] = {}
     if not qa and reader.pair_count():
-        run_qa([reader.session_dir], workers)
+        (measured,) = run_qa([reader.session_dir], workers)
+        skipped.update(measured.skipped)
         qa = read_qa(reader.session_dir)
-    return SessionData(reader, list(reader.pairs()), qa, reader.drops(), reader.events())
+    records = list(reader.pairs())
+    files = reader.files()
+    samples = []
+    for record in sample_records(records, qa):
+        index = record["pair_index"]
+        size_px = (record["width"], record["height"])
+        try:
+            rs, gs = read_pair_images(
+                reader.session_dir, files[index]["rs"], files[index]["gs"], size_px
+            )
+        except SessionFileError as error:
+            skipped[index] = str(error)
+            continue
+        samples.append(Sample(record, rs, gs))
+    return SessionData(reader, records, qa, reader.drops(), reader.events(), samples, skipped)
 
 
 def _figure(svg: str, caption: str, figure_id: str) -> str:
@@ -165,14 +198,14 @@ def jitter_plot(data: SessionData) -> tuple[Plot, float | None]:
     return plot, float(np.std(deviation)) if deviation.size >= 2 else None
 
 
-def sample_records(data: SessionData, count: int = SAMPLE_PAIRS) -> list[dict[str, Any]]:
+def sample_records(
+    records: list[dict[str, Any]], qa: dict[int, dict[str, Any]], count: int = SAMPLE_PAIRS
+) -> list[dict[str, Any]]:
     """Pairs spread over the session, preferring ones the pixels gave an anchor for."""
     estimated = [
-        r
-        for r in data.records
-        if data.qa.get(r["pair_index"], {}).get("anchor_row_pixels") is not None
+        r for r in records if qa.get(r["pair_index"], {}).get("anchor_row_pixels") is not None
     ]
-    pool = estimated if len(estimated) >= count else data.records
+    pool = estimated if len(estimated) >= count else records
     picks = np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int)
     return [pool[i] for i in sorted(set(picks.tolist()))]
 
@@ -193,12 +226,10 @@ def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.
     return rows, per_row
 
 
-def displacement_plot(data: SessionData, record: dict[str, Any]) -> Plot:
+def displacement_plot(data: SessionData, sample: Sample) -> Plot:
     """Per-row displacement of one pair, with its recorded and estimated anchor rows."""
-    session_dir = data.reader.session_dir
-    rs = read_image(session_dir / record["rs_path"])
-    gs = read_image(session_dir / record["gs_path"])
-    rows, per_row = row_displacement_px(rs, gs)
+    record = sample.record
+    rows, per_row = row_displacement_px(sample.rs, sample.gs)
     values = per_row.ravel().tolist()
     plot = Plot(f"Pair {record['pair_index']}: displacement per row", "row", "RS to GS (px)",
                 (0, record["height"] - 1), padded_range(values))  # fmt: skip
@@ -213,22 +244,19 @@ def displacement_plot(data: SessionData, record: dict[str, Any]) -> Plot:
 
 def _png_data_uri(rgb: np.ndarray) -> str:
     """An RGB image as a PNG data URI."""
-    ok, encoded = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise OSError("could not encode a sample image")
-    return "data:image/png;base64," + base64.b64encode(encoded.tobytes()).decode("ascii")
+    return "data:image/png;base64," + base64.b64encode(png_rgb(rgb)).decode("ascii")
 
 
-def pair_images(data: SessionData, record: dict[str, Any]) -> str:
+def pair_images(data: SessionData, sample: Sample) -> str:
     """RS and GS side by side, scaled down, with the anchor rows drawn across both."""
-    session_dir = data.reader.session_dir
+    record = sample.record
     height, width = record["height"], record["width"]
     scale = min(1.0, SAMPLE_IMAGE_WIDTH_PX / width)
     size = (max(1, round(width * scale)), max(1, round(height * scale)))
     estimated = data.qa.get(record["pair_index"], {}).get("anchor_row_pixels")
     out = []
-    for role in ("rs", "gs"):
-        rgb, _ = as_rgb8(read_image(session_dir / record[f"{role}_path"]))
+    for role, image in (("rs", sample.rs), ("gs", sample.gs)):
+        rgb, _ = as_rgb8(image)
         small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
         lines = [(record["anchor_row_output"], RECORDED)]
         if estimated is not None:
@@ -271,6 +299,8 @@ def _summary_table(data: SessionData) -> str:
          f"{summary['anchor_mismatches']}"),
         ("median |anchor error|", "-" if median is None else f"{median:.2f} rows"),
         ("QA flags", flags),
+        ("pairs without QA results", len(data.records) - len(data.qa)),
+        ("pairs skipped (a file failed its checks)", len(data.skipped)),
     ]  # fmt: skip
     body = "".join(f"<tr><th>{escape(k)}</th><td>{escape(str(v))}</td></tr>" for k, v in rows)
     return f'<table class="summary">{body}</table>'
@@ -280,7 +310,10 @@ def session_section(data: SessionData) -> str:
     """The report's section of one session."""
     sid = escape(data.reader.session_id)
     if not data.records:
-        return f"<section><h2>{sid}</h2>{_summary_table(data)}<p>No pairs.</p></section>"
+        return (
+            f"<section><h2>{sid}</h2>{_summary_table(data)}{_skipped_list(data)}"
+            "<p>No pairs.</p></section>"
+        )
     jitter, jitter_std = jitter_plot(data)
     jitter_text = "-" if jitter_std is None else f"{jitter_std:.2f} us"
     figures = [
@@ -294,20 +327,32 @@ def session_section(data: SessionData) -> str:
         _figure(jitter.svg(), f"RS trigger period around its median; std {jitter_text}.",
                 "plot-jitter"),
     ]  # fmt: skip
-    samples = sample_records(data)
-    for record in samples:
+    for sample in data.samples:
         figures.append(
             _figure(
-                displacement_plot(data, record).svg(),
+                displacement_plot(data, sample).svg(),
                 "Median RS-to-GS displacement of "
                 "each row's textured pixels: zero at the anchor row.",
-                f"plot-rows-{record['pair_index']}",
+                f"plot-rows-{sample.record['pair_index']}",
             )  # fmt: skip
         )
-    images = "".join(pair_images(data, record) for record in samples)
+    images = "".join(pair_images(data, sample) for sample in data.samples)
     return (
-        f"<section><h2>{sid}</h2>{_summary_table(data)}<div>{''.join(figures)}</div>"
-        f"<h3>Sample pairs</h3><div>{images}</div></section>"
+        f"<section><h2>{sid}</h2>{_summary_table(data)}{_skipped_list(data)}"
+        f"<div>{''.join(figures)}</div><h3>Sample pairs</h3><div>{images}</div></section>"
+    )
+
+
+def _skipped_list(data: SessionData) -> str:
+    """The pairs left out of the report, each with its reason (the first ``SKIPPED_LISTED``)."""
+    if not data.skipped:
+        return ""
+    items = [f"<li>{escape(reason)}</li>" for reason in data.skipped.values()]
+    if len(items) > SKIPPED_LISTED:
+        items = items[:SKIPPED_LISTED] + [f"<li>and {len(items) - SKIPPED_LISTED} more</li>"]
+    return (
+        "<p>Pairs left out: a file failed its checks against the manifest (restore it from "
+        f'the session\'s original copy):</p><ul class="skipped">{"".join(items)}</ul>'
     )
 
 
@@ -322,16 +367,29 @@ def render_report(sessions: Iterable[SessionData]) -> str:
     )
 
 
+@dataclass(frozen=True)
+class WrittenReport:
+    """A report written: its page, and the pairs it left out (``session: reason``)."""
+
+    path: Path
+    skipped: list[str]
+
+
 def write_report(
     session_refs: Iterable[str | os.PathLike[str]],
     out_dir: str | os.PathLike[str],
     data_root: str | os.PathLike[str] | None = None,
     workers: int = 1,
-) -> Path:
-    """Write ``index.html`` of the sessions into ``out_dir`` (created); return its path."""
+) -> WrittenReport:
+    """Write ``index.html`` of the sessions into ``out_dir`` (created; an old page, or a
+    link in its place, is replaced, never written through)."""
     sessions = [load_session(ref, data_root, workers) for ref in session_refs]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / REPORT_FILE
-    path.write_text(render_report(sessions), encoding="utf-8")
-    return path
+    unlink_quietly(path.with_name(path.name + TMP_SUFFIX))
+    write_atomic(path, [render_report(sessions).encode()])
+    skipped = [
+        f"{d.reader.session_id}: {reason}" for d in sessions for reason in d.skipped.values()
+    ]
+    return WrittenReport(path, skipped)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
+
+from rig.cli.options import anchor_fractions, session_errors
 
 
 @click.command("export")
@@ -37,7 +40,11 @@ import click
     help="Every session needs `rig qa session` results; leave out pairs flagged "
     "anchor_mismatch, textureless, saturated or underexposed.",
 )
-@click.option("--force", is_flag=True, help="Replace a previous export in --out.")
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Replace a previous export in --out: remove the files its export-manifest.json lists.",
+)
 def export(
     session_refs: tuple[str, ...],
     layout: str,
@@ -53,14 +60,15 @@ def export(
     Each anchor gets a tree OUT/anchor_<fraction>/<train|val|test>/<sequence>/; the split
     is deterministic per scene (or session). OUT/index.jsonl and index.csv list every pair
     with its record, readout ratio gamma and QA results; OUT/export-manifest.json has the
-    sha256 of every file written.
+    sha256 of every file written. Every file is checked against its session's manifest
+    (size, crc32) first: a pair that fails is skipped, with the reason. Exit status 1 if a
+    pair was skipped (or the export was refused), 2 for a session that cannot be read.
     """
     from capture_sessions.export.layouts import ExportError, export_sessions, parse_split
-    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
-    from rig.cli.options import anchor_fractions
+    from capture_sessions.names import printable
 
     fractions = anchor_fractions(anchors) if anchors is not None else None
-    try:
+    with session_errors(ExportError):
         report = export_sessions(
             session_refs,
             layout,
@@ -70,16 +78,15 @@ def export(
             split_by,
             require_qa,
             force,
-            warn=lambda message: click.echo(f"warning: {message}", err=True),
+            warn=lambda message: click.echo(f"warning: {printable(message)}", err=True),
         )
-    except (
-        ExportError,
-        SessionNotFoundError,
-        SessionFormatError,
-        SessionInUseError,
-        OSError,
-    ) as error:
-        raise click.ClickException(str(error)) from None
+    for reason in report.skipped:
+        click.echo(f"skipped: {printable(reason)}", err=True)
     splits = ", ".join(f"{name} {n}" for name, n in report.splits.items())
-    click.echo(f"exported {report.pairs} pairs in {report.sequences} sequences ({splits})")
+    click.echo(
+        f"exported {report.pairs} pairs in {report.sequences} sequences ({splits}); "
+        f"skipped {len(report.skipped)}"
+    )
     click.echo(f"export: {report.out_dir}")
+    if report.skipped:
+        sys.exit(1)

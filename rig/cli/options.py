@@ -7,6 +7,8 @@ turning their errors into ClickExceptions. Nothing heavy is imported at module l
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -146,6 +148,29 @@ def board_options(command):
     for option in reversed(BOARD_OPTIONS):
         command = option(command)
     return command
+
+
+class BadInputError(click.ClickException):
+    """Input that cannot be used as given (a session, manifest, image or name): exit status 2."""
+
+    exit_code = 2
+
+
+@contextmanager
+def session_errors(*refusals: type[Exception]) -> Iterator[None]:
+    """Errors of reading sessions as one-line messages: bad input (a session, manifest, file
+    or name that cannot be used) exits 2; a session being recorded, an I/O error or one of
+    ``refusals`` (the command's own: an existing export...) exits 1."""
+    from capture_sessions.names import BadNameError, printable
+    from capture_sessions.paths import SessionFileError
+    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
+
+    try:
+        yield
+    except (SessionNotFoundError, SessionFormatError, SessionFileError, BadNameError) as error:
+        raise BadInputError(printable(str(error))) from None
+    except (SessionInUseError, OSError, *refusals) as error:
+        raise click.ClickException(printable(str(error))) from None
 
 
 def load_config(config_path: str | None, overrides: tuple[str, ...]):

@@ -12,7 +12,17 @@ from pathlib import Path
 
 import click
 
-from rig.cli.options import SESSION_IDS_ROOT_OPTION, workers_option
+from rig.cli.options import (
+    SESSION_IDS_ROOT_OPTION,
+    BadInputError,
+    session_errors,
+    workers_option,
+)
+
+SKIPPED_FIX = (
+    "skipped pairs have no QA results: restore their files from the session's original "
+    "copy (`rig session verify SESSION` lists every problem), then run QA again"
+)
 
 
 class _SessionsByDefault(click.Group):
@@ -44,13 +54,16 @@ def qa_anchor(rs_path: str, gs_path: str, as_json: bool) -> None:
     in 0..1 and the motion (95th percentile of the RS-to-GS displacement, px); no estimate,
     with the reason, when the pair has too little motion or texture.
     """
+    from capture_sessions.names import printable
     from capture_sessions.qa.anchor import estimate_anchor
-    from capture_sessions.qa.images import read_image
+    from capture_sessions.qa.images import ImageReadError, read_image
 
     try:
         estimate = estimate_anchor(read_image(Path(rs_path)), read_image(Path(gs_path)))
-    except (OSError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+    except (ImageReadError, ValueError) as error:
+        raise BadInputError(printable(str(error))) from None
+    except OSError as error:
+        raise click.ClickException(printable(str(error))) from None
     if as_json:
         click.echo(json.dumps(estimate.as_json()))
     elif estimate.anchor_row is None:
@@ -89,34 +102,37 @@ def qa_session(
     of the height), the share of pixels moving more than 2/6/10 % of the width, and flags
     for saturation, underexposure, blur and missing texture. A second run replaces the
     first; the recorded records are never changed. Prints a summary per session and over
-    all of them. Exit status 1 if a pair's anchor disagrees with its record.
+    all of them. Each file is checked against the manifest (size, crc32) first; a pair
+    that fails is skipped, with the reason. Exit status 1 if a pair's anchor disagrees
+    with its record or a pair was skipped, 2 for a session that cannot be read.
     """
     import os
 
     from tqdm import tqdm
 
+    from capture_sessions.names import printable
     from capture_sessions.qa.session import run_qa, summarise
-    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
 
     if workers is not None and dask_address is not None:
         raise click.UsageError("--workers and --dask: choose one (the cluster has its own)")
-    with tqdm(unit="pair", desc="qa", disable=None, file=sys.stderr) as bar:
-        try:
-            results = run_qa(
-                session_refs,
-                workers or os.cpu_count() or 1,
-                data_root,
-                progress=bar.update,
-                on_total=lambda n: bar.reset(total=n),
-                dask_address=dask_address,
-            )
-        except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
-            raise click.ClickException(str(error)) from None
+    with tqdm(unit="pair", desc="qa", disable=None, file=sys.stderr) as bar, session_errors():
+        results = run_qa(
+            session_refs,
+            workers or os.cpu_count() or 1,
+            data_root,
+            progress=bar.update,
+            on_total=lambda n: bar.reset(total=n),
+            dask_address=dask_address,
+        )
     sessions = [{"session_dir": str(r.session_dir), **r.summary()} for r in results]
     heights = {r.height_px for r in results}
     total = summarise(
         [row for r in results for row in r.rows], heights.pop() if len(heights) == 1 else None
     )
+    total["skipped"] = sum(s["skipped"] for s in sessions)
+    for result in results:
+        for reason in result.skipped.values():
+            click.echo(f"skipped: {result.session_id}: {printable(reason)}", err=True)
     if as_json:
         click.echo(json.dumps({"sessions": sessions, "total": total}))
     else:
@@ -127,7 +143,10 @@ def qa_session(
                 f"{summary['session_id']}: {summary['pairs']} pairs, anchor estimated "
                 f"{summary['anchor_estimated']}, compared {summary['anchor_compared']}, "
                 f"mismatches {summary['anchor_mismatches']}, median |error| "
-                f"{'-' if median is None else f'{median:.1f}'} rows; flags: {flags}"
+                f"{'-' if median is None else f'{median:.1f}'} rows; flags: {flags}; skipped "
+                f"{summary['skipped']}"
             )
-    if total["anchor_mismatches"]:
+    if total["skipped"]:
+        click.echo(SKIPPED_FIX, err=True)
+    if total["anchor_mismatches"] or total["skipped"]:
         sys.exit(1)

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import click
 
-from rig.cli.options import SESSION_IDS_ROOT_OPTION, workers_option
+from rig.cli.options import SESSION_IDS_ROOT_OPTION, session_errors, workers_option
 
 
 @click.command()
@@ -28,13 +29,17 @@ def report(
     Per session: recorded vs estimated anchor row, the anchor error and motion histograms,
     per-row displacement of sample pairs with their anchor rows, drops and pauses over
     time, RS trigger jitter, and sample pairs with their anchor rows drawn. A session
-    without QA results is measured first (as `rig qa session` does).
+    without QA results is measured first (as `rig qa session` does). Every file read is
+    checked against the manifest (size, crc32); a pair that fails is left out, with the
+    reason. Exit status 1 if a pair was left out, 2 for a session that cannot be read.
     """
+    from capture_sessions.names import printable
     from capture_sessions.report.page import write_report
-    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
 
-    try:
-        path = write_report(session_refs, out_dir, data_root, workers or os.cpu_count() or 1)
-    except (SessionNotFoundError, SessionFormatError, SessionInUseError, OSError) as error:
-        raise click.ClickException(str(error)) from None
-    click.echo(f"report: {path}")
+    with session_errors():
+        written = write_report(session_refs, out_dir, data_root, workers or os.cpu_count() or 1)
+    for reason in written.skipped:
+        click.echo(f"skipped: {printable(reason)}", err=True)
+    click.echo(f"report: {written.path}")
+    if written.skipped:
+        sys.exit(1)

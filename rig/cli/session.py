@@ -22,6 +22,7 @@ from rig.cli.options import (
     config_option,
     json_option,
     load_config,
+    session_errors,
     socket_option,
     socket_path_or_default,
 )
@@ -210,13 +211,11 @@ def _data_root(config_path: str | None, overrides: tuple[str, ...], data_root: s
     return None
 
 
-def _open(ref: str, config_path, overrides, data_root):
-    from capture_sessions.store import SessionNotFoundError, open_session
+def _find(ref: str, config_path, overrides, data_root) -> Path:
+    from capture_sessions.store import find_session
 
-    try:
-        return open_session(ref, _data_root(config_path, overrides, data_root))
-    except (SessionNotFoundError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+    with session_errors():
+        return find_session(ref, _data_root(config_path, overrides, data_root))
 
 
 @session.command("list")
@@ -226,20 +225,19 @@ def _open(ref: str, config_path, overrides, data_root):
 @json_option("One JSON object per line.")
 def session_list(config_path, overrides, data_root, as_json) -> None:
     """List the sessions under the data root, oldest first, with how each ended."""
-    from capture_sessions.store import SessionNotFoundError, list_sessions
+    from capture_sessions.names import printable
+    from capture_sessions.store import list_sessions
 
     root = _data_root(config_path, overrides, data_root)
     if root is None:
         raise click.UsageError("give --config FILE or --data-root DIR")
-    try:
+    with session_errors():
         sessions = list_sessions(root)
-    except SessionNotFoundError as error:
-        raise click.ClickException(str(error)) from None
     for s in sessions:
         if as_json:
             click.echo(json.dumps({**s.__dict__, "path": str(s.path)}))
         else:
-            click.echo(f"{s.session_id}  {s.pairs:6d} pairs  {s.status}")
+            click.echo(printable(f"{s.session_id}  {s.pairs:6d} pairs  {s.status}"))
 
 
 @session.command("pairs")
@@ -249,16 +247,38 @@ def session_list(config_path, overrides, data_root, as_json) -> None:
 @DATA_ROOT_OPTION
 @json_option("One JSON object per pair (per line).")
 def session_pairs(session_ref, config_path, overrides, data_root, as_json) -> None:
-    """Print the pair records of SESSION_REF (a session directory or id)."""
-    reader = _open(session_ref, config_path, overrides, data_root)
-    for record in reader.pairs():
-        if as_json:
-            click.echo(json.dumps(record))
-        else:
-            click.echo(
-                f"{record['pair_index']:6d}  anchor {record['anchor_fraction']:.3f} "
-                f"row {record['anchor_row_output']:.2f}  {record['rs_path']}"
-            )
+    """Print the pair records of SESSION_REF (a session directory or id).
+
+    A record with a path that leads outside the session (or through a symbolic link) is
+    not printed: its reason goes to stderr, and the exit status is 1.
+    """
+    from capture_sessions.format import FILE_ROLES, path_key
+    from capture_sessions.paths import UnsafePathError, check_beneath
+    from capture_sessions.store import SessionReader
+
+    session_dir = _find(session_ref, config_path, overrides, data_root)
+    skipped = 0
+    with session_errors():
+        for record in SessionReader(session_dir).pairs():
+            try:
+                for key in (path_key(role) for role in FILE_ROLES):
+                    if record[key] is not None:
+                        check_beneath(
+                            session_dir, record[key], f"pair {record['pair_index']} {key}"
+                        )
+            except UnsafePathError as error:
+                click.echo(f"skipped: {error}", err=True)
+                skipped += 1
+                continue
+            if as_json:
+                click.echo(json.dumps(record))
+            else:
+                click.echo(
+                    f"{record['pair_index']:6d}  anchor {record['anchor_fraction']:.3f} "
+                    f"row {record['anchor_row_output']:.2f}  {record['rs_path']}"
+                )
+    if skipped:
+        sys.exit(1)
 
 
 @session.command("verify")
@@ -272,21 +292,23 @@ def session_pairs(session_ref, config_path, overrides, data_root, as_json) -> No
     help="Move files no pair references into orphans/ (never touches pairs).",
 )
 def session_verify(session_ref, config_path, overrides, data_root, repair) -> None:
-    """Check that every recorded pair is complete and consistent; exit 1 if not."""
-    from capture_sessions.store import SessionFormatError, SessionInUseError, verify
-    from capture_sessions.store import repair as repair_session
+    """Check that every recorded pair is complete and consistent; exit 1 if not.
 
-    reader = _open(session_ref, config_path, overrides, data_root)
+    Everything found is listed, a session.json or manifest that cannot be read too.
+    """
+    from capture_sessions.names import printable
+    from capture_sessions.store import repair as repair_session
+    from capture_sessions.store import verify
+
+    session_dir = _find(session_ref, config_path, overrides, data_root)
     if repair:
-        try:
-            moved = repair_session(reader.session_dir)
-        except (SessionInUseError, SessionFormatError) as error:
-            raise click.ClickException(str(error)) from None
+        with session_errors():
+            moved = repair_session(session_dir)
         click.echo(f"repair: moved {len(moved)} unreferenced files to orphans/")
-    report = verify(reader.session_dir)
-    click.echo(f"{report.session_dir}: {report.pairs_checked} pairs, {report.status}")
+    report = verify(session_dir)
+    click.echo(printable(f"{report.session_dir}: {report.pairs_checked} pairs, {report.status}"))
     for problem in report.problems:
-        click.echo(f"  {problem}")
+        click.echo(f"  {printable(problem)}")
     click.echo("ok" if report.ok else "FAILED")
     if not report.ok:
         sys.exit(1)
