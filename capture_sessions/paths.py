@@ -246,6 +246,9 @@ def walk_beneath(root: Path, rel_dir: str) -> Iterator[tuple[str, bool]]:
     for dirpath, dirnames, filenames, dir_fd in os.fwalk(top, follow_symlinks=False):
         base = Path(dirpath).relative_to(root)
         for name in sorted(dirnames + filenames):
-            mode = os.stat(name, dir_fd=dir_fd, follow_symlinks=False).st_mode
+            try:
+                mode = os.stat(name, dir_fd=dir_fd, follow_symlinks=False).st_mode
+            except FileNotFoundError:
+                continue  # gone since the folder was listed (a recorder's temp file renamed)
             if not stat.S_ISDIR(mode):
                 yield (base / name).as_posix(), stat.S_ISLNK(mode)
