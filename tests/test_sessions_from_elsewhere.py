@@ -143,6 +143,15 @@ def test_9_a_truncated_tiff_is_a_skipped_pair_or_a_clear_error(
     assert "000000_rs.tif" in anchor.stderr and "cannot read" in anchor.stderr
 
 
+@pytest.mark.timeout(30)
+def test_9_qa_anchor_refuses_a_fifo_instead_of_hanging(tmp_path: Path) -> None:
+    session = record_session(tmp_path / "data")
+    os.mkfifo(tmp_path / "pipe.png")
+    anchor = rig("qa", "anchor", tmp_path / "pipe.png", session / "pairs" / "000000_gs.tif")
+    assert_clear(anchor, 2)
+    assert "pipe.png" in anchor.stderr and "not a regular file" in anchor.stderr
+
+
 def test_9_a_garbled_stop_record_is_a_clear_error(tmp_path: Path) -> None:
     session = record_session(tmp_path / "data")
     edit_session_json(session, stop="garbage")

@@ -51,6 +51,8 @@ def decode_image(data: bytes, name: str) -> np.ndarray:
 
 def read_image(path: Path) -> np.ndarray:
     """``decode_image`` of the file at ``path`` (an image someone names, not a session's)."""
+    if not Path(path).is_file():  # a FIFO would block the read
+        raise ImageReadError(f"cannot read {path} as an image: it is not a regular file")
     return decode_image(Path(path).read_bytes(), str(path))
 
 
