@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from capture_sessions.qa.images import as_rgb8, read_image
+from capture_sessions.qa.images import as_rgb8, decode_image
 from capture_sessions.qa.results import read_qa
-from capture_sessions.store import open_session
+from capture_sessions.store import RecordedFile, SessionFileError, open_session, read_recorded
 from rig.preview.overlays import checkerboard, edge_overlay, false_colour
 from rig.preview.paths import (
     ANCHOR_ROW,
@@ -47,6 +47,7 @@ class Replayed:
     pairs: int
     flagged: int
     target: str
+    skipped: tuple[str, ...] = ()  # why pairs were left out (a file outside or altered)
 
 
 def _luma(rgb: np.ndarray) -> np.ndarray:
@@ -75,25 +76,39 @@ def replay_session(
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=session.session_id)
         if save_path is not None:
             recording.save(save_path, default_blueprint=blueprint())
+    files = session.files()
     pairs = flagged = 0
+    skipped: list[str] = []
     for record in session.pairs():
         row = qa.get(record["pair_index"])
         flags = row["flags"] if row else []
         if flagged_only and not flags:
             continue
-        _log_pair(recording, session.session_dir, record, row)
+        try:
+            images = [_checked_image(session.session_dir, files[record["pair_index"]][role])
+                      for role in ("rs", "gs")]  # fmt: skip
+        except SessionFileError as error:  # outside the session, or altered since recorded
+            skipped.append(str(error))
+            continue
+        _log_pair(recording, record, row, *images)
         pairs += 1
         flagged += bool(flags)
     recording.flush()
     target = str(save_path) if save_path is not None else "the recording stream"
-    return Replayed(pairs, flagged, target)
+    return Replayed(pairs, flagged, target, tuple(skipped))
 
 
-def _log_pair(recording: Any, session_dir: Path, record: dict, qa_row: dict | None) -> None:
+def _checked_image(session_dir: Path, recorded: RecordedFile) -> np.ndarray:
+    """A pair's image, read only if it is inside the session and as the manifest recorded."""
+    rgb, _ = as_rgb8(decode_image(read_recorded(session_dir, recorded), recorded.what))
+    return rgb
+
+
+def _log_pair(
+    recording: Any, record: dict, qa_row: dict | None, rs: np.ndarray, gs: np.ndarray
+) -> None:
     import rerun as rr
 
-    rs, _ = as_rgb8(read_image(session_dir / record["rs_path"]))
-    gs, _ = as_rgb8(read_image(session_dir / record["gs_path"]))
     rs_luma, gs_luma = _luma(rs), _luma(gs)
     width = rs.shape[1]
     recording.reset_time()
