@@ -248,7 +248,7 @@ def timing_calibration(
         rs_latency_uncertainty_us=fit["rs_latency_uncertainty_us"],
         gs_latency_uncertainty_us=fit["gs_latency_uncertainty_us"],
     )
-    calibration_id = store.new_id("timing", now)
+    calibration_id = store.new_id("rig", now)  # a rig calibration, whatever part was added
     created_utc = now.isoformat(timespec="seconds")
     cameras = {
         name: CameraIdentity(identity["serial"], identity["sensor_mode"])

@@ -193,7 +193,7 @@ def test_timing_calibration_replaces_only_the_timing(tmp_path: Path) -> None:
     }
     store = _store_with(tmp_path)
     calibration = timing_calibration(store, IN_FORCE, fit, NOW)
-    assert calibration.calibration_id == "timing-20260304T050607Z"
+    assert calibration.calibration_id == "rig-20260304T050607Z"  # named for what it holds
     assert calibration.created_utc == "2026-03-04T05:06:07+00:00"
     assert calibration.method == "simulator truth; timing: LED sweep"
     assert calibration.timing == TimingCalibration(18.7, 30.5, 9.25, 1080, 0.002, 0.4, 0.3)

@@ -216,3 +216,21 @@ def test_export_index_has_records_gamma_and_qa(session_dir: Path, tmp_path: Path
         gamma
     )
     assert not any(out.rglob("*.png"))  # the index layout copies no images
+
+
+def test_export_progress_follows_every_pair_at_the_exported_anchors(
+    session_dir: Path, tmp_path: Path
+) -> None:
+    from capture_sessions.export.layouts import export_sessions
+
+    calls: list[tuple[int, int]] = []
+    report = export_sessions(
+        [session_dir], "index", tmp_path / "out", anchors=(0.0, 0.5),
+        progress=lambda done, total: calls.append((done, total)),
+    )  # fmt: skip
+    at_anchors = [
+        p for p in open_session(session_dir).pairs() if p["anchor_fraction"] in (0.0, 0.5)
+    ]
+    assert calls[0] == (0, len(at_anchors)) and calls[-1] == (len(at_anchors),) * 2
+    assert [done for done, _ in calls] == list(range(len(at_anchors) + 1))
+    assert report.pairs == len(at_anchors) - len(report.skipped)

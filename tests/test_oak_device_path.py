@@ -284,6 +284,21 @@ def test_configure_builds_what_the_plans_ask_for(bench: OakBench) -> None:
     gs.close()
 
 
+def test_exposure_and_gain_change_live_through_the_control_queue(bench: OakBench) -> None:
+    board = bench.add_board()
+    rs, gs = _cameras()
+    _bring_up(rs, gs)
+    gs.set_controls(1500.4, 400.0)
+    assert board.request("CAM_B").runtime_exposures == ((2000, 200), (1500, 400))
+    board.emit("CAM_B", _gs_image())
+    assert gs.get_frame(1.0).exposure_us == 1500  # the frame carries the new exposure
+    with pytest.raises(ConfigurationRefusedError, match="iso_gain 50000 is out of range"):
+        gs.set_controls(1500.0, 5e4)  # out of the sensor's ISO range: nothing is sent
+    assert len(board.request("CAM_B").runtime_exposures) == 2
+    rs.close()
+    gs.close()
+
+
 def test_frames_flow_from_both_cameras(bench: OakBench) -> None:
     rs_frame, gs_frame = _capture(bench)
     assert rs_frame is not None and gs_frame is not None

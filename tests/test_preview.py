@@ -86,6 +86,21 @@ def test_board_residual_and_parallax_separate_depths() -> None:
     assert preview_metrics.measure_pair(rs, rs).board.residual_px < 0.1
 
 
+def test_exposure_stats_count_the_clipped_ends_as_the_qa_does() -> None:
+    from capture_sessions.qa.session import DARK_LEVEL, SATURATED_LEVEL
+    from rig.preview.exposure import HISTOGRAM_BINS, exposure_stats
+
+    image = np.full((100, 200, 3), 128, np.uint8)
+    image[:10] = SATURATED_LEVEL  # 10 % at the QA's saturation level
+    image[10:15] = DARK_LEVEL  # 5 % at its dark level
+    image[15:20] = DARK_LEVEL + 1  # just above it: not dark
+    stats = exposure_stats(image)
+    assert stats.saturated_share == pytest.approx(0.10)
+    assert stats.dark_share == pytest.approx(0.05)
+    assert stats.histogram.shape == (HISTOGRAM_BINS,) and stats.histogram.sum() == 100 * 200
+    assert stats.histogram[128 * HISTOGRAM_BINS // 256] == 80 * 200
+
+
 def test_trigger_jitter_is_the_spread_of_the_period() -> None:
     periods = [33_333.0, 33_343.0, 33_323.0, 33_333.0]
     times = np.concatenate([[0.0], np.cumsum(periods)])
@@ -169,6 +184,10 @@ def test_headless_alignment_recording_has_every_view_and_metric(
     assert pairs >= 2
     assert set(image_rows.values()) == {pairs}  # every view of every previewed pair
     assert rows[(paths.DISPLACEMENT_PER_ROW, "BarChart")] == pairs
+    for path in (paths.RS_HISTOGRAM, paths.GS_HISTOGRAM):  # each camera's exposure
+        assert rows[(path, "BarChart")] == pairs, path
+    for path in paths.EXPOSURE_SCALARS:
+        assert rows[(path, "Scalars")] == pairs, path
     assert rows[(paths.RS_ANCHOR_ROW, "LineStrips2D")] == pairs
     for path in (*paths.PAIR_SCALARS, *paths.BOARD_SCALARS):
         assert rows[(path, "Scalars")] == pairs, path

@@ -336,6 +336,17 @@ class _Export:
         return 1
 
 
+def _by_anchor(
+    records: list[dict[str, Any]], anchors: tuple[float, ...] | None
+) -> dict[float, list[dict[str, Any]]]:
+    """The records at each exported anchor fraction (all with ``anchors`` None), in order."""
+    groups: dict[float, list[dict[str, Any]]] = {}
+    for fraction in sorted({r["anchor_fraction"] for r in records}):
+        if anchors is None or any(abs(fraction - a) < ANCHOR_MATCH for a in anchors):
+            groups[fraction] = [r for r in records if r["anchor_fraction"] == fraction]
+    return groups
+
+
 def export_sessions(
     session_refs: Iterable[str | os.PathLike[str]],
     layout: str,
@@ -346,12 +357,14 @@ def export_sessions(
     require_qa: bool = False,
     force: bool = False,
     warn: Callable[[str], None] = lambda _: None,
+    progress: Callable[[int, int], None] = lambda done, total: None,
 ) -> ExportReport:
     """Export the sessions' pairs at ``anchors`` (default: all; fastec: 0 and 0.5).
 
     ``require_qa``: every session needs QA results of this QA version, and pairs with a
     rejecting flag (``REJECTING_FLAGS``) are left out. A pair whose files fail their checks
-    is skipped (``ExportReport.skipped``) and ends its sequence.
+    is skipped (``ExportReport.skipped``) and ends its sequence. ``progress(done, total)``
+    follows the pairs at the exported anchors (written, left out or skipped).
     """
     if layout not in LAYOUTS:
         raise ExportError(f"unknown layout {layout!r} (one of {', '.join(LAYOUTS)})")
@@ -389,28 +402,34 @@ def export_sessions(
             f"{out_dir}: the BS-RSC loaders replace '/RS' in paths; keep it out of the root"
         )
     max_frames = FASTEC_MAX_FRAMES if layout == "fastec" else BSRSC_MAX_FRAMES
+    exported = {  # the pairs of each session at the exported anchors, by anchor
+        reader.session_id: _by_anchor(list(reader.pairs()), anchors) for reader in readers
+    }
+    total = sum(len(group) for groups in exported.values() for group in groups.values())
+    done = 0
+    progress(done, total)
     for reader in readers:
         qa_rows = qa_by_session[reader.session_id]
-        records = list(reader.pairs())
         files = reader.files()
         split_name = split_of(
             reader.record["scene"] if split_by == "scene" else reader.session_id, split
         )
-        for fraction in sorted({r["anchor_fraction"] for r in records}):
-            if anchors is not None and not any(abs(fraction - a) < ANCHOR_MATCH for a in anchors):
-                continue
-            chosen = [r for r in records if r["anchor_fraction"] == fraction]
+        for fraction, group in exported[reader.session_id].items():
+            chosen = group
             if require_qa:
                 chosen = [
                     r
-                    for r in chosen
+                    for r in group
                     if r["pair_index"] in qa_rows
                     and not set(qa_rows[r["pair_index"]]["flags"]) & set(REJECTING_FLAGS)
                 ]
+                done += len(group) - len(chosen)
             number = 0
             for run in _sequences(chosen, max_frames):
                 sequence = None
                 for record in run:
+                    done += 1
+                    progress(done, total)
                     index = record["pair_index"]
                     try:
                         images = _pair_images(reader, files[index], record, layout != "index")

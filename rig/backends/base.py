@@ -51,6 +51,11 @@ class CameraBackend(Protocol):
         """Apply a configuration; raises ConfigurationRefusedError naming the bad value."""
         ...
 
+    def set_controls(self, exposure_us: float, iso_gain: float) -> None:
+        """Change exposure and gain live (from the next frame on); raises
+        ConfigurationRefusedError naming a value the sensor refuses."""
+        ...
+
     def start(self) -> None:
         """Start streaming (or wait for triggers in a triggered mode)."""
         ...

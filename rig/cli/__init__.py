@@ -7,6 +7,7 @@ import click
 
 from rig import __version__
 from rig.cli.calibrate import calibrate
+from rig.cli.camera import camera
 from rig.cli.doctor import doctor
 from rig.cli.export import export
 from rig.cli.firmware import firmware
@@ -39,6 +40,7 @@ for command in (
     sim,
     mcu,
     preview,
+    camera,
     calibrate,
     firmware,
     qa,

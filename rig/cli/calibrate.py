@@ -12,6 +12,7 @@ first complete calibration comes from running all of them (``rig calibrate statu
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +42,17 @@ LIVE_SOCKET_HELP = "Control socket of the daemon (with --live; as for rig status
 
 def _live_capture(socket_path: str | None, views: int, timeout_s: float) -> dict:
     """Ask the daemon for ``views`` still views; returns the folders it wrote."""
-    click.echo(f"capturing {views} still views on the rig...", err=True)
-    reply = call_daemon(
+    from rig.cli.progress import call_daemon_with_bar
+
+    click.echo(
+        f"capturing {views} still views on the rig: hold the board still for half a second "
+        "in each pose, then move it to a new one...",
+        err=True,
+    )
+    reply = call_daemon_with_bar(
         socket_path,
         "capture_views",
+        description="views",
         timeout_s=timeout_s + 30.0,
         views=views,
         capture_timeout_s=timeout_s,
@@ -482,9 +490,16 @@ def timing_command(
         raise click.UsageError(
             "timing calibration needs the rig: pass --live (the LED sweep runs in the daemon)"
         )
+    from rig.cli.progress import call_daemon_with_bar
+
     context = _Context(config_path, overrides, store_dir)
-    click.echo("running the LED sweep in the daemon (about 20 s)...", err=True)
-    fit = call_daemon(socket_path, "calibrate_timing", timeout_s=600.0, pulse_us=pulse_us)
+    click.echo("running the LED sweep in the daemon (a minute or two)...", err=True)
+    started_s = time.monotonic()
+    fit = call_daemon_with_bar(
+        socket_path, "calibrate_timing", description="LED sweep", timeout_s=600.0,
+        pulse_us=pulse_us,
+    )  # fmt: skip
+    click.echo(f"LED sweep done in {time.monotonic() - started_s:.0f} s", err=True)
     base_id = fit["calibration_id"]
     if not base_id:  # a new rig: nothing in force yet
         base = None

@@ -64,11 +64,19 @@ def export(
     (size, crc32) first: a pair that fails is skipped, with the reason. Exit status 1 if a
     pair was skipped (or the export was refused), 2 for a session that cannot be read.
     """
+    from tqdm import tqdm
+
     from capture_sessions.export.layouts import ExportError, export_sessions, parse_split
     from capture_sessions.names import printable
 
     fractions = anchor_fractions(anchors) if anchors is not None else None
-    with session_errors(ExportError):
+    bar = tqdm(unit="pair", desc="export", disable=None, file=sys.stderr, leave=False)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    with session_errors(ExportError), bar:
         report = export_sessions(
             session_refs,
             layout,
@@ -79,6 +87,7 @@ def export(
             require_qa,
             force,
             warn=lambda message: click.echo(f"warning: {printable(message)}", err=True),
+            progress=progress,
         )
     for reason in report.skipped:
         click.echo(f"skipped: {printable(reason)}", err=True)

@@ -11,7 +11,6 @@ import datetime
 import html
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -166,16 +165,9 @@ def _with_progress(work, options, *, port_mode: bool) -> dict[str, Any]:
     """Run ``work`` in a thread, showing the window's elapsed seconds on stderr (a terminal)."""
     from tqdm import tqdm
 
-    outcome: dict[str, Any] = {}
+    from rig.cli.progress import Background
 
-    def run() -> None:
-        try:
-            outcome["reply"] = work()
-        except BaseException as error:  # re-raised in the caller's thread
-            outcome["error"] = error
-
-    thread = threading.Thread(target=run, name="hardware-check", daemon=True)
-    thread.start()
+    background = Background(work, "hardware-check")
     window_s = options.duration_s if options.loopback or not port_mode else 0.0
     what = "window" if window_s else "pings"
     total = max(window_s, options.pings * 0.011)
@@ -184,13 +176,10 @@ def _with_progress(work, options, *, port_mode: bool) -> dict[str, Any]:
         total=round(total, 1), unit="s", desc=f"hardware check ({what})", disable=None,
         file=sys.stderr, leave=False, bar_format="{desc}: {bar} {n:.0f}/{total:.0f} s",
     ) as bar:  # fmt: skip
-        while thread.is_alive():
-            thread.join(0.25)
+        while background.wait(0.25):
             bar.n = min(round(time.monotonic() - started, 1), bar.total)
             bar.refresh()
-    if "error" in outcome:
-        raise outcome["error"]
-    return outcome["reply"]
+    return background.result()
 
 
 def _disk_check(reply: dict[str, Any], disk_mb: int, port_mode: bool) -> dict[str, Any]:

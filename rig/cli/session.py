@@ -132,6 +132,12 @@ def status(socket_path: str | None, as_json: bool) -> None:
         )
     else:
         click.echo("session:      none")
+    activity = reply.get("activity")
+    if activity:
+        click.echo(
+            f"running:      {activity['what']}: {activity['step']} ({activity['done']}/"
+            f"{activity['total']} {activity['unit']}s done, {activity['elapsed_s']:.0f} s)"
+        )
 
 
 @click.group("session", cls=FullHelpGroup)

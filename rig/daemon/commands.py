@@ -31,6 +31,7 @@ MIN_CAPTURE_TIMEOUT_S = 1.0
 MIN_PULSE_US = 1.0
 MIN_CHECK_DURATION_S = 1.0
 MIN_PINGS = 1
+MIN_CAMERA_CONTROL = 1.0  # exposure_us and iso_gain (the config's own lower bounds)
 PREVIEW_SUFFIX = ".rrd"
 
 
@@ -190,6 +191,35 @@ class HardwareCheck:
 
 
 @dataclass(frozen=True)
+class CameraSet:
+    """Change the cameras' exposure and gain live; the daemon's config follows."""
+
+    rs_exposure_us: float | None = None
+    rs_iso_gain: float | None = None
+    gs_exposure_us: float | None = None
+    gs_iso_gain: float | None = None
+
+    def __post_init__(self) -> None:
+        given = {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        if not given:
+            raise ValueError(
+                "camera_set needs at least one of rs_exposure_us, rs_iso_gain, gs_exposure_us, "
+                "gs_iso_gain"
+            )
+        for name, value in given.items():
+            at_least(name, value, MIN_CAMERA_CONTROL)
+
+    def settings(self) -> dict[str, dict[str, float]]:
+        """The values given, by camera: {"rs": {"exposure_us": ...}, ...}."""
+        out: dict[str, dict[str, float]] = {}
+        for name, value in dataclasses.asdict(self).items():
+            if value is not None:
+                camera, key = name.split("_", 1)
+                out.setdefault(camera, {})[key] = value
+        return out
+
+
+@dataclass(frozen=True)
 class ReloadCalibration:
     """Load the calibration in force again (after rig calibrate put a new one in force)."""
 
@@ -225,6 +255,7 @@ REQUESTS: dict[str, type] = {
     "capture_views": CaptureViews,
     "doctor": Doctor,
     "hardware_check": HardwareCheck,
+    "camera_set": CameraSet,
     "reload_calibration": ReloadCalibration,
     "calibration_status": CalibrationStatusRequest,
     "sim_scene": SimScene,
@@ -254,6 +285,16 @@ class StatusReply:
     disk_free_gb: float
     session: SessionSummary | None
     last_session: SessionSummary | None
+    # The MCU run outside a session (calibration, view capture) and where it is: what,
+    # step, done, total, unit, elapsed_s (rig.engine.progress); None when there is none.
+    activity: dict | None = None
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """The exposure and gain each camera runs with now (reply to ``camera_set``)."""
+
+    cameras: dict  # {"rs": {"exposure_us": ..., "iso_gain": ...}, "gs": {...}}
 
 
 @dataclass(frozen=True)
@@ -385,6 +426,7 @@ if TYPE_CHECKING:
         | CalibrationReloaded
         | CalibrationStatus
         | SceneSwitched
+        | CameraSettings
     )
 
 # -- the table --------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from calibration.model import RigCalibration
@@ -49,10 +49,12 @@ from rig.daemon.doctor import DoctorInputs, StrobeTap, run_doctor
 from rig.daemon.hardware_check import Options, run_hardware_check
 from rig.daemon.sync import SyncController
 from rig.engine.bus import CameraFrame, FrameBus, Topic
+from rig.engine.camera_controls import camera_settings, check_feasible, with_camera_settings
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
 from rig.engine.lease import Lease, McuLease
 from rig.engine.led_sweep import run_led_sweep, verify_timing
+from rig.engine.progress import Progress
 from rig.engine.schedule_run import RunPorts, is_run_check_fault
 from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionSummary
 from rig.engine.view_capture import capture_views
@@ -199,6 +201,7 @@ class RigDaemon:
         self.last_session: SessionSummary | None = None
         self._session_lease: Lease | None = None
         self.last_run_check = ""  # the last run-check fault a session ended on
+        self.activity: Progress | None = None  # the MCU run outside a session, if any
         self._lock = threading.Lock()
         self._mcu_reset_pending = threading.Event()
         self.bus = FrameBus()
@@ -247,6 +250,7 @@ class RigDaemon:
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
                 cmd.Doctor: lambda _: self.doctor(),
                 cmd.HardwareCheck: self.hardware_check,
+                cmd.CameraSet: self.set_camera_controls,
                 cmd.ReloadCalibration: lambda _: self.reload_calibration(),
                 cmd.CalibrationStatusRequest: lambda _: self.calibration_status(),
                 cmd.SimScene: lambda r: self.sim_scene(r.scene),
@@ -254,21 +258,21 @@ class RigDaemon:
             }
         )
 
-    def _install_calibration(self, calibration: RigCalibration | None) -> None:
-        """Run with ``calibration`` (the one in force): new ports and preview hub."""
+    def _ports_for(self, config: RigConfig, calibration: RigCalibration | None) -> RunPorts:
+        """The ports of runs with ``config`` and ``calibration`` (nominal where it lacks)."""
         rs, gs = self.rs_sensor, self.gs_sensor
         working = working_calibration(
             calibration,
             nominal_intrinsics(rs.width, rs.height, **self.cameras["rs"].as_dict()),
             nominal_intrinsics(gs.width, gs.height, **self.cameras["gs"].as_dict()),
-            nominal_timing(
-                rs.rows_read_out, self.config.capture.fps, self.config.cameras.rs.exposure_us
-            ),
+            nominal_timing(rs.rows_read_out, config.capture.fps, config.cameras.rs.exposure_us),
         )
+        return RunPorts(RigContext(config, working, rs, gs), self.sync, self.bus, self.faults)
+
+    def _install_calibration(self, calibration: RigCalibration | None) -> None:
+        """Run with ``calibration`` (the one in force): new ports and preview hub."""
         self.calibration = calibration
-        self.ports = RunPorts(
-            RigContext(self.config, working, rs, gs), self.sync, self.bus, self.faults
-        )
+        self.ports = self._ports_for(self.config, calibration)
         self.preview = PreviewHub(
             self.ports,
             self.mcu,
@@ -295,6 +299,38 @@ class RigDaemon:
             calibration_id=calibration.calibration_id if calibration else "",
             missing=missing_message(calibration),
         )
+
+    def set_camera_controls(self, request: cmd.CameraSet) -> cmd.CameraSettings:
+        """Apply exposure and gain live: checked against the config's limits, the sensors and
+        the anchor plans first (nothing changes on a refusal); refused while a session
+        records or a calibration holds the MCU. An aligning preview re-plans on them."""
+        with self._lock:
+            if self.session is not None:
+                raise RuntimeError(
+                    f"session {self.session.session_id} is recording with fixed camera settings; "
+                    "stop it first (rig session stop)"
+                )
+            firm = self.mcu.firm_holder
+            if firm:
+                raise RuntimeError(f"the MCU is busy: {firm}; change the cameras after it")
+            config = with_camera_settings(self.config, request.settings())
+            ports = self._ports_for(config, self.calibration)
+            check_feasible(ports)
+            applied = []
+            try:
+                for reader in self.readers:
+                    section = getattr(config.cameras, reader.name)
+                    old = getattr(self.config.cameras, reader.name)
+                    if (section.exposure_us, section.iso_gain) != (old.exposure_us, old.iso_gain):
+                        reader.camera.set_controls(section.exposure_us, section.iso_gain)
+                        applied.append((reader, old))
+            except CameraError:
+                for reader, old in applied:  # the other camera goes back: nothing half-applied
+                    reader.camera.set_controls(old.exposure_us, old.iso_gain)
+                raise
+            self.config, self.ports = config, ports
+            self.preview.use_ports(ports)
+            return cmd.CameraSettings(camera_settings(config))
 
     def calibration_status(self) -> cmd.CalibrationStatus:
         """The parts of the calibration in force against the cameras the rig has now."""
@@ -453,10 +489,18 @@ class RigDaemon:
 
     # -- runs that need the MCU outside sessions -------------------------------------------
 
-    def _mcu_run(self, what: str) -> Lease:
-        """The MCU for a calibration capture (no session, no fault)."""
+    @contextlib.contextmanager
+    def _mcu_run(self, what: str, total: int = 0, unit: str = "run") -> Iterator[Progress]:
+        """The MCU for a calibration capture (no session, no fault), and the run's progress
+        (``rig status`` shows it while the run holds the MCU)."""
         self.faults.check_clear()
-        return self.mcu.acquire(f"{what} is running")
+        with self.mcu.acquire(f"{what} is running"):
+            progress = Progress(what, total, unit)
+            self.activity = progress
+            try:
+                yield progress
+            finally:
+                self.activity = None
 
     def calibrate_timing(self, pulse_us: float) -> cmd.TimingCalibrated:
         """Run the LED timing sweep (no session may be recording); return the fit.
@@ -465,8 +509,10 @@ class RigDaemon:
         (the second on the first's fit).
         """
         nominal = self.calibration is None or self.calibration.timing is None
-        with self._mcu_run("timing calibration"):
-            outcome = run_led_sweep(self.ports, pulse_us=pulse_us, nominal_guess=nominal)
+        with self._mcu_run("timing calibration") as progress:
+            outcome = run_led_sweep(
+                self.ports, pulse_us=pulse_us, nominal_guess=nominal, progress=progress
+            )
         result, verification = outcome.result, outcome.verification
         return cmd.TimingCalibrated(
             line_time_us=result.line_time_us,
@@ -503,12 +549,13 @@ class RigDaemon:
         calibration = self.calibration
         if calibration is None or calibration.timing is None:
             raise ValueError(f"nothing to verify: {missing_message(calibration)}")
-        with self._mcu_run("timing verification"):
+        with self._mcu_run("timing verification", total=2) as progress:
             verification = verify_timing(
                 self.ports,
                 calibration.timing,
                 self.config.cameras.gs.exposure_us,
                 pulse_us,
+                progress=progress,
             )
         return cmd.TimingVerified(
             verify_anchor_row=verification.anchor_row,
@@ -527,8 +574,8 @@ class RigDaemon:
         """Capture still board views for intrinsics / homography calibration."""
         stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
         out_dir = self.config.calibration_path.parent / "captures" / stamp
-        with self._mcu_run("view capture"):
-            captured = capture_views(self.ports, views, out_dir, timeout_s)
+        with self._mcu_run("view capture", total=views, unit="view") as progress:
+            captured = capture_views(self.ports, views, out_dir, timeout_s, progress)
         return cmd.ViewsCaptured(**captured, cameras=self._camera_dicts())
 
     def doctor(self) -> cmd.DoctorReport:
@@ -583,6 +630,8 @@ class RigDaemon:
         usage = shutil.disk_usage(data_root)
         session = self.session
         context = self.ports.context
+        activity = self.activity
+        settings = camera_settings(self.config)
         return cmd.StatusReply(
             backend=self.devices.backend,
             mcu={
@@ -599,6 +648,7 @@ class RigDaemon:
                     "lost": reader.lost,
                     "host_behind": reader.host_behind,
                     "last_error": reader.last_error,
+                    **settings[reader.name],
                 }
                 for reader, sensor in zip(
                     self.readers, (context.rs_sensor, context.gs_sensor), strict=True
@@ -611,6 +661,7 @@ class RigDaemon:
             disk_free_gb=round(usage.free / 1e9, 2),
             session=session.summary() if session else None,
             last_session=self.last_session,
+            activity=activity.snapshot().as_dict() if activity else None,
         )
 
     def handle(self, command: str, args: dict) -> dict:

@@ -56,6 +56,12 @@ class McuLease:
         lease = self._lease
         return lease.holder if lease is not None else ""
 
+    @property
+    def firm_holder(self) -> str:
+        """What holds the MCU and would not hand it over ("" when free or yielding)."""
+        lease = self._lease
+        return lease.holder if lease is not None and not lease.yielding else ""
+
     def acquire(self, holder: str, hint: str = "wait for it to finish") -> Lease:
         """Take the MCU, asking a yielding holder to hand it over; McuBusyError if held."""
         while True:

@@ -25,14 +25,15 @@ that first fit (:func:`run_led_sweep` with ``nominal_guess``).
 
 from __future__ import annotations
 
+import collections
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from calibration.led_timing import (
     TRIGGER_PULSE_US,
+    SweepStep,
     TimingCalibrationError,
     TimingResult,
     band_centroid_row,
@@ -46,11 +47,13 @@ from firmware_protocol.messages import SetSchedule
 from firmware_protocol.schedule import build_schedule
 from rig.backends.base import Frame
 from rig.engine.pairing import Pairer
+from rig.engine.progress import Progress
 from rig.engine.schedule_run import ClientBase, RunPorts, SegmentOutcome, run_schedule
 
 SETTLE_FRAMES = 2  # frames after a START before the LED delays are trusted
 DARK_FRAMES = 8
 VERIFY_CYCLES = 4  # frames of each verification pulse
+VERIFY_ATTEMPTS = 3  # runs of the verification when every frame of a pulse was lost
 GS_TOLERANCE_US = 8.0  # largest disagreement of the GS window edges with the timing
 START_LEAD_S = 0.1  # the schedule starts this long after it is sent
 DELIVERY_QUIET_S = 1.0  # no frame for this long after a stop: the missing ones will not come
@@ -111,6 +114,7 @@ class _FrameCollector(ClientBase):
         self._start_us = 0.0
         self._started_s = 0.0
         self._counts = {"rs": 0, "gs": 0}
+        self.lost = 0  # frames the host queue lost (their notices)
         self._last_frame_s = time.monotonic()
 
     def started(self, start_ticks: int, pairer: Pairer) -> None:
@@ -120,11 +124,15 @@ class _FrameCollector(ClientBase):
         self._started_s = time.monotonic()
 
     def on_frame(self, camera: str, frame: Frame) -> None:
-        """Keep the frame (not a lost one's notice); count either when it is this run's."""
-        if not frame.lost:
-            self.frames.append((camera, frame))
+        """Keep a frame of this run (exposed after its start: not one of an earlier run
+        delivered late) and count it; count a lost one's notice apart."""
         self._last_frame_s = time.monotonic()
+        if frame.lost:
+            self.lost += 1
+            return
         device_us = self._ports.sync.device_us_at(frame.host_time_ns)
+        if device_us is None or device_us >= self._start_us:
+            self.frames.append((camera, frame))  # off the clock: kept, and counted as such
         if device_us is not None and device_us >= self._start_us:
             self._counts[camera] += 1
 
@@ -140,10 +148,9 @@ class _FrameCollector(ClientBase):
         return min(self._counts.values()) >= self.wanted or quiet_s > DELIVERY_QUIET_S
 
 
-def _collect(
-    ports: RunPorts, schedule: SetSchedule, frames: int
-) -> tuple[int, list[tuple[str, Frame]]]:
-    """Run ``schedule`` for ``frames`` RS periods; return its start ticks and the frames."""
+def _collect(ports: RunPorts, schedule: SetSchedule, frames: int) -> _FrameCollector:
+    """Run ``schedule`` for ``frames`` RS periods; the collector holds its start ticks, the
+    frames and how many the host lost."""
     period_s = schedule.rs_period_ticks / ports.sync.info.capabilities.tick_hz
     collector = _FrameCollector(ports, frames, period_s)
     result = run_schedule(
@@ -158,7 +165,7 @@ def _collect(
         raise TimingCalibrationError(f"a device fault stopped the sweep: {ports.faults.current}")
     if result.stop_error:
         raise TimingCalibrationError(f"the MCU did not stop: {result.stop_error}")
-    return collector.start_ticks, collector.frames
+    return collector
 
 
 def _frame_index(
@@ -197,7 +204,7 @@ def dark_frames(ports: RunPorts, gs_offset_us: float) -> dict[str, np.ndarray]:
         gs_pulse_us=TRIGGER_PULSE_US,
         gs_offsets_us=(gs_offset_us,),
     )
-    _, frames = _collect(ports, schedule, DARK_FRAMES)
+    frames = _collect(ports, schedule, DARK_FRAMES).frames
     return {name: _mean_frames([f for n, f in frames if n == name]) for name in ("rs", "gs")}
 
 
@@ -213,33 +220,43 @@ def run_led_sweep(
     *,
     pulse_us: float = 200.0,
     nominal_guess: bool = False,
-    progress: Callable[[str], None] = lambda _: None,
+    progress: Progress | None = None,
 ) -> SweepOutcome:
     """Sweep, fit and verify; TimingCalibrationError when the LED is not seen or the fit fails.
 
     The working calibration only provides the guesses the sweep is planned around; with
-    ``nominal_guess`` (no timing calibrated yet) a first, wider sweep finds them.
+    ``nominal_guess`` (no timing calibrated yet) a first, wider sweep finds them. Each
+    schedule run (dark frames, a sweep step, the verification) is a step of ``progress``.
     """
+    progress = progress or Progress("timing calibration")
     context = ports.context
     guess: TimingCalibration = context.calibration.timing
     rows = context.rs_sensor.rows_read_out
-    if nominal_guess:
-        progress("first sweep on the nominal timing")
+    first_options = {
+        "rs_points": NOMINAL_RS_POINTS,
+        "gs_margin_us": NOMINAL_GS_MARGIN_US,
+        "gs_step_us": NOMINAL_GS_STEP_US,
+    }
+    first_steps = _plan(ports, guess, pulse_us, **first_options) if nominal_guess else []
+    # A sweep's length does not depend on its guesses: the last sweep has as many as this.
+    last_runs = 1 + len(_plan(ports, guess, pulse_us))
+    progress.plan((1 + len(first_steps) if first_steps else 0) + last_runs + 1)
+    if first_steps:
         first = _sweep_and_fit(
-            ports, guess, pulse_us, progress,
-            rs_points=NOMINAL_RS_POINTS, gs_margin_us=NOMINAL_GS_MARGIN_US,
-            gs_step_us=NOMINAL_GS_STEP_US,
-        )  # fmt: skip
+            ports, first_steps, guess, pulse_us, progress, "first sweep, nominal timing"
+        )
         guess = TimingCalibration(
             first.result.line_time_us, first.result.rs_latency_us, first.result.gs_latency_us, rows
         )
-    outcome = _sweep_and_fit(ports, guess, pulse_us, progress)
+    steps = _plan(ports, guess, pulse_us)
+    outcome = _sweep_and_fit(ports, steps, guess, pulse_us, progress, "sweep")
     result = outcome.result
-    progress("verifying")
     fitted = TimingCalibration(
         result.line_time_us, result.rs_latency_us, result.gs_latency_us, rows
     )
-    verification = verify_timing(ports, fitted, result.gs_exposure_us, pulse_us, outcome.dark)
+    verification = verify_timing(
+        ports, fitted, result.gs_exposure_us, pulse_us, outcome.dark, progress
+    )
     failure = verification.gs_failure()
     if failure:
         raise TimingCalibrationError(failure)
@@ -256,48 +273,54 @@ class _Fit:
     dark: dict[str, np.ndarray]
 
 
-def _sweep_and_fit(
-    ports: RunPorts,
-    guess: TimingCalibration,
-    pulse_us: float,
-    progress: Callable[[str], None],
-    **plan_options: float | int,
-) -> _Fit:
-    """Run the sweep planned on ``guess`` and fit it."""
+def _plan(
+    ports: RunPorts, guess: TimingCalibration, pulse_us: float, **plan_options: float | int
+) -> list[SweepStep]:
+    """The sweep planned on ``guess`` for this rig's frame rate, sensor and exposures."""
     context = ports.context
-    caps = ports.sync.info.capabilities
     cams = context.config.cameras
-    e_rs, e_gs = cams.rs.exposure_us, cams.gs.exposure_us
-    steps = plan_sweep(
+    return plan_sweep(
         fps=context.config.capture.fps,
-        tick_hz=caps.tick_hz,
+        tick_hz=ports.sync.info.capabilities.tick_hz,
         rows=context.rs_sensor.rows_read_out,
         line_time_guess_us=guess.line_time_us,
         rs_latency_guess_us=guess.rs_latency_us,
         gs_latency_guess_us=guess.gs_latency_us,
-        rs_exposure_us=e_rs,
-        gs_exposure_us=e_gs,
+        rs_exposure_us=cams.rs.exposure_us,
+        gs_exposure_us=cams.gs.exposure_us,
         pulse_us=pulse_us,
         **plan_options,
     )
-    progress("dark frames")
+
+
+def _sweep_and_fit(
+    ports: RunPorts,
+    steps: list[SweepStep],
+    guess: TimingCalibration,
+    pulse_us: float,
+    progress: Progress,
+    name: str,
+) -> _Fit:
+    """Run the sweep ``steps`` (planned on ``guess``) and fit it."""
+    e_rs = ports.context.config.cameras.rs.exposure_us
+    progress.step(f"{name}: dark frames")
     dark = dark_frames(ports, steps[0].gs_offset_us)
     rs_samples: list[tuple[float, float]] = []
     gs_samples: list[tuple[float, float]] = []
     for number, step in enumerate(steps, 1):
-        progress(f"sweep step {number}/{len(steps)}")
+        progress.step(f"{name}: step {number}/{len(steps)}")
         n = step.schedule.led_count
-        start, frames = _collect(ports, step.schedule, SETTLE_FRAMES + n)
-        for name, frame in frames:
+        run = _collect(ports, step.schedule, SETTLE_FRAMES + n)
+        for camera, frame in run.frames:
             # Exposure start after the RS edge: the GS also waits for its own offset.
             latency = (
-                guess.rs_latency_us if name == "rs" else step.gs_offset_us + guess.gs_latency_us
+                guess.rs_latency_us if camera == "rs" else step.gs_offset_us + guess.gs_latency_us
             )
-            f = _frame_index(ports, frame, start, step.schedule, latency)
+            f = _frame_index(ports, frame, run.start_ticks, step.schedule, latency)
             if f is None or f < SETTLE_FRAMES:
                 continue
             delay = step.led_delays_us[f % n]
-            if name == "rs":
+            if camera == "rs":
                 row = _sensor_row(ports, band_centroid_row(frame.image, dark["rs"]))
                 if row is not None:
                     rs_samples.append((delay, row))
@@ -307,7 +330,7 @@ def _sweep_and_fit(
                 )
         if number == 1 and not rs_samples:
             raise TimingCalibrationError(
-                f"no RS frame of the first sweep step showed the LED band ({len(frames)} "
+                f"no RS frame of the first sweep step showed the LED band ({len(run.frames)} "
                 "frames came): is the LED in view of the RS camera, powered, and bright "
                 "enough for the exposure?"
             )
@@ -321,11 +344,15 @@ def verify_timing(
     gs_exposure_us: float,
     pulse_us: float,
     dark: dict[str, np.ndarray] | None = None,
+    progress: Progress | None = None,
 ) -> Verification:
     """Command the middle anchor with ``timing``; measure the RS band and the GS window.
 
-    ``dark`` (mean LED-off frames) is measured first when not given.
+    ``dark`` (mean LED-off frames) is measured first when not given. A run in which every
+    frame of one of the three pulses was lost (a busy host) is run again, up to
+    ``VERIFY_ATTEMPTS`` runs in all, each a step of ``progress``.
     """
+    progress = progress or Progress("timing verification")
     caps = ports.sync.info.capabilities
     e_rs = ports.context.config.cameras.rs.exposure_us
     rows = timing.rows_read_out
@@ -335,6 +362,7 @@ def verify_timing(
     window_end_us = window_start_us + gs_exposure_us
     gs_mid_us = window_start_us + gs_exposure_us / 2
     if dark is None:
+        progress.step("verification: dark frames")
         dark = dark_frames(ports, delay_us)
     led_us = {  # pulse starts; each pulse is centred on its instant
         MID: gs_mid_us - pulse_us / 2,
@@ -351,25 +379,36 @@ def verify_timing(
         led_offsets_us=tuple(led_us[k] for k in (MID, WINDOW_START, WINDOW_END)),
     )
     gs_delay_us = schedule.gs_offsets_ticks[0] * 1e6 / caps.tick_hz
-    start, frames = _collect(ports, schedule, SETTLE_FRAMES + len(led_us) * VERIFY_CYCLES)
     rs_rows: list[float] = []
     gs_dn: dict[int, list[float]] = {MID: [], WINDOW_START: [], WINDOW_END: []}
-    for name, frame in frames:
-        latency = timing.rs_latency_us if name == "rs" else gs_delay_us + timing.gs_latency_us
-        f = _frame_index(ports, frame, start, schedule, latency)
-        if f is None or f < SETTLE_FRAMES:
-            continue
-        pulse = f % len(led_us)
-        if name == "gs":
-            gs_dn[pulse].append(frame_brightness(frame.image, dark["gs"]))
-        elif pulse == MID:
-            row = _sensor_row(ports, band_centroid_row(frame.image, dark["rs"]))
-            if row is not None:
-                rs_rows.append(row)
-    if not rs_rows:
-        raise TimingCalibrationError("verification: the LED band was not seen on the RS camera")
-    if not all(gs_dn.values()):
-        raise TimingCalibrationError("verification: the GS camera delivered no LED frames")
+    frames_lost = 0
+    rs_seen = collections.Counter()  # what became of the RS frames (for the error)
+    for attempt in range(1, VERIFY_ATTEMPTS + 1):
+        progress.step(
+            "verifying" if attempt == 1 else f"verifying again ({attempt}/{VERIFY_ATTEMPTS})"
+        )
+        run = _collect(ports, schedule, SETTLE_FRAMES + len(led_us) * VERIFY_CYCLES)
+        frames_lost += run.lost
+        for camera, frame in run.frames:
+            latency = timing.rs_latency_us if camera == "rs" else gs_delay_us + timing.gs_latency_us
+            f = _frame_index(ports, frame, run.start_ticks, schedule, latency)
+            if camera == "rs":
+                rs_seen["came"] += 1
+                rs_seen["off the MCU clock" if f is None else "placed"] += 1
+            if f is None or f < SETTLE_FRAMES:
+                continue
+            pulse = f % len(led_us)
+            if camera == "gs":
+                gs_dn[pulse].append(frame_brightness(frame.image, dark["gs"]))
+            elif pulse == MID:
+                rs_seen["at the mid pulse"] += 1
+                row = _sensor_row(ports, band_centroid_row(frame.image, dark["rs"]))
+                if row is not None:
+                    rs_rows.append(row)
+        if rs_rows and all(gs_dn.values()):
+            break
+    if not rs_rows or not all(gs_dn.values()):
+        raise TimingCalibrationError(_unverified(rs_rows, gs_dn, frames_lost, rs_seen))
     plateau = float(np.median(gs_dn[MID]))
     if plateau <= 0:
         raise TimingCalibrationError("verification: the GS camera did not see the LED pulse")
@@ -386,4 +425,31 @@ def verify_timing(
         gs_end_fraction=end_fraction,
         gs_latency_error_us=latency_error_us,
         gs_exposure_error_us=end_error_us - latency_error_us,
+    )
+
+
+def _unverified(
+    rs_rows: list[float],
+    gs_dn: dict[int, list[float]],
+    frames_lost: int,
+    rs_seen: collections.Counter,
+) -> str:
+    """Why the verification has nothing to compare, and what to do about it."""
+    names = {MID: "mid-exposure", WINDOW_START: "window start", WINDOW_END: "window end"}
+    missing = [f"no GS frame of the {names[p]} pulse" for p, dn in gs_dn.items() if not dn]
+    if not rs_rows:
+        counts = ", ".join(f"{n} {what}" for what, n in rs_seen.items())
+        missing.insert(
+            0, f"the LED band was not seen on the RS camera (frames: {counts or 'none'})"
+        )
+    runs = f"in {VERIFY_ATTEMPTS} runs"
+    if frames_lost:
+        return (
+            f"verification: {', '.join(missing)} {runs}; the host lost {frames_lost} frames "
+            "(host_behind): it is too busy to keep up. Close other programs (or lower the "
+            "frame rate) and run the calibration again"
+        )
+    return (
+        f"verification: {', '.join(missing)} {runs}: check that the LED is in view of both "
+        "cameras and that the GS trigger is wired (rig doctor), then run the calibration again"
     )

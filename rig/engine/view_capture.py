@@ -18,6 +18,7 @@ import numpy as np
 
 from capture_sessions.timing import plan_timing
 from rig.engine.pairing import Drop, Pair, Pairer
+from rig.engine.progress import Progress
 from rig.engine.schedule_run import ClientBase, RunPorts, SegmentOutcome, run_schedule
 
 STILL_DN = 3.5  # mean |difference| of two still frames: noise only (2 DN sensor noise)
@@ -34,8 +35,11 @@ def _gray(image: np.ndarray) -> np.ndarray:
 class _ViewKeeper(ClientBase):
     """Keeps still, new views from the pairs until it has enough or time is up."""
 
-    def __init__(self, n_views: int, rs_dir: Path, gs_dir: Path, timeout_s: float) -> None:
+    def __init__(
+        self, n_views: int, rs_dir: Path, gs_dir: Path, timeout_s: float, progress: Progress
+    ) -> None:
         self.n_views = n_views
+        self.progress = progress
         self.rs_dir, self.gs_dir = rs_dir, gs_dir
         self.deadline_s = time.monotonic() + timeout_s
         self.kept = 0
@@ -58,6 +62,7 @@ class _ViewKeeper(ClientBase):
                 cv2.imwrite(str(self.gs_dir / name), _gray(pair.gs_frame.image).astype(np.uint8))
                 self._last_kept = rs
                 self.kept += 1
+                self.progress.count(f"view {self.kept}/{self.n_views} kept", self.kept)
 
     def check(self, pairer: Pairer) -> SegmentOutcome | None:
         """Done with enough views or at the deadline."""
@@ -66,8 +71,19 @@ class _ViewKeeper(ClientBase):
         return None
 
 
-def capture_views(ports: RunPorts, n_views: int, out_dir: Path, timeout_s: float = 120.0) -> dict:
-    """Trigger, pair and keep ``n_views`` still, distinct views; write rs/ and gs/ PNGs."""
+def capture_views(
+    ports: RunPorts,
+    n_views: int,
+    out_dir: Path,
+    timeout_s: float = 120.0,
+    progress: Progress | None = None,
+) -> dict:
+    """Trigger, pair and keep ``n_views`` still, distinct views; write rs/ and gs/ PNGs.
+
+    ``progress`` counts the views kept.
+    """
+    progress = progress or Progress("view capture", n_views, "view")
+    progress.count("hold the board still in a new pose", 0)
     context = ports.context
     cal = context.calibration
     timing = context.session_timing((0.5,), "auto")
@@ -76,7 +92,7 @@ def capture_views(ports: RunPorts, n_views: int, out_dir: Path, timeout_s: float
     rs_dir, gs_dir = out_dir / "rs", out_dir / "gs"
     rs_dir.mkdir(parents=True, exist_ok=True)
     gs_dir.mkdir(parents=True, exist_ok=True)
-    keeper = _ViewKeeper(n_views, rs_dir, gs_dir, timeout_s)
+    keeper = _ViewKeeper(n_views, rs_dir, gs_dir, timeout_s, progress)
     result = run_schedule(ports, schedule, keeper, deadline_us=PAIR_DEADLINE_US, settle_s=SETTLE_S)
     if result.outcome is SegmentOutcome.PAUSED:
         raise RuntimeError(

@@ -37,6 +37,7 @@ from rig.engine.alignment import AlignmentRun
 from rig.engine.bus import PairEvent, Topic
 from rig.engine.lease import McuLease
 from rig.engine.schedule_run import RunPorts
+from rig.preview.exposure import exposure_stats
 from rig.preview.metrics import DEFAULT_MARKER_DICTIONARY, luma, measure_pair, trigger_jitter_us
 from rig.preview.overlays import checkerboard, edge_overlay, false_colour
 from rig.preview.paths import (
@@ -49,9 +50,13 @@ from rig.preview.paths import (
     CLOCK_OFFSET,
     CLOCK_UNCERTAINTY,
     DISPLACEMENT_PER_ROW,
+    EXPOSURE_SCALARS,
+    GS_DARK,
     GS_FPS,
+    GS_HISTOGRAM,
     GS_RAW,
     GS_REGISTERED,
+    GS_SATURATED,
     MCU_TIME_TIMELINE,
     OVERLAY_CHECKERBOARD,
     OVERLAY_EDGES,
@@ -62,9 +67,12 @@ from rig.preview.paths import (
     PREVIEW_DROPS,
     PREVIEW_ERRORS,
     RS_ANCHOR_ROW,
+    RS_DARK,
     RS_ESTIMATED_ANCHOR_ROW,
     RS_FPS,
+    RS_HISTOGRAM,
     RS_IMAGE,
+    RS_SATURATED,
     STATUS_SCALARS,
     TRIGGER_INDEX_TIMELINE,
     TRIGGER_JITTER,
@@ -306,6 +314,16 @@ class PreviewHub:
             self._worker = threading.Thread(target=self._work, name="preview", daemon=True)
             self._worker.start()
 
+    def use_ports(self, ports: RunPorts) -> None:
+        """Plan later alignment runs on ``ports`` (new camera settings); a running one is
+        restarted on them."""
+        with self._clients_lock:
+            self._ports = ports
+            alignment, self._alignment = self._alignment, None
+            if alignment is not None:
+                alignment.stop()
+            self._update_alignment()
+
     def _update_alignment(self) -> None:
         """Run an alignment run while an aligning client is attached."""
         wanted = any(client.align for client in list(self._clients.values()))
@@ -404,7 +422,7 @@ class PreviewHub:
             ANCHOR_ROW: "anchor row (timing)",
             ANCHOR_ROW_ESTIMATED: "anchor row (images)",
         }
-        for path in STATUS_SCALARS:
+        for path in (*STATUS_SCALARS, *EXPOSURE_SCALARS):
             names.setdefault(path, path.rsplit("/", 1)[1])
         for path, name in names.items():
             recording.log(path, rr.SeriesLines(names=name), static=True)
@@ -449,6 +467,15 @@ class PreviewHub:
         ]
         self._latest[ALIGNMENT_RESIDUAL] = metrics.residual_px
         self._latest[ANCHOR_ROW] = item.anchor_row_output
+        for frame, histogram, saturated, dark in (
+            (pair.rs_frame, RS_HISTOGRAM, RS_SATURATED, RS_DARK),
+            (pair.gs_frame, GS_HISTOGRAM, GS_SATURATED, GS_DARK),
+        ):
+            stats = exposure_stats(frame.image)
+            logs.append((times, histogram, rr.BarChart(stats.histogram)))
+            for path, share in ((saturated, stats.saturated_share), (dark, stats.dark_share)):
+                logs.append((times, path, rr.Scalars(100.0 * share)))
+                self._latest[path] = 100.0 * share
         rows = np.flatnonzero(np.isfinite(metrics.displacement_px))
         if len(rows):
             logs.append(

@@ -34,6 +34,12 @@ CLOCK_OFFSET = "metrics/clock/offset_us"
 CLOCK_UNCERTAINTY = "metrics/clock/uncertainty_us"
 TRIGGER_JITTER = "metrics/trigger/jitter_us"
 PREVIEW_ERRORS = "preview/errors"
+RS_HISTOGRAM = "exposure/rs/histogram"
+GS_HISTOGRAM = "exposure/gs/histogram"
+RS_SATURATED = "metrics/exposure/rs_saturated_pct"
+RS_DARK = "metrics/exposure/rs_dark_pct"
+GS_SATURATED = "metrics/exposure/gs_saturated_pct"
+GS_DARK = "metrics/exposure/gs_dark_pct"
 
 IMAGE_ENTITIES = (
     RS_IMAGE,
@@ -44,6 +50,7 @@ IMAGE_ENTITIES = (
     OVERLAY_EDGES,
 )
 PAIR_SCALARS = (ALIGNMENT_RESIDUAL, ANCHOR_ROW)
+EXPOSURE_SCALARS = (RS_SATURATED, RS_DARK, GS_SATURATED, GS_DARK)
 BOARD_SCALARS = (BOARD_RESIDUAL, PARALLAX, BOARD_MARKERS)
 STATUS_SCALARS = (
     RS_FPS,
@@ -80,12 +87,17 @@ def blueprint():
             rrb.Spatial2DView(origin=OVERLAY_CHECKERBOARD, name="checkerboard"),
             rrb.Spatial2DView(origin=OVERLAY_EDGES, name="edges RS red / GS cyan"),
         ),
-        rrb.BarChartView(origin=DISPLACEMENT_PER_ROW, name="per-row displacement (px)"),
+        rrb.Tabs(
+            rrb.BarChartView(origin=DISPLACEMENT_PER_ROW, name="per-row displacement (px)"),
+            rrb.BarChartView(origin=RS_HISTOGRAM, name="RS histogram"),
+            rrb.BarChartView(origin=GS_HISTOGRAM, name="GS histogram"),
+        ),
     )
     plots = rrb.Vertical(
         series("metrics/alignment", "alignment residual / parallax (px)"),
         series("metrics/board", "board markers matched"),
         series("metrics/anchor", "anchor row (output rows)"),
+        series("metrics/exposure", "clipped pixels (%): saturated / dark"),
         series("metrics/rate", "rates"),
         series("metrics/drops", "drops"),
         series("metrics/clock", "clock offset / uncertainty (us)"),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime
 import time
+from dataclasses import replace
 from typing import Any
 
 from calibration.timing_model import ReadoutDirection
@@ -57,6 +58,7 @@ class DepthaiCameraBackend:
         self.readout_direction = readout_direction
         self.no_frames_timeout_s = no_frames_timeout_s
         self.plan: DepthaiCameraPlan | None = None
+        self._config: CameraConfig | None = None  # what the plan was made from
         self._device_modes: tuple[SensorMode, ...] | None = None
         self._info: SensorInfo | None = None
         self._node: Any = None
@@ -119,7 +121,7 @@ class DepthaiCameraBackend:
         except RuntimeError as error:
             raise map_depthai_error(error, f"configuring {self.socket}") from error
         self._node = node
-        self.plan = plan
+        self.plan, self._config = plan, config
         self._info = sensor_info(self.sensor, plan.width, plan.height, self.readout_direction)
 
     def start(self) -> None:
@@ -138,6 +140,22 @@ class DepthaiCameraBackend:
         self._armed_at_s = time.monotonic()
         self._last_frame_s = None
         self._to_discard = self.plan.host_discard_frames
+
+    def set_controls(self, exposure_us: float, iso_gain: float) -> None:
+        """Change the manual exposure and ISO, live when the pipeline runs (a CameraControl
+        on the input control queue), else from the next start; refused as ``configure``
+        would refuse them."""
+        import depthai as dai
+
+        if self._config is None:
+            raise ConfigurationRefusedError(f"{self.socket}: configure() before set_controls()")
+        config = replace(self._config, exposure_us=exposure_us, iso_gain=iso_gain)
+        plan = plan_camera(config, self.sensor, self.socket, self._device_modes)
+        if self.device.running:
+            control = dai.CameraControl()
+            control.setManualExposure(plan.manual_exposure_us, plan.iso)
+            self._send_control(control)
+        self.plan, self._config = plan, config
 
     def _send_control(self, control: Any) -> None:
         try:
@@ -188,5 +206,5 @@ class DepthaiCameraBackend:
         """Release this camera (and the device when it was the last). Safe to call twice."""
         self._armed_at_s = None
         self._node = self._queue = self._control_queue = None
-        self.plan = None
+        self.plan = self._config = None
         self.device.detach(self)

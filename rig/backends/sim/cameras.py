@@ -50,7 +50,7 @@ import struct
 import threading
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -217,6 +217,7 @@ class Exposure:
     disconnects: bool  # the camera disconnects after this frame
     jitter_ns: int
     extra_delay_s: float
+    config: CameraConfig  # the exposure and gain in force at the edge
 
 
 def render_config(config: SimRsConfig | SimGsConfig) -> RenderConfig:
@@ -293,6 +294,7 @@ class SimCamera(ABC):
         self.truth: collections.deque[FrameTruth] = collections.deque(maxlen=TRUTH_FRAMES)
         self.host_behind_drops = 0  # frames lost in the full host queue
         self.config: CameraConfig | None = None
+        self._lit_for: float | None = None  # exposure x gain the scene is lit for
         self._rng = random.Random(config.faults.seed)
         self._exposures: queue.Queue[Exposure | None] = queue.Queue()
         self._host_queue: queue.Queue[Exposure | None] = queue.Queue(config.host_queue_frames)
@@ -349,6 +351,36 @@ class SimCamera(ABC):
                 f"shorter than the {period_us:.0f} us frame period at {config.fps:g} fps"
             )
         self.config = config
+        if self._lit_for is None:
+            self._lit_for = config.exposure_us * config.iso_gain
+
+    def set_controls(self, exposure_us: float, iso_gain: float) -> None:
+        """Change exposure and gain from the next trigger edge on (streaming or not).
+
+        The simulated scene is lit for the exposure and gain first configured: the signal
+        scales by their product against that, saturating at 255 (the LED's contribution,
+        a pulse inside the exposure, scales with the gain only).
+        """
+        if self.config is None:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: configure() before set_controls()"
+            )
+        period_us = 1e6 / self.config.fps
+        if not 0 < exposure_us < period_us:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: exposure {exposure_us:g} us must be positive and shorter "
+                f"than the {period_us:.0f} us frame period at {self.config.fps:g} fps"
+            )
+        if not iso_gain > 0:
+            raise ConfigurationRefusedError(
+                f"{self.sensor_name}: iso_gain {iso_gain:g} must be positive"
+            )
+        with self._lock:
+            self.config = replace(self.config, exposure_us=exposure_us, iso_gain=iso_gain)
+
+    def _signal_scale(self, config: CameraConfig) -> float:
+        """The signal of ``config`` against the exposure and gain the scene is lit for."""
+        return config.exposure_us * config.iso_gain / (self._lit_for or 1.0)
 
     def start(self) -> None:
         """Arm for triggers; frames follow the trigger edges from now on."""
@@ -461,6 +493,7 @@ class SimCamera(ABC):
                 disconnects,
                 jitter_ns,
                 faults.delay_ms / 1000 if delayed else 0.0,
+                config,
             )
         )
 
@@ -488,13 +521,11 @@ class SimCamera(ABC):
         """The host side: render each queued frame and deliver it, late if need be."""
         max_age_ns = self.sim_config.host_queue_max_age_us * 1000
         while (exposure := self._host_queue.get()) is not None:
-            config = self.config
-            assert config is not None
             age_ns = time.monotonic_ns() - self.mcu.host_ns_at(exposure.end_us)
             if max_age_ns > 0 and age_ns > max_age_ns:
                 self._lose(exposure)
                 continue
-            image = self._render(exposure.edge, config, exposure.start_us)
+            image = self._render(exposure.edge, exposure.config, exposure.start_us)
             if self.stamp:
                 stamp_truth(image, exposure.edge)
             self._wait_until_device_us(exposure.end_us + self.delivery_latency_us)
@@ -504,14 +535,13 @@ class SimCamera(ABC):
 
     def _frame(self, exposure: Exposure, image: np.ndarray, lost: str = "") -> Frame:
         """The delivered frame (or lost-frame notice) of an exposure, true timestamps."""
-        assert self.config is not None
         host_ns = self.mcu.host_ns_at(exposure.start_us) + exposure.jitter_ns
         return Frame(
             image=image,
             sequence=exposure.sequence,
             device_time_ns=host_ns,  # camera clock synced to the host, like depthai
             host_time_ns=host_ns,
-            exposure_us=self.config.exposure_us,
+            exposure_us=exposure.config.exposure_us,
             sensor=self.sensor_info,
             timestamp_reference="exposure_start",
             bad=exposure.bad,
@@ -662,6 +692,7 @@ class SimRsCamera(SimCamera):
             self.sim_config.line_time_us,
             config.exposure_us,
             self.sim_config.readout_direction,
+            self._signal_scale(config),
         )
 
 
@@ -707,4 +738,5 @@ class SimGsCamera(SimCamera):
             start_us,
             config.exposure_us,
             self.sim_config.n_subframes,
+            self._signal_scale(config),
         )

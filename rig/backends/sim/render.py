@@ -135,8 +135,13 @@ def render_gs(
     t_start_us: float,
     exposure_us: float,
     n_subframes: int = 1,
+    signal_scale: float = 1.0,
 ) -> np.ndarray:
-    """Global-shutter frame exposed over ``[t_start_us, t_start_us + exposure_us]``, uint8."""
+    """Global-shutter frame exposed over ``[t_start_us, t_start_us + exposure_us]``, uint8.
+
+    ``signal_scale`` multiplies the light before the noise (exposure and gain against those
+    the scene is lit for), saturating at 255.
+    """
     if exposure_us <= 0 or n_subframes < 1:
         raise ValueError("render_gs needs exposure_us > 0 and n_subframes >= 1")
     edges_us = t_start_us + exposure_us * np.arange(n_subframes + 1) / n_subframes
@@ -147,14 +152,15 @@ def render_gs(
     dither = cam.noise.dither(t_start_us)
     if n_subframes == 1:
         image = scene.render_rows(r_wc, origin_w, cam.grid, led_fraction, mono, dither)
-        return cam.noise.add(image, t_start_us)
+        return cam.noise.add(_scaled(image, signal_scale), t_start_us)
     total = np.zeros(cam.grid.shape + (() if mono else (3,)), dtype=np.float32)
     for i in range(n_subframes):
         image = scene.render_rows(
             r_wc[i : i + 1], origin_w[i : i + 1], cam.grid, led_fraction[i : i + 1], mono, dither
         )
         total += image
-    return cam.noise.add(np.rint(total / n_subframes).astype(np.uint8), t_start_us)
+    image = np.rint(total / n_subframes).astype(np.uint8)
+    return cam.noise.add(_scaled(image, signal_scale), t_start_us)
 
 
 def render_rs(
@@ -165,8 +171,10 @@ def render_rs(
     line_time_us: float,
     exposure_us: float,
     readout_direction: ReadoutDirection | str = ReadoutDirection.TOP_DOWN,
+    signal_scale: float = 1.0,
 ) -> np.ndarray:
-    """Rolling-shutter frame, each row at its own mid-exposure pose, uint8."""
+    """Rolling-shutter frame, each row at its own mid-exposure pose, uint8 (``signal_scale``
+    as for :func:`render_gs`)."""
     if exposure_us <= 0:
         raise ValueError("render_rs needs exposure_us > 0")
     start_us = rs_row_exposure_start_us(
@@ -177,7 +185,14 @@ def render_rs(
     dither = cam.noise.dither(t_first_row_start_us)
     mono = not cam.config.colour
     image = scene.render_rows(r_wc, origin_w, cam.grid, led_fraction, mono, dither)
-    return cam.noise.add(image, t_first_row_start_us)
+    return cam.noise.add(_scaled(image, signal_scale), t_first_row_start_us)
+
+
+def _scaled(image: np.ndarray, signal_scale: float) -> np.ndarray:
+    """``image`` times ``signal_scale``, rounded and saturated (the image itself at 1)."""
+    if signal_scale == 1.0:
+        return image
+    return cv2.convertScaleAbs(image, alpha=signal_scale)
 
 
 class NoiseBank:
