@@ -22,6 +22,7 @@ GROUPS = {
     "sim",
     "mcu",
     "preview",
+    "camera",
     "calibrate",
     "firmware",
     "qa",

@@ -14,13 +14,6 @@ PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
     "sim.scene.led.centre_m=[0.0, 0.0, 1.0]",
     "sim.scene.led.radius_m=3.0",
 ]
-# The simulator renders every frame however late a loaded host makes it (it skips none: the
-# verification needs a GS frame of each of its pulses); the sweep waits for them.
-EVERY_FRAME = [
-    f"sim.{camera}.{key}=0"
-    for camera in ("rs", "gs")
-    for key in ("host_queue_frames", "host_queue_max_age_us")
-]
 TRUTH = [
     "sim.rs.line_time_us=37.3",
     "sim.rs.trigger_latency_us=83.0",
@@ -35,7 +28,10 @@ def _calibrate(sim_rig: SimRig) -> object:
 
 def test_timing_recovers_values_the_calibration_did_not_have(sim_rig_factory) -> None:
     # The calibration in force has the default timing (40 us, 60 us, 25 us); the rig has other.
-    sim_rig = sim_rig_factory(*PANEL, *TRUTH, *EVERY_FRAME, calibration_overrides=tuple(PANEL))
+    # The default host queue: a host that falls behind loses frames as host_behind instead of
+    # delivering them seconds late (an unbounded queue let the RS train, rendered between runs
+    # too, pile up behind a loaded host until a run's frames came after its settle time).
+    sim_rig = sim_rig_factory(*PANEL, *TRUTH, calibration_overrides=tuple(PANEL))
     result = _calibrate(sim_rig)
     assert result.returncode == 0, result.stdout + result.stderr
     fit = json.loads(result.stdout)
