@@ -115,3 +115,42 @@ def test_trigger_periods_span_dropped_triggers() -> None:
 def test_nice_ticks_are_round_and_cover_the_range() -> None:
     assert nice_ticks(0.0, 299.0) == [0.0, 100.0, 200.0]
     assert nice_ticks(-7.3, 3.1) == [-5.0, -2.5, 0.0, 2.5]  # inside the range only
+
+
+def test_report_lists_every_flagged_pair_and_the_drops_by_reason(report: Path) -> None:
+    from collections import Counter
+
+    from capture_sessions.store import open_session
+
+    html = report.read_text()
+    (session,) = (report.parent.parent / "sessions").iterdir()
+    qa = read_qa(session)
+    flagged = sorted(index for index, row in qa.items() if row["flags"])
+    match = re.search(r'<table class="flagged">(.*?)</table>', html)
+    if not flagged:
+        assert match is None and "QA flagged no pair." in html
+    else:
+        listed = [int(i) for i in re.findall(r"<tr><td>(\d+)</td>", match.group(1))]
+        assert sorted(listed) == flagged
+        shown = re.findall(r'alt="RS of pair (\d+)"', html.split('<table class="flagged">')[1])
+        assert 0 < len(shown) <= min(8, len(flagged)) and set(map(int, shown)) <= set(flagged)
+    drops = Counter(d["reason"] for d in open_session(session).drops())
+    drops.pop("pairs_reached", None)
+    table = re.search(r'<table class="drops">(.*?)</table>', html)
+    if drops:
+        rows = dict(re.findall(r"<tr><td>([a-z_]+)</td><td>(\d+)</td></tr>", table.group(1)))
+        assert {k: int(v) for k, v in rows.items()} == dict(drops)
+    else:
+        assert table is None and "No trigger was dropped." in html
+
+
+def test_drops_are_tabled_by_reason_and_slots_not_needed_apart() -> None:
+    from types import SimpleNamespace
+
+    from capture_sessions.report.page import _drops_table
+
+    reasons = ["late", "host_behind", "late", "pairs_reached", "pairs_reached"]
+    html = _drops_table(SimpleNamespace(drops=[{"reason": r} for r in reasons]))
+    rows = re.findall(r"<tr><td>([a-z_]+)</td><td>(\d+)</td></tr>", html)
+    assert rows == [("late", "2"), ("host_behind", "1")]  # most frequent first
+    assert "Slots not needed after the pair target: 2." in html

@@ -15,6 +15,7 @@ from __future__ import annotations
 import base64
 import os
 import warnings
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from html import escape
@@ -26,11 +27,12 @@ import cv2
 import numpy as np
 
 from capture_sessions.durable import TMP_SUFFIX, unlink_quietly, write_atomic
+from capture_sessions.format import NOT_NEEDED_REASON
 from capture_sessions.paths import SessionFileError
 from capture_sessions.qa.anchor import analyse_pair
 from capture_sessions.qa.images import as_rgb8, png_rgb, read_pair_images
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import run_qa, summarise
+from capture_sessions.qa.session import flagged_pairs, run_qa, summarise
 from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
 from capture_sessions.store import SessionReader, open_session
 
@@ -38,6 +40,7 @@ REPORT_FILE = "index.html"
 SAMPLE_PAIRS = 4  # pairs shown with their displacement curves and images
 SAMPLE_IMAGE_WIDTH_PX = 320
 SKIPPED_LISTED = 20  # skipped pairs listed by reason, per session (the rest counted)
+FLAGGED_SHOWN = 8  # flagged pairs shown with their images, per session (all are listed)
 JITTER_MIN_SPAN_US = 2.0  # the jitter histogram spans this much at least
 RECORDED, ESTIMATED = COLOURS[2], COLOURS[1]
 PAGE_STYLE = (
@@ -69,6 +72,7 @@ class SessionData:
     events: list[dict[str, Any]]
     samples: list[Sample]
     skipped: dict[int, str]  # pair index: why its files were not used
+    flagged: list[Sample]  # the first FLAGGED_SHOWN pairs QA flagged, anchor mismatches first
 
 
 def load_session(ref: str | os.PathLike[str], data_root: str | os.PathLike[str] | None,
@@ -84,19 +88,35 @@ def load_session(ref: str | os.PathLike[str], data_root: str | os.PathLike[str] 
         qa = read_qa(reader.session_dir)
     records = list(reader.pairs())
     files = reader.files()
-    samples = []
-    for record in sample_records(records, qa):
-        index = record["pair_index"]
-        size_px = (record["width"], record["height"])
-        try:
-            rs, gs = read_pair_images(
-                reader.session_dir, files[index]["rs"], files[index]["gs"], size_px
-            )
-        except SessionFileError as error:
-            skipped[index] = str(error)
-            continue
-        samples.append(Sample(record, rs, gs))
-    return SessionData(reader, records, qa, reader.drops(), reader.events(), samples, skipped)
+
+    def loaded(chosen: list[dict[str, Any]]) -> list[Sample]:
+        out = []
+        for record in chosen:
+            index = record["pair_index"]
+            size_px = (record["width"], record["height"])
+            try:
+                rs, gs = read_pair_images(
+                    reader.session_dir, files[index]["rs"], files[index]["gs"], size_px
+                )
+            except SessionFileError as error:
+                skipped[index] = str(error)
+                continue
+            out.append(Sample(record, rs, gs))
+        return out
+
+    samples = loaded(sample_records(records, qa))
+    flagged = loaded(flagged_records(records, qa)[:FLAGGED_SHOWN])
+    return SessionData(
+        reader, records, qa, reader.drops(), reader.events(), samples, skipped, flagged
+    )
+
+
+def flagged_records(
+    records: list[dict[str, Any]], qa: dict[int, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """The records of the pairs QA flagged, anchor mismatches first, then in pair order."""
+    flagged = [r for r in records if qa.get(r["pair_index"], {}).get("flags")]
+    return sorted(flagged, key=lambda r: "anchor_mismatch" not in qa[r["pair_index"]]["flags"])
 
 
 def _figure(svg: str, caption: str, figure_id: str) -> str:
@@ -339,7 +359,8 @@ def session_section(data: SessionData) -> str:
     images = "".join(pair_images(data, sample) for sample in data.samples)
     return (
         f"<section><h2>{sid}</h2>{_summary_table(data)}{_skipped_list(data)}"
-        f"<div>{''.join(figures)}</div><h3>Sample pairs</h3><div>{images}</div></section>"
+        f"<div>{''.join(figures)}</div><h3>Sample pairs</h3><div>{images}</div>"
+        f"{_flagged_section(data)}{_drops_table(data)}</section>"
     )
 
 
@@ -353,6 +374,50 @@ def _skipped_list(data: SessionData) -> str:
     return (
         "<p>Pairs left out: a file failed its checks against the manifest (restore it from "
         f'the session\'s original copy):</p><ul class="skipped">{"".join(items)}</ul>'
+    )
+
+
+def _flagged_section(data: SessionData) -> str:
+    """Every pair QA flagged (index, flags, recorded and estimated anchor row, confidence),
+    and the first ``FLAGGED_SHOWN`` with their images."""
+    rows = flagged_pairs([data.qa[r["pair_index"]] for r in flagged_records(data.records, data.qa)])
+    if not rows:
+        return "<h3>Flagged pairs</h3><p>QA flagged no pair.</p>"
+
+    def row_cells(row: dict[str, Any]) -> str:
+        def rows_text(value: float | None) -> str:
+            return "-" if value is None else f"{value:.1f}"
+
+        cells = [
+            str(row["pair_index"]), ", ".join(row["flags"]),
+            rows_text(row["anchor_row_recorded"]), rows_text(row["anchor_row_pixels"]),
+            rows_text(row["anchor_error_rows"]), f"{row['anchor_confidence']:.2f}",
+        ]  # fmt: skip
+        return "<tr>" + "".join(f"<td>{escape(c)}</td>" for c in cells) + "</tr>"
+
+    header = "".join(
+        f"<th>{h}</th>" for h in ("pair", "flags", "recorded anchor row",
+                                  "from the pixels", "error (rows)", "confidence")
+    )  # fmt: skip
+    table = f'<table class="flagged"><tr>{header}</tr>{"".join(map(row_cells, rows))}</table>'
+    images = "".join(pair_images(data, sample) for sample in data.flagged)
+    shown = f"<p>The first {len(data.flagged)}, with their images:</p>" if data.flagged else ""
+    return f"<h3>Flagged pairs ({len(rows)})</h3>{table}{shown}<div>{images}</div>"
+
+
+def _drops_table(data: SessionData) -> str:
+    """The dropped triggers by reason (slots after the --pairs target counted apart)."""
+    reasons = Counter(d["reason"] for d in data.drops)
+    not_needed = reasons.pop(NOT_NEEDED_REASON, 0)
+    note = f"<p>Slots not needed after the pair target: {not_needed}.</p>" if not_needed else ""
+    if not reasons:
+        return f"<h3>Drops</h3><p>No trigger was dropped.</p>{note}"
+    body = "".join(
+        f"<tr><td>{escape(reason)}</td><td>{n}</td></tr>" for reason, n in reasons.most_common()
+    )
+    return (
+        f'<h3>Drops by reason</h3><table class="drops"><tr><th>reason</th><th>triggers</th>'
+        f"</tr>{body}</table>{note}"
     )
 
 
