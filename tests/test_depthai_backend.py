@@ -578,6 +578,10 @@ class _StubCamera:
         self._log = log
         device._users.append(self)
 
+    @property
+    def configured(self) -> bool:
+        return self.plan is not None
+
     def configure(self, config: CameraConfig) -> None:
         sensor = "IMX378" if self.socket == "CAM_A" else "OV9282"
         self.plan = plan_camera(config, sensor, self.socket)

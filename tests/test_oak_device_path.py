@@ -436,7 +436,11 @@ def _broken_copy(module_name: str, correct: str, broken: str) -> types.ModuleTyp
     source = path.read_text()
     assert source.count(correct) == 1, f"{correct!r} is no longer in {path}: update the test"
     copy = types.ModuleType(f"{module.__name__}_broken")
-    exec(compile(source.replace(correct, broken), str(path), "exec"), copy.__dict__)
+    sys.modules[copy.__name__] = copy  # while it runs: dataclasses look their module up
+    try:
+        exec(compile(source.replace(correct, broken), str(path), "exec"), copy.__dict__)
+    finally:
+        del sys.modules[copy.__name__]
     return copy
 
 

@@ -7,7 +7,9 @@ it, then drive the backend. A test plays the sync MCU with :meth:`FakeBoard.emit
 
 from __future__ import annotations
 
+import datetime
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +52,61 @@ class CameraRequest:
     runtime_exposures: tuple[tuple[int, int], ...]  # (us, ISO) sent through inputControl
 
 
+@dataclass(frozen=True)
+class ImuRequest:
+    """What the backend asked of the IMU node, in plain values."""
+
+    sensors: dict[str, int]  # IMUSensor name -> report rate (Hz)
+    batch_report_threshold: int
+    max_batch_reports: int
+    queues: tuple[tuple[int, bool], ...]  # (maxSize, blocking) of each output queue
+
+
+class FakeImu:
+    """The board's IMU while its node runs: samples at the rates asked, packed as depthai does.
+
+    Each packet carries the latest report of both sensors, so the slower one repeats, and a
+    sensor that has not sampled yet gives an unfilled report (sequence 0, stamp 0)
+    (luxonis/depthai-core#585). Sequence numbers start at 0, per sensor; a sample's values
+    are ``base + 1e-4 * sequence`` on every axis, so a test can tell samples apart.
+    """
+
+    # IMUSensor name -> the report class, the packet field, the values' base
+    SENSORS = {
+        "GYROSCOPE_RAW": (fake.IMUReportGyroscope, "gyroscope", (0.1, -0.2, 0.3)),  # rad/s
+        "ACCELEROMETER_RAW": (fake.IMUReportAccelerometer, "acceleroMeter", (0.2, -9.81, 0.1)),
+    }
+
+    def __init__(self, rates_hz: dict[str, int], start_device_us: float) -> None:
+        self.periods_us = {name: 1e6 / rates_hz[name] for name in self.SENSORS if name in rates_hz}
+        self.next_us = dict.fromkeys(self.periods_us, start_device_us)
+        self.sequence = dict.fromkeys(self.periods_us, -1)
+        self.latest = {name: kind._new(**_fields(0, 0.0, (0.0,) * 3))
+                       for name, (kind, _, _) in self.SENSORS.items()}  # fmt: skip
+
+    def packets(self, count: int) -> list[fake.IMUPacket]:
+        """The next ``count`` packets: one per instant either sensor samples."""
+        result = []
+        for _ in range(count):
+            now_us = min(self.next_us.values())
+            for name in [n for n, due in self.next_us.items() if due <= now_us + 1e-6]:
+                kind, _, base = self.SENSORS[name]
+                self.sequence[name] += 1
+                values = tuple(b + 1e-4 * self.sequence[name] for b in base)
+                self.latest[name] = kind._new(**_fields(self.sequence[name], now_us, values))
+                self.next_us[name] += self.periods_us[name]
+            fields = {field: self.latest[name] for name, (_, field, _) in self.SENSORS.items()}
+            result.append(fake.IMUPacket._new(**fields))
+        return result
+
+
+def _fields(sequence: int, device_us: float, values: tuple[float, ...]) -> dict[str, object]:
+    """A report's fields, stamped at ``device_us`` on the device clock (0: not filled)."""
+    stamp = datetime.timedelta(microseconds=round(device_us))
+    x, y, z = values
+    return {"sequence": sequence, "x": x, "y": y, "z": z, "_device_time": stamp}
+
+
 def _exposure(control: fake.CameraControl) -> tuple[int, int] | None:
     manual = control.expManual
     return None if manual is None else (manual.exposureTimeUs, manual.sensitivityIso)
@@ -59,11 +116,13 @@ class FakeBoard:
     """One OAK board: its sensors by socket, its EEPROM (None: nothing flashed), its state."""
 
     def __init__(
-        self, device_id: str, sensors: dict[str, str], eeprom: tuple[str, str] | None
+        self, device_id: str, sensors: dict[str, str], eeprom: tuple[str, str] | None, imu: str
     ) -> None:
         self.device_id = device_id
         self.sensors = {socket: SENSORS[name] for socket, name in sensors.items()}
         self.eeprom = eeprom
+        self.imu = imu  # what getConnectedIMU() reports: "BNO086", "NONE" without one
+        self._imu: tuple[fake.IMU, FakeImu] | None = None  # the running IMU node's samples
         self.plugged = True
         self.held_elsewhere = False  # another process has the device open
         self.device: fake.Device | None = None  # the open connection
@@ -157,6 +216,38 @@ class FakeBoard:
             raise LookupError(f"the camera on {socket} has no output")
         return frame
 
+    def imu_node(self) -> fake.IMU:
+        """The IMU node in the open device's pipeline."""
+        pipelines = self.device._pipelines if self.device else []
+        found = [node for p in pipelines if (node := p._imu()) is not None]
+        if not found:
+            raise LookupError(f"no IMU node on {self.device_id}")
+        return found[-1]
+
+    def imu_request(self) -> ImuRequest:
+        """What the backend asked of the IMU node."""
+        node = self.imu_node()
+        queues = tuple((q._max_size, q._blocking) for q in node.out._queues)
+        return ImuRequest(dict(node._sensors), node._threshold, node._max_batch, queues)
+
+    def imu_packets(self, count: int) -> list[fake.IMUPacket]:
+        """The IMU's next ``count`` packets (see FakeImu), sampled from when first asked."""
+        node = self.imu_node()
+        if not node._pipeline.isRunning():
+            raise RuntimeError(f"the pipeline on {self.device_id} is not running")
+        if self._imu is None or self._imu[0] is not node:
+            now_us = time.monotonic_ns() / 1000 - self.device_clock_behind_us
+            self._imu = node, FakeImu(node._sensors, now_us)
+        return self._imu[1].packets(count)
+
+    def send_imu(self, packets: list[fake.IMUPacket]) -> fake.IMUData:
+        """The IMU node sends ``packets`` as one IMUData message to its host queues."""
+        node = self.imu_node()
+        data = fake.IMUData._new(packets=list(packets))
+        for queue in node.out._queues:
+            queue._put(data)
+        return data
+
 
 class OakBench:
     """The boards the fake depthai sees, and errors to raise at given stub calls."""
@@ -170,9 +261,12 @@ class OakBench:
         sensors: dict[str, str] | None = None,
         device_id: str = "14442C10D13EABCE00",
         eeprom: tuple[str, str] | None = FFC4P_EEPROM,
+        imu: str = "BNO086",
     ) -> FakeBoard:
-        """Plug in a board (default: an OAK-FFC-4P R7, IMX378 on CAM_A, OV9282 on CAM_B)."""
-        board = FakeBoard(device_id, sensors or {"CAM_A": "IMX378", "CAM_B": "OV9282"}, eeprom)
+        """Plug in a board (default: an OAK-FFC-4P R7, IMX378 on CAM_A, OV9282 on CAM_B, and
+        its BNO086 IMU)."""
+        sensors = sensors or {"CAM_A": "IMX378", "CAM_B": "OV9282"}
+        board = FakeBoard(device_id, sensors, eeprom, imu)
         self.boards.append(board)
         return board
 

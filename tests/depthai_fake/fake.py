@@ -159,6 +159,10 @@ class Device(Fake, stub="Device"):
             for socket, sensor in self._board.sensors.items()
         ]
 
+    def getConnectedIMU(self) -> str:
+        self._check_open()
+        return self._board.imu
+
     def readCalibration2(self) -> CalibrationHandler:
         self._check_open()
         if self._board.eeprom is None:  # "Throws: std::runtime_error if no calibration is flashed"
@@ -341,6 +345,66 @@ class Camera(Fake, stub="node.Camera"):
         return exposed[-1] if exposed else self._initial
 
 
+class IMU(Fake, stub="node.IMU"):
+    """An IMU node: the sensors, rates and batching asked for; its messages go to ``out``."""
+
+    @classmethod
+    def _create(cls, pipeline: Pipeline) -> IMU:
+        return cls._new(
+            _pipeline=pipeline, _sensors={}, _threshold=1, _max_batch=5,
+            _out=Node.Output._new(_queues=[]),
+        )  # fmt: skip
+
+    def enableIMUSensor(self, *args: Any, **kwargs: Any) -> None:
+        given = [*args, *kwargs.values()]
+        if len(given) != 2:
+            raise NotImplementedError("the fake enables sensors with a report rate only")
+        sensors, rate = given
+        if isinstance(sensors, list):  # depthai: a list replaces, one sensor is added
+            self._sensors.clear()
+        for sensor in sensors if isinstance(sensors, list) else [sensors]:
+            self._sensors[sensor.name] = rate
+
+    def setBatchReportThreshold(self, batchReportThreshold: int) -> None:
+        self._threshold = batchReportThreshold
+
+    def setMaxBatchReports(self, maxBatchReports: int) -> None:
+        self._max_batch = maxBatchReports
+
+    @property
+    def out(self) -> Node.Output:
+        return self._out
+
+    def _all_queues(self) -> list[Any]:
+        return list(self._out._queues)
+
+
+class IMUReport(Fake, stub="IMUReport"):
+    """One sample of one IMU sensor: sequence number, device stamp (x, y, z: subclasses)."""
+
+    def getSequenceNum(self) -> int:
+        return self.sequence
+
+    def getTimestampDevice(self) -> datetime.timedelta:
+        return self._device_time
+
+
+class IMUReportGyroscope(IMUReport, stub="IMUReportGyroscope"):
+    """A gyroscope sample, rad/s."""
+
+
+class IMUReportAccelerometer(IMUReport, stub="IMUReportAccelerometer"):
+    """An accelerometer sample, m/s^2."""
+
+
+class IMUPacket(Fake, stub="IMUPacket"):
+    """The latest report of each sensor (``gyroscope``, ``acceleroMeter``)."""
+
+
+class IMUData(Fake, stub="IMUData"):
+    """One IMU message: its ``packets``."""
+
+
 class ImgFrame(Fake, stub="ImgFrame"):
     """A frame the bench produced: a strided buffer and its metadata, read like depthai's."""
 
@@ -401,14 +465,14 @@ class Pipeline(Fake, stub="Pipeline"):
         if not devices:
             raise NotImplementedError("the fake builds a pipeline on a given device only")
         self._device = devices[0]
-        self._nodes: list[Camera] = []
+        self._nodes: list[Camera | IMU] = []
         self._running = False
         self._device._pipelines.append(self)
 
     def create(self, arg0: type, *args: Any, **kwargs: Any) -> Any:
-        if arg0 is not Camera:
-            raise NotImplementedError(f"the fake creates node.Camera only, not {arg0}")
-        node = Camera._create(self)
+        if arg0 not in (Camera, IMU):
+            raise NotImplementedError(f"the fake creates node.Camera and node.IMU only, not {arg0}")
+        node = arg0._create(self)
         self._nodes.append(node)
         return node
 
@@ -419,6 +483,8 @@ class Pipeline(Fake, stub="Pipeline"):
         self._device._check_open()
         board = self._device._board
         for node in self._nodes:
+            if isinstance(node, IMU):
+                continue
             if node._socket is None or node._socket.name not in board.sensors:
                 raise RuntimeError(f"Camera not detected on socket: {node._socket}")
         self._running = True
@@ -436,7 +502,11 @@ class Pipeline(Fake, stub="Pipeline"):
                 queue._close()
 
     def _camera_on(self, socket: str) -> Camera | None:
-        return next((n for n in self._nodes if n._socket and n._socket.name == socket), None)
+        cameras = [n for n in self._nodes if isinstance(n, Camera)]
+        return next((n for n in cameras if n._socket and n._socket.name == socket), None)
+
+    def _imu(self) -> IMU | None:
+        return next((n for n in reversed(self._nodes) if isinstance(n, IMU)), None)
 
 
 def _socket(name: str) -> Any:
@@ -478,12 +548,13 @@ def new_imgframe(camera: Camera, output: Node.Output, image: np.ndarray, stride:
 
 def fake_depthai() -> FakeModule:
     """A fresh ``depthai`` module of the fakes (enums come from the stubs on demand)."""
-    node = FakeModule("depthai.node", "node", {"Camera": Camera})
+    node = FakeModule("depthai.node", "node", {"Camera": Camera, "IMU": IMU})
     fakes: dict[str, object] = {
         cls.__name__: cls
         for cls in (
             BoardConfig, CalibrationHandler, CameraControl, CameraFeatures, CameraSensorConfig,
-            Device, DeviceInfo, EepromData, EepromError, ImgFrame, InputQueue, MessageQueue,
+            Device, DeviceInfo, EepromData, EepromError, IMUData, IMUPacket, IMUReport,
+            IMUReportAccelerometer, IMUReportGyroscope, ImgFrame, InputQueue, MessageQueue,
             Node, Pipeline, XLinkError, XLinkReadError, XLinkWriteError,
         )
     }  # fmt: skip

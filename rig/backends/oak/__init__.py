@@ -1,9 +1,11 @@
-"""depthai 3.x backend for an OAK-FFC rig: a rolling-shutter and a global-shutter sensor.
+"""depthai 3.x backend for an OAK-FFC rig: a rolling-shutter and a global-shutter sensor, and
+the board's IMU.
 
 Modules by idea: ``sensors`` (sensor types and modes), ``planning`` (CameraConfig -> depthai
 settings), ``fsin`` (trigger-net wiring checks), ``frames`` (ImgFrame -> Frame, timestamps),
-``errors`` (depthai errors -> camera errors), ``device`` (one OAK and its pipeline),
-``camera`` (the CameraBackend of one socket), ``depthai_api`` (every depthai attribute used).
+``errors`` (depthai errors -> camera and IMU errors), ``device`` (one OAK and its pipeline),
+``camera`` (the CameraBackend of one socket), ``imu`` (the ImuBackend of the board's IMU),
+``depthai_api`` (every depthai attribute used).
 
 Everything that needs no device is a pure function, tested without hardware. ``depthai`` is
 imported lazily (1.2 s, 240 MB): never at module import. Facts used here are collected in
@@ -15,6 +17,7 @@ from rig.backends.oak.device import DepthaiDevice, list_devices
 from rig.backends.oak.errors import map_depthai_error, no_frames_message
 from rig.backends.oak.frames import ExposurePoint, frame_from_imgframe
 from rig.backends.oak.fsin import check_fsin_wiring
+from rig.backends.oak.imu import DepthaiImuBackend
 from rig.backends.oak.planning import DepthaiCameraPlan, plan_camera
 from rig.backends.oak.sensors import SENSORS, SensorMode, SensorModel, sensor_info, sensor_model
 
@@ -23,6 +26,7 @@ __all__ = [
     "DepthaiCameraBackend",
     "DepthaiCameraPlan",
     "DepthaiDevice",
+    "DepthaiImuBackend",
     "ExposurePoint",
     "SensorMode",
     "SensorModel",

@@ -68,6 +68,11 @@ class DepthaiCameraBackend:
         self._last_frame_s: float | None = None
         self._to_discard = 0
 
+    @property
+    def configured(self) -> bool:
+        """Whether configure() built this camera's nodes (its plan is set)."""
+        return self.plan is not None
+
     def open(self) -> SensorInfo:
         """Connect and check that the expected sensor is on the socket."""
         import depthai as dai

@@ -28,14 +28,20 @@ def list_devices() -> list[str]:
 
 
 class DeviceUser(Protocol):
-    """What the device needs of a camera on one of its sockets (a DepthaiCameraBackend)."""
+    """What the device needs of a backend on it: a camera on one of its sockets
+    (DepthaiCameraBackend) or its IMU (DepthaiImuBackend)."""
 
-    socket: str
-    plan: DepthaiCameraPlan | None  # None until the camera is configured
+    socket: str  # a camera's socket ("CAM_A"), "IMU" for the IMU
+    plan: DepthaiCameraPlan | None  # a camera's, None until configured; the IMU has none
+
+    @property
+    def configured(self) -> bool:
+        """Whether its nodes are in the pipeline (the pipeline can start for it)."""
+        ...
 
 
 class DepthaiDevice:
-    """One OAK device and its pipeline, shared by the camera backends on its sockets.
+    """One OAK device and its pipeline, shared by the camera backends on its sockets and its IMU.
 
     depthai 3 builds a pipeline once: every backend on the device is configured before the
     first ``start()``, which starts the pipeline for all of them. After a stop, close and
@@ -140,7 +146,7 @@ class DepthaiDevice:
         if self.running:
             self._stopped.discard(id(backend))
             return
-        unconfigured = [u.socket for u in self._users if u.plan is None]
+        unconfigured = [u.socket for u in self._users if not u.configured]
         if unconfigured:
             raise ConfigurationRefusedError(
                 f"configure {', '.join(unconfigured)} before starting: depthai builds the "

@@ -1,4 +1,4 @@
-"""depthai exceptions mapped onto the rig's camera errors, and the no-frames explanation."""
+"""depthai exceptions mapped onto the rig's camera and IMU errors, and the no-frames explanation."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from rig.backends.base import (
     DisconnectedError,
     TriggerMode,
 )
+from rig.backends.imu import ImuError
 from rig.backends.oak.fsin import FSIN_GROUPS, FSIN_NET_NOTES, fsin_group
 from rig.backends.oak.planning import DepthaiCameraPlan
 
@@ -57,6 +58,11 @@ def map_depthai_error(error: BaseException, context: str) -> CameraError:
             f"{context}: device connection lost ({text}); check the USB3 cable, hub and power"
         )
     return CameraError(f"{context}: depthai error: {text}")
+
+
+def map_depthai_imu_error(error: BaseException, context: str) -> ImuError:
+    """The same translation for the IMU: an ImuError with the camera mapping's text and fix."""
+    return ImuError(str(map_depthai_error(error, context)))
 
 
 def no_frames_message(plan: DepthaiCameraPlan, waited_s: float) -> str:
