@@ -9,6 +9,7 @@ depthai raises, and broken depthai calls applied to a copy of the backend.
 
 from __future__ import annotations
 
+import datetime
 import re
 import sys
 import time
@@ -269,7 +270,7 @@ def test_a_host_that_falls_behind_loses_the_oldest_messages_and_sees_the_gap(
 
 def test_an_unfilled_report_is_skipped_and_the_first_real_one_kept() -> None:
     def report(sequence: int, device_us: int) -> IMUReportGyroscope:
-        stamp = np.timedelta64(device_us, "us").item()
+        stamp = datetime.timedelta(microseconds=device_us)
         fields = {"sequence": sequence, "x": 1.0, "y": 2.0, "z": 3.0, "_device_time": stamp}
         return IMUReportGyroscope._new(**fields)
 

@@ -1,8 +1,9 @@
-"""The hardware the fake depthai simulates: OAK boards, their sensors, frames and faults.
+"""The hardware the fake depthai simulates: OAK boards, their sensors, frames, IMU and faults.
 
 ``install(monkeypatch)`` puts the fake in ``sys.modules["depthai"]`` (the oak backend imports
 depthai lazily, so it gets the fake) and returns an empty :class:`OakBench`; add boards to
-it, then drive the backend. A test plays the sync MCU with :meth:`FakeBoard.emit`.
+it, then drive the backend. A test plays the sync MCU with :meth:`FakeBoard.emit`, and the
+IMU with :meth:`FakeBoard.imu_packets` and :meth:`FakeBoard.send_imu`.
 """
 
 from __future__ import annotations
