@@ -277,7 +277,26 @@ EVENT_COLUMNS: tuple[Column, ...] = (
     Column("kind", "TEXT"),
     Column("detail_json", "TEXT"),
 )
-MANIFEST_TABLES = {"pairs": PAIR_COLUMNS, "drops": DROP_COLUMNS, "events": EVENT_COLUMNS}
+IMU_COLUMNS: tuple[Column, ...] = (
+    Column("id", "INTEGER", primary_key=True),
+    Column("sensor", "TEXT"),  # one of IMU_SENSORS
+    Column("report", "INTEGER"),  # the IMU's report counter (a gap: reports lost)
+    Column("board_time_ns", "INTEGER"),  # as the IMU stamped it, camera board clock
+    Column("mcu_time_us", "REAL", not_null=False),  # on the MCU clock; NULL: not placed
+    Column("time_uncertainty_us", "REAL", not_null=False),  # of mcu_time_us
+    Column("x", "REAL"),  # IMU axes: rad/s (gyro) or m/s^2 (accel, specific force)
+    Column("y", "REAL"),
+    Column("z", "REAL"),
+)
+IMU_SENSORS = ("gyro", "accel")
+IMU_CLOCK_RESTARTED = "mcu clock restarted"  # an "imu" event: MCU times step back there
+MANIFEST_TABLES = {
+    "pairs": PAIR_COLUMNS,
+    "drops": DROP_COLUMNS,
+    "events": EVENT_COLUMNS,
+    "imu": IMU_COLUMNS,
+}
+OPTIONAL_TABLES = ("imu",)  # a session recorded before the IMU table has none (no IMU data)
 MANIFEST_SCHEMA = "".join(
     f"CREATE TABLE {table} (\n    "
     + ",\n    ".join(column.ddl() for column in columns)

@@ -88,6 +88,7 @@ class DiskFullError(RecorderError):
 _INSERT_PAIR = insert_statement("pairs", PAIR_RECORD_KEYS + PAIR_FILE_COLUMNS)
 _INSERT_DROP = insert_statement("drops", data_columns("drops"))
 _INSERT_EVENT = insert_statement("events", data_columns("events"))
+_INSERT_IMU = insert_statement("imu", data_columns("imu"))
 
 
 def _mb(n_bytes: int | None) -> str:
@@ -397,6 +398,13 @@ class SessionRecorder:
             (rs_trigger_index, anchor_slot, reason, str(detail), time.time_ns()),
         )
 
+    def append_imu(self, rows: Sequence[tuple[Any, ...]]) -> None:
+        """Commit IMU samples in one transaction (durable when it returns): rows of
+        ``data_columns("imu")`` (sensor, report, board_time_ns, mcu_time_us,
+        time_uncertainty_us, x, y, z)."""
+        if rows:
+            self._execute_many(_INSERT_IMU, rows)
+
     def log_event(self, kind: str, detail: Mapping[str, Any] | None = None) -> None:
         """Record a session event (``pause``, ``resume``, ``mcu_reset``, ``camera_lost``...)."""
         kind = validate_name(kind, "event kind")
@@ -440,12 +448,16 @@ class SessionRecorder:
 
     def _execute(self, sql: str, params: Sequence[Any]) -> None:
         """Run one statement in its own transaction; map a full disk to ``DiskFullError``."""
+        self._execute_many(sql, [params])
+
+    def _execute_many(self, sql: str, rows: Sequence[Sequence[Any]]) -> None:
+        """Run one statement per row in one transaction; a full disk is ``DiskFullError``."""
         with self._db_lock:
             if self._lock_fd < 0:
                 raise RecorderError(f"session {self.session_id} is closed; start a new session")
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                self._db.execute(sql, params)
+                self._db.executemany(sql, rows)
                 self._db.execute("COMMIT")
             except sqlite3.Error as exc:
                 if self._db.in_transaction:

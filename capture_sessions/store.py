@@ -25,10 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .format import (
     FILE_ROLES,
+    IMU_CLOCK_RESTARTED,
+    IMU_SENSORS,
     MANIFEST_FILE,
     MANIFEST_SCHEMA,
+    OPTIONAL_TABLES,
     ORPHANS_DIR,
     PAIR_RECORD_KEYS,
     PAIRS_DIR,
@@ -247,6 +252,8 @@ def _schema_problems(db: sqlite3.Connection) -> list[str]:
     for (table,) in reference.execute("SELECT name FROM sqlite_master WHERE type='table'"):
         want = [row[1:4] for row in reference.execute(f"PRAGMA table_info({table})")]
         have = [row[1:4] for row in db.execute(f"PRAGMA table_info({table})")]
+        if not have and table in OPTIONAL_TABLES:
+            continue  # a session recorded before the table existed
         if not have:
             problems.append(f"manifest: table {table!r} is missing")
         elif have != want:
@@ -301,6 +308,23 @@ def read_recorded(session_dir: Path, recorded: RecordedFile) -> bytes:
     if zlib.crc32(data) != recorded.crc32:
         raise SessionFileError(f"{name}: its crc32 differs from the manifest's (altered since)")
     return data
+
+
+@dataclass(frozen=True)
+class ImuStream:
+    """One IMU sensor's samples of a session (see the manifest's ``imu`` table)."""
+
+    report: np.ndarray  # (N,) int64
+    board_time_ns: np.ndarray  # (N,) int64
+    mcu_time_us: np.ndarray  # (N,) float64, NaN where not placed on the MCU clock
+    time_uncertainty_us: np.ndarray  # (N,) float64
+    values: np.ndarray  # (N, 3) float64, IMU axes
+
+    @classmethod
+    def empty(cls) -> ImuStream:
+        """No samples."""
+        ints, floats = np.zeros(0, np.int64), np.zeros(0, np.float64)
+        return cls(ints, ints, floats, floats, np.zeros((0, 3)))
 
 
 class SessionReader:
@@ -368,6 +392,36 @@ class SessionReader:
     def drops(self) -> list[dict[str, Any]]:
         """Dropped triggers: rs_trigger_index, anchor_slot, reason, detail, host_time_ns."""
         return self._rows(f"SELECT {', '.join(data_columns('drops'))} FROM drops ORDER BY id")
+
+    def imu(self, sensor: str) -> ImuStream:
+        """The session's ``sensor`` samples ("gyro" or "accel") in recording order; empty
+        for a session without IMU data (or recorded before the IMU table existed)."""
+        if sensor not in IMU_SENSORS:
+            raise ValueError(f"sensor must be one of {', '.join(IMU_SENSORS)}, got {sensor!r}")
+        if not self._has_table("imu"):
+            return ImuStream.empty()
+        rows = list(
+            self._query(
+                "SELECT report, board_time_ns, mcu_time_us, time_uncertainty_us, x, y, z "
+                f"FROM imu WHERE sensor = '{sensor}' ORDER BY id"
+            )
+        )
+        if not rows:
+            return ImuStream.empty()
+        report, board, mcu, uncertainty, *xyz = zip(*rows, strict=True)
+        return ImuStream(
+            report=np.array(report, dtype=np.int64),
+            board_time_ns=np.array(board, dtype=np.int64),
+            mcu_time_us=np.array([np.nan if v is None else v for v in mcu], dtype=np.float64),
+            time_uncertainty_us=np.array(
+                [np.nan if v is None else v for v in uncertainty], dtype=np.float64
+            ),
+            values=np.column_stack([np.array(axis, dtype=np.float64) for axis in xyz]),
+        )
+
+    def _has_table(self, table: str) -> bool:
+        rows = self._query(f"SELECT 1 FROM sqlite_master WHERE type='table' AND name='{table}'")
+        return any(True for _ in rows)
 
     def events(self) -> list[dict[str, Any]]:
         """Session events: host_time_ns, kind and detail (decoded JSON), in order."""
@@ -609,6 +663,40 @@ def _check_pairs(
     return n_rows, problems, referenced
 
 
+def _imu_problems(db: sqlite3.Connection) -> list[str]:
+    """IMU rows that cannot be used: an unknown sensor, a non-finite value, or MCU times
+    that go backwards by more than their uncertainty (per sensor) more often than the MCU
+    restarted its clock (an "imu" event each)."""
+    if not db.execute("SELECT 1 FROM sqlite_master WHERE name='imu'").fetchall():
+        return []
+    restarts = sum(
+        (_json_object(text) or {}).get("state") == IMU_CLOCK_RESTARTED
+        for (text,) in db.execute("SELECT detail_json FROM events WHERE kind = 'imu'")
+    )
+    problems = []
+    sensors = ", ".join(f"'{s}'" for s in IMU_SENSORS)
+    (unknown,) = db.execute(f"SELECT COUNT(*) FROM imu WHERE sensor NOT IN ({sensors})").fetchone()
+    if unknown:
+        problems.append(f"manifest: {unknown} IMU rows name no sensor of {', '.join(IMU_SENSORS)}")
+    for sensor in IMU_SENSORS:
+        rows = db.execute(
+            "SELECT mcu_time_us, time_uncertainty_us, x, y, z FROM imu "
+            f"WHERE sensor = '{sensor}' AND mcu_time_us IS NOT NULL ORDER BY id"
+        ).fetchall()
+        values = np.array(rows, dtype=np.float64).reshape(-1, 5)
+        bad = int((~np.isfinite(values)).any(axis=1).sum())
+        if bad:
+            problems.append(f"manifest: {bad} {sensor} IMU rows hold a non-finite value")
+        times, margin = values[:, 0], values[:, 1]
+        back = int((np.diff(times) < -(margin[1:] + margin[:-1])).sum()) if len(times) > 1 else 0
+        if back > restarts:
+            problems.append(
+                f"manifest: {sensor} IMU times go backwards {back} times, the MCU restarted "
+                f"its clock {restarts} times"
+            )
+    return problems
+
+
 def _event_problems(db: sqlite3.Connection) -> list[str]:
     """Events whose ``detail_json`` is not a JSON object."""
     return [
@@ -689,7 +777,7 @@ def verify(
                 n_pairs, pair_problems, referenced = _check_pairs(
                     session_dir, db, session_id, checksums, decode_images
                 )
-                problems += pair_problems + _event_problems(db)
+                problems += pair_problems + _event_problems(db) + _imu_problems(db)
                 orphans, links = _scan(session_dir, referenced)
                 problems += [_link_problem(session_dir, link) for link in links]
                 if running:

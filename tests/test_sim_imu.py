@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -57,8 +58,13 @@ class _Mcu:
         return np.asarray(host_ns, dtype=np.float64) / 1e3 + self.offset_us
 
 
+def _still() -> SimpleNamespace:
+    """A world whose rig stays still (what SimImu reads of SimWorld)."""
+    return SimpleNamespace(trajectory=trajectory_from_config({"kind": "static"}))
+
+
 def _run(config: SimImuConfig, seconds: float) -> tuple[SimImu, list]:
-    imu = SimImu(_Mcu(), trajectory_from_config({"kind": "static"}), config)  # type: ignore[arg-type]
+    imu = SimImu(_Mcu(), _still(), config)  # type: ignore[arg-type]
     assert isinstance(imu, ImuBackend)
     imu.open()
     imu.start()

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from rig.backends.base import CameraBackend
+from rig.backends.imu import ImuBackend
 from strictdata import ConfigError
 
 if TYPE_CHECKING:
@@ -32,6 +33,7 @@ class Devices:
     backend: str
     find_mcu_port: Callable[[], str | None] | None = None  # None: by USB serial / VID:PID
     wake_pulses_s: float = 0.0  # trigger pulses the sensors need right after they start
+    imu: ImuBackend | None = None  # the camera board's IMU (its open() says if there is none)
 
 
 @dataclass(frozen=True)
@@ -56,7 +58,9 @@ def _open_sim(config: RigConfig) -> Devices:
     from rig.backends.sim.rig import SimRig, SimRigConfig
 
     sim = SimRig(SimRigConfig.from_dict(config.sim)).start()
-    return Devices(sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim", sim.find_port)
+    return Devices(
+        sim.port, sim.rs_camera, sim.gs_camera, sim.stop, "sim", sim.find_port, imu=sim.imu
+    )
 
 
 def _validate_oak(config: RigConfig) -> None:
@@ -71,6 +75,7 @@ def _open_oak(config: RigConfig) -> Devices:
     """Open the OAK device and a camera backend on each of its RS and GS sockets."""
     from rig.backends.oak import DepthaiCameraBackend, DepthaiDevice
     from rig.backends.oak.device import FSYNC_WAKE_S
+    from rig.backends.oak.imu import DepthaiImuBackend
 
     if not config.rig.mcu_port:
         raise ValueError("rig.mcu_port is empty: set it to the sync MCU's serial port")
@@ -79,13 +84,15 @@ def _open_oak(config: RigConfig) -> Devices:
     )
     rs = DepthaiCameraBackend(config.rig.rs_socket, config.cameras.rs.sensor, device=device)
     gs = DepthaiCameraBackend(config.rig.gs_socket, config.cameras.gs.sensor, device=device)
+    imu = DepthaiImuBackend(device)
 
     def close() -> None:
+        imu.close()
         rs.close()
         gs.close()
         device.close()
 
-    return Devices(config.rig.mcu_port, rs, gs, close, "oak", wake_pulses_s=FSYNC_WAKE_S)
+    return Devices(config.rig.mcu_port, rs, gs, close, "oak", wake_pulses_s=FSYNC_WAKE_S, imu=imu)
 
 
 BACKENDS: dict[str, Backend] = {

@@ -115,6 +115,15 @@ def status(socket_path: str | None, as_json: bool) -> None:
         if cam.get("host_behind"):
             state += f", {cam['host_behind']} frames lost: the host fell behind (host_behind)"
         click.echo(f"{name} camera:    {cam['sensor']} {cam['size']}, {state}")
+    imu = reply.get("imu") or {}
+    if "absent" in imu:
+        click.echo(f"imu:          none ({imu['absent']})")
+    elif imu:
+        error = f"; {imu['last_error']}" if imu["last_error"] else ""
+        click.echo(
+            f"imu:          {imu['name']}, gyro {imu['gyro_rate_hz']:g} Hz, accel "
+            f"{imu['accel_rate_hz']:g} Hz, {imu['reports']} reports{error}"
+        )
     click.echo(f"calibration:  {reply['calibration_id'] or 'none'}")
     if reply["calibration_missing"]:
         click.echo(f"              {reply['calibration_missing']}")

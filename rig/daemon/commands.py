@@ -237,6 +237,12 @@ class SimScene:
 
 
 @dataclass(frozen=True)
+class SimImuTruthRequest:
+    """The simulated IMU's newest gyroscope samples as they truly were (tests compare the
+    recorded sample times with it)."""
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Stop a running session, then stop serving."""
 
@@ -259,6 +265,7 @@ REQUESTS: dict[str, type] = {
     "reload_calibration": ReloadCalibration,
     "calibration_status": CalibrationStatusRequest,
     "sim_scene": SimScene,
+    "sim_imu_truth": SimImuTruthRequest,
     "shutdown": Shutdown,
 }
 
@@ -288,6 +295,8 @@ class StatusReply:
     # The MCU run outside a session (calibration, view capture) and where it is: what,
     # step, done, total, unit, elapsed_s (rig.engine.progress); None when there is none.
     activity: dict | None = None
+    # The board's IMU: name, rates, reports received, last error; or {"absent": why}.
+    imu: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -379,6 +388,15 @@ class CalibrationStatus:
 
 
 @dataclass(frozen=True)
+class SimImuTruth:
+    """Each gyroscope sample's board time as stamped before jitter (ns) and its true MCU
+    time (us), oldest first."""
+
+    board_time_ns: list = field(default_factory=list)
+    mcu_time_us: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
 class SceneSwitched:
     """What the simulated cameras see now."""
 
@@ -426,6 +444,7 @@ if TYPE_CHECKING:
         | CalibrationReloaded
         | CalibrationStatus
         | SceneSwitched
+        | SimImuTruth
         | CameraSettings
     )
 

@@ -41,6 +41,7 @@ from rig.backends.base import (
     SensorInfo,
     TriggerMode,
 )
+from rig.backends.imu import ImuBackend, ImuError, ImuInfo
 from rig.backends.registry import Devices, open_devices
 from rig.config import RigConfig
 from rig.daemon import commands as cmd
@@ -184,6 +185,36 @@ class _CameraReader:
             self._bus.publish_frame(self.name, frame)
 
 
+class _ImuReader:
+    """Reads the board's IMU continuously; its reports go to the frame bus (``Topic.IMU``)."""
+
+    def __init__(self, imu: ImuBackend, bus: FrameBus, closing: threading.Event) -> None:
+        self.imu = imu
+        self._bus = bus
+        self._closing = closing
+        self.reports = 0
+        self.last_error = ""
+        self._thread = threading.Thread(target=self._run, name="read-imu", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.imu.start()
+        except ImuError as error:
+            self.last_error = str(error)
+            return
+        while not self._closing.is_set():
+            try:
+                batch = self.imu.get_batch(0.25)
+            except ImuError as error:
+                self.last_error = str(error)
+                time.sleep(0.5)
+                continue
+            if batch is not None:
+                self.reports += 1
+                self._bus.publish(Topic.IMU, batch)
+
+
 class RigDaemon:
     """The running daemon; :meth:`serve` blocks until shutdown.
 
@@ -212,6 +243,7 @@ class RigDaemon:
         try:
             self.rs_sensor = self.devices.rs_camera.open()
             self.gs_sensor = self.devices.gs_camera.open()
+            self.imu_info, self.imu_absent = self._open_imu()  # before the cameras start
             if self.calibration is not None:
                 check_calibration(self.calibration, self.rs_sensor, self.gs_sensor)
             self.sync = SyncController(
@@ -234,6 +266,11 @@ class RigDaemon:
             _CameraReader("rs", self.devices.rs_camera, self.bus, self.faults, self.closing),
             _CameraReader("gs", self.devices.gs_camera, self.bus, self.faults, self.closing),
         ]
+        self.imu_reader = (
+            _ImuReader(self.devices.imu, self.bus, self.closing)
+            if self.imu_info is not None and self.devices.imu is not None
+            else None
+        )
         self._install_calibration(self.calibration)
         self._commands = cmd.CommandTable(
             {
@@ -254,9 +291,33 @@ class RigDaemon:
                 cmd.ReloadCalibration: lambda _: self.reload_calibration(),
                 cmd.CalibrationStatusRequest: lambda _: self.calibration_status(),
                 cmd.SimScene: lambda r: self.sim_scene(r.scene),
+                cmd.SimImuTruthRequest: lambda _: self.sim_imu_truth(),
                 cmd.Shutdown: self._shutdown_request,
             }
         )
+
+    def _open_imu(self) -> tuple[ImuInfo | None, str]:
+        """The board's IMU, or None and why there is none (the rig runs without it)."""
+        imu = self.devices.imu
+        if imu is None:
+            return None, f"the {self.devices.backend} backend reads no IMU"
+        try:
+            return imu.open(), ""
+        except ImuError as error:
+            return None, str(error)
+
+    def _imu_status(self) -> dict:
+        """What ``rig status`` shows of the IMU."""
+        if self.imu_info is None or self.imu_reader is None:
+            return {"absent": self.imu_absent}
+        info = self.imu_info
+        return {
+            "name": info.name,
+            "gyro_rate_hz": info.gyro_rate_hz,
+            "accel_rate_hz": info.accel_rate_hz,
+            "reports": self.imu_reader.reports,
+            "last_error": self.imu_reader.last_error,
+        }
 
     def _ports_for(self, config: RigConfig, calibration: RigCalibration | None) -> RunPorts:
         """The ports of runs with ``config`` and ``calibration`` (nominal where it lacks)."""
@@ -358,6 +419,15 @@ class RigDaemon:
         )
         return cmd.SceneSwitched(scene=scene, description=description)
 
+    def sim_imu_truth(self) -> cmd.SimImuTruth:
+        """The simulated IMU's gyroscope truth (the sim backend only)."""
+        if self.devices.backend != "sim":
+            raise ValueError(
+                f"sim_imu_truth needs the simulated rig; this is the {self.devices.backend} backend"
+            )
+        truth = list(self.devices.imu.truth)  # type: ignore[union-attr]
+        return cmd.SimImuTruth([t.board_time_ns for t in truth], [t.mcu_us for t in truth])
+
     def _camera_configs(self) -> list[tuple[CameraBackend, CameraConfig]]:
         cams = self.config.cameras
         fps = self.config.capture.fps
@@ -449,7 +519,7 @@ class RigDaemon:
             self.faults.check_clear()
             lease = self.mcu.acquire("a session is starting", "stop it first (rig session stop)")
             try:
-                session = SessionRun(self.ports, request, self._session_ended)
+                session = SessionRun(self.ports, request, self._session_ended, imu=self.imu_info)
             except BaseException:
                 lease.release()
                 raise
@@ -662,6 +732,7 @@ class RigDaemon:
             session=session.summary() if session else None,
             last_session=self.last_session,
             activity=activity.snapshot().as_dict() if activity else None,
+            imu=self._imu_status(),
         )
 
     def handle(self, command: str, args: dict) -> dict:

@@ -37,6 +37,7 @@ class BoardClockEstimate:
     latency_uncertainty_us: float  # the RS latency's, from the calibration
     points: int
     span_s: float  # board time the points cover
+    latest_board_us: float  # the newest point's board time: later times are extrapolated
 
     @property
     def drift_ppm(self) -> float:
@@ -101,6 +102,7 @@ class BoardClockFit:
             latency_uncertainty_us=self.latency_uncertainty_us,
             points=n,
             span_s=float(used_board.max() - used_board.min()) / 1e6,
+            latest_board_us=float(used_board.max()),
         )
 
 

@@ -31,6 +31,7 @@ class Topic(Enum):
     EDGE = "edge"  # TriggerEdge
     PAIR = "pair"  # PairEvent
     LOST = "lost"  # CameraFrame of a frame exposed but lost before the host (Frame.lost)
+    IMU = "imu"  # ImuBatch: a report of the camera board's IMU
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,9 @@ from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
 from capture_sessions.space import ImageSizes, bytes_per_pair, planned_pairs, require_room
 from capture_sessions.timing import TimingPlan, plan_timing
 from rig.backends.base import Frame
+from rig.backends.imu import ImuInfo
 from rig.engine.bus import PairEvent
+from rig.engine.imu_recording import ImuRecording
 from rig.engine.pairing import Drop, Pair, Pairer
 from rig.engine.schedule_run import RunPorts, SegmentOutcome, run_schedule
 from rig.engine.writer_queue import WriterQueue
@@ -105,8 +107,11 @@ class SessionRun:
         *,
         create_recorder: Callable[..., SessionRecorder] = SessionRecorder.create,
         writer_queue_pairs: int = WRITER_QUEUE_PAIRS,
+        imu: ImuInfo | None = None,
     ) -> None:
         self.ports = ports
+        self._imu_info = imu  # the board's IMU, recorded with the session (None: no IMU)
+        self.imu: ImuRecording | None = None
         self.request = request
         self._on_ended = on_ended
         context = ports.context
@@ -226,6 +231,12 @@ class SessionRun:
     def _run(self) -> None:
         normal = False
         try:
+            if self._imu_info is not None:
+                timing = self.ports.context.calibration.timing
+                self.imu = ImuRecording(
+                    self.recorder, self.ports.bus, self._imu_info,
+                    timing.rs_latency_us, timing.rs_latency_uncertainty_us,
+                )  # fmt: skip
             normal = self._record()
         except RecorderError as error:
             self.end_reason = str(error)
@@ -353,6 +364,8 @@ class SessionRun:
         target = self.request.pairs
         for result in results:
             trigger_index = self._trigger_base + result.frame_index
+            if self.imu is not None and isinstance(result, Pair):
+                self.imu.on_pair(result)
             if isinstance(result, Drop):
                 self._note_drop(trigger_index, result.slot, result.reason)
             elif target is not None and self.pairs_accepted >= target:
@@ -494,6 +507,11 @@ class SessionRun:
             self.end_reason = f"writing pairs failed: {self._writer.error}"
         if not self.end_reason:
             self.end_reason = "ended"
+        if self.imu is not None:
+            try:
+                self.imu.close()
+            except Exception as error:  # the pairs' files still close
+                self.end_reason = f"{self.end_reason}; the IMU stream could not close: {error}"
         try:
             self.recorder.close(self.end_reason, normal)
         except Exception as error:  # report, but never leave the session marked running

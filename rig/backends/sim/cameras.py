@@ -66,6 +66,7 @@ from rig.backends.base import (
     ShutterType,
     TriggerMode,
 )
+from rig.backends.sim.imu import HOST_CLOCK, BoardClock
 from rig.backends.sim.mcu import Channel, EdgeOnLine, SimMcu
 from rig.backends.sim.optics import BeamSplitter, Intrinsics
 from rig.backends.sim.render import (
@@ -277,9 +278,11 @@ class SimCamera(ABC):
         world: SimWorld,
         config: SimRsConfig | SimGsConfig,
         wiring: SimWiringConfig = SimWiringConfig(),
+        board_clock: BoardClock = HOST_CLOCK,
     ) -> None:
         self.mcu = mcu
         self.world = world
+        self.board_clock = board_clock  # the board's clock: the frames' device_time_ns
         self.sim_config = config
         self.wiring = wiring
         self.line = wiring.line_of(self.channel)
@@ -539,8 +542,8 @@ class SimCamera(ABC):
         return Frame(
             image=image,
             sequence=exposure.sequence,
-            device_time_ns=host_ns,  # camera clock synced to the host, like depthai
-            host_time_ns=host_ns,
+            device_time_ns=int(self.board_clock.board_ns(host_ns)),  # the board's own clock
+            host_time_ns=host_ns,  # the same instant on the host, as depthai converts it
             exposure_us=exposure.config.exposure_us,
             sensor=self.sensor_info,
             timestamp_reference="exposure_start",
@@ -588,8 +591,9 @@ class SimRsCamera(SimCamera):
         world: SimWorld,
         config: SimRsConfig,
         wiring: SimWiringConfig = SimWiringConfig(),
+        board_clock: BoardClock = HOST_CLOCK,
     ) -> None:
-        super().__init__(mcu, world, config, wiring)
+        super().__init__(mcu, world, config, wiring, board_clock)
         self.readout_direction = config.readout_direction
         self.relocks = 0  # times the sensor had to re-lock to a train off its own phase
         self._last_fsin_us: float | None = None
@@ -710,8 +714,9 @@ class SimGsCamera(SimCamera):
         world: SimWorld,
         config: SimGsConfig,
         wiring: SimWiringConfig = SimWiringConfig(),
+        board_clock: BoardClock = HOST_CLOCK,
     ) -> None:
-        super().__init__(mcu, world, config, wiring)
+        super().__init__(mcu, world, config, wiring, board_clock)
         self._last_accepted_us: float | None = None
 
     def _accept(self, edge: EdgeOnLine, config: CameraConfig) -> tuple[bool, bool]:

@@ -26,6 +26,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -58,6 +59,9 @@ class BoardClock:
         """Host time (ns, float) at board time ``board_ns``."""
         board = np.asarray(board_ns, dtype=np.float64)
         return (board - self.offset_us * 1e3) / (1.0 + self.drift_ppm * 1e-6)
+
+
+HOST_CLOCK = BoardClock()  # a board clock that reads the host's (no offset, no drift)
 
 
 @dataclass(frozen=True)
@@ -169,12 +173,19 @@ class ImuSampleTruth:
     omega_rad_s: tuple[float, float, float]  # IMU axes, no errors
 
 
-class SimImu:
-    """The simulated board's IMU (an ``ImuBackend``): samples from the trajectory's truth."""
+class World(Protocol):
+    """What the IMU needs of the simulated world (``SimWorld``): the trajectory in force."""
 
-    def __init__(self, mcu: SimMcu, trajectory: Trajectory, config: SimImuConfig) -> None:
+    trajectory: Trajectory
+
+
+class SimImu:
+    """The simulated board's IMU (an ``ImuBackend``): samples from the truth of the world's
+    trajectory (the one in force: ``rig sim scene`` may switch it)."""
+
+    def __init__(self, mcu: SimMcu, world: World, config: SimImuConfig) -> None:
         self.mcu = mcu
-        self.trajectory = trajectory
+        self.world = world
         self.config = config
         self.clock = config.board_clock
         rng = np.random.default_rng(config.seed)
@@ -258,8 +269,9 @@ class SimImu:
         if accel_ns.size:
             self._next_accel_ns = int(accel_ns[-1] + 1e9 / c.accel_rate_hz)
         gyro_mcu_us = self._mcu_us(gyro_ns)
-        omega, _ = imu_truth(self.trajectory, gyro_mcu_us, c)
-        _, force = imu_truth(self.trajectory, self._mcu_us(accel_ns), c)
+        trajectory = self.world.trajectory
+        omega, _ = imu_truth(trajectory, gyro_mcu_us, c)
+        _, force = imu_truth(trajectory, self._mcu_us(accel_ns), c)
         for stamp, mcu_us, w in zip(gyro_ns, gyro_mcu_us, omega, strict=True):
             self.truth.append(ImuSampleTruth(int(stamp), float(mcu_us), tuple(map(float, w))))
         self._sequence += 1

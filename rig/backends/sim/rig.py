@@ -25,6 +25,7 @@ from rig.backends.sim.cameras import (
     SimWiringConfig,
     SimWorld,
 )
+from rig.backends.sim.imu import SimImu, SimImuConfig
 from rig.backends.sim.mcu import SimMcu, SimMcuConfig
 from rig.backends.sim.optics import Intrinsics, true_homography_gs_to_rs
 from rig.backends.sim.scene import SceneConfig, build_scene
@@ -41,6 +42,7 @@ class SimRigConfig:
     gs: SimGsConfig = SimGsConfig()
     wiring: SimWiringConfig = SimWiringConfig()
     scene: SceneConfig = SceneConfig()
+    imu: SimImuConfig = SimImuConfig()
     trajectory: dict = field(default_factory=lambda: {"kind": "handheld"})
 
     @classmethod
@@ -117,8 +119,10 @@ class SimRig:
         self.config = config
         self.mcu = SimMcu(config.mcu)
         self.world = SimWorld(build_scene(config.scene), trajectory_from_config(config.trajectory))
-        self.rs_camera = SimRsCamera(self.mcu, self.world, config.rs, config.wiring)
-        self.gs_camera = SimGsCamera(self.mcu, self.world, config.gs, config.wiring)
+        clock = config.imu.board_clock  # the camera board's: frames and IMU samples
+        self.rs_camera = SimRsCamera(self.mcu, self.world, config.rs, config.wiring, clock)
+        self.gs_camera = SimGsCamera(self.mcu, self.world, config.gs, config.wiring, clock)
+        self.imu = SimImu(self.mcu, self.world, config.imu)
         self._port_gone = threading.Event()
         self._stopping = threading.Event()
         self._usb_watch: threading.Thread | None = None
@@ -163,6 +167,7 @@ class SimRig:
             self._usb_watch.join(timeout=5.0)
         self.rs_camera.close()
         self.gs_camera.close()
+        self.imu.close()
         if not self._port_gone.is_set():
             self.mcu.stop()
 
