@@ -14,6 +14,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from capture_sessions.qa.results import read_qa
 from capture_sessions.store import open_session
 
@@ -48,6 +50,24 @@ def _qa_state(session_dir: Path) -> dict[str, Any] | None:
         "measured_utc": max(row["measured_utc"] for row in rows.values()),
         "pairs_flagged": sum(1 for row in rows.values() if row["flags"]),
         "flags": dict(flags.most_common()),
+    }
+
+
+def _imu_state(session: Any, events: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The IMU stream's summary (None: the session recorded none)."""
+    gyro, accel = session.imu("gyro"), session.imu("accel")
+    if not len(gyro.report) and not len(accel.report):
+        return None
+    started = next((e["detail"] for e in events if e["kind"] == "imu"), {})
+    ended = next((e["detail"] for e in reversed(events) if e["kind"] == "imu"), {})
+    placed = gyro.time_uncertainty_us[np.isfinite(gyro.time_uncertainty_us)]
+    return {
+        "name": started.get("name", ""),
+        "gyro_samples": len(gyro.report),
+        "accel_samples": len(accel.report),
+        "reports_lost": ended.get("reports_lost"),
+        "placed_share": float(np.isfinite(gyro.mcu_time_us).mean()) if len(gyro.report) else 0.0,
+        "time_uncertainty_median_us": float(np.median(placed)) if len(placed) else None,
     }
 
 
@@ -90,6 +110,7 @@ def session_info(session_dir: str | os.PathLike[str]) -> dict[str, Any]:
         },
         "software_version": record.get("software_version", ""),
         "qa": _qa_state(session.session_dir),
+        "imu": _imu_state(session, events),
     }
 
 
@@ -100,6 +121,23 @@ def _qa_text(qa: dict[str, Any] | None) -> str:
     return (
         f"{qa['pairs_measured']} pairs measured {qa['measured_utc']}, "
         f"{qa['pairs_flagged']} flagged ({flags})"
+    )
+
+
+def _imu_text(imu: dict[str, Any] | None) -> str:
+    if imu is None:
+        return "none recorded"
+    uncertainty = imu["time_uncertainty_median_us"]
+    placed = (
+        "not placed on the MCU clock"
+        if uncertainty is None
+        else (
+            f"{100 * imu['placed_share']:.0f} % on the MCU clock, +-{uncertainty:.1f} us (median)"
+        )
+    )
+    return (
+        f"{imu['name']}: {imu['gyro_samples']} gyro, {imu['accel_samples']} accel samples, "
+        f"{imu['reports_lost'] or 0} reports lost; {placed}"
     )
 
 
@@ -140,6 +178,7 @@ def info_lines(info: dict[str, Any]) -> list[str]:
         ("tags", ", ".join(f"{k}={v}" for k, v in info["tags"].items()) or "none"),
         ("software", info["software_version"]),
         ("qa", _qa_text(info["qa"])),
+        ("imu", _imu_text(info.get("imu"))),
     ]
     width = max(len(name) for name, _ in rows)
     return [f"{name + ':':<{width + 1}} {value}" for name, value in rows]

@@ -31,6 +31,8 @@ def test_info_summarises_the_session_from_its_files(recorded_session: Path) -> N
     assert 0 < info["duration_s"] < 120
     assert info["calibration_id"] == session.record["calibration_id"]
     assert info["qa"] is None  # rig qa never ran on it
+    assert info["imu"]["gyro_samples"] == len(session.imu("gyro").report) > 0
+    assert info["imu"]["placed_share"] == 1.0 and info["imu"]["time_uncertainty_median_us"] < 50
 
 
 def test_info_shows_what_qa_stored(recorded_session: Path, tmp_path: Path) -> None:

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from capture_sessions.export.imu import SessionImu
 from capture_sessions.format import FILE_ROLES, SESSION_FILE, path_key
 from capture_sessions.names import shown
 from capture_sessions.paths import (
@@ -254,6 +255,7 @@ class _Sequence:
     folder: str  # relative to the export folder
     fraction: float
     split: str
+    imu: SessionImu | None  # the session's IMU (None: it recorded none)
     rows: list[dict[str, Any]] = field(default_factory=list)  # index rows of its frames
 
 
@@ -321,9 +323,14 @@ class _Export:
         return f"{role.upper()}/{frame:05d}.png"
 
     def close(self, sequence: _Sequence | None) -> int:
-        """End a sequence (fastec: write its meta.log); 1 if it had frames, else 0."""
+        """End a sequence (fastec: write its meta.log; the image layouts: its IMU in the
+        EuRoC layout); 1 if it had frames, else 0."""
         if sequence is None or not sequence.rows:
             return 0
+        if sequence.imu is not None and self.layout != "index":
+            times = [r["rs_trigger_time_us"] for r in sequence.rows]
+            for name, data in sequence.imu.euroc_files(min(times), max(times)).items():
+                self.write(f"{sequence.folder}/{name}", data)
         if self.layout == "fastec":
             reader = sequence.reader
             meta = (
@@ -411,6 +418,7 @@ def export_sessions(
     for reader in readers:
         qa_rows = qa_by_session[reader.session_id]
         files = reader.files()
+        imu = SessionImu.of(reader)
         split_name = split_of(
             reader.record["scene"] if split_by == "scene" else reader.session_id, split
         )
@@ -441,8 +449,10 @@ def export_sessions(
                     if sequence is None:
                         name = f"{reader.session_id}_{fraction:.2f}_{number:03d}"
                         folder = f"{_anchor_tag(fraction)}/{split_name}/{name}"
-                        sequence = _Sequence(reader, name, folder, fraction, split_name)
+                        sequence = _Sequence(reader, name, folder, fraction, split_name, imu)
                     row = _index_row(reader, record, qa_rows.get(index))
+                    if imu is not None:
+                        row.update(imu.pair_fields(record))
                     row["readout_ratio_gamma"] = (
                         record["line_time_us"] * gamma_per_us[reader.session_id]
                     )
