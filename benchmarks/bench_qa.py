@@ -1,19 +1,22 @@
-"""QA benchmark: pairs measured per second by `rig qa session`'s pool against one process.
+"""QA benchmark: CPU per pair against one DIS flow, and pairs per second of the pool.
 
 The pairs are what `rig qa session` reads: a session recorded through the real daemon on
 the simulated rig (300x300 pairs, hand-held motion, anchors 0..1, uncompressed TIFF: the
-recorder's default), its jobs cycled to ``--pairs``. Each set is measured (read both
-files, anchor from the pixels, motion, exposure, focus:
-``capture_sessions.qa.session.measure_jobs``) once in this process, the baseline, and once
-with ``--workers`` processes. Two more sets are measured the same way: a session recorded
-with ``capture.compress_pairs = true`` (deflated TIFF) and PNG pairs from `rig sim render`
-(the layout of public datasets and of `rig export`): their decoding costs more.
+recorder's default). Machines differ, and a shared one's speed changes within minutes, so
+the QA's cost is given against a baseline measured in the same run, in alternating rounds
+(so both see the same machine): `baseline_dis_ultrafast_ms` is one OpenCV DIS flow
+(ultrafast preset, one thread) of a 300x300 pair of the session, `qa_cpu_ms_per_pair` the
+CPU milliseconds one process spends per recorded pair (read both files, anchor from the
+pixels, motion, exposure, focus: ``capture_sessions.qa.session.measure_jobs``); the target
+is `qa_cpu_ratio` <= 2.5.
 
-The wall-clock rates depend on what else the machine runs; the CPU milliseconds per pair
-(measured in the one-process run) much less. The bar: 40 000 pairs in under 2 minutes on
-2 cores, i.e. >= 333 pairs/s. Prints `name: value unit` lines.
+The rates: each set's jobs cycled to ``--pairs``, measured once in this process and once
+with ``--workers`` processes; besides the recorded session, one recorded with
+``capture.compress_pairs = true`` (deflated TIFF) and PNG pairs from `rig sim render` (the
+layout of public datasets and of `rig export`), whose decoding costs more. The bar: 40 000
+pairs in under 2 minutes on 2 cores, i.e. >= 333 pairs/s. Prints `name: value unit` lines.
 
-    python benchmarks/bench_qa.py [--pairs N] [--workers N] [--distinct N]
+    python benchmarks/bench_qa.py [--pairs N] [--workers N] [--distinct N] [--rounds N]
 """
 
 from __future__ import annotations
@@ -21,19 +24,26 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
+
 from capture_sessions import open_session
+from capture_sessions.qa.anchor import to_luma
+from capture_sessions.qa.images import read_image
 from capture_sessions.qa.session import PairJob, measure_jobs, session_jobs
 from rig.testing.sim_rig import start_sim_rig
 
 REPO = Path(__file__).resolve().parent.parent
 TARGET_PAIRS_PER_S = 40_000 / 120
+TARGET_CPU_RATIO = 2.5
 ANCHORS = "0,0.25,0.5,0.75,1"
+BASELINE_FLOWS_PER_ROUND = 50
 
 
 def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
@@ -43,6 +53,36 @@ def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
     measured = sum(1 for _ in measure_jobs(jobs, workers))
     cpu_ms = (time.process_time() - cpu_start) / measured * 1e3
     return measured / (time.perf_counter() - start), cpu_ms
+
+
+def baseline_dis_ms(job: PairJob, flows: int) -> float:
+    """CPU milliseconds of one DIS flow (ultrafast preset, one OpenCV thread) of the
+    pair of ``job``, averaged over ``flows``."""
+    rs, gs = (to_luma(read_image(Path(path))) for path in job[1:3])
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        start = time.process_time()
+        for _ in range(flows):
+            cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST).calc(rs, gs, None)
+        return (time.process_time() - start) / flows * 1e3
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def cpu_against_baseline(jobs: list[PairJob], rounds: int) -> None:
+    """Alternate rounds of the baseline flow and of one-process QA over ``jobs``; print
+    the medians and their ratio."""
+    measure_jobs(jobs[:3], 1)  # warm up: imports, caches
+    qa_ms, base_ms = [], []
+    for _ in range(rounds):
+        base_ms.append(baseline_dis_ms(jobs[0], BASELINE_FLOWS_PER_ROUND))
+        qa_ms.append(pairs_per_s(jobs, 1)[1])
+    qa, base = statistics.median(qa_ms), statistics.median(base_ms)
+    print(f"qa_cpu_ms_per_pair: {qa:.2f} ms (one process, {len(jobs)} recorded pairs, "
+          f"median of {rounds} rounds)")  # fmt: skip
+    print(f"baseline_dis_ultrafast_ms: {base:.2f} ms (one DIS flow, 300x300, one thread)")
+    print(f"qa_cpu_ratio: {qa / base:.2f} x (target <= {TARGET_CPU_RATIO})")
 
 
 def recorded_jobs(directory: Path, pairs: int, *overrides: str) -> list[PairJob]:
@@ -74,7 +114,7 @@ def measure(name: str, distinct: list[PairJob], pairs: int, workers: int) -> Non
     baseline, cpu_ms = pairs_per_s(jobs[: max(1, pairs // workers)], 1)
     pooled, _ = pairs_per_s(jobs, workers)
     suffix = "" if name == "session" else f"_{name}"
-    print(f"qa_cpu_ms_per_pair{suffix}: {cpu_ms:.2f} ms (one process)")
+    print(f"qa_cpu_ms_per_pair_cycled{suffix}: {cpu_ms:.2f} ms (one process)")
     print(f"qa_pairs_per_s_one_process{suffix}: {baseline:.0f} pairs/s (the baseline)")
     print(f"qa_pairs_per_s{suffix}: {pooled:.0f} pairs/s ({workers} workers, 300x300)")
     print(f"qa_speedup{suffix}: {pooled / baseline:.2f} x")
@@ -85,16 +125,19 @@ def measure(name: str, distinct: list[PairJob], pairs: int, workers: int) -> Non
 
 
 def main() -> None:
-    """Record and render the pairs, measure each set with one process and the pool."""
+    """Record and render the pairs, measure the CPU against the baseline, then the rates."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=int, default=4000, help="pairs measured per run")
+    parser.add_argument("--pairs", type=int, default=4000, help="pairs measured per rate run")
     parser.add_argument("--distinct", type=int, default=60, help="pairs recorded (cycled)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--rounds", type=int, default=5, help="alternating CPU rounds")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
+        session = recorded_jobs(root / "session", args.distinct)
+        cpu_against_baseline(session, args.rounds)
         sets = {
-            "session": recorded_jobs(root / "session", args.distinct),
+            "session": session,
             "compressed": recorded_jobs(
                 root / "compressed", args.distinct, "capture.compress_pairs=true"
             ),

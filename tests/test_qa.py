@@ -20,8 +20,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from capture_sessions.qa.accuracy import pair_error, within
+from capture_sessions.qa.anchor import estimate_anchor
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import measure_pair
+from capture_sessions.qa.session import MIN_CONFIDENCE, measure_pair
+from capture_sessions.qa.synthetic_pairs import large_motion_specs, synthesise
 from capture_sessions.store import open_session, verify
 from rig.cli import main
 from rig.testing.cli import rig_env, run_rig
@@ -128,6 +131,32 @@ def test_qa_anchor_on_the_public_pairs_with_known_anchors() -> None:
             misses.append((name, out["anchor_row"], true_row))
     assert len(pairs) >= 20
     assert 1 - len(misses) / len(pairs) >= 0.95, misses
+
+
+def test_anchor_on_the_large_motion_synthetic_set() -> None:
+    """A third of the project's large-motion set (every kind, 1-60 px at 300 px width,
+    anchors 0..1; all 120 pairs: benchmarks/bench_anchor_accuracy.py): at least 97 % within
+    3 % of the height, and at least 97 % of the estimates the QA compares."""
+    pairs = []
+    for spec in large_motion_specs()[1::3]:
+        pair = synthesise(spec)
+        estimate = estimate_anchor(pair.rs, pair.gs)
+        pairs.append(
+            pair_error(
+                estimate.anchor_row,
+                pair.anchor_row,
+                spec.height_px,
+                spec.width_px,
+                estimate.motion_px,
+                estimate.confidence,
+            )  # fmt: skip
+        )
+    misses = [(i, p) for i, p in enumerate(pairs) if not within(p)]
+    assert len(pairs) == 40
+    assert sum(map(within, pairs)) >= 0.97 * len(pairs), misses
+    compared = [p for p in pairs if p.error_share is not None and p.confidence >= MIN_CONFIDENCE]
+    assert len(compared) >= 0.6 * len(pairs)  # most are confident enough to compare
+    assert sum(map(within, compared)) >= 0.97 * len(compared), misses
 
 
 def test_qa_anchor_on_simulated_renders_at_anchors_0_to_1(tmp_path: Path) -> None:

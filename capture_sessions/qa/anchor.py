@@ -3,24 +3,38 @@
 Under motion, RS row ``y`` was exposed ``(y - k)`` line times away from the GS frame, so
 the displacement from RS to GS content is ``v(x, y) * (k - y)``: zero at the anchor row
 ``k`` and changing sign across it (docs/timing-model.md, "Checking an anchor from the
-pixels"). The image velocity ``v`` varies over the image (depth, forward motion around
-the focus of expansion, rotation), so a single per-row curve can cancel or cross zero
-elsewhere (at the horizon under forward motion). The estimator therefore:
+pixels"). The image velocity ``v`` varies over the image (depth layers with their own
+parallax, forward motion around the focus of expansion, rotation), so one per-row curve
+can cancel or cross zero elsewhere. The estimator therefore:
 
-1. measures dense flow (DIS) on a copy reduced to ``WORK_LONG_SIDE_PX``, first with the
-   cheapest preset; a fit of confidence below ``REFINE_BELOW_CONFIDENCE`` is measured again
-   with the finer ``DIS_PRESET`` (the more confident fit is kept). Under strong motion
-   DIS loses the far rows (fine texture, displacements of a tenth of the width), so the
-   flow is measured again, ``STRONG_MOTION_PASSES`` times, each starting from the
-   displacement field the previous fit predicts, and the most confident fit is kept;
-2. takes texture-masked medians of each flow component in cells of ``STRIPS`` column
-   strips by row bins, over every ``SAMPLE_STEP_PX``-th pixel and row (DIS flow is
-   interpolated from patches a few pixels apart, so the samples lose little);
-3. fits, for every candidate ``k`` on a grid, each strip's and component's curve with
-   ``(y - k) * (a + b * y)``: the zero at ``k`` shared by all curves, a velocity that may
-   change linearly down the image (the ground plane nears, the horizon flips the vertical
-   component) per curve; with Huber weights against cells where the flow failed;
-4. the ``k`` of least weighted residual, refined by a parabola, is the anchor row.
+1. measures dense flow (DIS, cheapest preset) on a copy reduced to ``WORK_LONG_SIDE_PX``
+   and averages each component in cells (``STRIPS`` column strips by row bins of 4 rows)
+   over the textured pixels of a half-size grid;
+2. fits, for every candidate ``k``, each strip's and component's curve with
+   ``(y - k) * (a + b * y)``: one zero shared by all curves, a velocity per curve that may
+   change linearly down the image; Tukey weights drop cells where the flow failed;
+3. fits the same model again to the cells near that row only (a window of
+   ``LOCAL_WINDOW_SHARE`` of the height): a second depth layer, a velocity that is not
+   linear down the image, or far rows where DIS lost large displacements bias the
+   whole-image fit but hardly the local one. Other minima of the whole-image fit nearly as
+   low are fitted locally too (the most confident local fit wins, and a rival's
+   confidence is taken off the winner's). The local fit's least residual, refined by a
+   parabola, is the anchor row;
+4. only when that is not confident (``PRECISE_ABOVE_CONFIDENCE``): corrects every cell by
+   Lucas-Kanade on the reduced copy (DIS measures at a quarter of its size, so its cells
+   are about a tenth of a pixel off: as much as the whole displacement of a slow pair) and
+   fits again; if still not confident (``REFINE_BELOW_CONFIDENCE``), measures the flow
+   again with the finer DIS preset, under strong motion also from a coarse correlation
+   search over a wide window and then from the displacement field the fit predicts
+   (coarse to fine); the most confident fit is kept.
+
+``confidence`` (0..1) is the share of the local displacement the model explains times
+``1 - exp(-s / CONFIDENCE_SEPARATION)``, where ``s`` is how much worse the local fit gets
+``CONFIDENCE_TOLERANCE`` (3 %) of the height away from its row, in units of its residual
+per cell (the side inside the image that fits better); 0 when the local fit ends at the
+edge of its reach. Calibrated against measured errors (docs/qa-and-export.md, "How well
+it does"): an estimate the QA compares (confidence 0.25 or more) is within 3 % of the
+height in 97 % of cases or more.
 
 Rows are in the pair's own pixels (the dataset image): 0 is the top row, the anchor
 fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 0.5).
@@ -28,6 +42,7 @@ fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -35,24 +50,45 @@ import cv2
 import numpy as np
 
 WORK_LONG_SIDE_PX = 320  # the flow is measured on a copy this long at most
+GRID_STEP_PX = 2  # the cells, texture and motion samples use a half-size grid
 STRIPS = 6  # column strips; each has its own velocity profile
-SAMPLE_STEP_PX = 2  # cells take every other pixel of every other row (the flow is smooth)
-ROW_BIN_PX = 2  # sampled rows per bin (4 rows of the reduced copy)
-MIN_CELL_SAMPLES = 4  # textured samples a cell needs for its median
-MIN_TEXTURE_GRADIENT = 30.0  # Sobel magnitude (uint8 grey levels) of a textured pixel
+BIN_ROWS = 2  # grid rows per row bin (4 rows of the reduced copy)
+MIN_CELL_SAMPLES = 4  # textured grid pixels a cell needs
+MIN_TEXTURE_GRADIENT = 40.0  # Sobel magnitude (grey levels), half-size copy, 3x3 mean
 MIN_TEXTURED_SHARE = 0.03  # share of textured pixels below which there is no estimate
 MIN_VALID_BIN_SHARE = 0.5  # share of row bins with texture needed (no extrapolation)
-MIN_MOTION_PX = 1.0  # modelled displacement spread over the image (pair pixels) needed
+MIN_MOTION_PX = 0.5  # displacement (pair px: 95th percentile, and modelled) needed
 CANDIDATE_MARGIN = 0.1  # candidate rows extend this share of the height beyond the image
 CANDIDATES = 121
-HUBER_SCALE = 1.5  # residuals beyond this many robust sigmas are down-weighted
-ROBUST_ITERATIONS = 3
-STRONG_MOTION_SHARE = 0.03  # modelled displacement (of the width) refined coarse to fine
-STRONG_MOTION_PASSES = 3  # refinements at most, each DIS started from the previous fit
-CONVERGED_SHARE = 0.01  # a refinement moving the anchor less (of the height) is the last
+TUKEY_SCALE = 4.685  # residuals beyond this many robust sigmas get no weight
+MIN_SIGMA_PX = 0.02  # floor of the robust residual scale (reduced px)
+GLOBAL_REWEIGHTS = 1  # robust re-weightings of the whole-image fit
+LOCAL_WINDOW_SHARE = 0.35  # the local fit weighs cells within this share of the height
+LOCAL_REACH_SHARE = 0.1  # and moves the row by this share of the height at most
+LOCAL_RECENTRES = 1  # a local fit ending at the edge of its reach is fitted again there
+BASIN_RSS_RATIO = 1.25  # other minima of the whole-image fit this close to its least
+BASIN_SEPARATION_SHARE = 0.1  # and this far apart (of the height) are fitted locally too
+MAX_BASINS = 3
+CONFIDENCE_TOLERANCE = 0.03  # the confidence is that the anchor is this close (of the height)
+CONFIDENCE_SEPARATION = 320.0  # residual increase (per-cell residuals) for 1 - 1/e
+PRECISE_ABOVE_CONFIDENCE = 0.6  # a fit of DIS's cells this confident is not corrected
+REFINE_BELOW_CONFIDENCE = 0.4  # a corrected fit less confident is measured again
+LK_ITERATIONS = 2  # Lucas-Kanade corrections of the cell displacements
+LK_ROW_STEP_PX = 2  # they measure every other row of the reduced copy
+LK_REGULARISATION = 1.0  # added to each cell's normal matrix (grey levels^2)
+FOLLOW_ABOVE_SHARE = 0.08  # modelled displacement (of the width) followed by DIS again
+STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, searched coarse to fine
+STRONG_MOTION_PASSES = 3  # DIS runs at most, each started from the previous fit's field
+CONVERGED_ROW_SHARE = 0.01  # a pass moving the anchor less (of the height)
+CONVERGED_SPREAD_SHARE = 0.05  # and the modelled displacement less (of itself) is the last
+COARSE_SCALE = 4  # the coarse search runs on copies this many times smaller
+COARSE_BANDS = 10  # row bands of the coarse search (by ``STRIPS`` column strips)
+COARSE_SEARCH_SHARE = 0.3  # it looks this share of the width each way
+COARSE_MIN_CONTRAST = 4.0  # grey levels (standard deviation) a block needs
+COARSE_MIN_CORRELATION = 0.5  # a block matching worse takes its neighbours' median
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # the finer passes (and ``flow_px``'s default)
 FIRST_PASS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the first, cheapest pass
-REFINE_BELOW_CONFIDENCE = 0.25  # the QA compares no estimate below it (MIN_CONFIDENCE)
+FOLLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the passes following strong motion
 
 TOO_LITTLE_TEXTURE = "too little texture"
 TOO_LITTLE_MOTION = "too little motion"
@@ -64,7 +100,7 @@ class AnchorEstimate:
 
     anchor_row: float | None
     anchor_fraction: float | None
-    confidence: float  # 0..1: fit quality times how sharply the fit picks its row
+    confidence: float  # 0..1, calibrated: see the module docstring
     motion_px: float  # 95th percentile of the RS-to-GS displacement over textured pixels
     reason: str | None  # why there is no estimate (``TOO_LITTLE_*``), None with one
 
@@ -118,55 +154,221 @@ def flow_px(
     return cv2.DISOpticalFlow_create(preset).calc(rs_luma, gs_luma, flow)
 
 
-def textured(rs_luma: np.ndarray) -> np.ndarray:
-    """Pixels whose neighbourhood has texture enough for flow (bool, H x W)."""
-    gx = cv2.Sobel(rs_luma, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(rs_luma, cv2.CV_32F, 0, 1)
-    return cv2.blur(cv2.magnitude(gx, gy), (5, 5)) > MIN_TEXTURE_GRADIENT
+def _textured(image: np.ndarray) -> np.ndarray:
+    """Pixels of a half-size copy whose neighbourhood has texture enough for flow (bool)."""
+    gx, gy = cv2.spatialGradient(image)  # Sobel's 3x3 derivatives, in one pass
+    magnitude = cv2.magnitude(gx.astype(np.float32), gy.astype(np.float32))
+    return cv2.blur(magnitude, (3, 3)) > MIN_TEXTURE_GRADIENT
 
 
-def _cell_shape(mask: np.ndarray) -> tuple[int, int, int]:
-    """(row bins, rows per bin, columns per strip) of the cell grid over ``mask``."""
-    rows_per_bin = min(ROW_BIN_PX, mask.shape[0])
-    return mask.shape[0] // rows_per_bin, rows_per_bin, mask.shape[1] // STRIPS
+def _half(image: np.ndarray) -> np.ndarray:
+    """The half-size copy (area average; a last odd row or column dropped)."""
+    height, width = image.shape[0] // GRID_STEP_PX, image.shape[1] // GRID_STEP_PX
+    whole = image[: height * GRID_STEP_PX, : width * GRID_STEP_PX]
+    return cv2.resize(whole, (width, height), interpolation=cv2.INTER_AREA)
 
 
-def cell_counts(mask: np.ndarray) -> np.ndarray:
-    """Textured pixels per (row bin, strip)."""
-    bins, rows_per_bin, cols = _cell_shape(mask)
-    cropped = mask[: bins * rows_per_bin, : STRIPS * cols]
-    return cropped.reshape(bins, rows_per_bin, STRIPS, cols).sum(axis=(1, 3))
+def _grid(flow: np.ndarray) -> np.ndarray:
+    """Every ``GRID_STEP_PX``-th pixel of every ``GRID_STEP_PX``-th row of a flow (of the
+    whole steps; contiguous), copied by OpenCV's nearest-neighbour resize (several times
+    faster than NumPy's strided copy)."""
+    step = GRID_STEP_PX
+    rows, columns = flow.shape[0] // step, flow.shape[1] // step
+    whole = flow[: rows * step, : columns * step]
+    return cv2.resize(whole, (columns, rows), interpolation=cv2.INTER_NEAREST)
 
 
-def textured_bin_share(mask: np.ndarray) -> float:
-    """Share of row bins with at least one cell of enough texture."""
-    return float((cell_counts(mask) >= MIN_CELL_SAMPLES).any(axis=1).mean())
+class _Cells:
+    """The cell grid: ``bins`` row bins by ``STRIPS`` column strips of ``rows`` by
+    ``columns`` pixels of some image, from its top left corner."""
+
+    def __init__(self, bins: int, rows: int, columns: int) -> None:
+        self.bins, self.rows, self.columns = bins, rows, columns
+        self.shape = (bins * rows, STRIPS * columns)  # the image rows and columns covered
+
+    def sums(self, planes: np.ndarray) -> np.ndarray:
+        """(channels, bins, STRIPS) sums over each cell of (channels, *shape) planes
+        (block means by OpenCV's area resize: faster than NumPy's sums over axes)."""
+        channels = planes.shape[0]
+        flat = planes.reshape(channels * self.shape[0], self.shape[1])
+        means = cv2.resize(flat, (STRIPS, channels * self.bins), interpolation=cv2.INTER_AREA)
+        return means.reshape(channels, self.bins, STRIPS) * np.float32(self.rows * self.columns)
 
 
-def cell_medians(flow: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median flow per (row bin, strip, component), sample counts, and bin centre rows.
+@lru_cache(maxsize=16)
+def _cells(bins: int, rows: int, columns: int) -> _Cells:
+    """The cell grid of that size (one per image size)."""
+    return _Cells(bins, rows, columns)
 
-    Returns ``medians`` (bins, strips, 2) with NaN in cells under ``MIN_CELL_SAMPLES``,
-    ``counts`` (bins, strips) and ``centres`` (bins,) in rows of ``flow``.
+
+@lru_cache(maxsize=16)
+def _pixel_grid(height: int, width: int, row_step: int) -> np.ndarray:
+    """(height, width, 2) float32 (x, y) of every pixel of every ``row_step``-th row."""
+    xs, ys = np.meshgrid(
+        np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32) * row_step
+    )
+    grid = np.dstack([xs, ys])
+    grid.flags.writeable = False
+    return grid
+
+
+@dataclass(frozen=True)
+class _Pair:
+    """The reduced pair as every pass reuses it: the copies DIS measures, texture, cells."""
+
+    rs: np.ndarray  # uint8, the reduced copies
+    gs: np.ndarray
+    textured: np.ndarray  # bool, the grid pixels textured in both images
+    cells: _Cells  # over the grid
+    counts: np.ndarray  # (bins, STRIPS) textured grid pixels per cell
+    weights: np.ndarray  # float32 ``textured`` cropped to the cells
+    cell_counts: np.ndarray  # (bins, STRIPS) ``counts``, NaN under ``MIN_CELL_SAMPLES``
+    count_weights: np.ndarray  # (bins, STRIPS, 2) how much a cell of DIS flow counts
+
+
+def _prepare(rs_small: np.ndarray, gs_small: np.ndarray) -> _Pair:
+    """Texture on the half-size copies and the cell grid."""
+    textured = _textured(_half(rs_small)) & _textured(_half(gs_small))
+    grid_rows, grid_columns = textured.shape
+    rows = min(BIN_ROWS, grid_rows)
+    cells = _cells(grid_rows // rows, rows, grid_columns // STRIPS)
+    height, width = cells.shape
+    weights = textured[:height, :width].astype(np.float32)
+    counts = cells.sums(weights[None])[0]
+    cell_counts = np.where(counts >= MIN_CELL_SAMPLES, counts, np.nan)
+    count_weights = np.repeat(np.sqrt(counts)[..., None], 2, axis=2)
+    return _Pair(rs_small, gs_small, textured, cells, counts, weights, cell_counts, count_weights)
+
+
+def cell_means(grid_flow: np.ndarray, pair: _Pair) -> np.ndarray:
+    """(bins, STRIPS, 2) mean flow (reduced px) per cell over the textured pixels of a
+    flow sampled on the grid (``_grid``); NaN in cells under ``MIN_CELL_SAMPLES``."""
+    height, width = pair.cells.shape
+    planes = np.stack(cv2.split(np.ascontiguousarray(grid_flow[:height, :width])))
+    return (pair.cells.sums(planes * pair.weights) / pair.cell_counts).transpose(1, 2, 0)
+
+
+class _CellRefiner:
+    """Lucas-Kanade on whole cells of the reduced copy, on every ``LK_ROW_STEP_PX``-th row.
+
+    Inverse compositional: the RS derivatives and each cell's normal matrix are computed
+    once; each correction warps the GS by the cells' displacements and sums three
+    products per cell. The GS is matched to the RS in gain and offset over the image and
+    each cell's own brightness offset is left out of its sums, so another camera's
+    response does not bias the correction.
     """
-    bins, rows_per_bin, cols = _cell_shape(mask)
-    height, width, samples = bins * rows_per_bin, STRIPS * cols, rows_per_bin * cols
-    components = flow[:height, :width].transpose(2, 0, 1)  # (2, rows, columns), a view
-    values = components.reshape(2, bins, rows_per_bin, STRIPS, cols).transpose(1, 3, 0, 2, 4)
-    valid = mask[:height, :width].reshape(bins, rows_per_bin, STRIPS, cols).transpose(0, 2, 1, 3)
-    valid = valid.reshape(bins, STRIPS, 1, samples)
-    values = np.where(valid, values.reshape(bins, STRIPS, 2, samples), np.float32(np.inf))
-    values.sort(axis=-1)  # the masked-out (inf) samples sort last
-    counts = valid[:, :, 0].sum(axis=-1)
-    n = np.repeat(counts.ravel(), 2)  # per (bin, strip, component): the row of ``ordered``
-    ordered = values.reshape(-1, samples)
-    cell = np.arange(len(ordered))
-    low = ordered[cell, np.maximum(n - 1, 0) // 2].reshape(bins, STRIPS, 2)
-    high = ordered[cell, np.minimum(n // 2, samples - 1)].reshape(bins, STRIPS, 2)
-    enough = (counts >= MIN_CELL_SAMPLES)[..., None]
-    medians = np.where(enough, 0.5 * (low + high), np.nan).astype(np.float32)
-    centres = np.arange(bins) * rows_per_bin + (rows_per_bin - 1) / 2
-    return medians, counts, centres
+
+    def __init__(self, pair: _Pair) -> None:
+        grid, step = pair.cells, LK_ROW_STEP_PX
+        self.cells = cells = _cells(grid.bins, grid.rows * GRID_STEP_PX // step,
+                                    grid.columns * GRID_STEP_PX)  # fmt: skip
+        height, width = cells.shape
+        rs, gs = pair.rs.astype(np.float32), pair.gs.astype(np.float32)
+        rs_mean, rs_std = (float(v[0, 0]) for v in cv2.meanStdDev(rs))
+        gs_mean, gs_std = (float(v[0, 0]) for v in cv2.meanStdDev(gs))
+        gain = rs_std / max(gs_std, 1e-3)
+        self.gs = cv2.addWeighted(gs, gain, gs, 0.0, rs_mean - gain * gs_mean)
+        # The measured rows are 0, 2, 4, ...: grid row r covers reduced rows 2r and 2r + 1.
+        size = (pair.textured.shape[1] * GRID_STEP_PX, height)
+        textured = pair.textured[: height * step // GRID_STEP_PX].view(np.uint8)
+        valid = cv2.resize(textured, size, interpolation=cv2.INTER_NEAREST)[:, :width]
+        self.valid = valid.astype(np.float32)
+        measured = np.arange(height) * step
+        below = rs[np.minimum(measured + 1, rs.shape[0] - 1), :width]
+        above = rs[np.maximum(measured - 1, 0), :width]
+        planes = np.zeros((6, height, width), np.float32)  # 1, gx, gy, gx^2, gy^2, gx gy
+        planes[0] = self.valid
+        planes[1, :, 1:-1] = 0.5 * (rs[measured, 2:width] - rs[measured, : width - 2])
+        planes[1] *= self.valid
+        planes[2] = 0.5 * (below - above) * self.valid
+        self.gx, self.gy = planes[1].copy(), planes[2].copy()
+        np.multiply(self.gx, self.gx, out=planes[3])
+        np.multiply(self.gy, self.gy, out=planes[4])
+        np.multiply(self.gx, self.gy, out=planes[5])
+        sums = cells.sums(planes)
+        self.rs = rs[measured, :width] * self.valid
+        self.count = np.maximum(sums[0], 1.0)
+        self.mean_gx, self.mean_gy = sums[1] / self.count, sums[2] / self.count
+        gxx = sums[3] - self.count * self.mean_gx**2 + LK_REGULARISATION
+        gyy = sums[4] - self.count * self.mean_gy**2 + LK_REGULARISATION
+        gxy = sums[5] - self.count * self.mean_gx * self.mean_gy
+        det = gxx * gyy - gxy * gxy
+        self.inverse = (gyy / det, -gxy / det, gxx / det)  # of each cell's normal matrix
+        # How much each corrected cell counts: the square root of the inverse variance of
+        # its correction per component (up to the noise), as DIS cells count by their size.
+        self.weights = np.sqrt(np.maximum(np.stack([det / gyy, det / gxx], axis=-1), 0.0))
+        self.pixels = _pixel_grid(height, width, step)
+        self.products = np.empty((3, height, width), np.float32)
+
+    def refine(self, cells_px: np.ndarray) -> np.ndarray:
+        """(bins, STRIPS, 2) cell displacements (reduced px) after ``LK_ITERATIONS``
+        corrections; NaN stays NaN."""
+        height, width = self.cells.shape
+        d = np.nan_to_num(cells_px).astype(np.float32)
+        ixx, ixy, iyy = self.inverse
+        error, gxe, gye = self.products
+        for _ in range(LK_ITERATIONS):
+            field = cv2.resize(d, (width, height), interpolation=cv2.INTER_NEAREST)
+            warped = cv2.remap(self.gs, self.pixels + field, None, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+            np.multiply(warped, self.valid, out=error)
+            np.subtract(self.rs, error, out=error)
+            np.multiply(self.gx, error, out=gxe)
+            np.multiply(self.gy, error, out=gye)
+            sums = self.cells.sums(self.products)
+            mean_error = sums[0] / self.count
+            bx = sums[1] - self.count * self.mean_gx * mean_error
+            by = sums[2] - self.count * self.mean_gy * mean_error
+            d[..., 0] += ixx * bx + ixy * by
+            d[..., 1] += ixy * bx + iyy * by
+        return np.where(np.isfinite(cells_px), d, np.nan)
+
+
+def _vertex(values: np.ndarray) -> float:
+    """Offset of the vertex of the parabola through three samples of a peak (0 without
+    three samples or a peak)."""
+    if len(values) < 3:
+        return 0.0
+    before, here, after = (float(v) for v in values)
+    curvature = before - 2 * here + after
+    return 0.5 * (before - after) / curvature if curvature < 0 else 0.0
+
+
+def coarse_flow(rs_small: np.ndarray, gs_small: np.ndarray) -> np.ndarray:
+    """(h, w, 2) displacement field of the reduced copy from blocks of the RS found in the
+    GS by normalised correlation over a wide window (``COARSE_SEARCH_SHARE`` of the width
+    each way) on copies ``COARSE_SCALE`` times smaller: displacements DIS cannot reach
+    from zero. A block without contrast, or matching poorly, takes its neighbours' median."""
+    height, width = rs_small.shape
+    size = (max(8, width // COARSE_SCALE), max(8, height // COARSE_SCALE))
+    rs_q, gs_q = (cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (rs_small, gs_small))
+    search = max(2, round(COARSE_SEARCH_SHARE * size[0]))
+    padded = cv2.copyMakeBorder(gs_q, search, search, search, search, cv2.BORDER_REFLECT_101)
+    rows = np.linspace(0, size[1], COARSE_BANDS + 1).round().astype(int)
+    columns = np.linspace(0, size[0], STRIPS + 1).round().astype(int)
+    shifts = np.full((COARSE_BANDS, STRIPS, 2), np.nan, np.float32)
+    for i, (top, bottom) in enumerate(zip(rows[:-1], rows[1:], strict=True)):
+        for j, (left, right) in enumerate(zip(columns[:-1], columns[1:], strict=True)):
+            block = rs_q[top:bottom, left:right]
+            if float(block.std()) < COARSE_MIN_CONTRAST:
+                continue
+            window = padded[top : bottom + 2 * search, left : right + 2 * search]
+            score = cv2.matchTemplate(window, block, cv2.TM_CCOEFF_NORMED)
+            _, peak, _, (x, y) = cv2.minMaxLoc(score)
+            if peak >= COARSE_MIN_CORRELATION:
+                shifts[i, j] = (x + _vertex(score[y, x - 1 : x + 2]) - search,
+                                y + _vertex(score[y - 1 : y + 2, x]) - search)  # fmt: skip
+    known = np.isfinite(shifts[..., 0])
+    if not known.any():
+        return np.zeros((height, width, 2), np.float32)
+    filled = shifts.copy()
+    everywhere = np.median(shifts[known], axis=0)
+    for i, j in zip(*np.nonzero(~known), strict=True):
+        near = shifts[max(0, i - 1) : i + 2, max(0, j - 1) : j + 2].reshape(-1, 2)
+        near = near[np.isfinite(near[:, 0])]
+        filled[i, j] = np.median(near, axis=0) if len(near) else everywhere
+    field = cv2.resize(filled, (width, height), interpolation=cv2.INTER_LINEAR)
+    return field * np.float32(width / size[0])
 
 
 def _median(values: np.ndarray) -> float:
@@ -186,138 +388,216 @@ class _Design:
     are summed once per fit into moments, which are then evaluated at every candidate.
     """
 
+    centres: np.ndarray  # (bins,) bin centre rows ``y`` (reduced rows)
+    slopes: np.ndarray  # (bins,) ``z``
+    candidates: np.ndarray  # (K,) candidate rows ``k``, a little beyond the image either side
     weight_basis: np.ndarray  # (bins, 9): [1, y, y^2] times 1, z, z^2 (for u^2, u^2 z, u^2 z^2)
     data_basis: np.ndarray  # (bins, 4): [1, y] times 1, z (for u, u z)
     square_powers: np.ndarray  # (3, K): k^2, -2k, 1
     linear_powers: np.ndarray  # (2, K): -k, 1
 
 
-def _candidates(height: float) -> np.ndarray:
-    """The candidate anchor rows (reduced rows; a little beyond the image either side)."""
-    margin = CANDIDATE_MARGIN * height
-    return np.linspace(-margin, height - 1 + margin, CANDIDATES)
-
-
 @lru_cache(maxsize=16)
-def _design(height: float, centres_key: bytes) -> _Design:
-    """The bases and candidate powers of ``(y - k)(a + b z)`` at every candidate row ``k``
-    (``centres_key``: the float64 bytes of the bin centres ``y``; one per image size)."""
-    y = np.frombuffer(centres_key)
+def _design(height: int, bins: int, bin_rows: int) -> _Design:
+    """The design of ``bins`` bins of ``bin_rows`` reduced rows each over ``height`` rows."""
+    y = np.arange(bins) * bin_rows + (bin_rows - 1) / 2
     z = y / height - 0.5
-    k = _candidates(height)
+    margin = CANDIDATE_MARGIN * height
+    k = np.linspace(-margin, height - 1 + margin, CANDIDATES)
     powers = np.stack([np.ones_like(y), y, y * y], axis=1)  # (bins, 3)
     weight_basis = np.hstack([powers, powers * z[:, None], powers * (z * z)[:, None]])
     data_basis = np.hstack([powers[:, :2], powers[:, :2] * z[:, None]])
     square_powers = np.stack([k * k, -2 * k, np.ones_like(k)])
-    return _Design(weight_basis, data_basis, square_powers, np.stack([-k, np.ones_like(k)]))
+    linear_powers = np.stack([-k, np.ones_like(k)])
+    return _Design(y, z, k, weight_basis, data_basis, square_powers, linear_powers)
 
 
-def _residuals(
-    design: _Design, d: np.ndarray, w: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted residual per candidate row of the fit ``(y - k)(a + b z)`` of every curve.
+@dataclass(frozen=True)
+class _Profile:
+    """The fit ``(y - k)(a + b z)`` of every curve at every candidate row ``k``: the
+    weighted residual (K,) and the sums its coefficients come from (curves, K)."""
 
-    ``d`` and ``w`` are (curves, bins). Returns residuals (K,) and the coefficients ``a``
-    and ``b`` (curves, K).
-    """
+    rss: np.ndarray
+    s11: np.ndarray
+    s12: np.ndarray
+    s22: np.ndarray
+    r1: np.ndarray
+    r2: np.ndarray
+    det: np.ndarray
+
+    def model_at(self, design: _Design, index: int) -> np.ndarray:
+        """(curves, bins) displacement the fit at candidate ``index`` predicts."""
+        i = index
+        a = (self.s22[:, i] * self.r1[:, i] - self.s12[:, i] * self.r2[:, i]) / self.det[:, i]
+        b = (self.s11[:, i] * self.r2[:, i] - self.s12[:, i] * self.r1[:, i]) / self.det[:, i]
+        u = design.centres - design.candidates[i]
+        return a[:, None] * u + b[:, None] * (u * design.slopes)
+
+
+def _profile(design: _Design, d: np.ndarray, w: np.ndarray) -> _Profile:
+    """The weighted least-squares fit of ``d`` (curves, bins) at every candidate row, from
+    moments of the bins (``_Design``)."""
     curves = len(w)
-    squares = (w @ design.weight_basis).reshape(curves * 3, 3) @ design.square_powers
-    s11, s12, s22 = squares.reshape(curves, 3, -1).transpose(1, 0, 2)  # (curves, K) each
     wd = w * d
-    sums = (wd @ design.data_basis).reshape(curves * 2, 2) @ design.linear_powers
-    r1, r2 = sums.reshape(curves, 2, -1).transpose(1, 0, 2)
-    det = s11 * s22 - s12 * s12
-    det = np.where(np.abs(det) > 1e-9 * np.maximum(s11 * s22, 1e-300), det, np.inf)
-    a = (s22 * r1 - s12 * r2) / det
-    b = (s11 * r2 - s12 * r1) / det
-    rss = (wd * d).sum(axis=1)[:, None] - a * r1 - b * r2  # (curves, K)
-    return rss.sum(axis=0), a, b
+    # Moments grouped by sum, so that each sum's curves are contiguous (NumPy's
+    # elementwise work on strided views is several times slower).
+    squares = (w @ design.weight_basis).reshape(curves, 3, 3).transpose(1, 0, 2)
+    s11, s12, s22 = (squares.reshape(3 * curves, 3) @ design.square_powers).reshape(3, curves, -1)
+    linears = (wd @ design.data_basis).reshape(curves, 2, 2).transpose(1, 0, 2)
+    r1, r2 = (linears.reshape(2 * curves, 2) @ design.linear_powers).reshape(2, curves, -1)
+    product = s11 * s22
+    det = product - s12 * s12
+    det += 1e-9 * product + 1e-300  # a curve without data explains nothing
+    explained = (r1 * (s22 * r1 - 2.0 * s12 * r2) + s11 * r2 * r2) / det
+    rss = float((wd * d).sum()) - explained.sum(axis=0)
+    return _Profile(rss, s11, s12, s22, r1, r2, det)
 
 
-def _model(k: float, coefficients: np.ndarray, centres: np.ndarray, height: float) -> np.ndarray:
-    """(curves, bins) displacement the fit at row ``k`` predicts."""
-    u = centres - k
-    return coefficients[:, :1] * u + coefficients[:, 1:] * (u * (centres / height - 0.5))
+def _tukey_weights(residual: np.ndarray, base: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``base`` times Tukey's biweight of ``residual`` at its robust scale."""
+    sigma = 1.4826 * _median(np.abs(residual[seen])) + MIN_SIGMA_PX
+    u = residual * (1.0 / (TUKEY_SCALE * sigma))
+    return base * np.square(np.maximum(1.0 - u * u, 0.0))
+
+
+def _separation(candidates: np.ndarray, rss: np.ndarray, row: float, height: int,
+                noise: float) -> float:  # fmt: skip
+    """How much worse (in units of ``noise``) the fit is ``CONFIDENCE_TOLERANCE`` of the
+    height from ``row``, on the side that fits better of the sides inside the image."""
+    delta = CONFIDENCE_TOLERANCE * height
+    here = float(np.interp(row, candidates, rss))
+    sides = [float(np.interp(r, candidates, rss)) for r in (row - delta, row + delta)
+             if -0.5 <= r <= height - 0.5]  # fmt: skip
+    return max(0.0, min(sides) - here) / noise if sides else 0.0
+
+
+@dataclass(frozen=True)
+class _Local:
+    """The local fit around one minimum of the whole-image fit."""
+
+    row: float  # reduced rows, clipped to the image
+    confidence: float
+    index: int  # the best candidate
+    at_edge: bool  # the best candidate is the last within reach (not the range's end)
+    profile: _Profile  # of the local fit
+
+
+def _local_fit(design: _Design, d: np.ndarray, robust: np.ndarray, coefficients: int,
+               centre: int, height: int) -> _Local:  # fmt: skip
+    """The fit of the cells near candidate ``centre`` with the whole-image fit's ``robust``
+    weights (module docstring, step 3), and its confidence (``coefficients``: how many the
+    fit has, for the degrees of freedom of its residual)."""
+    candidates = design.candidates
+    step = candidates[1] - candidates[0]
+    near = np.abs(design.centres - candidates[centre]) / (LOCAL_WINDOW_SHARE * height)
+    weights = robust * np.maximum(1.0 - near**3, 0.0) ** 3  # tricube
+    reach = max(1, round(LOCAL_REACH_SHARE * height / step))
+    low, high = max(0, centre - reach), min(len(candidates), centre + reach + 1)
+    profile = _profile(design, d, weights)
+    rss = profile.rss
+    best = low + int(np.argmin(rss[low:high]))
+    row = float(candidates[best])
+    if low < best < high - 1:
+        before, here, after = rss[best - 1 : best + 2]
+        curvature = before - 2 * here + after
+        if curvature > 0:
+            row += 0.5 * (before - after) / curvature * step
+    row = min(max(row, 0.0), height - 1.0)
+    at_edge = best in (low, high - 1) and 0 < best < len(candidates) - 1
+    if at_edge:
+        return _Local(row, 0.0, best, True, profile)
+    dof = max(1.0, float(np.count_nonzero(weights)) - coefficients)
+    rss_here = max(float(np.interp(row, candidates, rss)), 1e-12)
+    separation = _separation(candidates, rss, row, height, rss_here / dof)
+    total = float((weights * d * d).sum())
+    explained = min(max(1.0 - rss_here / total, 0.0), 1.0) if total > 0 else 0.0
+    confidence = explained * (1.0 - math.exp(-separation / CONFIDENCE_SEPARATION))
+    return _Local(row, confidence, best, False, profile)
+
+
+def _basins(rss: np.ndarray, height: int, step: float) -> list[int]:
+    """The candidate index of the whole-image fit's least residual, then other minima
+    nearly as low (``BASIN_RSS_RATIO``) at least ``BASIN_SEPARATION_SHARE`` of the height
+    apart, best first, ``MAX_BASINS`` at most. The ends of the candidate range count only
+    as the least or opposite it (an anchor at one end of the image fits nearly as well at
+    the other when the velocity changes down the image)."""
+    apart = max(1, round(BASIN_SEPARATION_SHARE * height / step))
+    limit = BASIN_RSS_RATIO * float(rss.min())
+    inner = (rss[1:-1] <= rss[:-2]) & (rss[1:-1] <= rss[2:]) & (rss[1:-1] <= limit)
+    least, last = int(np.argmin(rss)), len(rss) - 1
+    minima = [int(i) + 1 for i in np.flatnonzero(inner)]
+    if least in (0, last) and rss[last - least] <= limit:
+        minima.append(last - least)
+    chosen = [least]
+    for index in sorted(minima, key=lambda i: rss[i]):
+        if all(abs(index - other) >= apart for other in chosen):
+            chosen.append(index)
+    return chosen[:MAX_BASINS]
 
 
 @dataclass(frozen=True)
 class AnchorFit:
-    """The fit of the cell medians (rows and pixels of the reduced copy)."""
+    """The fit of the cell displacements (rows and pixels of the reduced copy)."""
 
-    row: float
+    row: float  # clipped to the image
     confidence: float
-    spread_px: float  # largest modelled displacement over the textured bins
-    predicted_px: np.ndarray  # (bins, strips, 2) modelled displacement per cell
+    spread_px: float  # largest displacement the local fit models over the textured bins
+    predicted_px: np.ndarray  # (bins, strips, 2) the local fit's displacement per cell
 
 
-def fit_anchor_row(
-    medians: np.ndarray, counts: np.ndarray, centres: np.ndarray, height: float
-) -> AnchorFit:
-    """Fit every strip's and component's curve with a zero shared at one row.
+def fit_anchor_row(cells_px: np.ndarray, weights: np.ndarray, bin_rows: int,
+                   height: int) -> AnchorFit:  # fmt: skip
+    """Fit every strip's and component's curve with a zero shared at one row: over the
+    whole image, then near each of its deepest minima (module docstring, steps 2 and 3).
 
-    See the module docstring; Huber re-weighting over ``ROBUST_ITERATIONS``. The confidence
-    is the share of the displacement the model explains times how much worse the fit is a
-    tenth of the height away.
+    ``cells_px`` (bins, strips, 2) in reduced px, NaN where a cell has no texture;
+    ``weights`` (bins, strips, 2) how much each cell's components count; bins of
+    ``bin_rows`` reduced rows from the top of the ``height`` rows.
     """
-    bins, strips, _ = medians.shape
-    d = np.nan_to_num(medians.reshape(bins, strips * 2).T.astype(np.float64))
-    base = np.sqrt(np.repeat(counts.T, 2, axis=0)) * np.isfinite(medians.reshape(bins, -1).T)
-    candidates = _candidates(height)
-    design = _design(float(height), np.asarray(centres, np.float64).tobytes())
-    weights = base
-    for iteration in range(ROBUST_ITERATIONS + 1):
-        rss, a, b = _residuals(design, d, weights)
-        best = int(np.argmin(rss))
-        coefficients = np.stack([a[:, best], b[:, best]], axis=-1)  # (curves, 2)
-        if iteration == ROBUST_ITERATIONS:
-            break
-        residual = d - _model(candidates[best], coefficients, centres, height)
-        sigma = 1.4826 * _median(np.abs(residual[base > 0])) + 0.05
-        weights = base * np.minimum(1.0, HUBER_SCALE * sigma / np.maximum(np.abs(residual), 1e-9))
-    k = float(candidates[best])
-    if 0 < best < len(candidates) - 1:
-        before, here, after = rss[best - 1 : best + 2]
-        curvature = before - 2 * here + after
-        if curvature > 0:
-            k += 0.5 * (before - after) / curvature * (candidates[1] - candidates[0])
-    total = float((weights * d * d).sum())
-    fit_quality = 1.0 - rss[best] / total if total > 0 else 0.0
-    step = max(1, round(0.1 * height / (candidates[1] - candidates[0])))
-    neighbours = [rss[i] for i in (best - step, best + step) if 0 <= i < len(rss)]
-    sharpness = 1.0 - rss[best] / min(neighbours) if neighbours else 0.0
-    confidence = float(np.clip(fit_quality, 0, 1) * np.clip(sharpness, 0, 1))
-    predicted = _model(k, coefficients, centres, height)  # (curves, bins)
-    seen = predicted[base.any(axis=1)]
-    spread = float(np.abs(seen).max()) if seen.size else 0.0
-    return AnchorFit(k, confidence, spread, predicted.T.reshape(bins, strips, 2).astype(np.float32))
+    bins, strips, _ = cells_px.shape
+    flat = np.ascontiguousarray(cells_px.reshape(bins, strips * 2).T, np.float64)
+    seen = np.isfinite(flat)
+    d = np.where(seen, flat, 0.0)
+    base = np.where(seen, weights.reshape(bins, strips * 2).T, 0.0)
+    design = _design(height, bins, bin_rows)
+    robust = base
+    for iteration in range(GLOBAL_REWEIGHTS + 1):
+        profile = _profile(design, d, robust)
+        whole = int(np.argmin(profile.rss))
+        if iteration < GLOBAL_REWEIGHTS:
+            robust = _tukey_weights(d - profile.model_at(design, whole), base, seen)
+    step = design.candidates[1] - design.candidates[0]
+    curves_seen = seen.any(axis=1)
+    coefficients = 2 * int(np.count_nonzero(curves_seen)) + 1
+    fits = []
+    for centre in _basins(profile.rss, height, step):
+        local = _local_fit(design, d, robust, coefficients, centre, height)
+        for _ in range(LOCAL_RECENTRES):
+            if local.at_edge:
+                local = _local_fit(design, d, robust, coefficients, local.index, height)
+        fits.append(local)
+    best = max(fits, key=lambda f: f.confidence)
+    rivals = [f.confidence for f in fits if abs(f.row - best.row) > CONFIDENCE_TOLERANCE * height]
+    confidence = max(0.0, best.confidence - max(rivals, default=0.0))
+    predicted = best.profile.model_at(design, best.index)  # over the whole image
+    modelled = predicted[curves_seen]
+    spread = float(np.abs(modelled).max()) if modelled.size else 0.0
+    cells_predicted = predicted.T.reshape(bins, strips, 2).astype(np.float32)
+    return AnchorFit(best.row, confidence, spread, cells_predicted)
 
 
-def _sampled(image: np.ndarray) -> np.ndarray:
-    """Every ``SAMPLE_STEP_PX``-th pixel of every ``SAMPLE_STEP_PX``-th row (of the whole
-    steps; contiguous): the grid the cells, the texture share and the motion samples use.
-
-    ``image[::2, ::2]`` less a last odd row or column, copied by OpenCV's nearest-neighbour
-    resize (several times faster than NumPy's strided copy).
-    """
-    step = SAMPLE_STEP_PX
-    rows, columns = image.shape[0] // step, image.shape[1] // step
-    whole = image[: rows * step, : columns * step]
-    if image.dtype == bool:
-        whole = whole.view(np.uint8)
-    grid = cv2.resize(whole, (columns, rows), interpolation=cv2.INTER_NEAREST)
-    return grid.view(bool) if image.dtype == bool else grid
+def _fit(pair: _Pair, cells_px: np.ndarray, weights: np.ndarray | None = None) -> AnchorFit:
+    """``fit_anchor_row`` of cell displacements of ``pair`` (DIS cells by default, which
+    count with the square root of their textured pixels)."""
+    if weights is None:
+        weights = pair.count_weights
+    return fit_anchor_row(cells_px, weights, pair.cells.rows * GRID_STEP_PX, pair.rs.shape[0])
 
 
-def _measure(flow_grid: np.ndarray, mask_grid: np.ndarray, height: int) -> AnchorFit:
-    """The fit of the cell medians of a flow sampled on the grid (``_sampled``)."""
-    medians, counts, centres = cell_medians(flow_grid, mask_grid)
-    return fit_anchor_row(medians, counts, centres * SAMPLE_STEP_PX, height)
-
-
-def textured_magnitudes(flow_grid: np.ndarray, mask_grid: np.ndarray) -> np.ndarray:
-    """Flow magnitude (reduced px) at the textured pixels of the grid (``_sampled``)."""
-    magnitude = cv2.magnitude(flow_grid[..., 0].copy(), flow_grid[..., 1].copy())
-    return magnitude[mask_grid]
+def textured_magnitudes(grid_flow: np.ndarray, textured: np.ndarray) -> np.ndarray:
+    """Flow magnitude (reduced px) at the textured pixels of a flow sampled on the grid."""
+    gx, gy = cv2.split(grid_flow)
+    return cv2.magnitude(gx, gy)[textured]
 
 
 def _motion_px(magnitudes_px: np.ndarray) -> float:
@@ -333,13 +613,73 @@ def _motion_px(magnitudes_px: np.ndarray) -> float:
     return float(part[low] + (part[high] - part[low]) * (position - low))
 
 
+def _followed(pair: _Pair, flow: np.ndarray, fit: AnchorFit,
+              cells: np.ndarray) -> tuple[np.ndarray, AnchorFit, np.ndarray]:  # fmt: skip
+    """Under strong motion DIS loses the far rows (displacements of a tenth of the width
+    over fine texture), and the fit follows them: the flow measured again from the
+    displacement field the fit predicts, up to ``STRONG_MOTION_PASSES`` times (until the
+    fit stops changing: ``_converged``). The flow, fit and cells of the most confident
+    pass."""
+    h, w = pair.rs.shape
+    best = flow, fit, cells
+    for _ in range(STRONG_MOTION_PASSES):
+        initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
+        flow = flow_px(pair.rs, pair.gs, FOLLOW_PRESET, initial)
+        cells = cell_means(_grid(flow), pair)
+        previous, fit = fit, _fit(pair, cells)
+        if fit.confidence > best[1].confidence:
+            best = flow, fit, cells
+        if _converged(previous, fit, h):
+            break
+    return best
+
+
+def _converged(previous: AnchorFit, fit: AnchorFit, height: int) -> bool:
+    """Whether a pass moved the anchor by less than ``CONVERGED_ROW_SHARE`` of the height
+    and the modelled displacement by less than ``CONVERGED_SPREAD_SHARE`` of itself."""
+    still = abs(fit.row - previous.row) < CONVERGED_ROW_SHARE * height
+    grown = abs(fit.spread_px - previous.spread_px) >= CONVERGED_SPREAD_SHARE * fit.spread_px
+    return still and not grown
+
+
+def _refined(pair: _Pair, flow: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
+    """The flow and fit of a pair whose first fit was not confident enough (module
+    docstring, step 4): the most confident of the fits tried."""
+    h, w = pair.rs.shape
+    refiner = _CellRefiner(pair)
+
+    def measured(flow: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
+        refined = refiner.refine(cell_means(_grid(flow), pair))
+        return flow, _fit(pair, refined, refiner.weights)
+
+    best = flow, _fit(pair, refiner.refine(cells), refiner.weights)
+    if best[1].confidence >= REFINE_BELOW_CONFIDENCE:
+        return best
+    tried = [measured(flow_px(pair.rs, pair.gs, DIS_PRESET))]
+    if best[1].spread_px > STRONG_MOTION_SHARE * w:
+        tried.append(measured(flow_px(pair.rs, pair.gs, DIS_PRESET, coarse_flow(pair.rs, pair.gs))))
+    best = max([best, *tried], key=lambda tried_fit: tried_fit[1].confidence)
+    fit = best[1]
+    if fit.confidence >= REFINE_BELOW_CONFIDENCE or fit.spread_px <= STRONG_MOTION_SHARE * w:
+        return best
+    for _ in range(STRONG_MOTION_PASSES):
+        initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
+        previous = fit
+        seeded, fit = measured(flow_px(pair.rs, pair.gs, DIS_PRESET, initial))
+        if fit.confidence > best[1].confidence:
+            best = seeded, fit
+        if _converged(previous, fit, h):
+            break
+    return best
+
+
 @dataclass(frozen=True)
 class PairAnalysis:
     """The estimate with what it was measured on: the reduced copy's flow and texture."""
 
     estimate: AnchorEstimate
     flow_px: np.ndarray | None  # (h, w, 2) in reduced pixels; None when not measured
-    textured: np.ndarray  # (h, w) bool
+    textured: np.ndarray  # (h // 2, w // 2) bool: the grid pixels (every other) with texture
     scale: float  # reduced pixels per pair pixel
     motion_samples_px: np.ndarray  # flow magnitude (pair px) at ``textured_magnitudes``' pixels
 
@@ -349,62 +689,46 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
 
     ``flow`` is the caller's ``flow_px`` of the same luma images, if it has it (images no
     longer than ``WORK_LONG_SIDE_PX``, which are measured unreduced); the preview passes
-    its own so that a pair's flow is measured once. Under strong motion (modelled
-    displacement beyond ``STRONG_MOTION_SHARE`` of the width) the flow is measured again
-    from the fit's displacement field (module docstring, step 1). No estimate
-    (``anchor_row`` None, with the reason) when texture covers too little of the image or
-    of its rows (no extrapolation over a textureless half), or when the displacement hardly
-    changes over the image.
+    its own so that a pair's flow is measured once. A fit that is not confident is
+    measured again (module docstring, step 4). No estimate (``anchor_row`` None, with the
+    reason) when texture covers too little of the image or of its rows (no extrapolation
+    over a textureless half), or when the displacement hardly changes over the image.
     """
     if rs.shape[:2] != gs.shape[:2]:
         raise ValueError(f"RS is {rs.shape[:2]} but GS is {gs.shape[:2]}: not a registered pair")
     height = rs.shape[0]
     rs_small, scale = reduce_for_flow(to_luma(rs))
     gs_small, _ = reduce_for_flow(to_luma(gs))
-    mask = textured(rs_small) & textured(gs_small)
-    mask_grid = _sampled(mask)
-    if mask.mean() < MIN_TEXTURED_SHARE or textured_bin_share(mask_grid) < MIN_VALID_BIN_SHARE:
+    pair = _prepare(rs_small, gs_small)
+    binned = (pair.counts >= MIN_CELL_SAMPLES).any(axis=1).mean()
+    if pair.textured.mean() < MIN_TEXTURED_SHARE or binned < MIN_VALID_BIN_SHARE:
         no_texture = AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE)
-        return PairAnalysis(no_texture, None, mask, scale, np.zeros(0, np.float32))
+        return PairAnalysis(no_texture, None, pair.textured, scale, np.zeros(0, np.float32))
     if flow is None:
         flow = flow_px(rs_small, gs_small, FIRST_PASS_PRESET)
     elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
-    first_flow, flow_grid = flow, _sampled(flow)
-    samples_px = textured_magnitudes(flow_grid, mask_grid) / scale
+    grid_flow = _grid(flow)
+    samples_px = textured_magnitudes(grid_flow, pair.textured) / scale
     motion_px = _motion_px(samples_px)
     if motion_px < MIN_MOTION_PX:  # still: nothing to fit
         still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
-        return PairAnalysis(still, flow, mask, scale, samples_px)
-    h, w = rs_small.shape
-    fit = _measure(flow_grid, mask_grid, h)
-    if fit.confidence < REFINE_BELOW_CONFIDENCE:
-        refined_flow = flow_px(rs_small, gs_small, DIS_PRESET)
-        refined_grid = _sampled(refined_flow)
-        refined = _measure(refined_grid, mask_grid, h)
-        if refined.confidence > fit.confidence:
-            flow, flow_grid, fit = refined_flow, refined_grid, refined
-    if fit.spread_px > STRONG_MOTION_SHARE * w:
-        best = flow, flow_grid, fit
-        for _ in range(STRONG_MOTION_PASSES):
-            initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
-            flow = flow_px(rs_small, gs_small, DIS_PRESET, initial)
-            flow_grid = _sampled(flow)
-            previous_row, fit = fit.row, _measure(flow_grid, mask_grid, h)
-            if fit.confidence > best[2].confidence:
-                best = flow, flow_grid, fit
-            if abs(fit.row - previous_row) < CONVERGED_SHARE * h:
-                break
-        flow, flow_grid, fit = best
+        return PairAnalysis(still, flow, pair.textured, scale, samples_px)
+    first_flow, cells = flow, cell_means(grid_flow, pair)
+    fit = _fit(pair, cells)
+    if fit.spread_px > FOLLOW_ABOVE_SHARE * rs_small.shape[1]:
+        flow, fit, cells = _followed(pair, flow, fit, cells)
+    if fit.confidence < PRECISE_ABOVE_CONFIDENCE:
+        flow, fit = _refined(pair, flow, cells)
     if flow is not first_flow:
-        samples_px = textured_magnitudes(flow_grid, mask_grid) / scale
+        samples_px = textured_magnitudes(_grid(flow), pair.textured) / scale
         motion_px = _motion_px(samples_px)
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
     else:
-        row = float(np.clip((fit.row + 0.5) / scale - 0.5, 0.0, height - 1))
+        row = min(max((fit.row + 0.5) / scale - 0.5, 0.0), height - 1.0)
         estimate = AnchorEstimate(row, row / (height - 1), fit.confidence, motion_px, None)
-    return PairAnalysis(estimate, flow, mask, scale, samples_px)
+    return PairAnalysis(estimate, flow, pair.textured, scale, samples_px)
 
 
 def estimate_anchor(

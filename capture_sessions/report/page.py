@@ -1,7 +1,8 @@
 """``write_report``: one self-contained HTML page for recorded sessions (no network).
 
 Per session: the recorded anchor row against the one the pixels give (the ``qa`` table,
-measured first when a session has none), the anchor error histogram, per-row displacement
+measured first when a session has none), the anchor error histogram, the error against
+displacement and against confidence (plots and tables), per-row displacement
 curves of sample pairs with their anchor rows marked, the motion histogram, drops and
 pauses over time (the manifest's ``drops`` and ``events``), the RS trigger jitter (from the
 recorded RS trigger times), and sample pairs with their anchor rows drawn. Plots are inline
@@ -23,10 +24,19 @@ from typing import Any
 import cv2
 import numpy as np
 
+from capture_sessions.qa.accuracy import (
+    TABLE_HEADER,
+    TOLERANCE,
+    AccuracyRow,
+    PairError,
+    by_confidence,
+    by_motion,
+    pair_error,
+)
 from capture_sessions.qa.anchor import analyse_pair
 from capture_sessions.qa.images import as_rgb8, read_image
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import run_qa, summarise
+from capture_sessions.qa.session import MIN_CONFIDENCE, run_qa, summarise
 from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
 from capture_sessions.store import SessionReader, open_session
 
@@ -41,6 +51,7 @@ PAGE_STYLE = (
     "figcaption{font-size:12px;max-width:460px}"
     "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
     ".pair{position:relative;display:inline-block}.pair svg{position:absolute;left:0;top:0}"
+    ".tables table{display:inline-table;margin:6px;vertical-align:top}"
 )
 
 
@@ -101,6 +112,79 @@ def error_histogram(data: SessionData) -> Plot:
     plot.bars(edges, counts if errors else np.zeros_like(counts), COLOURS[0])
     plot.vline(0.0, "#555")
     return plot
+
+
+def pair_errors(data: SessionData) -> list[PairError]:
+    """Each measured pair's anchor error, displacement and confidence (``qa`` table)."""
+    out = []
+    for record in data.records:
+        row = data.qa.get(record["pair_index"])
+        if row is not None:
+            out.append(
+                pair_error(
+                    row["anchor_row_pixels"],
+                    record["anchor_row_output"],
+                    record["height"],
+                    record["width"],
+                    row["motion_px"],
+                    row["anchor_confidence"],
+                )  # fmt: skip
+            )
+    return out
+
+
+def _error_plot(title: str, x_label: str, xs: list[float], errors: list[PairError],
+                x_range: tuple[float, float]) -> Plot:  # fmt: skip
+    """|error| (% of the height) of the estimated pairs against ``xs``, compared ones (the
+    QA's minimum confidence) apart, with the tolerance drawn."""
+    shown = [(x, 100 * abs(e.error_share), e.confidence >= MIN_CONFIDENCE)
+             for x, e in zip(xs, errors, strict=True) if e.error_share is not None]  # fmt: skip
+    top = max([2 * 100 * TOLERANCE, *(y for _, y, _ in shown)]) * 1.05
+    plot = Plot(title, x_label, "|estimated - recorded| (% of height)", x_range, (0, top))
+    plot.line(list(x_range), [100 * TOLERANCE] * 2, "#999", f"{100 * TOLERANCE:g} %", dashed=True)
+    for compared, colour, label in ((True, ESTIMATED, "compared"), (False, COLOURS[5], "not compared")):
+        points = [(x, y) for x, y, c in shown if c == compared]
+        plot.points([x for x, _ in points], [y for _, y in points], colour, label)
+    return plot
+
+
+def error_motion_plot(data: SessionData) -> Plot:
+    """Anchor error against the pair's displacement (95th percentile, % of the width)."""
+    errors = pair_errors(data)
+    xs = [100 * e.motion_share for e in errors]
+    return _error_plot("Anchor error vs motion", "RS-to-GS displacement, 95th pct (% of width)",
+                       xs, errors, padded_range([0.0, *xs]))  # fmt: skip
+
+
+def error_confidence_plot(data: SessionData) -> Plot:
+    """Anchor error against the estimate's confidence, the QA's threshold drawn."""
+    errors = pair_errors(data)
+    plot = _error_plot("Anchor error vs confidence", "confidence", [e.confidence for e in errors],
+                       errors, (0.0, 1.0))  # fmt: skip
+    plot.vline(MIN_CONFIDENCE, "#555", f"compared from {MIN_CONFIDENCE:g}")
+    return plot
+
+
+def _accuracy_table(title: str, rows: list[AccuracyRow], table_id: str) -> str:
+    """One of the error tables (``capture_sessions.qa.accuracy``)."""
+    head = "".join(f"<th>{escape(h)}</th>" for h in [title, *TABLE_HEADER[1:]])
+    body = "".join(
+        "<tr>" + "".join(f"<td>{escape(c)}</td>" for c in row.cells()) + "</tr>" for row in rows
+    )
+    return f'<table class="accuracy" id="{table_id}"><tr>{head}</tr>{body}</table>'
+
+
+def accuracy_tables(data: SessionData) -> str:
+    """The anchor error by displacement and by confidence, side by side."""
+    errors = pair_errors(data)
+    return (
+        '<div class="tables">'
+        + _accuracy_table("displacement (of width)", by_motion(errors), "table-error-motion")
+        + _accuracy_table(
+            "confidence", by_confidence(errors, MIN_CONFIDENCE), "table-error-confidence"
+        )  # fmt: skip
+        + "</div>"
+    )
 
 
 def motion_histogram(data: SessionData) -> Plot:
@@ -185,11 +269,13 @@ def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.
     height = rs.shape[0]
     if flow is None:
         return np.arange(height, dtype=float), np.full((height, 2), np.nan)
-    masked = np.where(analysis.textured[..., None], flow, np.nan)
+    textured = analysis.textured  # every other pixel of every other row of the flow
+    grid = flow[::2, ::2][: textured.shape[0], : textured.shape[1]]
+    masked = np.where(textured[..., None], grid, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # rows without texture: NaN
-        per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h, 2)
-    rows = (np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
+        per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h / 2, 2)
+    rows = (2 * np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
     return rows, per_row
 
 
@@ -287,6 +373,10 @@ def session_section(data: SessionData) -> str:
         _figure(anchor_plot(data).svg(), "Each pair's recorded anchor row against the row its "
                 "pixels give (qa table); on the dashed line they agree.", "plot-anchor"),
         _figure(error_histogram(data).svg(), "Estimated minus recorded anchor row.", "plot-error"),
+        _figure(error_motion_plot(data).svg(), "Each estimate's error against the pair's "
+                "motion; the QA compares the orange ones (confident enough).", "plot-error-motion"),
+        _figure(error_confidence_plot(data).svg(), "Each estimate's error against its "
+                "confidence.", "plot-error-confidence"),
         _figure(motion_histogram(data).svg(), "How much the content moves between RS and GS.",
                 "plot-motion"),
         _figure(timeline_plot(data).svg(), "Recorded pairs (blue), dropped triggers (red) and "
@@ -307,6 +397,7 @@ def session_section(data: SessionData) -> str:
     images = "".join(pair_images(data, record) for record in samples)
     return (
         f"<section><h2>{sid}</h2>{_summary_table(data)}<div>{''.join(figures)}</div>"
+        f"<h3>Anchor error against motion and confidence</h3>{accuracy_tables(data)}"
         f"<h3>Sample pairs</h3><div>{images}</div></section>"
     )
 
