@@ -4,17 +4,28 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint format vectors clean micropython-vm firmware-build
+.PHONY: demo test bench lint format vectors clean micropython-vm firmware-build install
+
+# PIP: setuptools' notices about editable installs are not for the person running make demo.
+PIP := PYTHONWARNINGS=ignore $(BIN)/python -m pip install --quiet
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(BIN)/python -m pip install --quiet --no-deps 'adafruit-circuitpython-pioasm==1.3.*'
+	$(PIP) --upgrade pip
+	$(PIP) -e '.[dev]'
+	$(PIP) --no-deps 'adafruit-circuitpython-pioasm==1.3.*'
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m rig.demo
+
+# `rig` on the PATH: a link to the venv's command in BINDIR (on most systems already on PATH).
+BINDIR ?= $(HOME)/.local/bin
+install: $(STAMP)
+	mkdir -p $(BINDIR)
+	ln -sf $(CURDIR)/$(BIN)/rig $(BINDIR)/rig
+	@echo "linked $(BINDIR)/rig -> $(CURDIR)/$(BIN)/rig"
+	@case ":$$PATH:" in *":$(BINDIR):"*) ;; *) echo "add $(BINDIR) to PATH (e.g. in ~/.profile: export PATH=\"$(BINDIR):\$$PATH\") to run rig";; esac
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -6,9 +6,9 @@ recorder's default). Machines differ, and a shared one's speed changes within mi
 the QA's cost is given against a baseline measured in the same run, in alternating rounds
 (so both see the same machine): `baseline_dis_ultrafast_ms` is one OpenCV DIS flow
 (ultrafast preset, one thread) of a 300x300 pair of the session, `qa_cpu_ms_per_pair` the
-CPU milliseconds one process spends per recorded pair (read both files, anchor from the
-pixels, motion, exposure, focus: ``capture_sessions.qa.session.measure_jobs``); the target
-is `qa_cpu_ratio` <= 2.5.
+CPU milliseconds one process spends per recorded pair (read both files and check them
+against the manifest's size and crc32, anchor from the pixels, motion, exposure, focus:
+``capture_sessions.qa.session.measure_jobs``); the target is `qa_cpu_ratio` <= 2.5.
 
 The rates: each set's jobs cycled to ``--pairs``, measured once in this process and once
 with ``--workers`` processes; besides the recorded session, one recorded with
@@ -29,13 +29,14 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
 import cv2
 
-from capture_sessions import open_session
+from capture_sessions import RecordedFile, open_session
 from capture_sessions.qa.anchor import to_luma
-from capture_sessions.qa.images import read_image
+from capture_sessions.qa.images import read_pair_images
 from capture_sessions.qa.session import PairJob, measure_jobs, session_jobs
 from rig.testing.sim_rig import start_sim_rig
 
@@ -58,7 +59,8 @@ def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
 def baseline_dis_ms(job: PairJob, flows: int) -> float:
     """CPU milliseconds of one DIS flow (ultrafast preset, one OpenCV thread) of the
     pair of ``job``, averaged over ``flows``."""
-    rs, gs = (to_luma(read_image(Path(path))) for path in job[1:3])
+    images = read_pair_images(Path(job.session_dir), job.rs, job.gs, job.size_px)
+    rs, gs = (to_luma(image) for image in images)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -101,9 +103,15 @@ def rendered_jobs(directory: Path, pairs: int) -> list[PairJob]:
         check=True, capture_output=True, cwd=REPO,
     )  # fmt: skip
     records = [json.loads(line) for line in (directory / "pairs.jsonl").read_text().splitlines()]
+
+    def recorded(record: dict, role: str) -> RecordedFile:  # as a manifest would record it
+        data = (directory / record[f"{role}_path"]).read_bytes()
+        return RecordedFile(record["pair_index"], role, record[f"{role}_path"], len(data),
+                            zlib.crc32(data))  # fmt: skip
+
     return [
-        (r["pair_index"], str(directory / r["rs_path"]), str(directory / r["gs_path"]),
-         r["anchor_row_output"])
+        PairJob(str(directory), recorded(r, "rs"), recorded(r, "gs"), (r["width"], r["height"]),
+                r["anchor_row_output"])
         for r in records
     ]  # fmt: skip
 

@@ -33,8 +33,19 @@ def _rig(*args: str, ok_codes: tuple[int, ...] = (0,)) -> subprocess.CompletedPr
     return result
 
 
-def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
-    """One row per anchor: RS output, registered GS, |difference| with the anchor row."""
+SHEET_PAD_PX = 12  # margin around each image: an anchor row at the edge stays visible
+SHEET_HEADER_PX = 26
+SHEET_COLUMNS = ("RS (output)", "GS registered onto RS", "|RS - GS| x3")
+
+
+def _label(image: np.ndarray, text: str, origin: tuple[int, int]) -> None:
+    cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+
+
+def contact_sheet(session_dir: Path, records: list[dict], out_dir: Path) -> Path:
+    """One row per anchor: RS output, registered GS, |difference|, each with the anchor row
+    (drawn across the image and marked in its margin), under a header naming the columns."""
+    pad = SHEET_PAD_PX
     rows = []
     for fraction in sorted({r["anchor_fraction"] for r in records}):
         record = next(r for r in records if r["anchor_fraction"] == fraction)
@@ -44,23 +55,29 @@ def contact_sheet(session_dir: Path, records: list[dict]) -> Path:
             cv2.cvtColor(rs, cv2.COLOR_BGR2GRAY), cv2.cvtColor(gs, cv2.COLOR_BGR2GRAY)
         )
         diff = cv2.cvtColor(cv2.convertScaleAbs(diff, alpha=3.0), cv2.COLOR_GRAY2BGR)
-        y = int(round(record["anchor_row_output"]))
+        y = int(round(record["anchor_row_output"])) + pad
+        cells = []
         for image in (rs, gs, diff):
-            cv2.line(image, (0, y), (image.shape[1] - 1, y), (0, 0, 255), 1)
-        row = np.hstack([rs, gs, diff])
-        cv2.putText(
-            row,
-            f"anchor {fraction:g}: row {record['anchor_row_output']:.1f}",
-            (6, 18),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.5,
-            (0, 255, 255),
-            1,
-            cv2.LINE_AA,
+            cell = cv2.copyMakeBorder(
+                image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(40, 40, 40)
+            )
+            width = cell.shape[1]
+            cv2.line(cell, (pad, y), (width - pad - 1, y), (0, 0, 255), 1)
+            for x0, x1 in ((0, pad - 2), (width - pad + 1, width - 1)):  # ticks in the margins
+                cv2.line(cell, (x0, y), (x1, y), (0, 0, 255), 3)
+            cells.append(cell)
+        row = np.hstack(cells)
+        _label(
+            row, f"anchor {fraction:g}: row {record['anchor_row_output']:.1f}", (pad + 4, pad + 16)
         )
         rows.append(row)
-    out = REPO / "data" / "demo" / f"{session_dir.name}_contact_sheet.png"
-    cv2.imwrite(str(out), np.vstack(rows))
+    sheet = np.vstack(rows)
+    header = np.full((SHEET_HEADER_PX, sheet.shape[1], 3), 40, np.uint8)
+    cell_width = sheet.shape[1] // len(SHEET_COLUMNS)
+    for i, name in enumerate(SHEET_COLUMNS):
+        _label(header, name, (i * cell_width + pad, SHEET_HEADER_PX - 8))
+    out = out_dir / f"{session_dir.name}_contact_sheet.png"
+    cv2.imwrite(str(out), np.vstack([header, sheet]))
     return out
 
 
@@ -68,7 +85,7 @@ def main() -> None:
     """Run the demo."""
     demo_dir = REPO / "data" / "demo"
     demo_dir.mkdir(parents=True, exist_ok=True)
-    socket = demo_dir / "rig.sock"
+    socket = demo_dir / "control" / "rig.sock"  # a directory the daemon makes 0700
     print(_rig("sim", "calibration", "--config", str(CONFIG)).stdout.strip())
     daemon = subprocess.Popen(
         [*RIG, "daemon", "--config", str(CONFIG), "--socket", str(socket)],
@@ -108,7 +125,7 @@ def main() -> None:
     print(_rig("session", "verify", str(session_dir)).stdout.strip().splitlines()[-1])
     pairs = _rig("session", "pairs", str(session_dir), "--json").stdout.splitlines()
     records = [json.loads(line) for line in pairs]
-    sheet = contact_sheet(session_dir, records)
+    sheet = contact_sheet(session_dir, records, demo_dir)
     print(f"{len(records)} pairs; one per anchor with its anchor row drawn: {sheet}")
     qa = _rig("qa", "session", str(session_dir), "--json", ok_codes=(0, 1))  # 1: mismatches
     qa_path = REPO / "data" / "demo" / f"{session_dir.name}_qa.json"
@@ -121,6 +138,10 @@ def main() -> None:
     report_dir = REPO / "data" / "demo" / f"{session_dir.name}_report"
     print(_rig("report", str(session_dir), "--out", str(report_dir)).stdout.strip())
     print(f"read the pairs: rig session pairs {session_dir} --json")
+    print(
+        "the rig command is .venv/bin/rig: `source .venv/bin/activate` puts it on the PATH in "
+        "this shell, `make install` links it into ~/.local/bin for every shell"
+    )
     print(f"session: {session_dir}")
 
 

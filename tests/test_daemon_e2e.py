@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,7 +32,7 @@ from rig.backends.sim.cameras import read_truth_stamp
 from rig.backends.sim.mcu import SimMcuConfig
 from rig.backends.sim.optics import Intrinsics, project
 from rig.backends.sim.render import rs_row_exposure_start_us
-from rig.testing.cli import run_rig, session_dir_of
+from rig.testing.cli import RIG, rig_env, run_rig, session_dir_of
 from rig.testing.plugin import RECORDED_OVERRIDES
 from rig.testing.sim_rig import SIM_CONFIG, SimRig
 
@@ -232,7 +233,11 @@ def test_faults_leave_every_trigger_accounted_for(sim_rig_factory) -> None:
     drops = session["stop"]["drops_by_reason"]
     assert drops.get("no_gs_frame", 0) > 0 and drops.get("no_rs_frame", 0) > 0
     # Every slot of every RS trigger is exactly one pair or one drop.
-    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    not_needed = session["stop"]["slots_not_needed"]  # after the --pairs target: not drops
+    assert "pairs_reached" not in drops
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values()) + (
+        not_needed
+    )
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
 
@@ -262,14 +267,16 @@ def test_a_busy_host_loses_triggers_only_as_named_drops(sim_rig_factory) -> None
     session = json.loads((session_dir / "session.json").read_text())
     drops = session["stop"]["drops_by_reason"]
     # A pair, or a drop the host's queue named, or a frame that came after the pairing
-    # deadline (late: rendered, but the host took over half a second), or the RS frame whose
-    # FSIN interval a schedule start made irregular (two slots a segment), or a slot past the
-    # pair count: nothing lost without a name, and nothing the rig lost.
-    assert set(drops) <= {"host_behind", "late", "bad_rs_frame", "pairs_reached"}, drops
+    # deadline (late: rendered, but the host took over half a second), or a slot past the
+    # pair count (not a drop): nothing lost without a name, and nothing the rig lost (the RS
+    # train runs on between segments, so no schedule start makes an RS frame bad).
+    assert set(drops) <= {"host_behind", "late"}, drops
     segments = [e for e in _events(session_dir) if e["kind"] == "segment_end"]
-    assert drops.get("bad_rs_frame", 0) <= 2 * len(segments), (drops, len(segments))
     records = _pairs(session_dir)
-    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values())
+    not_needed = session["stop"]["slots_not_needed"]
+    assert sum(s["slot_results"] for s in segments) == len(records) + sum(drops.values()) + (
+        not_needed
+    )
     _check_against_stamps(session_dir, records)
 
 
@@ -330,22 +337,32 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 
 
 def test_full_disk_stops_cleanly(sim_rig_factory, tmp_path) -> None:
+    """The session fits when it starts; then another program fills the disk under it."""
     small = tmp_path / "sim_rig0" / "sessions"  # the first daemon's data root
-    if os.geteuid() != 0 or not _mount_tmpfs(small, "3M"):
+    if os.geteuid() != 0 or not _mount_tmpfs(small, "24M"):
         pytest.skip("needs root to mount a small tmpfs for a real ENOSPC")
     try:
         sim_rig = sim_rig_factory()
         assert sim_rig.data_root == small
-        result = sim_rig.rig(
-            "session", "start", "--scene", "full", "--pairs", "100000", "--wait", timeout=120
-        )
+        refused = sim_rig.rig("session", "start", "--scene", "big", "--pairs", "1000")
+        assert refused.returncode != 0 and "record at most" in refused.stderr  # cannot fit
+        session = subprocess.Popen(
+            [*RIG, "session", "start", "--socket", str(sim_rig.socket_path), "--scene", "full",
+             "--pairs", "30", "--wait"],
+            env=rig_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        first = session.stdout.readline()  # "session: DIR" once recording has begun
+        assert first.startswith("session: "), first + session.stderr.read()
+        filler = small / "another-programs-file"
+        filler.write_bytes(bytes(max(0, shutil.disk_usage(small).free - 1_500_000)))
+        rest, errors = session.communicate(timeout=120)
         status = json.loads(sim_rig.rig("status", "--json").stdout)
-        assert result.returncode == 1, result.stdout + result.stderr
-        assert "disk full" in result.stdout
+        assert session.returncode == 1, first + rest + errors
+        assert "disk full" in rest
         assert status["session"] is None  # the daemon is idle again, not wedged
-        session_dir = session_dir_of(result)
+        session_dir = Path(first.split(": ", 1)[1].strip())
         records = _pairs(session_dir)
-        assert len(records) > 3
+        assert 0 < len(records) < 30
         assert run_rig("session", "verify", str(session_dir)).returncode == 0
     finally:
         subprocess.run(["umount", "-l", str(small)], capture_output=True)
@@ -363,14 +380,20 @@ def test_bad_requests_are_refused_and_change_nothing(sim_rig: SimRig) -> None:
         "session", "start", "--scene", "x", "--pairs", "5", "--anchors", "1.5"
     )
     assert out_of_range.returncode != 0 and "1.5" in out_of_range.stderr
+    too_big = sim_rig.rig("session", "start", "--scene", "big", "--pairs", "100000000", "--raw")
+    assert too_big.returncode != 0 and "GB are free under" in too_big.stderr, too_big.stderr
+    assert "record at most" in too_big.stderr  # how many pairs would fit
     data_root = sim_rig.data_root
     assert not data_root.exists() or not any(data_root.iterdir())
     first = sim_rig.rig("session", "start", "--scene", "one", "--duration", "30")
     assert first.returncode == 0
     second = sim_rig.rig("session", "start", "--scene", "two", "--pairs", "5")
     assert second.returncode != 0 and "is recording; stop it first" in second.stderr
+    assert "size: up to" in first.stderr  # the plan's size, said before it records
     stopped = sim_rig.rig("session", "stop")
     assert stopped.returncode == 0
+    assert "ended: stopped by user" in stopped.stdout  # --wait: returns once it has ended
+    assert json.loads(sim_rig.rig("status", "--json").stdout)["session"] is None
 
 
 def test_daemon_refuses_a_calibration_for_other_cameras(tmp_path) -> None:
@@ -424,7 +447,7 @@ def test_camera_disconnect_pauses_and_resumes(sim_rig: SimRig) -> None:
     assert before and len(before) < len(records)  # pairs on both sides of the outage
     segments = [e for e in events if e["kind"] == "segment_end"]
     session = json.loads((session_dir / "session.json").read_text())
-    drops = sum(session["stop"]["drops_by_reason"].values())
+    drops = sum(session["stop"]["drops_by_reason"].values()) + session["stop"]["slots_not_needed"]
     assert sum(s["slot_results"] for s in segments) == len(records) + drops
 
 

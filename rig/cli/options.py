@@ -7,17 +7,32 @@ turning their errors into ClickExceptions. Nothing heavy is imported at module l
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import click
+
+from rig.daemon import commands as cmd
 
 JSON_HELP = "Print one JSON object."
 SOCKET_HELP = (
     "Control socket of the daemon (default: $XDG_RUNTIME_DIR/rig/rig.sock, "
     "else /tmp/rig-$UID/rig.sock)."
 )
-CONFIG_HELP = "Rig config file (e.g. configs/sim.toml); default: built-in simulator defaults."
+CONFIG_ENV = "RIG_CONFIG"  # the config file every command takes when --config is not given
+CONFIG_HELP = (
+    "Rig config file (e.g. configs/sim.toml); default: $RIG_CONFIG, else built-in simulator "
+    "defaults."
+)
+
+
+class BadInput(click.ClickException):
+    """Input the user must fix (a config or calibration file, a session, manifest, image or
+    name that cannot be used as given): exit status 2, as for usage errors."""
+
+    exit_code = 2
 
 
 def config_option(required: bool = False, help: str = CONFIG_HELP):
@@ -28,6 +43,7 @@ def config_option(required: bool = False, help: str = CONFIG_HELP):
         type=click.Path(dir_okay=False),
         required=required,
         default=None,
+        envvar=CONFIG_ENV,
         help=help,
     )
 
@@ -87,14 +103,14 @@ REPORT_OPTION = click.option(
 LIVE_OPTION = click.option(
     "--live",
     "live_views",
-    type=click.IntRange(3),
+    type=click.IntRange(cmd.MIN_VIEWS),
     default=None,
     help="Capture N still board views on the rig through the running daemon instead of "
     "reading folders (hold the board still in each pose, then move it).",
 )
 LIVE_TIMEOUT_OPTION = click.option(
     "--live-timeout-s",
-    type=click.FloatRange(1.0),
+    type=click.FloatRange(cmd.MIN_CAPTURE_TIMEOUT_S),
     default=120.0,
     show_default=True,
     help="With --live: give up when the views are not all captured by then.",
@@ -112,6 +128,24 @@ TIMEOUT_OPTION = click.option(
     show_default=True,
     help="Give up on a command after this long (retransmitting).",
 )
+
+
+class FullHelpGroup(click.Group):
+    """A command group whose --help gives each command's whole first sentence, wrapped
+    (click cuts it at about 45 characters with "...")."""
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """The Commands section: every visible command and its first sentence."""
+        rows = []
+        for name in self.list_commands(ctx):
+            command = self.get_command(ctx, name)
+            if command is not None and not command.hidden:
+                rows.append((name, command.get_short_help_str(limit=1_000)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
 BOARD_OPTIONS = (
     click.option(
         "--board",
@@ -148,8 +182,25 @@ def board_options(command):
     return command
 
 
+@contextmanager
+def session_errors(*refusals: type[Exception]) -> Iterator[None]:
+    """Errors of reading sessions as one-line messages: bad input (a session, manifest, file
+    or name that cannot be used) exits 2; a session being recorded, an I/O error or one of
+    ``refusals`` (the command's own: an existing export...) exits 1."""
+    from capture_sessions.names import BadNameError, printable
+    from capture_sessions.paths import SessionFileError
+    from capture_sessions.store import SessionFormatError, SessionInUseError, SessionNotFoundError
+
+    try:
+        yield
+    except (SessionNotFoundError, SessionFormatError, SessionFileError, BadNameError) as error:
+        raise BadInput(printable(str(error))) from None
+    except (SessionInUseError, OSError, *refusals) as error:
+        raise click.ClickException(printable(str(error))) from None
+
+
 def load_config(config_path: str | None, overrides: tuple[str, ...]):
-    """The rig config from a file or the defaults, with overrides; ClickException on errors."""
+    """The rig config from a file or the defaults, with overrides; BadInput on errors."""
     from rig.config_file import load_rig_config, rig_config_from_dict
     from strictdata import ConfigError, apply_overrides
 
@@ -158,7 +209,7 @@ def load_config(config_path: str | None, overrides: tuple[str, ...]):
             return rig_config_from_dict(apply_overrides({}, list(overrides)))
         return load_rig_config(config_path, overrides)
     except (ConfigError, ValueError) as error:
-        raise click.ClickException(str(error)) from None
+        raise BadInput(str(error)) from None
 
 
 def socket_path_or_default(socket_path: str | None) -> Path:
@@ -168,12 +219,22 @@ def socket_path_or_default(socket_path: str | None) -> Path:
     return Path(socket_path) if socket_path else default_socket_path()
 
 
-def call_daemon(socket_path: str | None, command: str, **args: Any) -> dict:
-    """Send ``command`` to the daemon and return its reply; ClickException on errors."""
+def call_daemon(
+    socket_path: str | None, command: str, *, timeout_s: float = 30.0, **args: Any
+) -> dict:
+    """Send ``command`` to the daemon and return its reply; ClickException on errors.
+
+    The request is checked first as the daemon checks it (:func:`cmd.parse_request`): a
+    bad one is a UsageError with the daemon's message, with or without a daemon.
+    """
     from rig.daemon.control import ControlError, request
 
     try:
-        return request(socket_path_or_default(socket_path), command, **args)
+        cmd.parse_request(command, args)
+    except ValueError as error:
+        raise click.UsageError(str(error)) from None
+    try:
+        return request(socket_path_or_default(socket_path), command, timeout_s, **args)
     except ControlError as error:
         raise click.ClickException(str(error)) from None
 

@@ -9,9 +9,9 @@ the writer thread (registration and the recorder) in a bounded queue
 (:mod:`rig.engine.writer_queue`): when the disk falls behind, the oldest waiting pair
 becomes a ``writer_behind`` drop instead of frames piling up in memory. ``pairs`` N records
 exactly N: the schedule stops once the pairs accepted plus the triggers in flight will make
-N, and a pair beyond N is a ``pairs_reached`` drop. Faults pause the
-session: an MCU reset (re-handshake, reload the schedule, go on) or a lost camera (stop
-triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
+N, and a pair beyond N is not needed (``pairs_reached``, counted apart from the drops).
+Faults pause the session: an MCU reset (re-handshake, reload the schedule, go on) or a lost
+camera (stop triggering until it is back, or end after ``device_timeout_s``). A full disk ends it at
 once with every committed pair kept.
 """
 
@@ -27,7 +27,9 @@ from enum import Enum
 import numpy as np
 
 from calibration.timing_model import anchor_from_trigger_times
+from capture_sessions.format import NOT_NEEDED_REASON
 from capture_sessions.recorder import PairTiming, RecorderError, SessionRecorder
+from capture_sessions.space import ImageSizes, bytes_per_pair, planned_pairs, require_room
 from capture_sessions.timing import TimingPlan, plan_timing
 from rig.backends.base import Frame
 from rig.engine.bus import PairEvent
@@ -43,7 +45,7 @@ WRITER_DRAIN_WAIT_S = 5.0  # a stopping segment's last pairs wait this long for 
 
 # Drop reasons of the session (identifiers: they are stored in the session manifest).
 WRITER_BEHIND = "writer_behind"  # the writer queue was full: the oldest waiting pair
-PAIRS_REACHED = "pairs_reached"  # a pair beyond the requested number
+PAIRS_REACHED = NOT_NEEDED_REASON  # a pair beyond the requested number: not a drop
 
 
 class SessionMode(Enum):
@@ -84,6 +86,7 @@ class SessionSummary:
     writer_queue_depth: int  # pairs waiting for the writer (registration and the recorder)
     writer_queue_capacity: int
     writer_behind_drops: int
+    estimated_bytes: int | None = None  # the plan's size at most (None: until stopped)
 
 
 class SessionRun:
@@ -122,6 +125,7 @@ class SessionRun:
             calibration.calibration_id,
         )
         self.maps = self.geometry.maps
+        self.estimated_bytes = self._check_space(context)
         from rig import __version__
 
         self.recorder = create_recorder(
@@ -152,6 +156,7 @@ class SessionRun:
         self._drain_until: float | None = None
         self._writer_behind = False  # dropping; logged once until the queue is half empty
         self.drops = 0
+        self.not_needed = 0  # slots after the --pairs target (not drops)
         self.triggers = 0
         self.started_s = time.monotonic()
         self.end_reason = ""
@@ -166,6 +171,25 @@ class SessionRun:
             writer_queue_pairs, self._record_pair, "session-writer"
         )
         self._thread = threading.Thread(target=self._run, name="session", daemon=True)
+
+    def _check_space(self, context) -> int | None:
+        """The session's size at most; refused here, before anything is armed, if the
+        data root's disk cannot hold it (None: it runs until stopped)."""
+        crop, rs, gs = self.geometry.crop, context.rs_sensor, context.gs_sensor
+        raw = self.request.raw
+        sizes = ImageSizes(
+            crop.output_width_px,
+            crop.output_height_px,
+            3 if rs.color else 1,
+            3 if gs.color else 1,
+            raw_rs_px=rs.width * rs.height * (3 if rs.color else 1) if raw else 0,
+            raw_gs_px=gs.width * gs.height * (3 if gs.color else 1) if raw else 0,
+        )
+        per_trigger = len(self.plan.anchors) if self.plan.mode == "per_frame" else 1
+        pairs = planned_pairs(
+            self.request.pairs, self.request.duration_s, context.config.capture.fps, per_trigger
+        )
+        return require_room(context.config.data_root, pairs, bytes_per_pair(sizes, per_trigger))
 
     # -- control ---------------------------------------------------------------------------
 
@@ -194,6 +218,7 @@ class SessionRun:
             writer_queue_depth=self._writer.depth,
             writer_queue_capacity=self._writer.capacity,
             writer_behind_drops=self.writer_behind_drops,
+            estimated_bytes=self.estimated_bytes,
         )
 
     # -- the session thread ----------------------------------------------------------------
@@ -323,7 +348,7 @@ class SessionRun:
         return None
 
     def on_results(self, results: list[Pair | Drop]) -> None:
-        """Queue the pairs for the writer (beyond the target: drops), note the drops."""
+        """Queue the pairs for the writer (beyond the target: not needed), note the drops."""
         self._segment_results += len(results)
         target = self.request.pairs
         for result in results:
@@ -331,7 +356,8 @@ class SessionRun:
             if isinstance(result, Drop):
                 self._note_drop(trigger_index, result.slot, result.reason)
             elif target is not None and self.pairs_accepted >= target:
-                self._note_drop(trigger_index, result.slot, PAIRS_REACHED)
+                self.not_needed += 1
+                self.recorder.note_drop(trigger_index, result.slot, PAIRS_REACHED)
             else:
                 self._queue_pair(trigger_index, result)
         pairer = self._pairer
