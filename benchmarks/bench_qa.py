@@ -3,12 +3,13 @@
 The pairs are what `rig qa session` reads: a session recorded through the real daemon on
 the simulated rig (300x300 pairs, hand-held motion, anchors 0..1, uncompressed TIFF: the
 recorder's default). Machines differ, and a shared one's speed changes within minutes, so
-the QA's cost is given against a baseline measured in the same run, in alternating rounds
-(so both see the same machine): `baseline_dis_ultrafast_ms` is one OpenCV DIS flow
-(ultrafast preset, one thread) of a 300x300 pair of the session, `qa_cpu_ms_per_pair` the
-CPU milliseconds one process spends per recorded pair (read both files and check them
-against the manifest's size and crc32, anchor from the pixels, motion, exposure, focus:
-``capture_sessions.qa.session.measure_jobs``); the target is `qa_cpu_ratio` <= 2.5.
+the QA's cost is given against a baseline measured in the same run, the two alternating
+every 10 pairs (so both see the same machine): `baseline_dis_ultrafast_ms` is one OpenCV
+DIS flow (ultrafast preset, one thread) of a 300x300 pair of the session,
+`qa_cpu_ms_per_pair` the CPU milliseconds one process spends per recorded pair (read both
+files and check them against the manifest's size and crc32, anchor from the pixels,
+motion, exposure, focus: ``capture_sessions.qa.session.measure_jobs``); the target is
+`qa_cpu_ratio` <= 2.5.
 
 The rates: each set's jobs cycled to ``--pairs``, measured once in this process and once
 with ``--workers`` processes; besides the recorded session, one recorded with
@@ -24,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,6 +33,7 @@ import zlib
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from capture_sessions import RecordedFile, open_session
 from capture_sessions.qa.anchor import to_luma
@@ -44,7 +45,7 @@ REPO = Path(__file__).resolve().parent.parent
 TARGET_PAIRS_PER_S = 40_000 / 120
 TARGET_CPU_RATIO = 2.5
 ANCHORS = "0,0.25,0.5,0.75,1"
-BASELINE_FLOWS_PER_ROUND = 50
+ALTERNATION_PAIRS = 10  # QA of this many pairs, then their baseline flows, and so on
 
 
 def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
@@ -56,33 +57,47 @@ def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
     return measured / (time.perf_counter() - start), cpu_ms
 
 
-def baseline_dis_ms(job: PairJob, flows: int) -> float:
-    """CPU milliseconds of one DIS flow (ultrafast preset, one OpenCV thread) of the
-    pair of ``job``, averaged over ``flows``."""
-    images = read_pair_images(Path(job.session_dir), job.rs, job.gs, job.size_px)
-    rs, gs = (to_luma(image) for image in images)
+def baseline_dis_s(lumas: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """CPU seconds of one DIS flow (ultrafast preset, one OpenCV thread) of each pair."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         start = time.process_time()
-        for _ in range(flows):
+        for rs, gs in lumas:
             cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST).calc(rs, gs, None)
-        return (time.process_time() - start) / flows * 1e3
+        return time.process_time() - start
     finally:
         cv2.setNumThreads(threads)
 
 
+def qa_s(jobs: list[PairJob]) -> float:
+    """CPU seconds of one-process QA (``measure_jobs``) of ``jobs``."""
+    start = time.process_time()
+    for _ in measure_jobs(jobs, 1):
+        pass
+    return time.process_time() - start
+
+
 def cpu_against_baseline(jobs: list[PairJob], rounds: int) -> None:
-    """Alternate rounds of the baseline flow and of one-process QA over ``jobs``; print
-    the medians and their ratio."""
-    measure_jobs(jobs[:3], 1)  # warm up: imports, caches
-    qa_ms, base_ms = [], []
+    """Alternate the QA of ``ALTERNATION_PAIRS`` jobs with the baseline flow of the same
+    pairs over all ``jobs``, ``rounds`` times (so both see the same machine, whose speed
+    changes within seconds when it is shared); print the means per pair and their ratio."""
+    lumas = [
+        tuple(to_luma(image) for image in
+              read_pair_images(Path(job.session_dir), job.rs, job.gs, job.size_px))
+        for job in jobs
+    ]  # fmt: skip
+    qa_s(jobs[:3])  # warm up: imports, caches
+    baseline_dis_s(lumas[:3])
+    qa_total = base_total = 0.0
     for _ in range(rounds):
-        base_ms.append(baseline_dis_ms(jobs[0], BASELINE_FLOWS_PER_ROUND))
-        qa_ms.append(pairs_per_s(jobs, 1)[1])
-    qa, base = statistics.median(qa_ms), statistics.median(base_ms)
-    print(f"qa_cpu_ms_per_pair: {qa:.2f} ms (one process, {len(jobs)} recorded pairs, "
-          f"median of {rounds} rounds)")  # fmt: skip
+        for i in range(0, len(jobs), ALTERNATION_PAIRS):
+            qa_total += qa_s(jobs[i : i + ALTERNATION_PAIRS])
+            base_total += baseline_dis_s(lumas[i : i + ALTERNATION_PAIRS])
+    pairs = rounds * len(jobs)
+    qa, base = qa_total / pairs * 1e3, base_total / pairs * 1e3
+    print(f"qa_cpu_ms_per_pair: {qa:.2f} ms (one process, {len(jobs)} recorded pairs "
+          f"x {rounds} rounds)")  # fmt: skip
     print(f"baseline_dis_ultrafast_ms: {base:.2f} ms (one DIS flow, 300x300, one thread)")
     print(f"qa_cpu_ratio: {qa / base:.2f} x (target <= {TARGET_CPU_RATIO})")
 

@@ -7,12 +7,15 @@ pixels"). The image velocity ``v`` varies over the image (depth layers with thei
 parallax, forward motion around the focus of expansion, rotation), so one per-row curve
 can cancel or cross zero elsewhere. The estimator therefore:
 
-1. measures dense flow (DIS, cheapest preset) on a copy reduced to ``WORK_LONG_SIDE_PX``
-   and averages each component in cells (``STRIPS`` column strips by row bins of 4 rows)
-   over the textured pixels of a half-size grid;
+1. measures dense flow (DIS, cheapest preset, patches ``FIRST_PASS_PATCH_STRIDE_PX``
+   apart) on the half-size copy of a copy reduced to ``WORK_LONG_SIDE_PX``, one pyramid
+   level less deep (the same finest level as DIS on the reduced copy, at less cost), and
+   averages each component in cells (``STRIPS`` column strips by row bins of 4 reduced
+   rows) over the pixels textured in both images;
 2. fits, for every candidate ``k``, each strip's and component's curve with
    ``(y - k) * (a + b * y)``: one zero shared by all curves, a velocity per curve that may
-   change linearly down the image; Tukey weights drop cells where the flow failed;
+   change linearly down the image; Tukey weights from that fit drop cells where the flow
+   failed;
 3. fits the same model again to the cells near that row only (a window of
    ``LOCAL_WINDOW_SHARE`` of the height): a second depth layer, a velocity that is not
    linear down the image, or far rows where DIS lost large displacements bias the
@@ -20,13 +23,17 @@ can cancel or cross zero elsewhere. The estimator therefore:
    low are fitted locally too (the most confident local fit wins, and a rival's
    confidence is taken off the winner's). The local fit's least residual, refined by a
    parabola, is the anchor row;
-4. only when that is not confident (``PRECISE_ABOVE_CONFIDENCE``): corrects every cell by
-   Lucas-Kanade on the reduced copy (DIS measures at a quarter of its size, so its cells
-   are about a tenth of a pixel off: as much as the whole displacement of a slow pair) and
-   fits again; if still not confident (``REFINE_BELOW_CONFIDENCE``), measures the flow
-   again with the finer DIS preset, under strong motion also from a coarse correlation
-   search over a wide window and then from the displacement field the fit predicts
-   (coarse to fine); the most confident fit is kept.
+4. spends more only where that is not enough. A fit below ``PRECISE_ABOVE_CONFIDENCE``
+   under motion beyond ``STRONG_MOTION_SHARE`` of the width is followed: DIS again from
+   the displacement field the fit predicts, up to ``STRONG_MOTION_PASSES`` times (coarse
+   to fine). One still not confident has every cell corrected by Lucas-Kanade on the
+   reduced copy (DIS cells are about a tenth of a pixel off: as much as the whole
+   displacement of a slow pair) and fitted again; below ``REFINE_BELOW_CONFIDENCE`` the
+   flow is measured again with the finer DIS preset, under strong motion also from a
+   coarse correlation search over a wide window, then followed. The most confident fit is
+   kept. A confident fit under motion beyond ``FOLLOW_ABOVE_SHARE`` keeps its row, but
+   its flow is measured again from the field it predicts: DIS from zero loses the far
+   rows, which the motion statistics need.
 
 ``confidence`` (0..1) is the share of the local displacement the model explains times
 ``1 - exp(-s / CONFIDENCE_SEPARATION)``, where ``s`` is how much worse the local fit gets
@@ -62,7 +69,6 @@ CANDIDATE_MARGIN = 0.1  # candidate rows extend this share of the height beyond 
 CANDIDATES = 121
 TUKEY_SCALE = 4.685  # residuals beyond this many robust sigmas get no weight
 MIN_SIGMA_PX = 0.02  # floor of the robust residual scale (reduced px)
-GLOBAL_REWEIGHTS = 1  # robust re-weightings of the whole-image fit
 LOCAL_WINDOW_SHARE = 0.35  # the local fit weighs cells within this share of the height
 LOCAL_REACH_SHARE = 0.1  # and moves the row by this share of the height at most
 LOCAL_RECENTRES = 1  # a local fit ending at the edge of its reach is fitted again there
@@ -71,13 +77,13 @@ BASIN_SEPARATION_SHARE = 0.1  # and this far apart (of the height) are fitted lo
 MAX_BASINS = 3
 CONFIDENCE_TOLERANCE = 0.03  # the confidence is that the anchor is this close (of the height)
 CONFIDENCE_SEPARATION = 320.0  # residual increase (per-cell residuals) for 1 - 1/e
-PRECISE_ABOVE_CONFIDENCE = 0.6  # a fit of DIS's cells this confident is not corrected
+PRECISE_ABOVE_CONFIDENCE = 0.6  # a fit less confident is followed and corrected (step 4)
 REFINE_BELOW_CONFIDENCE = 0.4  # a corrected fit less confident is measured again
 LK_ITERATIONS = 2  # Lucas-Kanade corrections of the cell displacements
 LK_ROW_STEP_PX = 2  # they measure every other row of the reduced copy
 LK_REGULARISATION = 1.0  # added to each cell's normal matrix (grey levels^2)
-FOLLOW_ABOVE_SHARE = 0.08  # modelled displacement (of the width) followed by DIS again
-STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, searched coarse to fine
+FOLLOW_ABOVE_SHARE = 0.08  # modelled displacement (of the width) whose flow is re-measured
+STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, followed and searched
 STRONG_MOTION_PASSES = 3  # DIS runs at most, each started from the previous fit's field
 CONVERGED_ROW_SHARE = 0.01  # a pass moving the anchor less (of the height)
 CONVERGED_SPREAD_SHARE = 0.05  # and the modelled displacement less (of itself) is the last
@@ -88,7 +94,8 @@ COARSE_MIN_CONTRAST = 4.0  # grey levels (standard deviation) a block needs
 COARSE_MIN_CORRELATION = 0.5  # a block matching worse takes its neighbours' median
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # the finer passes (and ``flow_px``'s default)
 FIRST_PASS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the first, cheapest pass
-FOLLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the passes following strong motion
+FIRST_PASS_PATCH_STRIDE_PX = 5  # its patches (the preset's 4; 6 loses confident pairs)
+FOLLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the passes from a predicted field
 
 TOO_LITTLE_TEXTURE = "too little texture"
 TOO_LITTLE_MOTION = "too little motion"
@@ -218,34 +225,60 @@ class _Pair:
 
     rs: np.ndarray  # uint8, the reduced copies
     gs: np.ndarray
+    rs_half: np.ndarray  # uint8, their half-size copies (the grid's pixels)
+    gs_half: np.ndarray
     textured: np.ndarray  # bool, the grid pixels textured in both images
     cells: _Cells  # over the grid
     counts: np.ndarray  # (bins, STRIPS) textured grid pixels per cell
-    weights: np.ndarray  # float32 ``textured`` cropped to the cells
-    cell_counts: np.ndarray  # (bins, STRIPS) ``counts``, NaN under ``MIN_CELL_SAMPLES``
+    weights: np.ndarray  # (*cells.shape, 2) float32 ``textured`` cropped to the cells
+    per_sample: np.ndarray  # (bins, STRIPS, 1) a cell's pixels over its textured ones (NaN
+    # under ``MIN_CELL_SAMPLES``): turns a cell's mean over all its pixels into one over those
     count_weights: np.ndarray  # (bins, STRIPS, 2) how much a cell of DIS flow counts
 
 
 def _prepare(rs_small: np.ndarray, gs_small: np.ndarray) -> _Pair:
     """Texture on the half-size copies and the cell grid."""
-    textured = _textured(_half(rs_small)) & _textured(_half(gs_small))
+    rs_half, gs_half = _half(rs_small), _half(gs_small)
+    textured = _textured(rs_half) & _textured(gs_half)
     grid_rows, grid_columns = textured.shape
     rows = min(BIN_ROWS, grid_rows)
     cells = _cells(grid_rows // rows, rows, grid_columns // STRIPS)
     height, width = cells.shape
     weights = textured[:height, :width].astype(np.float32)
     counts = cells.sums(weights[None])[0]
-    cell_counts = np.where(counts >= MIN_CELL_SAMPLES, counts, np.nan)
+    cell_pixels = cells.rows * cells.columns
+    per_sample = np.where(counts >= MIN_CELL_SAMPLES, cell_pixels / np.maximum(counts, 1), np.nan)
     count_weights = np.repeat(np.sqrt(counts)[..., None], 2, axis=2)
-    return _Pair(rs_small, gs_small, textured, cells, counts, weights, cell_counts, count_weights)
+    return _Pair(rs_small, gs_small, rs_half, gs_half, textured, cells, counts,
+                 cv2.merge([weights, weights]), per_sample[..., None].astype(np.float32),
+                 count_weights)  # fmt: skip
+
+
+def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
+               patch_stride_px: int | None = None) -> np.ndarray:  # fmt: skip
+    """(h // 2, w // 2, 2) flow (reduced px) at the grid's pixels: DIS of the half-size
+    copies, one pyramid level less deep than ``preset`` (its finest level is the same
+    image, so the flow is the same without the cost of a full-size level). It starts from
+    ``initial_px`` (the same shape and units) if given, else from zero; patches are
+    ``patch_stride_px`` apart if given, else as the preset has them."""
+    dis = cv2.DISOpticalFlow_create(preset)
+    dis.setFinestScale(max(0, dis.getFinestScale() - 1))
+    if patch_stride_px is not None:
+        dis.setPatchStride(patch_stride_px)
+    start = None
+    if initial_px is not None:
+        start = np.ascontiguousarray(initial_px * np.float32(1 / GRID_STEP_PX), np.float32)
+    return dis.calc(pair.rs_half, pair.gs_half, start) * np.float32(GRID_STEP_PX)
 
 
 def cell_means(grid_flow: np.ndarray, pair: _Pair) -> np.ndarray:
     """(bins, STRIPS, 2) mean flow (reduced px) per cell over the textured pixels of a
     flow sampled on the grid (``_grid``); NaN in cells under ``MIN_CELL_SAMPLES``."""
-    height, width = pair.cells.shape
-    planes = np.stack(cv2.split(np.ascontiguousarray(grid_flow[:height, :width])))
-    return (pair.cells.sums(planes * pair.weights) / pair.cell_counts).transpose(1, 2, 0)
+    cells = pair.cells
+    height, width = cells.shape
+    weighted = cv2.multiply(grid_flow[:height, :width], pair.weights)
+    means = cv2.resize(weighted, (STRIPS, cells.bins), interpolation=cv2.INTER_AREA)
+    return means * pair.per_sample
 
 
 class _CellRefiner:
@@ -560,12 +593,9 @@ def fit_anchor_row(cells_px: np.ndarray, weights: np.ndarray, bin_rows: int,
     d = np.where(seen, flat, 0.0)
     base = np.where(seen, weights.reshape(bins, strips * 2).T, 0.0)
     design = _design(height, bins, bin_rows)
-    robust = base
-    for iteration in range(GLOBAL_REWEIGHTS + 1):
-        profile = _profile(design, d, robust)
-        whole = int(np.argmin(profile.rss))
-        if iteration < GLOBAL_REWEIGHTS:
-            robust = _tukey_weights(d - profile.model_at(design, whole), base, seen)
+    profile = _profile(design, d, base)
+    whole = int(np.argmin(profile.rss))
+    robust = _tukey_weights(d - profile.model_at(design, whole), base, seen)
     step = design.candidates[1] - design.candidates[0]
     curves_seen = seen.any(axis=1)
     coefficients = 2 * int(np.count_nonzero(curves_seen)) + 1
@@ -613,23 +643,27 @@ def _motion_px(magnitudes_px: np.ndarray) -> float:
     return float(part[low] + (part[high] - part[low]) * (position - low))
 
 
-def _followed(pair: _Pair, flow: np.ndarray, fit: AnchorFit,
+def _predicted_grid_flow(pair: _Pair, fit: AnchorFit) -> np.ndarray:
+    """The displacement field ``fit`` predicts, at the grid's pixels (reduced px)."""
+    height, width = pair.textured.shape
+    return cv2.resize(fit.predicted_px, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def _followed(pair: _Pair, grid_flow: np.ndarray, fit: AnchorFit,
               cells: np.ndarray) -> tuple[np.ndarray, AnchorFit, np.ndarray]:  # fmt: skip
     """Under strong motion DIS loses the far rows (displacements of a tenth of the width
     over fine texture), and the fit follows them: the flow measured again from the
     displacement field the fit predicts, up to ``STRONG_MOTION_PASSES`` times (until the
-    fit stops changing: ``_converged``). The flow, fit and cells of the most confident
-    pass."""
-    h, w = pair.rs.shape
-    best = flow, fit, cells
+    fit stops changing: ``_converged``). The grid flow, fit and cells of the most confident
+    of the fits."""
+    best = grid_flow, fit, cells
     for _ in range(STRONG_MOTION_PASSES):
-        initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
-        flow = flow_px(pair.rs, pair.gs, FOLLOW_PRESET, initial)
-        cells = cell_means(_grid(flow), pair)
+        grid_flow = _grid_flow(pair, FOLLOW_PRESET, _predicted_grid_flow(pair, fit))
+        cells = cell_means(grid_flow, pair)
         previous, fit = fit, _fit(pair, cells)
         if fit.confidence > best[1].confidence:
-            best = flow, fit, cells
-        if _converged(previous, fit, h):
+            best = grid_flow, fit, cells
+        if _converged(previous, fit, pair.rs.shape[0]):
             break
     return best
 
@@ -642,30 +676,31 @@ def _converged(previous: AnchorFit, fit: AnchorFit, height: int) -> bool:
     return still and not grown
 
 
-def _refined(pair: _Pair, flow: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
-    """The flow and fit of a pair whose first fit was not confident enough (module
+def _refined(pair: _Pair, grid_flow: np.ndarray,
+             cells: np.ndarray) -> tuple[np.ndarray, AnchorFit]:  # fmt: skip
+    """The grid flow and fit of a pair whose first fit was not confident enough (module
     docstring, step 4): the most confident of the fits tried."""
     h, w = pair.rs.shape
     refiner = _CellRefiner(pair)
 
-    def measured(flow: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
-        refined = refiner.refine(cell_means(_grid(flow), pair))
-        return flow, _fit(pair, refined, refiner.weights)
+    def measured(grid_flow: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
+        refined = refiner.refine(cell_means(grid_flow, pair))
+        return grid_flow, _fit(pair, refined, refiner.weights)
 
-    best = flow, _fit(pair, refiner.refine(cells), refiner.weights)
+    best = grid_flow, _fit(pair, refiner.refine(cells), refiner.weights)
     if best[1].confidence >= REFINE_BELOW_CONFIDENCE:
         return best
-    tried = [measured(flow_px(pair.rs, pair.gs, DIS_PRESET))]
+    tried = [measured(_grid_flow(pair, DIS_PRESET))]
     if best[1].spread_px > STRONG_MOTION_SHARE * w:
-        tried.append(measured(flow_px(pair.rs, pair.gs, DIS_PRESET, coarse_flow(pair.rs, pair.gs))))
+        coarse = _grid(coarse_flow(pair.rs, pair.gs))
+        tried.append(measured(_grid_flow(pair, DIS_PRESET, coarse)))
     best = max([best, *tried], key=lambda tried_fit: tried_fit[1].confidence)
     fit = best[1]
     if fit.confidence >= REFINE_BELOW_CONFIDENCE or fit.spread_px <= STRONG_MOTION_SHARE * w:
         return best
     for _ in range(STRONG_MOTION_PASSES):
-        initial = cv2.resize(fit.predicted_px, (w, h), interpolation=cv2.INTER_LINEAR)
         previous = fit
-        seeded, fit = measured(flow_px(pair.rs, pair.gs, DIS_PRESET, initial))
+        seeded, fit = measured(_grid_flow(pair, DIS_PRESET, _predicted_grid_flow(pair, fit)))
         if fit.confidence > best[1].confidence:
             best = seeded, fit
         if _converged(previous, fit, h):
@@ -675,11 +710,13 @@ def _refined(pair: _Pair, flow: np.ndarray, cells: np.ndarray) -> tuple[np.ndarr
 
 @dataclass(frozen=True)
 class PairAnalysis:
-    """The estimate with what it was measured on: the reduced copy's flow and texture."""
+    """The estimate with what it was measured on: the flow and texture at the grid's pixels
+    (the half-size copy of the reduced one: its pixel ``i`` is reduced rows or columns
+    ``2i`` and ``2i + 1``)."""
 
     estimate: AnchorEstimate
-    flow_px: np.ndarray | None  # (h, w, 2) in reduced pixels; None when not measured
-    textured: np.ndarray  # (h // 2, w // 2) bool: the grid pixels (every other) with texture
+    grid_flow_px: np.ndarray | None  # (h // 2, w // 2, 2) reduced px; None when not measured
+    textured: np.ndarray  # (h // 2, w // 2) bool: the grid pixels with texture
     scale: float  # reduced pixels per pair pixel
     motion_samples_px: np.ndarray  # flow magnitude (pair px) at ``textured_magnitudes``' pixels
 
@@ -705,30 +742,36 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         no_texture = AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE)
         return PairAnalysis(no_texture, None, pair.textured, scale, np.zeros(0, np.float32))
     if flow is None:
-        flow = flow_px(rs_small, gs_small, FIRST_PASS_PRESET)
+        grid_flow = _grid_flow(pair, FIRST_PASS_PRESET, None, FIRST_PASS_PATCH_STRIDE_PX)
     elif scale != 1.0 or flow.shape != (*rs_small.shape, 2):
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
-    grid_flow = _grid(flow)
+    else:
+        grid_flow = _grid(flow)
     samples_px = textured_magnitudes(grid_flow, pair.textured) / scale
     motion_px = _motion_px(samples_px)
     if motion_px < MIN_MOTION_PX:  # still: nothing to fit
         still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
-        return PairAnalysis(still, flow, pair.textured, scale, samples_px)
-    first_flow, cells = flow, cell_means(grid_flow, pair)
+        return PairAnalysis(still, grid_flow, pair.textured, scale, samples_px)
+    first_flow, cells = grid_flow, cell_means(grid_flow, pair)
     fit = _fit(pair, cells)
-    if fit.spread_px > FOLLOW_ABOVE_SHARE * rs_small.shape[1]:
-        flow, fit, cells = _followed(pair, flow, fit, cells)
+    width = rs_small.shape[1]
     if fit.confidence < PRECISE_ABOVE_CONFIDENCE:
-        flow, fit = _refined(pair, flow, cells)
-    if flow is not first_flow:
-        samples_px = textured_magnitudes(_grid(flow), pair.textured) / scale
+        if fit.spread_px > STRONG_MOTION_SHARE * width:
+            grid_flow, fit, cells = _followed(pair, grid_flow, fit, cells)
+        if fit.confidence < PRECISE_ABOVE_CONFIDENCE:
+            grid_flow, fit = _refined(pair, grid_flow, cells)
+    elif fit.spread_px > FOLLOW_ABOVE_SHARE * width:
+        # Confident, but DIS from zero lost the far rows, which the motion statistics need.
+        grid_flow = _grid_flow(pair, FOLLOW_PRESET, _predicted_grid_flow(pair, fit))
+    if grid_flow is not first_flow:
+        samples_px = textured_magnitudes(grid_flow, pair.textured) / scale
         motion_px = _motion_px(samples_px)
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
     else:
         row = min(max((fit.row + 0.5) / scale - 0.5, 0.0), height - 1.0)
         estimate = AnchorEstimate(row, row / (height - 1), fit.confidence, motion_px, None)
-    return PairAnalysis(estimate, flow, pair.textured, scale, samples_px)
+    return PairAnalysis(estimate, grid_flow, pair.textured, scale, samples_px)
 
 
 def estimate_anchor(

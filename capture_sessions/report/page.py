@@ -175,7 +175,8 @@ def _error_plot(title: str, x_label: str, xs: list[float], errors: list[PairErro
     top = max([2 * 100 * TOLERANCE, *(y for _, y, _ in shown)]) * 1.05
     plot = Plot(title, x_label, "|estimated - recorded| (% of height)", x_range, (0, top))
     plot.line(list(x_range), [100 * TOLERANCE] * 2, "#999", f"{100 * TOLERANCE:g} %", dashed=True)
-    for compared, colour, label in ((True, ESTIMATED, "compared"), (False, COLOURS[5], "not compared")):
+    kinds = ((True, ESTIMATED, "compared"), (False, COLOURS[5], "not compared"))
+    for compared, colour, label in kinds:
         points = [(x, y) for x, y, c in shown if c == compared]
         plot.points([x for x, _ in points], [y for _, y in points], colour, label)
     return plot
@@ -298,17 +299,15 @@ def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.
     """Rows (pair px) and each row's median x and y displacement (pair px, NaN where a row
     has no texture), measured on the estimator's reduced copy."""
     analysis = analyse_pair(rs, gs)
-    flow = analysis.flow_px
+    grid_flow = analysis.grid_flow_px
     height = rs.shape[0]
-    if flow is None:
+    if grid_flow is None:
         return np.arange(height, dtype=float), np.full((height, 2), np.nan)
-    textured = analysis.textured  # every other pixel of every other row of the flow
-    grid = flow[::2, ::2][: textured.shape[0], : textured.shape[1]]
-    masked = np.where(textured[..., None], grid, np.nan)
+    masked = np.where(analysis.textured[..., None], grid_flow, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # rows without texture: NaN
         per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h / 2, 2)
-    rows = (2 * np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
+    rows = (2 * np.arange(per_row.shape[0]) + 1) / analysis.scale - 0.5  # grid row centres
     return rows, per_row
 
 
