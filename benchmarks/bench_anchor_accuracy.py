@@ -5,7 +5,8 @@ folder, on the public Fastec/Carla-style pairs.
 
 Prints `name: value unit` lines (the share within 3 % of the height, and of the estimates
 the QA compares), then the tables of docs/qa-and-export.md: the error against
-displacement and against confidence (`--tables`).
+displacement (the synthesiser's true one; the public pairs' as estimated) and against
+confidence (`--tables`).
 
     python benchmarks/bench_anchor_accuracy.py [--tables]
 """
@@ -33,20 +34,23 @@ from capture_sessions.qa.session import MIN_CONFIDENCE
 from capture_sessions.qa.synthetic_pairs import large_motion_specs, synthesise
 
 
-def measured(rs: np.ndarray, gs: np.ndarray, anchor_row: float) -> PairError:
-    """The estimate of one pair against its known anchor row."""
+def measured(rs: np.ndarray, gs: np.ndarray, anchor_row: float,
+             motion_px: float | None = None) -> PairError:  # fmt: skip
+    """The estimate of one pair against its known anchor row; its displacement is
+    ``motion_px`` where known, else the estimate's."""
     estimate = estimate_anchor(rs, gs)
     height, width = rs.shape[:2]
-    return pair_error(estimate.anchor_row, anchor_row, height, width, estimate.motion_px,
+    motion = estimate.motion_px if motion_px is None else motion_px
+    return pair_error(estimate.anchor_row, anchor_row, height, width, motion,
                       estimate.confidence)  # fmt: skip
 
 
 def synthetic_pairs() -> list[PairError]:
-    """The whole large-motion set."""
+    """The whole large-motion set, against its true displacement."""
     out = []
     for spec in large_motion_specs():
         pair = synthesise(spec)
-        out.append(measured(pair.rs, pair.gs, pair.anchor_row))
+        out.append(measured(pair.rs, pair.gs, pair.anchor_row, pair.motion_px))
     return out
 
 

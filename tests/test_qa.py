@@ -121,16 +121,24 @@ def _public_pairs() -> list[tuple[str, Path, Path, float]]:
 
 
 def test_qa_anchor_on_the_public_pairs_with_known_anchors() -> None:
-    """At least 95 % of the real pairs within 3 % of the height of their anchor."""
+    """At least 95 % of the real pairs within 3 % of the height of their anchor, and of the
+    estimates the QA compares (not 97 %: of 30 pairs, Carla ``seq_00``'s middle GS sits
+    16 rows below its nominal row by its own flow against the first-row GS)."""
     pairs = _public_pairs()
-    misses = []
+    misses, compared, compared_misses = [], 0, 0
     for name, rs, gs, true_row in pairs:
         out = _qa_anchor(rs, gs)
         height = cv2.imread(str(rs), cv2.IMREAD_UNCHANGED).shape[0]
-        if out["anchor_row"] is None or abs(out["anchor_row"] - true_row) > TOLERANCE * height:
-            misses.append((name, out["anchor_row"], true_row))
+        miss = out["anchor_row"] is None or abs(out["anchor_row"] - true_row) > TOLERANCE * height
+        if miss:
+            misses.append((name, out["anchor_row"], true_row, out["confidence"]))
+        if out["anchor_row"] is not None and out["confidence"] >= MIN_CONFIDENCE:
+            compared += 1
+            compared_misses += miss
     assert len(pairs) >= 20
     assert 1 - len(misses) / len(pairs) >= 0.95, misses
+    assert compared >= 0.6 * len(pairs)
+    assert 1 - compared_misses / compared >= 0.95, misses
 
 
 def test_anchor_on_the_large_motion_synthetic_set() -> None:

@@ -19,6 +19,7 @@ import pytest
 from capture_sessions.qa.results import read_qa
 from capture_sessions.report.page import trigger_periods_us
 from capture_sessions.report.svg import nice_ticks
+from capture_sessions.store import open_session
 from rig.testing.cli import run_rig
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -55,9 +56,35 @@ def test_report_is_one_self_contained_page(report: Path) -> None:
     assert sources and all(s.startswith("data:image/png;base64,") for s in sources)
     assert not re.findall(r"https?://(?!www\.w3\.org/2000/svg)", html)  # only the SVG namespace
     ids = set(re.findall(r'<figure class="plot" id="([^"]+)"', html))
-    assert {"plot-anchor", "plot-error", "plot-motion", "plot-timeline", "plot-jitter"} <= ids
+    assert {"plot-anchor", "plot-error", "plot-error-motion", "plot-motion", "plot-timeline",
+            "plot-jitter"} <= ids  # fmt: skip
     assert any(i.startswith("plot-rows-") for i in ids)
     assert len(re.findall(r'<figure class="sample"', html)) >= 2
+
+
+def _table_rows(html: str, table_id: str) -> list[list[str]]:
+    """The cells of each body row of the table ``table_id``."""
+    table = re.search(rf'<table class="accuracy" id="{table_id}">(.*?)</table>', html).group(1)
+    return [re.findall(r"<td>(.*?)</td>", row) for row in re.findall(r"<tr>(.*?)</tr>", table)[1:]]
+
+
+def test_report_tables_the_anchor_error_by_motion_and_confidence(report: Path) -> None:
+    """Both tables count the session's measured pairs, and the QA's compared pairs agree
+    with its qa table: those of confidence 0.25 or more within 3 % of the height."""
+    html = report.read_text()
+    (session,) = (report.parent.parent / "sessions").iterdir()
+    rows = list(read_qa(session).values())
+    height = next(open_session(session).pairs())["height"]
+    by_motion = _table_rows(html, "table-error-motion")
+    by_confidence = _table_rows(html, "table-error-confidence")
+    assert by_motion[-1][0] == "all" and int(by_motion[-1][1]) == len(rows)
+    assert sum(int(r[1]) for r in by_motion[:-1]) == len(rows)
+    assert sum(int(r[1]) for r in by_confidence[:-1]) == len(rows)
+    compared = [r for r in rows if r["anchor_error_rows"] is not None
+                and r["anchor_confidence"] >= 0.25]  # fmt: skip
+    within = sum(abs(r["anchor_error_rows"]) <= 0.03 * height for r in compared)
+    assert by_confidence[-1][1] == str(len(compared))
+    assert by_confidence[-1][2].startswith(f"{within} (")
 
 
 def _chromium(*args: str, profile: Path) -> subprocess.CompletedProcess[str]:

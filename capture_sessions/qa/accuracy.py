@@ -42,7 +42,7 @@ class AccuracyRow:
 
     def cells(self) -> list[str]:
         """The row as table cells: label, pairs, within (share), median absolute error (%)."""
-        share = f"{self.within} ({100 * self.within / self.pairs:.0f} %)" if self.pairs else "-"
+        share = f"{self.within} ({100 * self.within / self.pairs:.1f} %)" if self.pairs else "-"
         median = "-" if self.median_error_share is None else f"{100 * self.median_error_share:.2f}"
         return [self.label, str(self.pairs), share, median]
 

@@ -2,7 +2,7 @@
 
 Per session: the recorded anchor row against the one the pixels give (the ``qa`` table,
 measured first when a session has none), the anchor error histogram, the error against
-displacement and against confidence (plots and tables), per-row displacement
+displacement (a plot and a table) and against confidence (a table), per-row displacement
 curves of sample pairs with their anchor rows marked, the motion histogram, drops and
 pauses over time (the manifest's ``drops`` and ``events``), the RS trigger jitter (from the
 recorded RS trigger times), and sample pairs with their anchor rows drawn. Plots are inline
@@ -166,36 +166,23 @@ def pair_errors(data: SessionData) -> list[PairError]:
     return out
 
 
-def _error_plot(title: str, x_label: str, xs: list[float], errors: list[PairError],
-                x_range: tuple[float, float]) -> Plot:  # fmt: skip
-    """|error| (% of the height) of the estimated pairs against ``xs``, compared ones (the
-    QA's minimum confidence) apart, with the tolerance drawn."""
-    shown = [(x, 100 * abs(e.error_share), e.confidence >= MIN_CONFIDENCE)
-             for x, e in zip(xs, errors, strict=True) if e.error_share is not None]  # fmt: skip
-    top = max([2 * 100 * TOLERANCE, *(y for _, y, _ in shown)]) * 1.05
-    plot = Plot(title, x_label, "|estimated - recorded| (% of height)", x_range, (0, top))
+def error_motion_plot(data: SessionData) -> Plot:
+    """|estimated - recorded anchor| (% of the height) of each estimate against the pair's
+    displacement (95th percentile, % of the width); the pairs the QA compares (confident
+    enough) apart from the others, the tolerance drawn."""
+    errors = [e for e in pair_errors(data) if e.error_share is not None]
+    xs = [100 * e.motion_share for e in errors]
+    ys = [100 * abs(e.error_share or 0.0) for e in errors]
+    x_range = padded_range([0.0, *xs])
+    plot = Plot("Anchor error vs motion", "RS-to-GS displacement, 95th pct (% of width)",
+                "|estimated - recorded| (% of height)", x_range,
+                (0.0, 1.05 * max([2 * 100 * TOLERANCE, *ys])))  # fmt: skip
     plot.line(list(x_range), [100 * TOLERANCE] * 2, "#999", f"{100 * TOLERANCE:g} %", dashed=True)
     kinds = ((True, ESTIMATED, "compared"), (False, COLOURS[5], "not compared"))
     for compared, colour, label in kinds:
-        points = [(x, y) for x, y, c in shown if c == compared]
-        plot.points([x for x, _ in points], [y for _, y in points], colour, label)
-    return plot
-
-
-def error_motion_plot(data: SessionData) -> Plot:
-    """Anchor error against the pair's displacement (95th percentile, % of the width)."""
-    errors = pair_errors(data)
-    xs = [100 * e.motion_share for e in errors]
-    return _error_plot("Anchor error vs motion", "RS-to-GS displacement, 95th pct (% of width)",
-                       xs, errors, padded_range([0.0, *xs]))  # fmt: skip
-
-
-def error_confidence_plot(data: SessionData) -> Plot:
-    """Anchor error against the estimate's confidence, the QA's threshold drawn."""
-    errors = pair_errors(data)
-    plot = _error_plot("Anchor error vs confidence", "confidence", [e.confidence for e in errors],
-                       errors, (0.0, 1.0))  # fmt: skip
-    plot.vline(MIN_CONFIDENCE, "#555", f"compared from {MIN_CONFIDENCE:g}")
+        shown = [(x, y) for x, y, e in zip(xs, ys, errors, strict=True)
+                 if (e.confidence >= MIN_CONFIDENCE) == compared]  # fmt: skip
+        plot.points([x for x, _ in shown], [y for _, y in shown], colour, label)
     return plot
 
 
@@ -406,9 +393,8 @@ def session_section(data: SessionData) -> str:
                 "pixels give (qa table); on the dashed line they agree.", "plot-anchor"),
         _figure(error_histogram(data).svg(), "Estimated minus recorded anchor row.", "plot-error"),
         _figure(error_motion_plot(data).svg(), "Each estimate's error against the pair's "
-                "motion; the QA compares the orange ones (confident enough).", "plot-error-motion"),
-        _figure(error_confidence_plot(data).svg(), "Each estimate's error against its "
-                "confidence.", "plot-error-confidence"),
+                f"motion; the QA compares those of confidence {MIN_CONFIDENCE:g} or more.",
+                "plot-error-motion"),
         _figure(motion_histogram(data).svg(), "How much the content moves between RS and GS.",
                 "plot-motion"),
         _figure(timeline_plot(data).svg(), "Recorded pairs (blue), dropped triggers (red) and "
