@@ -58,16 +58,11 @@ def pairs_per_s(jobs: list[PairJob], workers: int) -> tuple[float, float]:
 
 
 def baseline_dis_s(lumas: list[tuple[np.ndarray, np.ndarray]]) -> float:
-    """CPU seconds of one DIS flow (ultrafast preset, one OpenCV thread) of each pair."""
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        start = time.process_time()
-        for rs, gs in lumas:
-            cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST).calc(rs, gs, None)
-        return time.process_time() - start
-    finally:
-        cv2.setNumThreads(threads)
+    """CPU seconds of one DIS flow (ultrafast preset) of each pair."""
+    start = time.process_time()
+    for rs, gs in lumas:
+        cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST).calc(rs, gs, None)
+    return time.process_time() - start
 
 
 def qa_s(jobs: list[PairJob]) -> float:
@@ -87,13 +82,18 @@ def cpu_against_baseline(jobs: list[PairJob], rounds: int) -> None:
               read_pair_images(Path(job.session_dir), job.rs, job.gs, job.size_px))
         for job in jobs
     ]  # fmt: skip
-    qa_s(jobs[:3])  # warm up: imports, caches
-    baseline_dis_s(lumas[:3])
-    qa_total = base_total = 0.0
-    for _ in range(rounds):
-        for i in range(0, len(jobs), ALTERNATION_PAIRS):
-            qa_total += qa_s(jobs[i : i + ALTERNATION_PAIRS])
-            base_total += baseline_dis_s(lumas[i : i + ALTERNATION_PAIRS])
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # both on one OpenCV thread (as QA processes run), set once
+    try:
+        qa_s(jobs[:3])  # warm up: imports, caches
+        baseline_dis_s(lumas[:3])
+        qa_total = base_total = 0.0
+        for _ in range(rounds):
+            for i in range(0, len(jobs), ALTERNATION_PAIRS):
+                qa_total += qa_s(jobs[i : i + ALTERNATION_PAIRS])
+                base_total += baseline_dis_s(lumas[i : i + ALTERNATION_PAIRS])
+    finally:
+        cv2.setNumThreads(threads)
     pairs = rounds * len(jobs)
     qa, base = qa_total / pairs * 1e3, base_total / pairs * 1e3
     print(f"qa_cpu_ms_per_pair: {qa:.2f} ms (one process, {len(jobs)} recorded pairs "
