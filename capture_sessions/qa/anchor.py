@@ -26,22 +26,22 @@ can cancel or cross zero elsewhere. The estimator therefore:
 4. spends more only where that is not enough. A fit below ``PRECISE_ABOVE_CONFIDENCE``
    under motion beyond ``STRONG_MOTION_SHARE`` of the width is followed: DIS again from
    the displacement field the fit predicts, up to ``STRONG_MOTION_PASSES`` times (coarse
-   to fine). One still not confident has every cell corrected by Lucas-Kanade on the
-   reduced copy (DIS cells are about a tenth of a pixel off: as much as the whole
-   displacement of a slow pair) and fitted again; below ``REFINE_BELOW_CONFIDENCE`` the
-   flow is measured again with the finer DIS preset, under strong motion also from a
-   coarse correlation search over a wide window, then followed. The most confident fit is
-   kept. A confident fit under motion beyond ``FOLLOW_ABOVE_SHARE`` keeps its row, but
-   its flow is measured again from the field it predicts: DIS from zero loses the far
-   rows, which the motion statistics need.
+   to fine), the most confident fit kept. One still not confident has every cell
+   corrected by Lucas-Kanade on the reduced copy (DIS cells are about a tenth of a pixel
+   off: as much as the whole displacement of a slow pair, and enough to make a fit look
+   confident when it is not) and is fitted again; that fit is the estimate. A confident
+   fit under motion beyond ``FOLLOW_ABOVE_SHARE`` keeps its row, but its flow is
+   measured again from the field it predicts: DIS from zero loses the far rows, which
+   the motion statistics need.
 
 ``confidence`` (0..1) is the share of the local displacement the model explains times
 ``1 - exp(-s / CONFIDENCE_SEPARATION)``, where ``s`` is how much worse the local fit gets
 ``CONFIDENCE_TOLERANCE`` (3 %) of the height away from its row, in units of its residual
 per cell (the side inside the image that fits better); 0 when the local fit ends at the
 edge of its reach. Calibrated against measured errors (docs/qa-and-export.md, "How well
-it does"): an estimate the QA compares (confidence 0.25 or more) is within 3 % of the
-height in 97 % of cases or more.
+it does"): of the estimates the QA compares (confidence 0.25 or more), all of the
+project's synthetic large-motion set and 24 of 25 public pairs are within 3 % of the
+height.
 
 Rows are in the pair's own pixels (the dataset image): 0 is the top row, the anchor
 fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 0.5).
@@ -78,21 +78,15 @@ MAX_BASINS = 3
 CONFIDENCE_TOLERANCE = 0.03  # the confidence is that the anchor is this close (of the height)
 CONFIDENCE_SEPARATION = 320.0  # residual increase (per-cell residuals) for 1 - 1/e
 PRECISE_ABOVE_CONFIDENCE = 0.6  # a fit less confident is followed and corrected (step 4)
-REFINE_BELOW_CONFIDENCE = 0.4  # a corrected fit less confident is measured again
 LK_ITERATIONS = 2  # Lucas-Kanade corrections of the cell displacements
 LK_ROW_STEP_PX = 2  # they measure every other row of the reduced copy
 LK_REGULARISATION = 1.0  # added to each cell's normal matrix (grey levels^2)
 FOLLOW_ABOVE_SHARE = 0.08  # modelled displacement (of the width) whose flow is re-measured
-STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, followed and searched
+STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, followed
 STRONG_MOTION_PASSES = 3  # DIS runs at most, each started from the previous fit's field
 CONVERGED_ROW_SHARE = 0.01  # a pass moving the anchor less (of the height)
 CONVERGED_SPREAD_SHARE = 0.05  # and the modelled displacement less (of itself) is the last
-COARSE_SCALE = 4  # the coarse search runs on copies this many times smaller
-COARSE_BANDS = 10  # row bands of the coarse search (by ``STRIPS`` column strips)
-COARSE_SEARCH_SHARE = 0.3  # it looks this share of the width each way
-COARSE_MIN_CONTRAST = 4.0  # grey levels (standard deviation) a block needs
-COARSE_MIN_CORRELATION = 0.5  # a block matching worse takes its neighbours' median
-DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # the finer passes (and ``flow_px``'s default)
+DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # ``flow_px``'s default (the preview's flow)
 FIRST_PASS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the first, cheapest pass
 FIRST_PASS_PATCH_STRIDE_PX = 5  # its patches (the preset's 4; 6 loses confident pairs)
 FOLLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST  # the passes from a predicted field
@@ -357,53 +351,6 @@ class _CellRefiner:
         return np.where(np.isfinite(cells_px), d, np.nan)
 
 
-def _vertex(values: np.ndarray) -> float:
-    """Offset of the vertex of the parabola through three samples of a peak (0 without
-    three samples or a peak)."""
-    if len(values) < 3:
-        return 0.0
-    before, here, after = (float(v) for v in values)
-    curvature = before - 2 * here + after
-    return 0.5 * (before - after) / curvature if curvature < 0 else 0.0
-
-
-def coarse_flow(rs_small: np.ndarray, gs_small: np.ndarray) -> np.ndarray:
-    """(h, w, 2) displacement field of the reduced copy from blocks of the RS found in the
-    GS by normalised correlation over a wide window (``COARSE_SEARCH_SHARE`` of the width
-    each way) on copies ``COARSE_SCALE`` times smaller: displacements DIS cannot reach
-    from zero. A block without contrast, or matching poorly, takes its neighbours' median."""
-    height, width = rs_small.shape
-    size = (max(8, width // COARSE_SCALE), max(8, height // COARSE_SCALE))
-    rs_q, gs_q = (cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (rs_small, gs_small))
-    search = max(2, round(COARSE_SEARCH_SHARE * size[0]))
-    padded = cv2.copyMakeBorder(gs_q, search, search, search, search, cv2.BORDER_REFLECT_101)
-    rows = np.linspace(0, size[1], COARSE_BANDS + 1).round().astype(int)
-    columns = np.linspace(0, size[0], STRIPS + 1).round().astype(int)
-    shifts = np.full((COARSE_BANDS, STRIPS, 2), np.nan, np.float32)
-    for i, (top, bottom) in enumerate(zip(rows[:-1], rows[1:], strict=True)):
-        for j, (left, right) in enumerate(zip(columns[:-1], columns[1:], strict=True)):
-            block = rs_q[top:bottom, left:right]
-            if float(block.std()) < COARSE_MIN_CONTRAST:
-                continue
-            window = padded[top : bottom + 2 * search, left : right + 2 * search]
-            score = cv2.matchTemplate(window, block, cv2.TM_CCOEFF_NORMED)
-            _, peak, _, (x, y) = cv2.minMaxLoc(score)
-            if peak >= COARSE_MIN_CORRELATION:
-                shifts[i, j] = (x + _vertex(score[y, x - 1 : x + 2]) - search,
-                                y + _vertex(score[y - 1 : y + 2, x]) - search)  # fmt: skip
-    known = np.isfinite(shifts[..., 0])
-    if not known.any():
-        return np.zeros((height, width, 2), np.float32)
-    filled = shifts.copy()
-    everywhere = np.median(shifts[known], axis=0)
-    for i, j in zip(*np.nonzero(~known), strict=True):
-        near = shifts[max(0, i - 1) : i + 2, max(0, j - 1) : j + 2].reshape(-1, 2)
-        near = near[np.isfinite(near[:, 0])]
-        filled[i, j] = np.median(near, axis=0) if len(near) else everywhere
-    field = cv2.resize(filled, (width, height), interpolation=cv2.INTER_LINEAR)
-    return field * np.float32(width / size[0])
-
-
 def _median(values: np.ndarray) -> float:
     """The median of a 1-D array (``np.median``'s value, by partition: no sort, less overhead)."""
     n = values.size
@@ -426,6 +373,7 @@ class _Design:
     candidates: np.ndarray  # (K,) candidate rows ``k``, a little beyond the image either side
     weight_basis: np.ndarray  # (bins, 9): [1, y, y^2] times 1, z, z^2 (for u^2, u^2 z, u^2 z^2)
     data_basis: np.ndarray  # (bins, 4): [1, y] times 1, z (for u, u z)
+    windows: np.ndarray  # (K, bins) the local fit's tricube weights around each candidate
     square_powers: np.ndarray  # (3, K): k^2, -2k, 1
     linear_powers: np.ndarray  # (2, K): -k, 1
 
@@ -442,7 +390,9 @@ def _design(height: int, bins: int, bin_rows: int) -> _Design:
     data_basis = np.hstack([powers[:, :2], powers[:, :2] * z[:, None]])
     square_powers = np.stack([k * k, -2 * k, np.ones_like(k)])
     linear_powers = np.stack([-k, np.ones_like(k)])
-    return _Design(y, z, k, weight_basis, data_basis, square_powers, linear_powers)
+    near = np.abs(y[None, :] - k[:, None]) / (LOCAL_WINDOW_SHARE * height)
+    windows = np.maximum(1.0 - near**3, 0.0) ** 3
+    return _Design(y, z, k, weight_basis, data_basis, windows, square_powers, linear_powers)
 
 
 @dataclass(frozen=True)
@@ -493,13 +443,13 @@ def _tukey_weights(residual: np.ndarray, base: np.ndarray, seen: np.ndarray) -> 
     return base * np.square(np.maximum(1.0 - u * u, 0.0))
 
 
-def _separation(candidates: np.ndarray, rss: np.ndarray, row: float, height: int,
-                noise: float) -> float:  # fmt: skip
+def _separation(row: float, height: int, rss_at: np.ndarray, noise: float) -> float:
     """How much worse (in units of ``noise``) the fit is ``CONFIDENCE_TOLERANCE`` of the
-    height from ``row``, on the side that fits better of the sides inside the image."""
+    height from ``row``, on the side that fits better of the sides inside the image;
+    ``rss_at`` is the residual at the row and at either side (``_around``)."""
     delta = CONFIDENCE_TOLERANCE * height
-    here = float(np.interp(row, candidates, rss))
-    sides = [float(np.interp(r, candidates, rss)) for r in (row - delta, row + delta)
+    here, before, after = (float(v) for v in rss_at)
+    sides = [v for r, v in ((row - delta, before), (row + delta, after))
              if -0.5 <= r <= height - 0.5]  # fmt: skip
     return max(0.0, min(sides) - here) / noise if sides else 0.0
 
@@ -522,8 +472,7 @@ def _local_fit(design: _Design, d: np.ndarray, robust: np.ndarray, coefficients:
     fit has, for the degrees of freedom of its residual)."""
     candidates = design.candidates
     step = candidates[1] - candidates[0]
-    near = np.abs(design.centres - candidates[centre]) / (LOCAL_WINDOW_SHARE * height)
-    weights = robust * np.maximum(1.0 - near**3, 0.0) ** 3  # tricube
+    weights = robust * design.windows[centre]
     reach = max(1, round(LOCAL_REACH_SHARE * height / step))
     low, high = max(0, centre - reach), min(len(candidates), centre + reach + 1)
     profile = _profile(design, d, weights)
@@ -540,8 +489,10 @@ def _local_fit(design: _Design, d: np.ndarray, robust: np.ndarray, coefficients:
     if at_edge:
         return _Local(row, 0.0, best, True, profile)
     dof = max(1.0, float(np.count_nonzero(weights)) - coefficients)
-    rss_here = max(float(np.interp(row, candidates, rss)), 1e-12)
-    separation = _separation(candidates, rss, row, height, rss_here / dof)
+    delta = CONFIDENCE_TOLERANCE * height
+    rss_at = np.interp((row, row - delta, row + delta), candidates, rss)
+    rss_here = max(float(rss_at[0]), 1e-12)
+    separation = _separation(row, height, rss_at, rss_here / dof)
     total = float((weights * d * d).sum())
     explained = min(max(1.0 - rss_here / total, 0.0), 1.0) if total > 0 else 0.0
     confidence = explained * (1.0 - math.exp(-separation / CONFIDENCE_SEPARATION))
@@ -555,14 +506,15 @@ def _basins(rss: np.ndarray, height: int, step: float) -> list[int]:
     as the least or opposite it (an anchor at one end of the image fits nearly as well at
     the other when the velocity changes down the image)."""
     apart = max(1, round(BASIN_SEPARATION_SHARE * height / step))
-    limit = BASIN_RSS_RATIO * float(rss.min())
-    inner = (rss[1:-1] <= rss[:-2]) & (rss[1:-1] <= rss[2:]) & (rss[1:-1] <= limit)
     least, last = int(np.argmin(rss)), len(rss) - 1
-    minima = [int(i) + 1 for i in np.flatnonzero(inner)]
-    if least in (0, last) and rss[last - least] <= limit:
+    values = rss.tolist()  # Python floats: the loops below compare a few of them
+    limit = BASIN_RSS_RATIO * values[least]
+    minima = [i for i in range(1, last) if values[i] <= limit
+              and values[i] <= values[i - 1] and values[i] <= values[i + 1]]  # fmt: skip
+    if least in (0, last) and values[last - least] <= limit:
         minima.append(last - least)
     chosen = [least]
-    for index in sorted(minima, key=lambda i: rss[i]):
+    for index in sorted(minima, key=values.__getitem__):
         if all(abs(index - other) >= apart for other in chosen):
             chosen.append(index)
     return chosen[:MAX_BASINS]
@@ -676,36 +628,11 @@ def _converged(previous: AnchorFit, fit: AnchorFit, height: int) -> bool:
     return still and not grown
 
 
-def _refined(pair: _Pair, grid_flow: np.ndarray,
-             cells: np.ndarray) -> tuple[np.ndarray, AnchorFit]:  # fmt: skip
-    """The grid flow and fit of a pair whose first fit was not confident enough (module
-    docstring, step 4): the most confident of the fits tried."""
-    h, w = pair.rs.shape
+def _corrected(pair: _Pair, cells: np.ndarray) -> AnchorFit:
+    """The fit of ``cells`` after the Lucas-Kanade correction of every cell (module
+    docstring, step 4), each counting by the precision of its correction."""
     refiner = _CellRefiner(pair)
-
-    def measured(grid_flow: np.ndarray) -> tuple[np.ndarray, AnchorFit]:
-        refined = refiner.refine(cell_means(grid_flow, pair))
-        return grid_flow, _fit(pair, refined, refiner.weights)
-
-    best = grid_flow, _fit(pair, refiner.refine(cells), refiner.weights)
-    if best[1].confidence >= REFINE_BELOW_CONFIDENCE:
-        return best
-    tried = [measured(_grid_flow(pair, DIS_PRESET))]
-    if best[1].spread_px > STRONG_MOTION_SHARE * w:
-        coarse = _grid(coarse_flow(pair.rs, pair.gs))
-        tried.append(measured(_grid_flow(pair, DIS_PRESET, coarse)))
-    best = max([best, *tried], key=lambda tried_fit: tried_fit[1].confidence)
-    fit = best[1]
-    if fit.confidence >= REFINE_BELOW_CONFIDENCE or fit.spread_px <= STRONG_MOTION_SHARE * w:
-        return best
-    for _ in range(STRONG_MOTION_PASSES):
-        previous = fit
-        seeded, fit = measured(_grid_flow(pair, DIS_PRESET, _predicted_grid_flow(pair, fit)))
-        if fit.confidence > best[1].confidence:
-            best = seeded, fit
-        if _converged(previous, fit, h):
-            break
-    return best
+    return _fit(pair, refiner.refine(cells), refiner.weights)
 
 
 @dataclass(frozen=True)
@@ -759,7 +686,7 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         if fit.spread_px > STRONG_MOTION_SHARE * width:
             grid_flow, fit, cells = _followed(pair, grid_flow, fit, cells)
         if fit.confidence < PRECISE_ABOVE_CONFIDENCE:
-            grid_flow, fit = _refined(pair, grid_flow, cells)
+            fit = _corrected(pair, cells)
     elif fit.spread_px > FOLLOW_ABOVE_SHARE * width:
         # Confident, but DIS from zero lost the far rows, which the motion statistics need.
         grid_flow = _grid_flow(pair, FOLLOW_PRESET, _predicted_grid_flow(pair, fit))
