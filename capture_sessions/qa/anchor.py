@@ -81,9 +81,10 @@ PRECISE_ABOVE_CONFIDENCE = 0.6  # a fit less confident is followed and corrected
 LK_ITERATIONS = 2  # Lucas-Kanade corrections of the cell displacements
 LK_ROW_STEP_PX = 2  # they measure every other row of the reduced copy
 LK_REGULARISATION = 1.0  # added to each cell's normal matrix (grey levels^2)
-FOLLOW_ABOVE_SHARE = 0.08  # modelled displacement (of the width) whose flow is re-measured
+FOLLOW_ABOVE_SHARE = 0.2  # modelled displacement (of the width) whose flow is re-measured:
+# about one patch at DIS's coarsest level, which DIS from zero does not reach beyond
 STRONG_MOTION_SHARE = 0.03  # and, when the fit is not confident, followed
-STRONG_MOTION_PASSES = 3  # DIS runs at most, each started from the previous fit's field
+STRONG_MOTION_PASSES = 2  # DIS runs at most, each started from the previous fit's field
 CONVERGED_ROW_SHARE = 0.01  # a pass moving the anchor less (of the height)
 CONVERGED_SPREAD_SHARE = 0.05  # and the modelled displacement less (of itself) is the last
 DIS_PRESET = cv2.DISOPTICAL_FLOW_PRESET_FAST  # ``flow_px``'s default (the preview's flow)
