@@ -25,6 +25,7 @@ from capture_sessions.qa.accuracy import (
     PairError,
     by_confidence,
     by_motion,
+    compared,
     pair_error,
     within,
 )
@@ -66,7 +67,7 @@ def public_pairs(folder: Path) -> list[PairError]:
 
 def report(name: str, pairs: list[PairError], tables: bool) -> None:
     """Print the shares, and the tables if asked."""
-    confident = [p for p in pairs if p.error_share is not None and p.confidence >= MIN_CONFIDENCE]
+    confident = compared(pairs)
     inside = sum(map(within, pairs))
     print(f"anchor_within_3pct_{name}: {100 * inside / len(pairs):.1f} % ({inside}/{len(pairs)})")
     good = sum(map(within, confident))
@@ -74,7 +75,7 @@ def report(name: str, pairs: list[PairError], tables: bool) -> None:
           f"({good}/{len(confident)} with confidence >= {MIN_CONFIDENCE})")  # fmt: skip
     if tables:
         for title, rows in (("displacement (% of width)", by_motion(pairs)),
-                            ("confidence", by_confidence(pairs, MIN_CONFIDENCE))):  # fmt: skip
+                            ("confidence", by_confidence(pairs))):  # fmt: skip
             print(f"\n{name}, by {title}:\n")
             print("| " + " | ".join(TABLE_HEADER) + " |")
             print("|" + "---|" * len(TABLE_HEADER))

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from capture_sessions.qa.accuracy import pair_error, within
+from capture_sessions.qa.accuracy import compared, pair_error, within
 from capture_sessions.qa.anchor import estimate_anchor
 from capture_sessions.qa.results import read_qa
 from capture_sessions.qa.session import MIN_CONFIDENCE, measure_pair
@@ -162,9 +162,9 @@ def test_anchor_on_the_large_motion_synthetic_set() -> None:
     misses = [(i, p) for i, p in enumerate(pairs) if not within(p)]
     assert len(pairs) == 40
     assert sum(map(within, pairs)) >= 0.97 * len(pairs), misses
-    compared = [p for p in pairs if p.error_share is not None and p.confidence >= MIN_CONFIDENCE]
-    assert len(compared) >= 0.6 * len(pairs)  # most are confident enough to compare
-    assert sum(map(within, compared)) >= 0.97 * len(compared), misses
+    confident = compared(pairs)
+    assert len(confident) >= 0.6 * len(pairs)  # most are confident enough to compare
+    assert sum(map(within, confident)) >= 0.97 * len(confident), misses
 
 
 def test_qa_anchor_on_simulated_renders_at_anchors_0_to_1(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from capture_sessions.qa.results import read_qa
+from capture_sessions.qa.session import ANCHOR_TOLERANCE, MIN_CONFIDENCE
 from capture_sessions.report.page import trigger_periods_us
 from capture_sessions.report.svg import nice_ticks
 from capture_sessions.store import open_session
@@ -69,8 +70,8 @@ def _table_rows(html: str, table_id: str) -> list[list[str]]:
 
 
 def test_report_tables_the_anchor_error_by_motion_and_confidence(report: Path) -> None:
-    """Both tables count the session's measured pairs, and the QA's compared pairs agree
-    with its qa table: those of confidence 0.25 or more within 3 % of the height."""
+    """Both tables count the session's measured pairs, and their compared pairs agree with
+    the qa table (confidence ``MIN_CONFIDENCE`` or more, within ``ANCHOR_TOLERANCE``)."""
     html = report.read_text()
     (session,) = (report.parent.parent / "sessions").iterdir()
     rows = list(read_qa(session).values())
@@ -81,8 +82,8 @@ def test_report_tables_the_anchor_error_by_motion_and_confidence(report: Path) -
     assert sum(int(r[1]) for r in by_motion[:-1]) == len(rows)
     assert sum(int(r[1]) for r in by_confidence[:-1]) == len(rows)
     compared = [r for r in rows if r["anchor_error_rows"] is not None
-                and r["anchor_confidence"] >= 0.25]  # fmt: skip
-    within = sum(abs(r["anchor_error_rows"]) <= 0.03 * height for r in compared)
+                and r["anchor_confidence"] >= MIN_CONFIDENCE]  # fmt: skip
+    within = sum(abs(r["anchor_error_rows"]) <= ANCHOR_TOLERANCE * height for r in compared)
     assert by_confidence[-1][1] == str(len(compared))
     assert by_confidence[-1][2].startswith(f"{within} (")
 

@@ -2,9 +2,9 @@
 against confidence: the tables of docs/qa-and-export.md ("How well it does") and of the
 session report, measured the same way.
 
-A pair is *within* when its estimate is within ``TOLERANCE`` of the height of the known
-anchor row; a pair without an estimate is not within. *Confident* pairs are those the QA
-compares (``capture_sessions.qa.session.MIN_CONFIDENCE``).
+A pair is *within* when its estimate is within the QA's tolerance (``ANCHOR_TOLERANCE``
+of the height) of the known anchor row; a pair without an estimate is not within. The
+*compared* pairs are the estimates the QA compares (confidence ``MIN_CONFIDENCE`` or more).
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TOLERANCE = 0.03  # of the height
+from capture_sessions.qa.session import ANCHOR_TOLERANCE, MIN_CONFIDENCE
+
 MOTION_EDGES = (0.0, 0.01, 0.03, 0.06, 0.10, math.inf)  # displacement, share of the width
 CONFIDENCE_EDGES = (0.0, 0.25, 0.5, 0.75, math.inf)
 
@@ -36,7 +37,6 @@ class AccuracyRow:
 
     label: str
     pairs: int
-    estimated: int
     within: int
     median_error_share: float | None  # of the estimates
 
@@ -50,7 +50,7 @@ class AccuracyRow:
 TABLE_HEADER = [
     "",
     "pairs",
-    f"within {100 * TOLERANCE:.0f} %",
+    f"within {100 * ANCHOR_TOLERANCE:.0f} %",
     "median error, absolute (% of height)",
 ]
 
@@ -63,14 +63,19 @@ def pair_error(anchor_row: float | None, true_row: float, height: int, width: in
 
 
 def within(pair: PairError) -> bool:
-    """Whether the pair's estimate is within ``TOLERANCE`` of the height."""
-    return pair.error_share is not None and abs(pair.error_share) <= TOLERANCE
+    """Whether the pair's estimate is within ``ANCHOR_TOLERANCE`` of the height."""
+    return pair.error_share is not None and abs(pair.error_share) <= ANCHOR_TOLERANCE
+
+
+def compared(pairs: Sequence[PairError]) -> list[PairError]:
+    """The pairs whose estimate the QA compares (confidence ``MIN_CONFIDENCE`` or more)."""
+    return [p for p in pairs if p.error_share is not None and p.confidence >= MIN_CONFIDENCE]
 
 
 def _row(label: str, pairs: Sequence[PairError]) -> AccuracyRow:
     errors = [abs(p.error_share) for p in pairs if p.error_share is not None]
     median = float(np.median(errors)) if errors else None
-    return AccuracyRow(label, len(pairs), len(errors), sum(map(within, pairs)), median)
+    return AccuracyRow(label, len(pairs), sum(map(within, pairs)), median)
 
 
 def _label(low: float, high: float, percent: bool) -> str:
@@ -89,12 +94,10 @@ def by_motion(pairs: Sequence[PairError]) -> list[AccuracyRow]:
     return [*rows, _row("all", pairs)]
 
 
-def by_confidence(pairs: Sequence[PairError], min_confidence: float) -> list[AccuracyRow]:
-    """One row per confidence bin (``CONFIDENCE_EDGES``), then the pairs the QA compares
-    (confidence ``min_confidence`` or more)."""
+def by_confidence(pairs: Sequence[PairError]) -> list[AccuracyRow]:
+    """One row per confidence bin (``CONFIDENCE_EDGES``), then the pairs the QA compares."""
     rows = [
         _row(_label(low, high, False), [p for p in pairs if low <= p.confidence < high])
         for low, high in zip(CONFIDENCE_EDGES[:-1], CONFIDENCE_EDGES[1:], strict=True)
     ]
-    confident = [p for p in pairs if p.error_share is not None and p.confidence >= min_confidence]
-    return [*rows, _row(f"compared (>= {min_confidence:g})", confident)]
+    return [*rows, _row(f"compared (>= {MIN_CONFIDENCE:g})", compared(pairs))]

@@ -30,17 +30,17 @@ from capture_sessions.durable import TMP_SUFFIX, unlink_quietly, write_atomic
 from capture_sessions.paths import SessionFileError
 from capture_sessions.qa.accuracy import (
     TABLE_HEADER,
-    TOLERANCE,
     AccuracyRow,
     PairError,
     by_confidence,
     by_motion,
+    compared,
     pair_error,
 )
 from capture_sessions.qa.anchor import analyse_pair
 from capture_sessions.qa.images import as_rgb8, png_rgb, read_pair_images
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import MIN_CONFIDENCE, run_qa, summarise
+from capture_sessions.qa.session import ANCHOR_TOLERANCE, MIN_CONFIDENCE, run_qa, summarise
 from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
 from capture_sessions.store import SessionReader, open_session
 
@@ -170,19 +170,20 @@ def error_motion_plot(data: SessionData) -> Plot:
     """|estimated - recorded anchor| (% of the height) of each estimate against the pair's
     displacement (95th percentile, % of the width); the pairs the QA compares (confident
     enough) apart from the others, the tolerance drawn."""
-    errors = [e for e in pair_errors(data) if e.error_share is not None]
+    errors = pair_errors(data)
+    chosen = compared(errors)
+    others = [e for e in errors if e.error_share is not None and e.confidence < MIN_CONFIDENCE]
     xs = [100 * e.motion_share for e in errors]
-    ys = [100 * abs(e.error_share or 0.0) for e in errors]
+    tolerance = 100 * ANCHOR_TOLERANCE
+    top = max([2 * tolerance, *(100 * abs(e.error_share or 0.0) for e in errors)])
     x_range = padded_range([0.0, *xs])
     plot = Plot("Anchor error vs motion", "RS-to-GS displacement, 95th pct (% of width)",
-                "|estimated - recorded| (% of height)", x_range,
-                (0.0, 1.05 * max([2 * 100 * TOLERANCE, *ys])))  # fmt: skip
-    plot.line(list(x_range), [100 * TOLERANCE] * 2, "#999", f"{100 * TOLERANCE:g} %", dashed=True)
-    kinds = ((True, ESTIMATED, "compared"), (False, COLOURS[5], "not compared"))
-    for compared, colour, label in kinds:
-        shown = [(x, y) for x, y, e in zip(xs, ys, errors, strict=True)
-                 if (e.confidence >= MIN_CONFIDENCE) == compared]  # fmt: skip
-        plot.points([x for x, _ in shown], [y for _, y in shown], colour, label)
+                "|estimated - recorded| (% of height)", x_range, (0.0, 1.05 * top))  # fmt: skip
+    plot.line(list(x_range), [tolerance] * 2, "#999", f"{tolerance:g} %", dashed=True)
+    for shown, colour, label in ((chosen, ESTIMATED, "compared"),
+                                 (others, COLOURS[5], "not compared")):  # fmt: skip
+        plot.points([100 * e.motion_share for e in shown],
+                    [100 * abs(e.error_share or 0.0) for e in shown], colour, label)  # fmt: skip
     return plot
 
 
@@ -201,9 +202,7 @@ def accuracy_tables(data: SessionData) -> str:
     return (
         '<div class="tables">'
         + _accuracy_table("displacement (of width)", by_motion(errors), "table-error-motion")
-        + _accuracy_table(
-            "confidence", by_confidence(errors, MIN_CONFIDENCE), "table-error-confidence"
-        )  # fmt: skip
+        + _accuracy_table("confidence", by_confidence(errors), "table-error-confidence")
         + "</div>"
     )
 
