@@ -577,10 +577,14 @@ def _fit(pair: _Pair, cells_px: np.ndarray, weights: np.ndarray | None = None) -
     return fit_anchor_row(cells_px, weights, pair.cells.rows * GRID_STEP_PX, pair.rs.shape[0])
 
 
-def textured_magnitudes(grid_flow: np.ndarray, textured: np.ndarray) -> np.ndarray:
-    """Flow magnitude (reduced px) at the textured pixels of a flow sampled on the grid."""
+def textured_magnitudes(grid_flow: np.ndarray, textured: np.ndarray, scale: float) -> np.ndarray:
+    """Flow magnitude (pair px) at the textured pixels of a flow sampled on the grid
+    (reduced px; ``scale`` reduced px per pair px)."""
     gx, gy = cv2.split(grid_flow)
-    return cv2.magnitude(gx, gy)[textured]
+    magnitudes = cv2.magnitude(gx, gy)[textured]
+    if scale != 1.0:
+        magnitudes /= np.float32(scale)
+    return magnitudes
 
 
 def _motion_px(magnitudes_px: np.ndarray) -> float:
@@ -591,9 +595,9 @@ def _motion_px(magnitudes_px: np.ndarray) -> float:
         return 0.0
     position = 0.95 * (n - 1)
     low = int(position)
-    high = min(low + 1, n - 1)
-    part = np.partition(magnitudes_px, (low, high))
-    return float(part[low] + (part[high] - part[low]) * (position - low))
+    part = np.partition(magnitudes_px, low)
+    high = float(part[low + 1 :].min()) if low + 1 < n else float(part[low])
+    return float(part[low]) + (high - float(part[low])) * (position - low)
 
 
 def _predicted_grid_flow(pair: _Pair, fit: AnchorFit) -> np.ndarray:
@@ -665,8 +669,9 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
     rs_small, scale = reduce_for_flow(to_luma(rs))
     gs_small, _ = reduce_for_flow(to_luma(gs))
     pair = _prepare(rs_small, gs_small)
-    binned = (pair.counts >= MIN_CELL_SAMPLES).any(axis=1).mean()
-    if pair.textured.mean() < MIN_TEXTURED_SHARE or binned < MIN_VALID_BIN_SHARE:
+    binned = np.count_nonzero((pair.counts >= MIN_CELL_SAMPLES).any(axis=1)) / len(pair.counts)
+    textured_share = np.count_nonzero(pair.textured) / pair.textured.size
+    if textured_share < MIN_TEXTURED_SHARE or binned < MIN_VALID_BIN_SHARE:
         no_texture = AnchorEstimate(None, None, 0.0, 0.0, TOO_LITTLE_TEXTURE)
         return PairAnalysis(no_texture, None, pair.textured, scale, np.zeros(0, np.float32))
     if flow is None:
@@ -675,7 +680,7 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         raise ValueError(f"a flow of shape {flow.shape} does not belong to a {rs.shape} pair")
     else:
         grid_flow = _grid(flow)
-    samples_px = textured_magnitudes(grid_flow, pair.textured) / scale
+    samples_px = textured_magnitudes(grid_flow, pair.textured, scale)
     motion_px = _motion_px(samples_px)
     if motion_px < MIN_MOTION_PX:  # still: nothing to fit
         still = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
@@ -692,7 +697,7 @@ def analyse_pair(rs: np.ndarray, gs: np.ndarray, flow: np.ndarray | None = None)
         # Confident, but DIS from zero lost the far rows, which the motion statistics need.
         grid_flow = _grid_flow(pair, FOLLOW_PRESET, _predicted_grid_flow(pair, fit))
     if grid_flow is not first_flow:
-        samples_px = textured_magnitudes(grid_flow, pair.textured) / scale
+        samples_px = textured_magnitudes(grid_flow, pair.textured, scale)
         motion_px = _motion_px(samples_px)
     if fit.spread_px / scale < MIN_MOTION_PX:
         estimate = AnchorEstimate(None, None, 0.0, motion_px, TOO_LITTLE_MOTION)
