@@ -20,8 +20,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from capture_sessions.qa.accuracy import compared, pair_error, within
+from capture_sessions.qa.anchor import estimate_anchor
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import measure_pair
+from capture_sessions.qa.session import MIN_CONFIDENCE, measure_pair
+from capture_sessions.qa.synthetic_pairs import large_motion_specs, synthesise
 from capture_sessions.store import open_session, verify
 from rig.cli import main
 from rig.testing.cli import rig_env, run_rig
@@ -118,16 +121,50 @@ def _public_pairs() -> list[tuple[str, Path, Path, float]]:
 
 
 def test_qa_anchor_on_the_public_pairs_with_known_anchors() -> None:
-    """At least 95 % of the real pairs within 3 % of the height of their anchor."""
+    """At least 95 % of the real pairs within 3 % of the height of their anchor, and of the
+    estimates the QA compares (not 97 %: of 30 pairs, Carla ``seq_00``'s middle GS sits
+    16 rows below its nominal row by its own flow against the first-row GS)."""
     pairs = _public_pairs()
-    misses = []
+    misses, compared, compared_misses = [], 0, 0
     for name, rs, gs, true_row in pairs:
         out = _qa_anchor(rs, gs)
         height = cv2.imread(str(rs), cv2.IMREAD_UNCHANGED).shape[0]
-        if out["anchor_row"] is None or abs(out["anchor_row"] - true_row) > TOLERANCE * height:
-            misses.append((name, out["anchor_row"], true_row))
+        miss = out["anchor_row"] is None or abs(out["anchor_row"] - true_row) > TOLERANCE * height
+        if miss:
+            misses.append((name, out["anchor_row"], true_row, out["confidence"]))
+        if out["anchor_row"] is not None and out["confidence"] >= MIN_CONFIDENCE:
+            compared += 1
+            compared_misses += miss
     assert len(pairs) >= 20
     assert 1 - len(misses) / len(pairs) >= 0.95, misses
+    assert compared >= 0.6 * len(pairs)
+    assert 1 - compared_misses / compared >= 0.95, misses
+
+
+def test_anchor_on_the_large_motion_synthetic_set() -> None:
+    """A third of the project's large-motion set (every kind, 1-60 px at 300 px width,
+    anchors 0..1; all 120 pairs: benchmarks/bench_anchor_accuracy.py): at least 97 % within
+    3 % of the height, and at least 97 % of the estimates the QA compares."""
+    pairs = []
+    for spec in large_motion_specs()[1::3]:
+        pair = synthesise(spec)
+        estimate = estimate_anchor(pair.rs, pair.gs)
+        pairs.append(
+            pair_error(
+                estimate.anchor_row,
+                pair.anchor_row,
+                spec.height_px,
+                spec.width_px,
+                estimate.motion_px,
+                estimate.confidence,
+            )  # fmt: skip
+        )
+    misses = [(i, p) for i, p in enumerate(pairs) if not within(p)]
+    assert len(pairs) == 40
+    assert sum(map(within, pairs)) >= 0.97 * len(pairs), misses
+    confident = compared(pairs)
+    assert len(confident) >= 0.6 * len(pairs)  # most are confident enough to compare
+    assert sum(map(within, confident)) >= 0.97 * len(confident), misses
 
 
 def test_qa_anchor_on_simulated_renders_at_anchors_0_to_1(tmp_path: Path) -> None:

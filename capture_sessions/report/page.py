@@ -1,7 +1,8 @@
 """``write_report``: one self-contained HTML page for recorded sessions (no network).
 
 Per session: the recorded anchor row against the one the pixels give (the ``qa`` table,
-measured first when a session has none), the anchor error histogram, per-row displacement
+measured first when a session has none), the anchor error histogram, the error against
+displacement (a plot and a table) and against confidence (a table), per-row displacement
 curves of sample pairs with their anchor rows marked, the motion histogram, drops and
 pauses over time (the manifest's ``drops`` and ``events``), the RS trigger jitter (from the
 recorded RS trigger times), and sample pairs with their anchor rows drawn. Plots are inline
@@ -29,10 +30,25 @@ import numpy as np
 from capture_sessions.durable import TMP_SUFFIX, unlink_quietly, write_atomic
 from capture_sessions.format import NOT_NEEDED_REASON
 from capture_sessions.paths import SessionFileError
+from capture_sessions.qa.accuracy import (
+    TABLE_HEADER,
+    AccuracyRow,
+    PairError,
+    by_confidence,
+    by_motion,
+    compared,
+    pair_error,
+)
 from capture_sessions.qa.anchor import analyse_pair
 from capture_sessions.qa.images import as_rgb8, png_rgb, read_pair_images
 from capture_sessions.qa.results import read_qa
-from capture_sessions.qa.session import flagged_pairs, run_qa, summarise
+from capture_sessions.qa.session import (
+    ANCHOR_TOLERANCE,
+    MIN_CONFIDENCE,
+    flagged_pairs,
+    run_qa,
+    summarise,
+)
 from capture_sessions.report.svg import COLOURS, Plot, histogram, padded_range
 from capture_sessions.store import SessionReader, open_session
 
@@ -49,6 +65,7 @@ PAGE_STYLE = (
     "figcaption{font-size:12px;max-width:460px}"
     "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
     ".pair{position:relative;display:inline-block}.pair svg{position:absolute;left:0;top:0}"
+    ".tables table{display:inline-table;margin:6px;vertical-align:top}"
 )
 
 
@@ -156,6 +173,66 @@ def error_histogram(data: SessionData) -> Plot:
     return plot
 
 
+def pair_errors(data: SessionData) -> list[PairError]:
+    """Each measured pair's anchor error, displacement and confidence (``qa`` table)."""
+    out = []
+    for record in data.records:
+        row = data.qa.get(record["pair_index"])
+        if row is not None:
+            out.append(
+                pair_error(
+                    row["anchor_row_pixels"],
+                    record["anchor_row_output"],
+                    record["height"],
+                    record["width"],
+                    row["motion_px"],
+                    row["anchor_confidence"],
+                )  # fmt: skip
+            )
+    return out
+
+
+def error_motion_plot(data: SessionData) -> Plot:
+    """|estimated - recorded anchor| (% of the height) of each estimate against the pair's
+    displacement (95th percentile, % of the width); the pairs the QA compares (confident
+    enough) apart from the others, the tolerance drawn."""
+    errors = pair_errors(data)
+    chosen = compared(errors)
+    others = [e for e in errors if e.error_share is not None and e.confidence < MIN_CONFIDENCE]
+    xs = [100 * e.motion_share for e in errors]
+    tolerance = 100 * ANCHOR_TOLERANCE
+    top = max([2 * tolerance, *(100 * abs(e.error_share or 0.0) for e in errors)])
+    x_range = padded_range([0.0, *xs])
+    plot = Plot("Anchor error vs motion", "RS-to-GS displacement, 95th pct (% of width)",
+                "|estimated - recorded| (% of height)", x_range, (0.0, 1.05 * top))  # fmt: skip
+    plot.line(list(x_range), [tolerance] * 2, "#999", f"{tolerance:g} %", dashed=True)
+    for shown, colour, label in ((chosen, ESTIMATED, "compared"),
+                                 (others, COLOURS[5], "not compared")):  # fmt: skip
+        plot.points([100 * e.motion_share for e in shown],
+                    [100 * abs(e.error_share or 0.0) for e in shown], colour, label)  # fmt: skip
+    return plot
+
+
+def _accuracy_table(title: str, rows: list[AccuracyRow], table_id: str) -> str:
+    """One of the error tables (``capture_sessions.qa.accuracy``)."""
+    head = "".join(f"<th>{escape(h)}</th>" for h in [title, *TABLE_HEADER[1:]])
+    body = "".join(
+        "<tr>" + "".join(f"<td>{escape(c)}</td>" for c in row.cells()) + "</tr>" for row in rows
+    )
+    return f'<table class="accuracy" id="{table_id}"><tr>{head}</tr>{body}</table>'
+
+
+def accuracy_tables(data: SessionData) -> str:
+    """The anchor error by displacement and by confidence, side by side."""
+    errors = pair_errors(data)
+    return (
+        '<div class="tables">'
+        + _accuracy_table("displacement (of width)", by_motion(errors), "table-error-motion")
+        + _accuracy_table("confidence", by_confidence(errors), "table-error-confidence")
+        + "</div>"
+    )
+
+
 def motion_histogram(data: SessionData) -> Plot:
     """Histogram of each pair's motion (95th percentile displacement, share of the width)."""
     width = data.records[0]["width"]
@@ -234,15 +311,15 @@ def row_displacement_px(rs: np.ndarray, gs: np.ndarray) -> tuple[np.ndarray, np.
     """Rows (pair px) and each row's median x and y displacement (pair px, NaN where a row
     has no texture), measured on the estimator's reduced copy."""
     analysis = analyse_pair(rs, gs)
-    flow = analysis.flow_px
+    grid_flow = analysis.grid_flow_px
     height = rs.shape[0]
-    if flow is None:
+    if grid_flow is None:
         return np.arange(height, dtype=float), np.full((height, 2), np.nan)
-    masked = np.where(analysis.textured[..., None], flow, np.nan)
+    masked = np.where(analysis.textured[..., None], grid_flow, np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # rows without texture: NaN
-        per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h, 2)
-    rows = (np.arange(per_row.shape[0]) + 0.5) / analysis.scale - 0.5
+        per_row = np.nanmedian(masked, axis=1) / analysis.scale  # (h / 2, 2)
+    rows = (2 * np.arange(per_row.shape[0]) + 1) / analysis.scale - 0.5  # grid row centres
     return rows, per_row
 
 
@@ -340,6 +417,9 @@ def session_section(data: SessionData) -> str:
         _figure(anchor_plot(data).svg(), "Each pair's recorded anchor row against the row its "
                 "pixels give (qa table); on the dashed line they agree.", "plot-anchor"),
         _figure(error_histogram(data).svg(), "Estimated minus recorded anchor row.", "plot-error"),
+        _figure(error_motion_plot(data).svg(), "Each estimate's error against the pair's "
+                f"motion; the QA compares those of confidence {MIN_CONFIDENCE:g} or more.",
+                "plot-error-motion"),
         _figure(motion_histogram(data).svg(), "How much the content moves between RS and GS.",
                 "plot-motion"),
         _figure(timeline_plot(data).svg(), "Recorded pairs (blue), dropped triggers (red) and "
@@ -359,7 +439,9 @@ def session_section(data: SessionData) -> str:
     images = "".join(pair_images(data, sample) for sample in data.samples)
     return (
         f"<section><h2>{sid}</h2>{_summary_table(data)}{_skipped_list(data)}"
-        f"<div>{''.join(figures)}</div><h3>Sample pairs</h3><div>{images}</div>"
+        f"<div>{''.join(figures)}</div>"
+        f"<h3>Anchor error against motion and confidence</h3>{accuracy_tables(data)}"
+        f"<h3>Sample pairs</h3><div>{images}</div>"
         f"{_flagged_section(data)}{_drops_table(data)}</section>"
     )
 
