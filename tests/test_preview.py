@@ -188,6 +188,8 @@ def test_headless_alignment_recording_has_every_view_and_metric(
         assert rows[(path, "BarChart")] == pairs, path
     for path in paths.EXPOSURE_SCALARS:
         assert rows[(path, "Scalars")] == pairs, path
+    for path in paths.IMU_SCALARS:  # the simulated board's IMU, with the health samples
+        assert rows[(path, "Scalars")] >= 2, path
     assert rows[(paths.RS_ANCHOR_ROW, "LineStrips2D")] == pairs
     for path in (*paths.PAIR_SCALARS, *paths.BOARD_SCALARS):
         assert rows[(path, "Scalars")] == pairs, path

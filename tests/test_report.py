@@ -60,6 +60,7 @@ def test_report_is_one_self_contained_page(report: Path) -> None:
     assert {"plot-anchor", "plot-error", "plot-error-motion", "plot-motion", "plot-timeline",
             "plot-jitter"} <= ids  # fmt: skip
     assert any(i.startswith("plot-rows-") for i in ids)
+    assert {"plot-imu", "plot-imu-rates"} <= ids  # the session recorded the board's IMU
     assert len(re.findall(r'<figure class="sample"', html)) >= 2
 
 

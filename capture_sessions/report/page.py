@@ -295,6 +295,32 @@ def jitter_plot(data: SessionData) -> tuple[Plot, float | None]:
     return plot, float(np.std(deviation)) if deviation.size >= 2 else None
 
 
+IMU_PLOT_POINTS = 2000  # gyroscope samples drawn at most (evenly decimated)
+
+
+def imu_plots(data: SessionData) -> tuple[Plot, Plot] | None:
+    """The gyroscope's three axes over the session, and a histogram of the angular rate
+    (deg/s); None when the session recorded no IMU."""
+    gyro = data.reader.imu("gyro")
+    placed = np.isfinite(gyro.mcu_time_us)
+    if placed.sum() < 2:
+        return None
+    times_s = (gyro.mcu_time_us[placed] - gyro.mcu_time_us[placed][0]) / 1e6
+    rates = np.rad2deg(gyro.values[placed])
+    step = max(1, len(times_s) // IMU_PLOT_POINTS)
+    span_s = (0.0, max(float(times_s[-1]), 1e-3))
+    over_time = Plot("Gyroscope (IMU axes)", "time (s, MCU clock)", "deg/s", span_s,
+                     padded_range(rates.ravel().tolist()))  # fmt: skip
+    for axis, colour in zip(range(3), (COLOURS[0], COLOURS[4], COLOURS[3]), strict=True):
+        over_time.line(times_s[::step].tolist(), rates[::step, axis].tolist(), colour, "xyz"[axis])
+    speed = np.linalg.norm(rates, axis=1)
+    edges, counts = histogram(speed.tolist())
+    spread = Plot("Angular rate", "|angular velocity| (deg/s)", "samples",
+                  (edges[0], edges[-1]), (0, max(1, int(counts.max())) * 1.1))  # fmt: skip
+    spread.bars(edges, counts, COLOURS[2])
+    return over_time, spread
+
+
 def sample_records(
     records: list[dict[str, Any]], qa: dict[int, dict[str, Any]], count: int = SAMPLE_PAIRS
 ) -> list[dict[str, Any]]:
@@ -427,6 +453,14 @@ def session_section(data: SessionData) -> str:
         _figure(jitter.svg(), f"RS trigger period around its median; std {jitter_text}.",
                 "plot-jitter"),
     ]  # fmt: skip
+    imu = imu_plots(data)
+    if imu is not None:
+        figures += [
+            _figure(imu[0].svg(), "The board's gyroscope over the session (IMU axes, MCU "
+                    "clock).", "plot-imu"),
+            _figure(imu[1].svg(), "How fast the rig turned: the angular rate of every "
+                    "gyroscope sample.", "plot-imu-rates"),
+        ]  # fmt: skip
     for sample in data.samples:
         figures.append(
             _figure(

@@ -57,6 +57,8 @@ from rig.preview.paths import (
     GS_RAW,
     GS_REGISTERED,
     GS_SATURATED,
+    IMU_GYRO,
+    IMU_SCALARS,
     MCU_TIME_TIMELINE,
     OVERLAY_CHECKERBOARD,
     OVERLAY_EDGES,
@@ -173,8 +175,11 @@ class PreviewHub:
         self._clients_lock = threading.Lock()
         self._log_lock = threading.Lock()  # held by the worker while it logs
         self._subscription = ports.bus.subscribe(
-            {Topic.PAIR, Topic.EDGE}, {Topic.PAIR: QUEUE_LENGTH, Topic.EDGE: 1}, self._admit
+            {Topic.PAIR, Topic.EDGE, Topic.IMU},
+            {Topic.PAIR: QUEUE_LENGTH, Topic.EDGE: 1, Topic.IMU: 1},
+            self._admit,
         )
+        self._gyro_deg_s: np.ndarray | None = None  # the newest IMU report's mean rate
         self._closing = threading.Event()
         self._worker: threading.Thread | None = None
         self._alignment: AlignmentRun | None = None
@@ -351,6 +356,10 @@ class PreviewHub:
                     (item.frame_index, item.device_time_ticks * 1e6 / tick_hz, now)
                 )
             return False  # edges are measured here, never queued
+        if topic is Topic.IMU:
+            if len(item.gyro_rad_s):
+                self._gyro_deg_s = np.rad2deg(item.gyro_rad_s.mean(axis=0))
+            return False  # the health samples show it, never queued
         self._pair_times.append(now)
         self._last_trigger_index = item.trigger_index
         if now - self._last_accept_s < 1.0 / self.rate_hz:
@@ -422,7 +431,7 @@ class PreviewHub:
             ANCHOR_ROW: "anchor row (timing)",
             ANCHOR_ROW_ESTIMATED: "anchor row (images)",
         }
-        for path in (*STATUS_SCALARS, *EXPOSURE_SCALARS):
+        for path in (*STATUS_SCALARS, *EXPOSURE_SCALARS, *IMU_SCALARS):
             names.setdefault(path, path.rsplit("/", 1)[1])
         for path, name in names.items():
             recording.log(path, rr.SeriesLines(names=name), static=True)
@@ -527,6 +536,9 @@ class PreviewHub:
         jitter = trigger_jitter_us([(index, time_us) for index, time_us, _ in edges])
         if jitter is not None:
             values[TRIGGER_JITTER] = jitter
+        gyro = self._gyro_deg_s
+        if gyro is not None:
+            values.update(zip(IMU_GYRO, map(float, gyro), strict=True))
         self._latest.update(values)
         times: dict[str, int | float] = {TRIGGER_INDEX_TIMELINE: self._last_trigger_index}
         device_us = sync.device_us_at(time.monotonic_ns())

@@ -40,6 +40,7 @@ RS_SATURATED = "metrics/exposure/rs_saturated_pct"
 RS_DARK = "metrics/exposure/rs_dark_pct"
 GS_SATURATED = "metrics/exposure/gs_saturated_pct"
 GS_DARK = "metrics/exposure/gs_dark_pct"
+IMU_GYRO = tuple(f"metrics/imu/gyro_{axis}_deg_s" for axis in "xyz")  # IMU axes
 
 IMAGE_ENTITIES = (
     RS_IMAGE,
@@ -51,6 +52,7 @@ IMAGE_ENTITIES = (
 )
 PAIR_SCALARS = (ALIGNMENT_RESIDUAL, ANCHOR_ROW)
 EXPOSURE_SCALARS = (RS_SATURATED, RS_DARK, GS_SATURATED, GS_DARK)
+IMU_SCALARS = IMU_GYRO  # sampled with the health, while the board's IMU reports
 BOARD_SCALARS = (BOARD_RESIDUAL, PARALLAX, BOARD_MARKERS)
 STATUS_SCALARS = (
     RS_FPS,
@@ -98,6 +100,7 @@ def blueprint():
         series("metrics/board", "board markers matched"),
         series("metrics/anchor", "anchor row (output rows)"),
         series("metrics/exposure", "clipped pixels (%): saturated / dark"),
+        series("metrics/imu", "gyroscope (deg/s, IMU axes)"),
         series("metrics/rate", "rates"),
         series("metrics/drops", "drops"),
         series("metrics/clock", "clock offset / uncertainty (us)"),

@@ -72,19 +72,20 @@ class SimImuConfig:
     name: str = "sim-imu"
     gyro_rate_hz: float = limited(400.0, low=1.0, high=2000.0, unit="Hz")
     accel_rate_hz: float = limited(250.0, low=1.0, high=2000.0, unit="Hz")
-    gyro_noise_density: float = 2.4e-4  # rad/s/sqrt(Hz)
-    accel_noise_density: float = 1.2e-3  # m/s^2/sqrt(Hz)
-    gyro_random_walk: float = 2.0e-5  # rad/s^2/sqrt(Hz)
-    accel_random_walk: float = 3.0e-4  # m/s^3/sqrt(Hz)
-    gyro_bias_rad_s: Vec3 = (0.002, -0.001, 0.0015)
-    accel_bias_m_s2: Vec3 = (0.05, -0.03, 0.02)
-    gyro_scale_error: Vec3 = (0.002, -0.001, 0.003)
-    accel_scale_error: Vec3 = (0.001, 0.002, -0.0015)
-    misalignment_mrad: Vec3 = (1.0, -0.5, 0.8)  # yx, zx, zy axis coupling
-    rotation_deg: Vec3 = (0.8, -0.6, 90.0)  # rotation vector, IMU axes to RS camera axes
-    position_m: Vec3 = (0.02, 0.01, -0.015)  # in the RS camera frame
-    board_offset_us: float = 1_234_567.0  # board clock minus host clock
-    board_drift_ppm: float = 15.0
+    gyro_noise_density: float = limited(2.4e-4, low=0.0, high=1.0)  # rad/s/sqrt(Hz)
+    accel_noise_density: float = limited(1.2e-3, low=0.0, high=10.0)  # m/s^2/sqrt(Hz)
+    gyro_random_walk: float = limited(2.0e-5, low=0.0, high=1.0)  # rad/s^2/sqrt(Hz)
+    accel_random_walk: float = limited(3.0e-4, low=0.0, high=10.0)  # m/s^3/sqrt(Hz)
+    gyro_bias_rad_s: Vec3 = limited((0.002, -0.001, 0.0015), low=-1.0, high=1.0)
+    accel_bias_m_s2: Vec3 = limited((0.05, -0.03, 0.02), low=-10.0, high=10.0)
+    gyro_scale_error: Vec3 = limited((0.002, -0.001, 0.003), low=-0.5, high=0.5)
+    accel_scale_error: Vec3 = limited((0.001, 0.002, -0.0015), low=-0.5, high=0.5)
+    misalignment_mrad: Vec3 = limited((1.0, -0.5, 0.8), low=-100.0, high=100.0)  # yx, zx, zy
+    # rotation vector, IMU axes to RS camera axes
+    rotation_deg: Vec3 = limited((0.8, -0.6, 90.0), low=-180.0, high=180.0, unit="deg")
+    position_m: Vec3 = limited((0.02, 0.01, -0.015), low=-1.0, high=1.0, unit="m")  # RS frame
+    board_offset_us: float = limited(1_234_567.0, low=-1e12, high=1e12, unit="us")
+    board_drift_ppm: float = limited(15.0, low=-1000.0, high=1000.0, unit="ppm")
     timestamp_jitter_us: float = limited(5.0, low=0.0, high=10_000.0, unit="us")
     report_period_ms: float = limited(20.0, low=1.0, high=1000.0, unit="ms")
     late_report_rate: float = limited(0.0, low=0.0, high=1.0)

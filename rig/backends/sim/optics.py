@@ -71,8 +71,9 @@ class BeamSplitter:
     ``baseline_m`` its optical centre in the RS frame, ``mirrored`` the reflection.
     """
 
-    rotation_deg: tuple[float, float, float] = (0.3, -0.4, 0.6)
-    baseline_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation_deg: tuple[float, float, float] = limited((0.3, -0.4, 0.6), low=-180.0, high=180.0,
+                                                       unit="deg")  # fmt: skip
+    baseline_m: tuple[float, float, float] = limited((0.0, 0.0, 0.0), low=-1.0, high=1.0, unit="m")
     mirrored: bool = True
 
     @classmethod
