@@ -21,7 +21,6 @@ from rig.cli import main
 from rig.daemon.doctor import HostLoad
 from rig.daemon.hardware_check import (
     DISK_MARGIN,
-    IMU_SKIP,
     JITTER_RMS_LIMIT_US,
     capture_write_rate,
     disk_write_check,
@@ -78,8 +77,11 @@ def test_a_healthy_rig_passes_and_the_report_escapes_what_it_shows(
     # ping round trips may be slow, and the check then names the host, not the link.
     assert set(failed) <= {"usb_round_trip"} and all(c["host"] for c in failed.values()), failed
     assert code == int(bool(failed)) and report["ok"] == (not failed)
-    assert {n for n, c in checks.items() if c["status"] == "skip"} == {"imu"}
-    assert checks["imu"]["summary"] == IMU_SKIP
+    assert not [n for n, c in checks.items() if c["status"] == "skip"]
+    imu = checks["imu"]["measured"]  # the simulated board's IMU at its rate, nothing lost
+    assert imu["name"] == "sim-imu" and imu["reports_lost"] == 0
+    assert imu["gyro_rate_hz"] == pytest.approx(imu["gyro_rate_asked_hz"], rel=0.05)
+    assert 0 < imu["timestamp_scatter_us"] < 10  # the simulated stamp jitter (5 us uniform)
     assert report["strobe_inputs"].startswith("camera strobes (strobes_wired)")
     # The figures are measured: the RS interval is the configured period, its jitter is the
     # simulated timestamp noise seen through the clock model; the GS latency is the
@@ -369,3 +371,22 @@ def test_the_page_escapes_every_string() -> None:
     page = render_html(report)
     assert "<script" not in page.lower()
     assert page.count("&lt;script&gt;alert(1)&lt;/script&gt;") >= 12
+
+
+def test_the_imu_check_names_lost_reports_and_a_board_without_one() -> None:
+    from rig.backends.imu import ImuBatch, ImuInfo
+    from rig.daemon.hardware_check import imu_result
+
+    info = ImuInfo("BNO086", 400.0, 250.0, 2.4e-4, 1.2e-3, 2e-5, 3e-4)
+
+    def batch(sequence: int) -> ImuBatch:
+        times = sequence * 20_000_000 + 2_500_000 * np.arange(8, dtype=np.int64)  # 400 Hz
+        return ImuBatch(sequence, times, np.zeros((8, 3)), times[:5], np.zeros((5, 3)))
+
+    whole = imu_result(info, "", [batch(i) for i in range(1, 51)])
+    assert whole.status == "pass" and whole.measured["timestamp_scatter_us"] == 0.0
+    assert whole.measured["gyro_rate_hz"] == pytest.approx(400.0, rel=0.02)
+    gaps = imu_result(info, "", [batch(i) for i in range(1, 51) if i % 10])
+    assert gaps.status == "fail" and gaps.measured["reports_lost"] == 4 and "USB" in gaps.fix
+    absent = imu_result(None, "DD2090 has no IMU", [])
+    assert absent.status == "skip" and absent.summary == "no IMU: DD2090 has no IMU"

@@ -668,6 +668,8 @@ class RigDaemon:
             {r.name: {"lost": r.lost, "fps": r.fps()} for r in self.readers},
             self.last_run_check,
             backends={r.name: r.camera for r in self.readers},
+            imu=self.imu_info if self.imu_reader is not None else None,
+            imu_absent=self.imu_absent,
         )
 
     def hardware_check(self, request: cmd.HardwareCheck) -> cmd.HardwareCheckReport:

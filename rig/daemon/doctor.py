@@ -41,6 +41,7 @@ import numpy as np
 from firmware_protocol.messages import Channel, SetSchedule, StrobeEdge, TriggerEdge
 from firmware_protocol.schedule import build_schedule
 from rig.backends.base import Frame
+from rig.backends.imu import ImuInfo
 from rig.engine.bus import CameraFrame, Topic
 from rig.engine.ports import SyncPort
 from rig.engine.schedule_run import RunPorts
@@ -198,6 +199,8 @@ class DoctorInputs:
     # Per camera, its backend: its ``host_behind_drops`` (frames lost in its hand-off queue
     # because the host fell behind; a backend without one has 0) are read around each probe.
     backends: Mapping[str, object] = field(default_factory=dict)
+    imu: ImuInfo | None = None  # the board's IMU (None: there is none, and why)
+    imu_absent: str = ""
 
 
 def run_doctor(inputs: DoctorInputs) -> list[Check]:

@@ -12,7 +12,8 @@ measures what the rig delivers over a longer window and writes it down for a bug
 - ``rs_interval_jitter``: the RS frame interval against the trigger period (rms, peak);
 - ``gs_snapshot_latency``: GS frame time minus its trigger edge (median and spread),
   one frame per edge (:func:`rig.daemon.doctor.gs_follows_trigger`);
-- ``imu``: skipped (this version has no IMU support);
+- ``imu``: the board's IMU: the gyroscope's sample rate against the one asked, reports
+  lost and its timestamp scatter (:func:`imu_result`; skipped without an IMU);
 - ``usb_round_trip``: ping round trips over the MCU link (median, p99), under load;
 - ``disk_write_rate``: written with fsync under the sessions root, against the rate the
   configured capture writes (:func:`measure_disk_write`, :func:`disk_write_check`).
@@ -54,6 +55,7 @@ from firmware_protocol.messages import Channel, SetSchedule, StrobeEdge, Trigger
 from firmware_protocol.schedule import build_schedule
 from firmware_protocol.selftest import PAIRING_WINDOW_US, analyse_loopback, pair_edges
 from rig.backends.base import Frame
+from rig.backends.imu import ImuBatch, ImuInfo
 from rig.daemon import doctor
 from rig.daemon.doctor import Check, DoctorInputs, HostLoad, HostMeter, Probe
 from rig.engine.bus import CameraFrame, Topic
@@ -79,7 +81,7 @@ RTT_P99_LIMIT_US = 20_000.0  # replies this late near the link's 30 ms retransmi
 DISK_MARGIN = 1.5  # the disk must write this many times the capture's rate
 DISK_CHUNK_BYTES = 4 << 20
 DISK_FREE_RESERVE_BYTES = 64 << 20  # left free while measuring
-IMU_SKIP = "IMU not supported by this version"
+IMU_RATE_TOLERANCE = 0.05  # the gyroscope's delivered rate against the one asked
 HOST_FIX = "close other programs (or lower capture.fps) and run rig hardware check again"
 NO_CAMERAS = "no cameras in --port mode (run through the daemon for the camera checks)"
 NO_PIXELS = np.zeros((0, 0), np.uint8)
@@ -661,9 +663,46 @@ def gs_latency_result(window: Window, frames_to_discard: int, gs_latency_us: flo
     return _with_fault(result, window)
 
 
-def imu_result() -> Result:
-    """The IMU: this version has no IMU support, so nothing is measured."""
-    return Result("imu", SKIP, IMU_SKIP, {"supported": False})
+def imu_result(info: ImuInfo | None, absent: str, batches: list[ImuBatch]) -> Result:
+    """The board's IMU over the window: the gyroscope's sample rate (on its own clock)
+    against the one asked, reports lost (sequence gaps) and the scatter of its timestamps;
+    skipped without one."""
+    if info is None:
+        return Result("imu", SKIP, f"no IMU: {absent}", {"present": False})
+    samples = sum(len(b.gyro_time_ns) for b in batches)
+    sequences = [b.sequence for b in batches]
+    lost = sum(max(0, b - a - 1) for a, b in zip(sequences, sequences[1:], strict=False))
+    times = np.concatenate([b.gyro_time_ns for b in batches]) if batches else np.zeros(0)
+    intervals = np.diff(np.sort(times)) / 1e3
+    scatter_us = (
+        1.4826 * float(np.median(np.abs(intervals - np.median(intervals)))) / np.sqrt(2)
+        if len(intervals) > 2
+        else None
+    )
+    span_s = (float(times.max()) - float(times.min())) / 1e9 if samples > 1 else 0.0
+    rate_hz = (samples - 1) / span_s if span_s > 0 else 0.0  # on the IMU's own clock
+    measured = {
+        "name": info.name,
+        "gyro_rate_hz": round(rate_hz, 1),
+        "gyro_rate_asked_hz": info.gyro_rate_hz,
+        "reports": len(batches),
+        "reports_lost": lost,
+        "timestamp_scatter_us": None if scatter_us is None else round(scatter_us, 2),
+    }
+    summary = (
+        f"{info.name}: gyro {rate_hz:.0f} Hz of {info.gyro_rate_hz:g} Hz asked, "
+        f"{len(batches)} reports, {lost} lost"
+    )
+    if lost or abs(rate_hz / info.gyro_rate_hz - 1) > IMU_RATE_TOLERANCE:
+        return Result(
+            "imu", FAIL, summary, measured,
+            fix=(
+                "the IMU delivers fewer samples than asked or loses reports: check the "
+                "board's USB link (a USB3 port and cable, no hub) and the host's load, and "
+                "that the rate is one the IMU supports (docs/hardware.md, The OAK IMU)"
+            ),
+        )  # fmt: skip
+    return Result("imu", PASS, summary, measured)
 
 
 def rtt_figures(rtts_us: list[float]) -> dict[str, Any]:
@@ -975,7 +1014,12 @@ def run_hardware_check(
         _check_inputs(options, sync.info)
     lost_before = link().stats.events_lost
     pinger = Pinger(lambda: link().ping(), options.pings)
-    window = run_window(inputs, options.duration_s)
+    imu_reports = ports.bus.subscribe({Topic.IMU})
+    try:
+        window = run_window(inputs, options.duration_s)
+        imu_batches = [batch for _, batch in imu_reports.drain()]
+    finally:
+        imu_reports.close()
     pinger.join()
     # The MCU after the window: its clock model, the events lost meanwhile, a reset.
     stats = {**inputs.link_stats, "events_lost": link().stats.events_lost - lost_before}
@@ -999,7 +1043,7 @@ def run_hardware_check(
         rs_lock,
         rs_jitter_result(window, rs_lock),
         gs_latency_result(window, context.config.cameras.gs.frames_to_discard, cal.gs_latency_us),
-        imu_result(),
+        imu_result(inputs.imu, inputs.imu_absent, imu_batches),
         usb_result(
             pinger.rtts_us, pinger.lost, pinger.last_error, "during the window", window.probe.host
         ),
@@ -1089,7 +1133,7 @@ def run_mcu_only(port: str, options: Options) -> dict[str, Any]:
         skipped("rs_fsin_lock", NO_CAMERAS),
         skipped("rs_interval_jitter", NO_CAMERAS),
         skipped("gs_snapshot_latency", NO_CAMERAS),
-        imu_result(),
+        skipped("imu", NO_CAMERAS),
         usb_result(
             pinger.rtts_us,
             pinger.lost,
