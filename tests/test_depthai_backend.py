@@ -493,16 +493,21 @@ def test_hardware_open_reports_the_expected_sensors() -> None:
         gs.close()
 
 
+def bring_up(rs: DepthaiCameraBackend, gs: DepthaiCameraBackend) -> None:
+    """Open, configure (RS continuous FSIN sync, GS snapshot) and start both cameras."""
+    rs.open()
+    gs.open()
+    rs.configure(RS_CONTINUOUS)
+    gs.configure(GS_SNAPSHOT)
+    rs.start()
+    gs.start()
+
+
 @pytest.mark.hardware
 def test_hardware_frames_under_trigger() -> None:
     rs, gs = _lab_cameras()
     try:
-        rs.open()
-        gs.open()
-        rs.configure(RS_CONTINUOUS)
-        gs.configure(GS_SNAPSHOT)
-        rs.start()
-        gs.start()
+        bring_up(rs, gs)
         for camera in (rs, gs):
             frames = [camera.get_frame(1.0) for _ in range(10)]
             assert all(f is not None for f in frames)

@@ -140,6 +140,16 @@ def _run(loop, board, us):
         loop.turn()
 
 
+def _started(firmware, board):
+    """The firmware's main loop and a host that sent it HELLO, the schedule, ARM and START."""
+    _hal, main = firmware
+    loop = main.MainLoop()
+    host = Host(board)
+    for message in (Hello(2, 1), SCHEDULE, Arm(), Start(0)):
+        host.send(message)
+    return loop, host
+
+
 def _of(packets, kind):
     return [p.message for p in packets if isinstance(p.message, kind)]
 
@@ -309,11 +319,7 @@ def test_stop_returns_a_time_after_every_produced_edge_and_before_every_other(fi
 def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware, board):
     """An interrupt holds up the STOP's CTRL write by 300 us: the edges in between are
     produced, and reported (up to the time ``stop`` returns), and none after them."""
-    _hal, main = firmware
-    loop = main.MainLoop()
-    host = Host(board)
-    for message in (Hello(2, 1), SCHEDULE, Arm(), Start(0)):
-        host.send(message)
+    loop, host = _started(firmware, board)
     _run(loop, board, 21_000)
     stop_sent = board.cycle
     host.send(Stop())
@@ -334,11 +340,7 @@ def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware
 
 
 def test_a_kept_rs_train_runs_on_through_stop_and_start_with_gs_on_its_edges(firmware, board):
-    _hal, main = firmware
-    loop = main.MainLoop()
-    host = Host(board)
-    for message in (Hello(2, 1), SCHEDULE, Arm(), Start(0)):
-        host.send(message)
+    loop, host = _started(firmware, board)
     _run(loop, board, 22_000)
     host.send(Stop(StopFlags.KEEP_RS_TRAIN))
     _run(loop, board, 3_000)
@@ -415,11 +417,7 @@ def test_an_rp2350_board_is_refused_before_anything_is_touched():
 
 
 def test_an_exception_in_the_loop_drives_the_outputs_low_and_the_loop_goes_on(firmware, board):
-    _hal, main = firmware
-    loop = main.MainLoop()
-    host = Host(board)
-    for message in (Hello(2, 1), SCHEDULE, Arm(), Start(0)):
-        host.send(message)
+    loop, host = _started(firmware, board)
     _run(loop, board, 21_000)
     assert any(board.level(pin) for pin in OUTPUTS) or _rises_ticks(board, RS)
     count_register = 0x50000000 + 0x40 * loop.hal._strobe_captures[0].dma.channel + 0x08

@@ -34,7 +34,7 @@ from rig.backends.oak.device import DepthaiDevice
 from tests.depthai_fake import OakBench, install, stub_surface
 from tests.depthai_fake.checked import Fake
 from tests.depthai_fake.fake import QUEUE_CLOSED, XLinkWriteError, fake_depthai
-from tests.test_depthai_backend import GS_SNAPSHOT, RS_CONTINUOUS
+from tests.test_depthai_backend import GS_SNAPSHOT, RS_CONTINUOUS, bring_up
 
 real_dai = pytest.importorskip("depthai")
 
@@ -67,15 +67,6 @@ def _cameras(
     return camera_class("CAM_A", "IMX378", device), camera_class("CAM_B", "OV9282", device)
 
 
-def _bring_up(rs: DepthaiCameraBackend, gs: DepthaiCameraBackend) -> None:
-    rs.open()
-    gs.open()
-    rs.configure(RS_CONTINUOUS)
-    gs.configure(GS_SNAPSHOT)
-    rs.start()
-    gs.start()
-
-
 def _capture(
     bench: OakBench,
     camera_class: type[DepthaiCameraBackend] = DepthaiCameraBackend,
@@ -85,7 +76,7 @@ def _capture(
     board = bench.add_board()
     rs, gs = _cameras(camera_class, device_class)
     try:
-        _bring_up(rs, gs)
+        bring_up(rs, gs)
         board.emit("CAM_A", _rs_image())
         board.emit("CAM_B", _gs_image())
         frames = rs.get_frame(1.0), gs.get_frame(1.0)
@@ -266,7 +257,7 @@ def test_an_unflashed_eeprom_is_a_warning(bench: OakBench) -> None:
 def test_configure_builds_what_the_plans_ask_for(bench: OakBench) -> None:
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     rs_request, gs_request = board.request("CAM_A"), board.request("CAM_B")
     assert rs_request.sensor_resolution == rs_request.output_size == (1920, 1080)
     assert (rs_request.sensor_fps, rs_request.output_fps) == (30.0, 30.0)
@@ -287,7 +278,7 @@ def test_configure_builds_what_the_plans_ask_for(bench: OakBench) -> None:
 def test_exposure_and_gain_change_live_through_the_control_queue(bench: OakBench) -> None:
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     gs.set_controls(1500.4, 400.0)
     assert board.request("CAM_B").runtime_exposures == ((2000, 200), (1500, 400))
     board.emit("CAM_B", _gs_image())
@@ -320,7 +311,7 @@ def test_a_mono_frame_is_a_view_read_with_its_stride(bench: OakBench) -> None:
     """A device buffer padded to 1344 bytes a row gives the exact 1280-wide image."""
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     image = _gs_image()
     sent = board.emit("CAM_B", image, stride=1344)
     frame = gs.get_frame(1.0)
@@ -335,7 +326,7 @@ def test_a_mono_frame_is_a_view_read_with_its_stride(bench: OakBench) -> None:
 def test_stop_waits_for_both_cameras_and_a_restart_needs_a_reopen(bench: OakBench) -> None:
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     rs.stop()
     assert rs.device.running  # the GS still streams
     board.emit("CAM_B", _gs_image())
@@ -371,7 +362,7 @@ def test_a_camera_missing_at_start_is_not_found(bench: OakBench) -> None:
 def test_an_unplugged_device_is_disconnected_and_can_be_reopened(bench: OakBench) -> None:
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     board.emit("CAM_A", _rs_image())
     assert rs.get_frame(1.0) is not None
     board.unplug()
@@ -383,7 +374,7 @@ def test_an_unplugged_device_is_disconnected_and_can_be_reopened(bench: OakBench
     with pytest.raises(CameraNotFoundError, match="not available"):
         rs.open()  # still unplugged
     board.plug()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     board.emit("CAM_A", _rs_image())
     board.emit("CAM_B", _gs_image())
     rs_frame, gs_frame = rs.get_frame(1.0), gs.get_frame(1.0)
@@ -414,7 +405,7 @@ def test_a_failing_pipeline_stop_is_a_disconnect_and_close_still_releases(
 ) -> None:
     board = bench.add_board()
     rs, gs = _cameras()
-    _bring_up(rs, gs)
+    bring_up(rs, gs)
     lost = "Couldn't write data to stream: '__pipeline' (X_LINK_COMMUNICATION_NOT_OPEN)"
     bench.fail("Pipeline.stop", XLinkWriteError(lost))
     rs.stop()
