@@ -24,7 +24,7 @@ from rig.backends.oak.imu import BNO08X, DepthaiImuBackend, ReportStream, report
 from tests.depthai_fake import FakeBoard, OakBench, install
 from tests.depthai_fake.bench import FakeImu
 from tests.depthai_fake.fake import QUEUE_CLOSED, IMUReportGyroscope, XLinkReadError
-from tests.test_oak_device_path import _bring_up as _bring_up_cameras
+from tests.test_depthai_backend import bring_up as _bring_up_cameras
 from tests.test_oak_device_path import _broken_copy, _gs_image
 
 pytest.importorskip("depthai")
