@@ -197,9 +197,10 @@ def test_headless_alignment_recording_has_every_view_and_metric(
         assert rows[(path, "Scalars")] >= 2, path  # sampled every 0.5 s (fewer when busy)
     assert sum(n for (_, kind), n in rows.items() if kind == "Scalars") == scalars
 
-    # aligned rig held still: the views agree to a fraction of a pixel
+    # aligned rig held still: the views agree to a fraction of a pixel (one pair's marker
+    # corners scatter by 0.17-0.30 px here; the misaligned rigs below give 2-4 px)
     metrics = _last_metrics(stdout)
-    assert metrics["residual"] < 0.3 and metrics["board"] < 0.5 and metrics["parallax"] < 0.3
+    assert metrics["residual"] < 0.3 and metrics["board"] < 0.5 and metrics["parallax"] < 0.5
     assert metrics["anchor"] == pytest.approx(149.5, abs=0.5)
     # measured frame rates: the simulated rig's 30 fps at most (fewer on a loaded machine:
     # no timing threshold here, the machines are shared)

@@ -362,7 +362,10 @@ class SimMcu:
             self._turn_due = False
             late_ticks = self._late_start_ticks()
             outcome = self._core.step([(due_ticks, data)], [], due_ticks, late_ticks)
-            self._apply(outcome, now_ns)
+            # Its replies leave when it handled the message: a late turn of this thread
+            # must not lengthen only the way back (the clock model would see a link
+            # asymmetry the board does not have).
+            self._apply(outcome, due)
         edges = self._drive_lines(now_ticks, strobes)
         if strobes or edges or self._turn_due:
             self._turn_due = False
