@@ -290,6 +290,7 @@ IMU_COLUMNS: tuple[Column, ...] = (
 )
 IMU_SENSORS = ("gyro", "accel")
 IMU_CLOCK_RESTARTED = "mcu clock restarted"  # an "imu" event: MCU times step back there
+CLOCK_RESTART_US = 1e6  # a pair (or IMU sample) this much earlier than the last: a reset
 MANIFEST_TABLES = {
     "pairs": PAIR_COLUMNS,
     "drops": DROP_COLUMNS,

@@ -236,6 +236,31 @@ def test_export_progress_follows_every_pair_at_the_exported_anchors(
     assert report.pairs == len(at_anchors) - len(report.skipped)
 
 
+def check_anchor_rates(session_dir: Path, rows: list[dict]) -> None:
+    """Each index row's angular velocity at its anchor time against the simulator's truth
+    of the session's trajectory (MCU times: the truth's clock restarts with the MCU's)."""
+    import numpy as np
+
+    from rig.backends.sim.imu import imu_truth
+    from rig.backends.sim.rig import SimRigConfig
+    from rig.backends.sim.trajectory import trajectory_from_config
+
+    session = json.loads((session_dir / "session.json").read_text())
+    sim = SimRigConfig.from_dict(session["rig_config"]["sim"])
+    trajectory = trajectory_from_config(sim.trajectory)
+    timing = session["calibration"]["timing"]
+    anchor_us = np.array(
+        [r["gs_trigger_time_us"] + timing["gs_latency_us"] + r["gs_exposure_us"] / 2 for r in rows]
+    )
+    truth, _ = imu_truth(trajectory, anchor_us, sim.imu)
+    measured = np.array([r["imu_gyro_anchor_rad_s"] for r in rows])
+    assert np.abs(truth).max() > 0.3  # hand-held: the rig turns
+    # bias 2 mrad/s, white noise 5 mrad/s per sample (4 sigmas: 0.02), scale-factor and
+    # misalignment errors of a few 1e-3 of the rate itself
+    bound = 0.025 + 0.01 * np.abs(truth).max(axis=1, keepdims=True)
+    assert np.all(np.abs(measured - truth) < bound), np.abs(measured - truth).max()
+
+
 def test_export_carries_the_imu_per_pair_and_per_sequence(
     session_dir: Path, tmp_path: Path
 ) -> None:
@@ -243,33 +268,13 @@ def test_export_carries_the_imu_per_pair_and_per_sequence(
     simulator's truth of the session's trajectory; a EuRoC imu0/data.csv per sequence."""
     import numpy as np
 
-    from rig.backends.sim.imu import imu_truth
-    from rig.backends.sim.rig import SimRigConfig
-    from rig.backends.sim.trajectory import trajectory_from_config
-
     out = tmp_path / "imu"
     result = _export(session_dir, out, "--layout", "bsrsc", "--anchors", "0.5")
     assert result.returncode == 0, result.stderr
     rows = _index(out)
     covered = [r for r in rows if "imu_gyro_anchor_rad_s" in r]
     assert len(covered) >= 0.9 * len(rows) > 0
-    session = json.loads((session_dir / "session.json").read_text())
-    sim = SimRigConfig.from_dict(session["rig_config"]["sim"])
-    trajectory = trajectory_from_config(sim.trajectory)
-    timing = session["calibration"]["timing"]
-    anchor_us = np.array(
-        [
-            r["gs_trigger_time_us"] + timing["gs_latency_us"] + r["gs_exposure_us"] / 2
-            for r in covered
-        ]
-    )
-    truth, _ = imu_truth(trajectory, anchor_us, sim.imu)
-    measured = np.array([r["imu_gyro_anchor_rad_s"] for r in covered])
-    assert np.abs(truth).max() > 0.3  # hand-held: the rig turns
-    # bias 2 mrad/s, white noise 5 mrad/s per sample (4 sigmas: 0.02), scale-factor and
-    # misalignment errors of a few 1e-3 of the rate itself
-    bound = 0.025 + 0.01 * np.abs(truth).max(axis=1, keepdims=True)
-    assert np.all(np.abs(measured - truth) < bound), np.abs(measured - truth).max()
+    check_anchor_rates(session_dir, covered)
     assert all(0 < r["imu_time_uncertainty_us"] < 50 for r in covered)
     for sequence in {r["sequence"] for r in rows}:
         (folder,) = {

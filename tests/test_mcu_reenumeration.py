@@ -6,9 +6,11 @@ import itertools
 import json
 from types import SimpleNamespace
 
+from capture_sessions.export.layouts import export_sessions
 from rig.daemon.sync import usb_port_finder
 from rig.testing.cli import run_rig
 from tests.test_daemon_e2e import STAMPS, _check_against_stamps, _events, _pairs
+from tests.test_export import _index, check_anchor_rates
 
 
 def _ports(*ports: tuple[str, str | None, int | None, int | None]):
@@ -44,7 +46,7 @@ def test_usb_port_finder_without_serial_number_uses_a_unique_vid_pid(monkeypatch
     assert usb_port_finder("/dev/pts/7")() == "/dev/pts/7"  # not a USB port: where it was
 
 
-def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
+def test_session_survives_the_mcu_reenumerating(sim_rig_factory, tmp_path) -> None:
     rig = sim_rig_factory(*STAMPS, "sim.mcu.reset_after_s=4.0", "sim.mcu.reenumerate_on_reset=true")
     port_before = json.loads(rig.rig("status", "--json").stdout)["mcu"]["port"]
     # At most about 110 pairs fit before the reset (4 s after the MCU started at 30 fps):
@@ -73,3 +75,13 @@ def test_session_survives_the_mcu_reenumerating(sim_rig_factory) -> None:
     )
     _check_against_stamps(session_dir, records)
     assert run_rig("session", "verify", str(session_dir)).returncode == 0
+    # The export gives each pair the angular velocity of its own clock epoch's IMU samples
+    # (before the reset and after it), and each image sequence one epoch's.
+    export_sessions([session_dir], "bsrsc", tmp_path / "export")
+    rows = _index(tmp_path / "export")
+    covered = [r for r in rows if "imu_gyro_anchor_rad_s" in r]
+    reset_pair = next(b["pair_index"] for a, b in itertools.pairwise(records)
+                      if b["rs_trigger_time_us"] < a["rs_trigger_time_us"] - 1e6)  # fmt: skip
+    assert {r["pair_index"] >= reset_pair for r in covered} == {False, True}
+    assert len(covered) >= 0.8 * len(rows)
+    check_anchor_rates(session_dir, covered)

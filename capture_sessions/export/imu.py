@@ -9,6 +9,10 @@ uncertainty of the samples used. Per sequence: ``imu0/data.csv`` in the EuRoC la
 gyroscope's times, the accelerometer interpolated) and ``imu0/sensor.yaml`` with the rate
 and the noise figures calibration tools expect (Kalibr's names), covering the sequence's
 pairs with ``MARGIN_US`` on each side.
+
+An MCU reset restarts its clock mid-session: the samples then fall into clock epochs (a
+step back of ``CLOCK_RESTART_US`` in recording order starts the next, as it does for the
+pairs), and a pair's fields come only from the samples of its own epoch.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from capture_sessions.format import CLOCK_RESTART_US
 from capture_sessions.store import ImuStream, SessionReader
 
 MARGIN_US = 100_000.0  # IMU samples kept before the first and after the last pair
@@ -29,11 +34,19 @@ EUROC_HEADER = (
 
 
 @dataclass(frozen=True)
-class SessionImu:
-    """A session's placed IMU samples and what it said about the IMU."""
+class ImuEpoch:
+    """The placed samples of one MCU clock epoch (between two resets), in time order."""
 
     gyro: ImuStream
     accel: ImuStream
+
+
+@dataclass(frozen=True)
+class SessionImu:
+    """A session's placed IMU samples and what it said about the IMU."""
+
+    epochs: list[ImuEpoch]  # in recording order
+    pair_epochs: dict[int, int]  # pair_index -> its clock epoch (an index into epochs)
     info: dict[str, Any]  # the "imu" event's figures: name, rates, noise densities
     rs_latency_us: float
     gs_latency_us: float
@@ -42,53 +55,72 @@ class SessionImu:
     @classmethod
     def of(cls, reader: SessionReader) -> SessionImu | None:
         """The session's IMU, None when it recorded none (or none placed on the MCU clock)."""
-        gyro, accel = (_placed(reader.imu(sensor)) for sensor in ("gyro", "accel"))
-        if len(gyro.mcu_time_us) < 2:
+        gyro, accel = (_epochs(reader.imu(sensor)) for sensor in ("gyro", "accel"))
+        if not any(len(g.mcu_time_us) >= 2 for g in gyro):
             return None
+        accel += [_placed(ImuStream.empty())] * (len(gyro) - len(accel))
         info = next(
             (e["detail"] for e in reader.events()
              if e["kind"] == "imu" and e["detail"].get("state") == "recording"),
             {},
         )  # fmt: skip
         timing = reader.record["calibration"]["timing"]
-        return cls(gyro, accel, info, timing["rs_latency_us"], timing["gs_latency_us"],
-                   timing["rows_read_out"])  # fmt: skip
+        epochs = [ImuEpoch(g, a) for g, a in zip(gyro, accel, strict=False)]
+        return cls(epochs, _pair_epochs(reader), info, timing["rs_latency_us"],
+                   timing["gs_latency_us"], timing["rows_read_out"])  # fmt: skip
 
     def pair_fields(self, record: dict[str, Any]) -> dict[str, Any]:
         """The index row fields of one pair (empty where the IMU does not cover it)."""
-        start_us = record["rs_trigger_time_us"] + self.rs_latency_us
-        end_us = (
-            start_us + (self.rows_read_out - 1) * record["line_time_us"] + record["rs_exposure_us"]
-        )
+        start_us, end_us = self._readout_us(record)
         anchor_us = record["gs_trigger_time_us"] + self.gs_latency_us + record["gs_exposure_us"] / 2
-        times = self.gyro.mcu_time_us
-        if start_us < times[0] or end_us > times[-1]:
+        epoch = self._epoch_of(record)
+        if epoch is None or not _covers(epoch.gyro, start_us, end_us):
             return {}
+        gyro = epoch.gyro
         grid = np.linspace(start_us, end_us, 32)
-        used = (times >= start_us - 5e3) & (times <= end_us + 5e3)
+        used = (gyro.mcu_time_us >= start_us - 5e3) & (gyro.mcu_time_us <= end_us + 5e3)
         return {
-            "imu_gyro_readout_rad_s": _at(self.gyro, grid).mean(axis=0).round(6).tolist(),
-            "imu_gyro_anchor_rad_s": _at(self.gyro, np.array([anchor_us]))[0].round(6).tolist(),
+            "imu_gyro_readout_rad_s": _at(gyro, grid).mean(axis=0).round(6).tolist(),
+            "imu_gyro_anchor_rad_s": _at(gyro, np.array([anchor_us]))[0].round(6).tolist(),
             "imu_time_uncertainty_us": round(
-                float(self.gyro.time_uncertainty_us[used].max(initial=0.0)), 2
+                float(gyro.time_uncertainty_us[used].max(initial=0.0)), 2
             ),
         }
 
-    def euroc_files(self, start_us: float, end_us: float) -> dict[str, bytes]:
-        """``imu0/data.csv`` and ``imu0/sensor.yaml`` for the MCU times [start, end]
-        widened by ``MARGIN_US`` (empty when no sample falls there)."""
-        times = self.gyro.mcu_time_us
-        keep = (times >= start_us - MARGIN_US) & (times <= end_us + MARGIN_US)
-        if not keep.any() or len(self.accel.mcu_time_us) < 2:
+    def euroc_files(self, records: list[dict[str, Any]]) -> dict[str, bytes]:
+        """``imu0/data.csv`` and ``imu0/sensor.yaml`` for a sequence's pairs: the samples of
+        their clock epoch from the first RS trigger to the last, widened by ``MARGIN_US``
+        (empty when no sample falls there)."""
+        epoch = self._epoch_of(records[0])
+        if epoch is None or len(epoch.accel.mcu_time_us) < 2:
+            return {}
+        start_us = min(r["rs_trigger_time_us"] for r in records) - MARGIN_US
+        end_us = max(r["rs_trigger_time_us"] for r in records) + MARGIN_US
+        times = epoch.gyro.mcu_time_us
+        keep = (times >= start_us) & (times <= end_us)
+        if not keep.any():
             return {}
         at_us = times[keep]
-        accel = _at(self.accel, at_us)
+        accel = _at(epoch.accel, at_us)
         table = io.StringIO()
         table.write(EUROC_HEADER + "\n")
-        for t, w, a in zip(at_us, self.gyro.values[keep], accel, strict=True):
+        for t, w, a in zip(at_us, epoch.gyro.values[keep], accel, strict=True):
             values = ",".join(f"{v:.9g}" for v in (*w, *a))
             table.write(f"{round(t * 1e3)},{values}\n")
         return {"imu0/data.csv": table.getvalue().encode(), "imu0/sensor.yaml": self._yaml()}
+
+    def _readout_us(self, record: dict[str, Any]) -> tuple[float, float]:
+        """A pair's RS readout window on the MCU clock: the first row's exposure start to
+        the last row's exposure end."""
+        start_us = record["rs_trigger_time_us"] + self.rs_latency_us
+        readout_us = (self.rows_read_out - 1) * record["line_time_us"]
+        return start_us, start_us + readout_us + record["rs_exposure_us"]
+
+    def _epoch_of(self, record: dict[str, Any]) -> ImuEpoch | None:
+        """The samples of a pair's clock epoch (None if the IMU placed none in it: a session
+        that ended soon after a reset, before the new clock's fit)."""
+        epoch = self.pair_epochs.get(record["pair_index"], 0)
+        return self.epochs[epoch] if epoch < len(self.epochs) else None
 
     def _yaml(self) -> bytes:
         """The sensor's figures in the layout of EuRoC's (and Kalibr's) imu.yaml."""
@@ -101,7 +133,7 @@ class SessionImu:
             "  cols: 4",
             "  rows: 4",
             f"  data: {np.eye(4).ravel().tolist()}",
-            f"rate_hz: {info.get('gyro_rate_hz', _rate_hz(self.gyro.mcu_time_us)):g}",
+            f"rate_hz: {info.get('gyro_rate_hz', _rate_hz(self.epochs[0].gyro.mcu_time_us)):g}",
             f"gyroscope_noise_density: {info.get('gyro_noise_density', 0.0):g}",
             f"gyroscope_random_walk: {info.get('gyro_random_walk', 0.0):g}",
             f"accelerometer_noise_density: {info.get('accel_noise_density', 0.0):g}",
@@ -110,15 +142,42 @@ class SessionImu:
         return ("\n".join(lines) + "\n").encode()
 
 
-def _placed(stream: ImuStream) -> ImuStream:
-    """The samples placed on the MCU clock, in time order."""
-    keep = np.isfinite(stream.mcu_time_us)
-    order = np.argsort(stream.mcu_time_us[keep], kind="stable")
+def _epochs(stream: ImuStream) -> list[ImuStream]:
+    """The placed samples split into MCU clock epochs (recording order), each in time order."""
+    placed = np.flatnonzero(np.isfinite(stream.mcu_time_us))
+    times = stream.mcu_time_us[placed]
+    starts = np.flatnonzero(np.diff(times) < -CLOCK_RESTART_US) + 1
+    return [_placed(stream, rows) for rows in np.split(placed, starts)]
+
+
+def _placed(stream: ImuStream, rows: np.ndarray | None = None) -> ImuStream:
+    """The samples ``rows`` (default: all) in time order."""
+    rows = np.arange(len(stream.mcu_time_us)) if rows is None else rows
+    order = rows[np.argsort(stream.mcu_time_us[rows], kind="stable")]
     return ImuStream(
-        stream.report[keep][order], stream.board_time_ns[keep][order],
-        stream.mcu_time_us[keep][order], stream.time_uncertainty_us[keep][order],
-        stream.values[keep][order],
+        stream.report[order], stream.board_time_ns[order], stream.mcu_time_us[order],
+        stream.time_uncertainty_us[order], stream.values[order],
     )  # fmt: skip
+
+
+def _pair_epochs(reader: SessionReader) -> dict[int, int]:
+    """Each pair's MCU clock epoch: a pair ``CLOCK_RESTART_US`` earlier than the one before
+    it (in commit order) starts the next, the rule the recording split its samples by."""
+    epochs: dict[int, int] = {}
+    epoch, last_us = 0, None
+    for record in reader.pairs():
+        time_us = record["rs_trigger_time_us"]
+        if last_us is not None and time_us < last_us - CLOCK_RESTART_US:
+            epoch += 1
+        epochs[record["pair_index"]] = epoch
+        last_us = time_us
+    return epochs
+
+
+def _covers(stream: ImuStream, start_us: float, end_us: float) -> bool:
+    """Whether the samples span the MCU times [start, end]."""
+    times = stream.mcu_time_us
+    return len(times) >= 2 and times[0] <= start_us and end_us <= times[-1]
 
 
 def _at(stream: ImuStream, times_us: np.ndarray) -> np.ndarray:

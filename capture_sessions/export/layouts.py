@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from capture_sessions.export.imu import SessionImu
-from capture_sessions.format import FILE_ROLES, SESSION_FILE, path_key
+from capture_sessions.format import CLOCK_RESTART_US, FILE_ROLES, SESSION_FILE, path_key
 from capture_sessions.names import shown
 from capture_sessions.paths import (
     SessionFileError,
@@ -213,7 +213,8 @@ def _fastec_gs_name(fraction: float) -> str:
 
 def _sequences(records: list[dict[str, Any]], max_frames: int) -> list[list[dict[str, Any]]]:
     """Runs of consecutive pairs (regular RS trigger stride), at most ``max_frames`` each; a
-    pair without a trigger index among pairs with one starts a new run."""
+    pair without a trigger index among pairs with one, or after an MCU reset (its trigger
+    time steps back by ``CLOCK_RESTART_US``), starts a new run."""
     if not records:
         return []
     indices = [r["rs_trigger_index"] for r in records]
@@ -223,7 +224,8 @@ def _sequences(records: list[dict[str, Any]], max_frames: int) -> list[list[dict
     for before, record in zip(records, records[1:], strict=False):
         a, b = before["rs_trigger_index"], record["rs_trigger_index"]
         regular = stride is None or (None not in (a, b) and b - a == stride)
-        if not regular or len(runs[-1]) >= max_frames:
+        reset = record["rs_trigger_time_us"] < before["rs_trigger_time_us"] - CLOCK_RESTART_US
+        if not regular or reset or len(runs[-1]) >= max_frames:
             runs.append([])
         runs[-1].append(record)
     return runs
@@ -328,8 +330,7 @@ class _Export:
         if sequence is None or not sequence.rows:
             return 0
         if sequence.imu is not None and self.layout != "index":
-            times = [r["rs_trigger_time_us"] for r in sequence.rows]
-            for name, data in sequence.imu.euroc_files(min(times), max(times)).items():
+            for name, data in sequence.imu.euroc_files(sequence.rows).items():
                 self.write(f"{sequence.folder}/{name}", data)
         if self.layout == "fastec":
             reader = sequence.reader

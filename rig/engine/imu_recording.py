@@ -25,7 +25,7 @@ from collections import deque
 
 import numpy as np
 
-from capture_sessions.format import IMU_CLOCK_RESTARTED
+from capture_sessions.format import CLOCK_RESTART_US, IMU_CLOCK_RESTARTED
 from capture_sessions.recorder import SessionRecorder
 from rig.backends.imu import ImuBatch, ImuInfo
 from rig.engine.board_clock import BoardClockEstimate, BoardClockFit
@@ -35,7 +35,6 @@ from rig.engine.pairing import Pair
 FLUSH_S = 0.25
 WAIT_FOR_FIT_S = 10.0
 MIN_FIT_SPAN_S = 1.0  # the fit places samples once its points span this much board time
-CLOCK_RESTART_US = 1e6  # a pair this much earlier than the last: the MCU's clock restarted
 SCATTER_INTERVALS = 2000  # newest sample intervals the IMU's timestamp scatter is taken from
 
 
