@@ -17,11 +17,16 @@ from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import decode_frame_body, encode_frame
 from firmware_protocol.messages import (
     Arm,
+    Boot,
     Channel,
     ErrorEvent,
+    Flags,
     GsMode,
     Hello,
+    Info,
     McuErrorCode,
+    Nack,
+    NackCode,
     Ping,
     Pong,
     SetSchedule,
@@ -60,6 +65,7 @@ SCHEDULE = SetSchedule(
     led_offsets_ticks=(0, 120 * US),
 )
 FIELDS = SCHEDULE.fields_dict()
+EVENTS = (TriggerEdge, StrobeEdge, ErrorEvent, Boot)
 PERIOD = SCHEDULE.rs_period_ticks
 
 
@@ -110,10 +116,29 @@ class Host:
         self.undecodable = 0
         self._pending = b""
 
-    def send(self, message):
-        self.seq += 1
-        self.board.usb.host_send(encode_frame(encode_payload(message, self.seq)))
+    def send(self, message, flags=Flags.NONE, resend=False):
+        self.seq += 0 if resend else 1
+        self.board.usb.host_send(encode_frame(encode_payload(message, self.seq, flags)))
         return self.seq
+
+    def request(self, loop, message):
+        """Send ``message`` until its reply comes, resending on a garbled frame or a
+        BAD_FRAME NACK as the host link does; ``(reply, every packet received)``."""
+        self.send(message)
+        received = []
+        for _attempt in range(5):
+            _run(loop, self.board, 1_000)
+            received += self.packets(strict=False)
+            for packet in received:
+                if packet.seq == self.seq and not isinstance(packet.message, EVENTS):
+                    return packet.message, received
+            self.send(message, Flags.RETRANSMIT, resend=True)
+        raise AssertionError(f"no reply to {message!r}")
+
+    def discard_input(self):
+        """What the host had received and not read is gone (the port was closed)."""
+        self.board.usb.to_host.clear()
+        self._pending = b""
 
     def packets(self, strict=True):
         """Every frame received since the last call, decoded (undecodable ones skipped
@@ -493,6 +518,66 @@ def test_a_write_that_returns_none_counts_as_nothing_written(firmware, board, mo
     assert serial.frames_dropped == 1
     assert serial.write(b"\x01\x02\x00") is False  # stalled: dropped without waiting
     assert serial.frames_dropped == 2
+
+
+# -- the host closes the port mid-run and opens it again --------------------------------------
+
+
+def _rs_pins_after(board, after_ticks, pin=RS):
+    return [c for c in board.rising_edges(pin) if c > after_ticks]
+
+
+def test_a_host_that_closes_the_port_mid_run_and_comes_back_finds_the_run_going_on(firmware, board):
+    """The host closes the port in the middle of a command and of a run (DTR drops:
+    MicroPython's CDC takes every write at once into a FIFO that keeps the latest 256
+    bytes) and opens it again 40 ms later. The firmware cannot see the close: the run
+    goes on, every edge on its cycle, nothing waits or is dropped. The stale bytes and the
+    half command cost a BAD_FRAME NACK and one resend; the new HELLO is answered, the
+    new session's events are numbered on from INFO without a gap, its STOP ends the run
+    with every output low and the counts of every edge the pins carried, and a new
+    START/STOP reports exactly the edges the pins carry."""
+    loop, host = _started(firmware, board)
+    _run(loop, board, 30_000)
+    first = host.packets()
+    ((boot,), (ack,)) = _of(first, Boot), _of(first, StartAck)
+    host.seq += 1  # the host dies halfway through writing a PING
+    board.usb.host_send(encode_frame(encode_payload(Ping(1), host.seq))[:6])
+    board.usb.host_close()
+    _run(loop, board, 40_000)
+    assert loop.serial.frames_dropped == 0 and board.usb.overwritten > 0
+    host.discard_input()  # before the stale bytes arrive: the worst case
+    board.usb.host_open()
+    info, log = host.request(loop, Hello(2, 0xC0FFEE))
+    assert isinstance(info, Info) and info.host_nonce == 0xC0FFEE
+    assert info.boot_id == boot.boot_id  # no reset: the same boot, the run still on
+    assert any(isinstance(p.message, Nack) and p.message.code == NackCode.BAD_FRAME for p in log)
+    at_info = [p.message for p in log].index(info)
+    stale = [p for p in log[:at_info] if isinstance(p.message, EVENTS)]
+    assert stale and all(p.seq < info.next_event_seq for p in stale)  # ignored by the host
+    stop_ack, tail = host.request(loop, Stop())
+    assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
+    rs = _rises_ticks(board, RS)
+    assert [b - a for a, b in zip(rs, rs[1:], strict=False)] == [PERIOD] * (len(rs) - 1)
+    assert rs[-1] > ack.start_time_ticks + 250 * PERIOD // 1_000  # through the close
+    assert (stop_ack.rs_edges, stop_ack.gs_edges, stop_ack.led_edges) == tuple(
+        len(_rises_ticks(board, pin)) for pin in OUTPUTS
+    )
+    after = log[at_info + 1 :] + tail
+    seqs = [p.seq for p in after if isinstance(p.message, EVENTS)]
+    assert seqs == list(range(info.next_event_seq, info.next_event_seq + len(seqs))) and seqs
+    # A new run in the new session.
+    stopped = stop_ack.stop_time_ticks
+    host.request(loop, Arm())
+    start_ack, log = host.request(loop, Start(0))
+    _run(loop, board, 23_000)
+    second_stop, tail = host.request(loop, Stop())
+    events = [p.message for p in log + tail + host.packets()]
+    reported = sorted(e.device_time_ticks for e in events if isinstance(e, TriggerEdge))
+    offset = _rs_pins_after(board, stopped)[0] - start_ack.start_time_ticks
+    pins = sorted(c - offset for pin in OUTPUTS for c in _rs_pins_after(board, stopped, pin))
+    assert reported == pins and len(pins) > 50 and max(pins) <= second_stop.stop_time_ticks
+    assert not [e for e in events if isinstance(e, ErrorEvent)]
+    assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
 
 
 def test_strobe_edges_reach_the_host_as_events(firmware, board):

@@ -623,11 +623,22 @@ class Usb:
     """The USB CDC port and the host on the other side.
 
     [mp_usbd_cdc.c] received bytes wait in a ring the firmware reads from ``sys.stdin``;
-    a write (connected host) goes out in chunks of up to 64 bytes: while a chunk does not
-    fit in the 256-byte TX FIFO it waits up to MICROPY_HW_USB_CDC_TX_TIMEOUT (500 ms,
-    ports/rp2/mphalport.h), then writes what fits and returns the count written (0 stops
-    it); ``select`` reports the port writable while the FIFO has room. A reading host
-    empties the FIFO at once in the model.
+    a write to a connected host (DTR set) goes out in chunks of up to 64 bytes: while a
+    chunk does not fit in the 256-byte TX FIFO it waits up to
+    MICROPY_HW_USB_CDC_TX_TIMEOUT (500 ms, ports/rp2/mphalport.h), then writes what fits
+    and returns the count written (0 stops it); ``select`` reports the port writable
+    while the FIFO has room. A reading host empties the FIFO at once in the model.
+
+    A host that closes the port drops DTR ([tinyusb cdc_device.c] SET_CONTROL_LINE_STATE:
+    the TX FIFO becomes overwritable while DTR is clear). Then every write goes into the
+    FIFO whole, at once, overwriting the oldest bytes, and returns its full length; the
+    port is always writable ("always allow write when not connected, fifo will retain
+    latest", mp_usbd_cdc.c). The firmware cannot see DTR through stdin/stdout. Each
+    write flushes: the first packet (up to 64 bytes) leaves the FIFO for the IN endpoint
+    and waits there, unread. When the host opens the port again (DTR set) that packet and
+    then the FIFO's latest bytes reach it first (``tud_sof_cb`` flushes them), before
+    anything written after the open; bytes the host sent before it closed the port stay
+    in the receive ring.
     """
 
     TX_FIFO_BYTES = 256
@@ -639,8 +650,11 @@ class Usb:
         self.arriving = []  # [(cycle, bytes)] the host sends
         self.rx = bytearray()
         self.tx_fifo = bytearray()
+        self.in_flight = bytearray()  # the packet queued on the IN endpoint, unread
         self.to_host = bytearray()
         self.host_reading = True
+        self.connected = True  # DTR: a host has the port open
+        self.overwritten = 0  # bytes lost to the overwritable FIFO while disconnected
 
     def host_send(self, data, at_cycle=None):
         """The host sends ``data`` (arriving at ``at_cycle``, or now)."""
@@ -648,19 +662,47 @@ class Usb:
         self.arriving.append((at, bytes(data)))
         self.arriving.sort(key=lambda item: item[0])
 
+    def host_close(self):
+        """The host closes the port: DTR drops."""
+        self.update()
+        self.connected = False
+
+    def host_open(self):
+        """The host opens the port again: DTR set, the stale bytes go out first."""
+        self.connected = True
+        self.update()
+
     def update(self):
         now = self.board.cycle
         while self.arriving and self.arriving[0][0] <= now:
             self.rx += self.arriving.pop(0)[1]
-        if self.host_reading:
-            self.to_host += self.tx_fifo
+        if not self.connected:
+            if not self.in_flight and self.tx_fifo:  # tud_cdc_write_flush
+                self.in_flight += self.tx_fifo[: self.CHUNK_BYTES]
+                del self.tx_fifo[: self.CHUNK_BYTES]
+        elif self.host_reading:
+            self.to_host += self.in_flight + self.tx_fifo
+            self.in_flight.clear()
             self.tx_fifo.clear()
 
     def room(self):
         self.update()
         return self.TX_FIFO_BYTES - len(self.tx_fifo)
 
+    def writable(self):
+        """[mp_usbd_cdc.c mp_usbd_cdc_poll_interfaces] POLLOUT."""
+        return not self.connected or self.room() > 0
+
     def write(self, data):
+        if not self.connected:
+            self.update()
+            self.tx_fifo += data
+            excess = len(self.tx_fifo) - self.TX_FIFO_BYTES
+            if excess > 0:
+                del self.tx_fifo[:excess]
+                self.overwritten += excess
+            self.update()
+            return len(data)
         written = 0
         while written < len(data):
             n = min(self.CHUNK_BYTES, len(data) - written)
@@ -1313,7 +1355,8 @@ def _select(board):
 
     class _Poll:
         """[extmod/modselect.c, mp_usbd_cdc.c] stdin readable while bytes wait; stdout
-        writable while the TX FIFO has room. Only ``poll(0)`` is modelled."""
+        writable while the TX FIFO has room or no host has the port open. Only
+        ``poll(0)`` is modelled."""
 
         def __init__(self):
             self._registered = []
@@ -1330,7 +1373,7 @@ def _select(board):
                 flags = 0
                 if mask & POLLIN and not stream.out and board.usb.rx:
                     flags |= POLLIN
-                if mask & POLLOUT and stream.out and board.usb.room() > 0:
+                if mask & POLLOUT and stream.out and board.usb.writable():
                     flags |= POLLOUT
                 if flags:
                     ready.append((stream, flags))
