@@ -251,6 +251,34 @@ def test_start_stop_a_hundred_times_with_gs_and_led_pulses(firmware, board):
     assert not any(ch.busy for ch in board.dma.channels[:4])
 
 
+def _close_only(ring):
+    """The stop before the fix (4612850^ ``_DmaRing.close``): ``DMA.close()``, which on
+    MicroPython 1.22-1.27 only unclaims a channel; each START then claimed two channels
+    anew (the lowest free ones: the same two)."""
+    ring.reload.close()
+    ring.data.close()
+    ring.__init__((ring._txf - 0x50200010) // 4)
+
+
+def _rings(rp2):
+    return [sequencer._ring for sequencer in rp2._sequencers]
+
+
+def test_before_the_fix_the_second_start_hangs(firmware, board, monkeypatch):
+    """Defect 1 without its fix: the closed channels keep feeding the cleared FIFO, and
+    the next START's ``put`` of the prologue waits forever."""
+    hal, _main = firmware
+    monkeypatch.setattr(hal._DmaRing, "abort", _close_only)
+    rp2 = hal.Rp2Hal()
+    start = (board.now_us() + 1_200) * US
+    assert _start(rp2, board, start) == 0
+    _wait_until(board, start + PERIOD + PERIOD // 2)
+    rp2.stop()
+    assert [board.dma.channels[r.data.channel].busy for r in _rings(rp2)] == [True, True]  # on
+    with pytest.raises(rp2_model.WouldHang, match=r"StateMachine\(1\)\.put: the TX FIFO stays"):
+        rp2.start(FIELDS, (board.now_us() + 1_200) * US)
+
+
 # -- defects 2 and 4: late starts, the start's bound -------------------------------------
 
 
@@ -291,8 +319,9 @@ def test_a_late_start_is_measured_after_the_ctrl_write(firmware, board, where):
         assert late >= 700 * US and early < 2 * US
 
 
-def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, board):
-    _hal, main = firmware
+def _late_start(main, board):
+    """The main loop's run, with a 1 ms GC pause 400 us before its CTRL write is due: the
+    host's packets (the STOP's included) and the planned start."""
     loop = main.MainLoop()
     host = Host(board)
     for message in (Hello(2, 1), SCHEDULE, Arm()):
@@ -302,13 +331,48 @@ def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, boar
     host.send(Start(start))
     board.stall_at((start - 20 * US) // US - 500 - 400, 1_000)  # a GC pause at the start
     _run(loop, board, 8_000)
-    packets = host.packets()
+    host.send(Stop())
+    _run(loop, board, 300)
+    return host.packets(), start
+
+
+def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, board):
+    _hal, main = firmware
+    packets, start = _late_start(main, board)
     (ack,) = _of(packets, StartAck)
     (underflow,) = _of(packets, ErrorEvent)
     assert ack.start_time_ticks == start
     assert underflow.code == McuErrorCode.SCHEDULE_UNDERFLOW and 550 <= underflow.detail <= 650
     assert not _of(packets, TriggerEdge)
     assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
+
+
+def _service_unmeasured(self):
+    """``service`` before the fix (4612850^): the CTRL write whenever the loop gets there,
+    nothing measured, nothing returned."""
+    run, hal = self._run, sys.modules["hal_rp2"]
+    if run is None or run.started or hal.timer_us() < run.at_us - hal._START_SPIN_US:
+        return None
+    while hal.timer_us() < run.at_us:
+        pass
+    hal.machine.mem32[hal._PIO0_CTRL] = (run.mask << 8) | run.mask
+    run.started = True
+    return None
+
+
+def test_before_the_fix_a_late_start_is_reported_on_time(firmware, board, monkeypatch):
+    """Defect 2 without its fix: the same pause makes every edge 600 us late on the pins,
+    and TRIGGER_EDGE reports each at its planned time; no SCHEDULE_UNDERFLOW."""
+    hal, main = firmware
+    monkeypatch.setattr(hal.Rp2Hal, "service", _service_unmeasured)
+    packets, start = _late_start(main, board)
+    assert not _of(packets, ErrorEvent)
+    reported = [e.device_time_ticks for e in _of(packets, TriggerEdge) if e.channel == Channel.RS]
+    pins = _rises_ticks(board, RS)
+    assert reported[:3] == [start, start + PERIOD, start + 2 * PERIOD]  # as planned
+    late = [pin - edge for pin, edge in zip(pins, reported, strict=False)]
+    assert len(late) >= 5 and all(550 * US <= t <= 650 * US for t in late)
+    assert len(reported) > len(pins)  # the last ones reported never came out at all
 
 
 # -- defect 3: STOP reports every edge up to the moment the outputs stopped ------------------
@@ -341,9 +405,9 @@ def test_stop_returns_a_time_after_every_produced_edge_and_before_every_other(fi
         assert stopped - offset < start + 2 * PERIOD
 
 
-def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware, board):
-    """An interrupt holds up the STOP's CTRL write by 300 us: the edges in between are
-    produced, and reported (up to the time ``stop`` returns), and none after them."""
+def _stop_held_up(firmware, board):
+    """A run whose STOP's CTRL write an interrupt holds up by 300 us: the STOP_ACK, the
+    reported edges, the pins' edges (on the planned time scale) and when STOP arrived."""
     loop, host = _started(firmware, board)
     _run(loop, board, 21_000)
     stop_sent = board.cycle
@@ -356,9 +420,38 @@ def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware
     reported = sorted(e.device_time_ticks for e in _of(packets, TriggerEdge))
     offset = _rises_ticks(board, RS)[0] - ack.start_time_ticks
     pins = sorted(c - offset for pin in OUTPUTS for c in _rises_ticks(board, pin))
+    return stop_ack, reported, pins, stop_sent
+
+
+def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware, board):
+    """An interrupt holds up the STOP's CTRL write by 300 us: the edges in between are
+    produced, and reported (up to the time ``stop`` returns), and none after them."""
+    stop_ack, reported, pins, stop_sent = _stop_held_up(firmware, board)
     assert reported == pins and max(pins) <= stop_ack.stop_time_ticks
     assert len([t for t in pins if t > stop_sent + 50 * US]) >= 2
     assert stop_ack.rs_edges == len(_rises_ticks(board, RS)) > 3
+
+
+def _stop_polled_at_arrival(self, keep_rs_train, now):
+    """``Device``'s STOP before the fix (4612850^): edges reported up to the STOP's
+    arrival, which is also the stop time it reports."""
+    if self.state == 3:  # RUNNING
+        self._hal.stop(keep_rs_train)
+        self.poll(now)
+        self._pending_edges = []
+    self.state = 1 if self._schedule is not None else 0  # LOADED, IDLE
+    return now
+
+
+def test_before_the_fix_stop_loses_the_edges_before_the_outputs_stop(firmware, board, monkeypatch):
+    """Defect 3 without its fix: the edges the pins carried between the STOP's arrival
+    and the held-up CTRL write are never reported."""
+    _hal, main = firmware
+    monkeypatch.setattr(main.device.Device, "_stop", _stop_polled_at_arrival)
+    stop_ack, reported, pins, stop_sent = _stop_held_up(firmware, board)
+    lost = sorted(set(pins) - set(reported))
+    assert lost and all(t > stop_ack.stop_time_ticks for t in lost)
+    assert set(reported) < set(pins) and stop_ack.stop_time_ticks < stop_sent + 100 * US
 
 
 # -- the kept RS train ------------------------------------------------------------------------
