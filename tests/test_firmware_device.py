@@ -85,11 +85,11 @@ def _driver():
     return firmware_module("firmware_driver")
 
 
-def _run_micropython(function: str, data) -> dict:
+def _run_micropython(function: str, data, firmware_dir: Path = FIRMWARE_DIR) -> dict:
     if shutil.which("node") is None or not VM_PACKAGE.is_dir():
         pytest.skip("MicroPython VM missing: run `make micropython-vm`")
     result = subprocess.run(
-        ["node", str(VM_RUNNER), str(FIRMWARE_DIR), function],
+        ["node", str(VM_RUNNER), str(firmware_dir), function],
         input=json.dumps(data),
         capture_output=True,
         text=True,

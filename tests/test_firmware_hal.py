@@ -8,6 +8,7 @@ and look at the modelled pins. Periods are short (a few hundred microseconds) to
 the emulation fast.
 """
 
+import shutil
 import sys
 
 import adafruit_pioasm
@@ -42,6 +43,7 @@ from firmware_protocol.messages import (
 )
 from firmware_protocol.pio_trace import FIRMWARE_DIR, firmware_module, run_strobe, trace_schedule
 from firmware_protocol.schedule import frame_edges
+from tests.test_firmware_device import _run_micropython
 
 sys.path.insert(0, str(FIRMWARE_DIR.parent / "host_tools"))
 import rp2_model  # noqa: E402 (the host tools are not a package)
@@ -685,3 +687,92 @@ def test_strobe_edges_reach_the_host_as_events(firmware, board):
     strobes = _of(host.packets(), StrobeEdge)
     assert [(s.input, s.rising) for s in strobes] == [(1, 1), (1, 0)]
     assert abs(strobes[1].device_time_ticks - strobes[0].device_time_ticks - 8_000) <= 1
+
+
+# -- hal_rp2.py and main.py in the MicroPython VM ---------------------------------------------
+
+
+def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
+    """A host session through ``main.MainLoop`` in the MicroPython VM
+    (``host_tools/rp2_contract.py``): START, STOP, START, STOP keeping the RS train,
+    START on the kept train, STOP; the pads' levels after each STOP."""
+    steps = []
+    session = (
+        (Hello(2, 1), 0), (SCHEDULE, 0), (Arm(), 0), (Start(0), 24_000), (Stop(), 500),
+        (Arm(), 0), (Start(0), 24_000), (Stop(StopFlags.KEEP_RS_TRAIN), 500),
+        (Arm(), 0), (Start(0), 27_000), (Stop(), 500),
+    )  # fmt: skip
+    for seq, (message, run_us) in enumerate(session, start=1):
+        steps.append(["send", encode_frame(encode_payload(message, seq)).hex()])
+        if run_us:
+            steps.append(["run", run_us])
+        if isinstance(message, Stop):
+            steps.append(["levels"])
+    return _run_micropython("rp2_contract.lifecycle", {"steps": steps}, firmware_dir)
+
+
+def test_hal_and_main_run_unchanged_in_the_micropython_vm():
+    """Three runs with GS and LED pulses, the third on the RS train the second kept: each
+    reports exactly the edges its pins carried, every output is low after each full STOP
+    (the GS and LED outputs after the one that keeps the train), the kept train never
+    skips a period, and nothing fails, waits or is dropped."""
+    _check_vm_lifecycle(_vm_lifecycle())
+
+
+@pytest.mark.parametrize(
+    ("module", "correct", "broken", "failure"),
+    [
+        pytest.param("pio_plan.py", "SEQUENCE_START_OVERHEAD_CYCLES = 7",
+                     "SEQUENCE_START_OVERHEAD_CYCLES = 8", "assert", id="start overhead"),
+        pytest.param("pio_plan.py", "SEQUENCE_EDGE_OVERHEAD_CYCLES = 5 +",
+                     "SEQUENCE_EDGE_OVERHEAD_CYCLES = 6 +", "assert", id="rs edge overhead"),
+        pytest.param("hal_rp2.py", "        self.data.ctrl = self._data_ctrl & ~_DMA_ENABLE\n",
+                     "        self.reload.close()\n        self.data.close()\n"
+                     "        return self.__init__(self._txf // 4 % 4)\n",
+                     r"WouldHang: StateMachine\(1\)\.put", id="DMA close, no abort"),
+    ],
+)  # fmt: skip
+def test_the_vm_model_fails_a_broken_firmware(tmp_path, module, correct, broken, failure):
+    """The VM's contract model tells: one cycle off in a sequencer's start, or the pre-fix
+    stop (``DMA.close()``) that leaves the channels running, fails the lifecycle."""
+    firmware_dir = tmp_path / "rp2040"
+    shutil.copytree(FIRMWARE_DIR, firmware_dir)
+    source = (firmware_dir / module).read_text()
+    assert source.count(correct) == 1, f"{correct!r} is no longer in {module}: update the test"
+    (firmware_dir / module).write_text(source.replace(correct, broken))
+    with pytest.raises(AssertionError, match=failure):
+        _check_vm_lifecycle(_vm_lifecycle(firmware_dir))
+
+
+def _check_vm_lifecycle(result):
+    chunks = bytes.fromhex(result["to_host"]).split(b"\x00")
+    packets = [decode_payload(decode_frame_body(c)) for c in chunks if c]
+    messages = [p.message for p in packets]
+    assert not [m for m in messages if isinstance(m, ErrorEvent | Nack)]
+    rises = {int(pin): edges for pin, edges in result["rises"].items()}
+    acks = [i for i, m in enumerate(messages) if isinstance(m, StartAck)]
+    stops = [i for i, m in enumerate(messages) if isinstance(m, StopAck)]
+    assert len(acks) == len(stops) == 3
+    counted = [0, 0, 0]
+    for ack_at, stop_at in zip(acks, stops, strict=True):
+        start, stop = messages[ack_at].start_time_ticks, messages[stop_at]
+        reported = [m for m in messages[ack_at:stop_at] if isinstance(m, TriggerEdge)]
+        offset = next(c for c in rises[RS] if c >= start) - start  # the start's window
+        assert 0 <= offset < 2 * US
+        earliest = start + min(SCHEDULE.gs_offsets_ticks + SCHEDULE.led_offsets_ticks)
+        pins = sorted(
+            c - offset
+            for pin in OUTPUTS
+            for c in rises[pin]
+            if earliest <= c - offset <= stop.stop_time_ticks
+        )
+        assert sorted(e.device_time_ticks for e in reported) == pins and len(pins) > 50
+        for channel in Channel:
+            counted[channel] += len([e for e in reported if e.channel == channel])
+        assert [stop.rs_edges, stop.gs_edges, stop.led_edges] == counted
+    full, kept, last = result["levels"]
+    assert full == last == [0, 0, 0] and kept[1:] == [0, 0]
+    second = messages[acks[1]].start_time_ticks
+    train = [c for c in rises[RS] if c >= second]
+    assert [b - a for a, b in zip(train, train[1:], strict=False)] == [PERIOD] * (len(train) - 1)
+    assert result["feeds"] > 100 and result["faults"] == result["frames_dropped"] == 0

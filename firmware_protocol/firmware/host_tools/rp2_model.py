@@ -19,6 +19,10 @@ over in one step, which changes no cycle. The strobe timestamper
 (``pio_programs.STROBE_TIMESTAMPS``) is modelled from its contract instead (the word it
 pushes for an edge; a test checks that against ``pioemu``).
 
+``rp2_contract.py`` is the same port for the MicroPython VM, with the output state
+machines by contract; the two share the exceptions, DMA ``pack_ctrl`` and channel claim,
+``time`` and ``select.poll``.
+
 Anything the firmware does that the model does not cover raises :class:`Unmodelled`;
 a busy-wait that could never end raises :class:`WouldHang`. Both are BaseExceptions, so
 the firmware's own ``except Exception`` cannot swallow them.
@@ -39,12 +43,24 @@ from collections import deque
 from pathlib import Path
 
 import pioemu
+from rp2_contract import (  # the parts both models share
+    POLLIN,
+    POLLOUT,
+    TREQ_PERMANENT,
+    ModelStop,  # noqa: F401 (part of this module's interface)
+    Unmodelled,
+    WatchdogReset,
+    WouldHang,
+    claim_dma_channel,
+    pack_dma_ctrl,
+    poll_type,
+    time_functions,
+)
 
 FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "rp2040"
 SYS_CLOCK_HZ = 125_000_000
 CYCLES_PER_US = SYS_CLOCK_HZ // 1_000_000
 CALL_CYCLES = 40  # what the model charges for each modelled call (0.32 us)
-TICKS_US_PERIOD = 1 << 30  # time.ticks_us wraps here
 
 TIMER_RAWH = 0x40054024
 TIMER_RAWL = 0x40054028
@@ -55,23 +71,6 @@ DMA_MULTI_CHAN_TRIGGER = DMA_BASE + 0x430
 DMA_CHAN_ABORT = DMA_BASE + 0x444
 SRAM_BASE = 0x20000000
 GC_BLOCK_BYTES = 16
-TREQ_PERMANENT = 0x3F
-
-
-class ModelStop(BaseException):
-    """The model stopped the firmware (never caught by ``except Exception``)."""
-
-
-class WouldHang(ModelStop):
-    """A busy-wait on the board that would never end."""
-
-
-class WatchdogReset(ModelStop):
-    """The watchdog was not fed in time: the board would reset."""
-
-
-class Unmodelled(ModelStop):
-    """The firmware used something the model does not model."""
 
 
 def _signed32(value):
@@ -1186,21 +1185,10 @@ def _rp2(board):
         A buffer given as an address is its data address (``uctypes.addressof``).
         """
 
-        FIELDS = {
-            "enable": (0, 1), "high_pri": (1, 1), "size": (2, 2), "inc_read": (4, 1),
-            "inc_write": (5, 1), "ring_size": (6, 4), "ring_sel": (10, 1), "chain_to": (11, 4),
-            "treq_sel": (15, 6), "irq_quiet": (21, 1), "bswap": (22, 1), "sniff_en": (23, 1),
-        }  # fmt: skip
-
         def __init__(self):
             board.touch()
-            for ch in board.dma.channels:
-                if not ch.claimed:
-                    ch.claimed = True
-                    self._ch = ch
-                    self.channel = ch.index
-                    return
-            raise OSError(16, "EBUSY")
+            self._ch = claim_dma_channel(board.dma.channels)
+            self.channel = self._ch.index
 
         def _check(self):
             if self._ch is None:
@@ -1210,15 +1198,7 @@ def _rp2(board):
             return DMA_BASE + 0x40 * self._ch.index
 
         def pack_ctrl(self, **fields):
-            value = 1 | 2 << 2 | 1 << 4 | 1 << 5 | TREQ_PERMANENT << 15 | 1 << 21
-            value |= (self.channel & 0xF) << 11
-            for name, field_value in fields.items():
-                shift, bits = self.FIELDS[name]
-                mask = (1 << bits) - 1
-                if int(field_value) & ~mask:
-                    raise ValueError("bad field value")
-                value = (value & ~(mask << shift)) | (int(field_value) << shift)
-            return value
+            return pack_dma_ctrl(self.channel, fields)
 
         def config(self, *, read=None, write=None, count=None, ctrl=None, trigger=False):
             self._check()
@@ -1291,20 +1271,7 @@ def _uctypes(board):
 
 
 def _time(board):
-    def ticks_us():
-        """[extmod/modtime.c, ports/rp2/mphalport.h] TIMERAWL masked to 30 bits."""
-        board.cpu()
-        return board.now_us() & (TICKS_US_PERIOD - 1)
-
-    def ticks_diff(a, b):
-        """[extmod/modtime.c] the signed difference of two wrapping tick values."""
-        half = TICKS_US_PERIOD // 2
-        return ((a - b + half) & (TICKS_US_PERIOD - 1)) - half
-
-    def sleep_us(us):
-        board.cpu(max(us, 0) * CYCLES_PER_US)
-
-    return {"ticks_us": ticks_us, "ticks_diff": ticks_diff, "sleep_us": sleep_us}
+    return time_functions(board)
 
 
 class _Stream:
@@ -1350,36 +1317,10 @@ def _os(board):
 
 
 def _select(board):
-    POLLIN = 1  # noqa: N806 (MicroPython's names)
-    POLLOUT = 4  # noqa: N806
-
-    class _Poll:
-        """[extmod/modselect.c, mp_usbd_cdc.c] stdin readable while bytes wait; stdout
-        writable while the TX FIFO has room or no host has the port open. Only
-        ``poll(0)`` is modelled."""
-
-        def __init__(self):
-            self._registered = []
-
-        def register(self, stream, mask=POLLIN | POLLOUT):
-            self._registered.append((stream, mask))
-
-        def poll(self, timeout_ms=-1):
-            if timeout_ms != 0:
-                raise Unmodelled("poll with a timeout")
-            board.cpu()
-            ready = []
-            for stream, mask in self._registered:
-                flags = 0
-                if mask & POLLIN and not stream.out and board.usb.rx:
-                    flags |= POLLIN
-                if mask & POLLOUT and stream.out and board.usb.writable():
-                    flags |= POLLOUT
-                if flags:
-                    ready.append((stream, flags))
-            return ready
-
-    return {"poll": _Poll, "POLLIN": POLLIN, "POLLOUT": POLLOUT}
+    """[mp_usbd_cdc.c] stdin readable while bytes wait; stdout writable while the TX FIFO
+    has room or no host has the port open."""
+    poll = poll_type(board.cpu, lambda: bool(board.usb.rx), board.usb.writable)
+    return {"poll": poll, "POLLIN": POLLIN, "POLLOUT": POLLOUT}
 
 
 def _gc(board):
