@@ -700,7 +700,7 @@ def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
     session = (
         (Hello(2, 1), 0), (SCHEDULE, 0), (Arm(), 0), (Start(0), 24_000), (Stop(), 500),
         (Arm(), 0), (Start(0), 24_000), (Stop(StopFlags.KEEP_RS_TRAIN), 500),
-        (Arm(), 0), (Start(0), 27_000), (Stop(), 500),
+        (Arm(), 0), (Start(0), 27_000), (Stop(), 500), (Arm(), 0), (Start(0), 22_000),
     )  # fmt: skip
     for seq, (message, run_us) in enumerate(session, start=1):
         steps.append(["send", encode_frame(encode_payload(message, seq)).hex()])
@@ -708,6 +708,7 @@ def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
             steps.append(["run", run_us])
         if isinstance(message, Stop):
             steps.append(["levels"])
+    steps += [["fault"], ["run", 500], ["levels"]]  # an exception in a turn, mid-run
     return _run_micropython("rp2_contract.lifecycle", {"steps": steps}, firmware_dir)
 
 
@@ -715,7 +716,8 @@ def test_hal_and_main_run_unchanged_in_the_micropython_vm():
     """Three runs with GS and LED pulses, the third on the RS train the second kept: each
     reports exactly the edges its pins carried, every output is low after each full STOP
     (the GS and LED outputs after the one that keeps the train), the kept train never
-    skips a period, and nothing fails, waits or is dropped."""
+    skips a period, and nothing fails, waits or is dropped. A fourth run ends in an
+    exception in a loop turn: every output low, FIRMWARE_FAULT, the loop goes on."""
     _check_vm_lifecycle(_vm_lifecycle())
 
 
@@ -748,13 +750,15 @@ def _check_vm_lifecycle(result):
     chunks = bytes.fromhex(result["to_host"]).split(b"\x00")
     packets = [decode_payload(decode_frame_body(c)) for c in chunks if c]
     messages = [p.message for p in packets]
-    assert not [m for m in messages if isinstance(m, ErrorEvent | Nack)]
+    (fault,) = [m for m in messages if isinstance(m, ErrorEvent | Nack)]
+    assert (fault.code, fault.detail) == (McuErrorCode.FIRMWARE_FAULT, 1)
+    assert isinstance(messages[-1], ErrorEvent)  # no edge after it
     rises = {int(pin): edges for pin, edges in result["rises"].items()}
     acks = [i for i, m in enumerate(messages) if isinstance(m, StartAck)]
     stops = [i for i, m in enumerate(messages) if isinstance(m, StopAck)]
-    assert len(acks) == len(stops) == 3
+    assert len(acks) == 4 and len(stops) == 3
     counted = [0, 0, 0]
-    for ack_at, stop_at in zip(acks, stops, strict=True):
+    for ack_at, stop_at in zip(acks, stops, strict=False):
         start, stop = messages[ack_at].start_time_ticks, messages[stop_at]
         reported = [m for m in messages[ack_at:stop_at] if isinstance(m, TriggerEdge)]
         offset = next(c for c in rises[RS] if c >= start) - start  # the start's window
@@ -770,9 +774,11 @@ def _check_vm_lifecycle(result):
         for channel in Channel:
             counted[channel] += len([e for e in reported if e.channel == channel])
         assert [stop.rs_edges, stop.gs_edges, stop.led_edges] == counted
-    full, kept, last = result["levels"]
-    assert full == last == [0, 0, 0] and kept[1:] == [0, 0]
+    full, kept, last, faulted = result["levels"]
+    assert full == last == faulted == [0, 0, 0] and kept[1:] == [0, 0]
+    assert rises[GS][-1] > messages[acks[3]].start_time_ticks  # the fourth run was on
     second = messages[acks[1]].start_time_ticks
-    train = [c for c in rises[RS] if c >= second]
+    third_stop = messages[stops[2]].stop_time_ticks
+    train = [c for c in rises[RS] if second <= c <= third_stop]
     assert [b - a for a, b in zip(train, train[1:], strict=False)] == [PERIOD] * (len(train) - 1)
-    assert result["feeds"] > 100 and result["faults"] == result["frames_dropped"] == 0
+    assert result["feeds"] > 100 and result["faults"] == 1 and result["frames_dropped"] == 0

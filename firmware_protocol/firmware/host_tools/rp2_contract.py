@@ -308,6 +308,7 @@ class Board:
         self.to_host = bytearray()
         self.ctrl_writes = 0
         self.seed = 1
+        self.count_fault = False  # the next DMA.count read raises OSError
 
     def now_us(self):
         return self.cycle // CYCLES_PER_US
@@ -535,6 +536,9 @@ def _rp2(board):
         @property
         def count(self):
             board.touch()
+            if board.count_fault:
+                board.count_fault = False
+                raise OSError(5)  # a test's injected fault: EIO
             return self._ch.count
 
         @property
@@ -672,7 +676,8 @@ def firmware(board):
 
 def lifecycle(script):
     """Run ``main.MainLoop`` through ``script["steps"]``: ``["send", hex]`` (bytes from
-    the host), ``["run", us]`` (loop turns), ``["levels"]`` (the RS, GS, LED pads now).
+    the host), ``["run", us]`` (loop turns), ``["levels"]`` (the RS, GS, LED pads now),
+    ``["fault"]`` (the next ``DMA.count`` read raises OSError: an exception in a turn).
     Returns what the host received, the levels, every pad's rising edges (cycles = device
     ticks), the watchdog feeds and the PIO0 CTRL writes."""
     board = Board()
@@ -688,6 +693,8 @@ def lifecycle(script):
                 loop.turn()
         elif step[0] == "levels":
             levels.append([board.level(pin) for pin in (2, 3, 4)])
+        elif step[0] == "fault":
+            board.count_fault = True
         else:
             raise ValueError("unknown step " + str(step[0]))
     return {
