@@ -782,3 +782,8 @@ def _check_vm_lifecycle(result):
     train = [c for c in rises[RS] if second <= c <= third_stop]
     assert [b - a for a, b in zip(train, train[1:], strict=False)] == [PERIOD] * (len(train) - 1)
     assert result["feeds"] > 100 and result["faults"] == 1 and result["frames_dropped"] == 0
+    assembled = {
+        name: list(adafruit_pioasm.Program(text).assembled)
+        for name, text in fw_programs.PROGRAMS.items()
+    }
+    assert result["programs"] == assembled  # the asm_pio source, executed by MicroPython

@@ -14,9 +14,10 @@ FIFO, which a DMA channel still feeding it fills again at once, and ``put`` into
 FIFO of a stopped SM would wait forever (:class:`WouldHang`); a disabled SM leaves its pin
 as it is. The timer, the pads, the watchdog, ``machine.mem32`` (negative from 2**31 on)
 and a USB port whose host always reads are as in ``rp2_model``. Time is system clock
-cycles; every modelled call costs ``CALL_CYCLES``. Not modelled: the strobe
-timestampers' edges (their DMA rings stay empty), the programs' instruction words
-(``asm_pio`` keeps the program's name and arguments), USB stalls and DTR.
+cycles; every modelled call costs ``CALL_CYCLES``. ``asm_pio`` assembles the programs
+(the emitter ``rp2_model`` uses too), but the state machines do not execute the words.
+Not modelled: the strobe timestampers' edges (their DMA rings stay empty), USB stalls
+and DTR.
 
 ``lifecycle(script)`` runs ``main.MainLoop`` on one modelled board through a scripted
 host (``firmware_driver`` style: JSON in, JSON out), for tests/test_firmware_hal.py.
@@ -309,6 +310,7 @@ class Board:
         self.ctrl_writes = 0
         self.seed = 1
         self.count_fault = False  # the next DMA.count read raises OSError
+        self.programs = {}  # name -> the words asm_pio assembled
 
     def now_us(self):
         return self.cycle // CYCLES_PER_US
@@ -447,18 +449,138 @@ def _machine(board):
 
 
 class Program:
-    """What ``asm_pio`` returns here: the program's name and its arguments."""
+    """What ``asm_pio`` returns: the name, words and settings of one program."""
 
-    def __init__(self, name, settings):
+    def __init__(self, name, words, wrap_target, wrap_top, sideset_count, sideset_opt, settings):
         self.name = name
+        self.words = words
+        self.wrap_target = wrap_target
+        self.wrap_top = wrap_top
+        self.sideset_count = sideset_count  # including the opt bit
+        self.sideset_opt = sideset_opt
+        self.settings = settings  # the asm_pio keyword arguments
+
+
+class Emitter:
+    """``rp2.asm_pio`` of both models: runs the decorated function twice (labels, then
+    words) with the instruction names as its globals, as [rp2.py] does; encodings
+    [DS 3.4]. Only the instructions and options the firmware's programs use."""
+
+    CONSTANTS = {
+        "gpio": 0, "pins": 0, "x": 1, "y": 2, "null": 3, "pindirs": 4, "pc": 5,
+        "status": 5, "isr": 6, "osr": 7, "exec": 8, "not_x": 1, "x_dec": 2, "not_y": 3,
+        "y_dec": 4, "x_not_y": 5, "pin": 6, "not_osre": 7, "noblock": 0x01, "block": 0x21,
+        "iffull": 0x40, "ifempty": 0x40, "clear": 0x40,
+    }  # fmt: skip
+
+    def __init__(self, settings):
         self.settings = settings
+        sideset = settings.get("sideset_init")
+        self.sideset_count = (
+            0 if sideset is None else (1 if isinstance(sideset, int) else len(sideset))
+        )
+        self.labels = {}
+
+    def assemble(self, function):
+        names = dict(self.CONSTANTS)
+        names["invert"] = lambda value: value | 0x08
+        names["reverse"] = lambda value: value | 0x10
+        for name in ("wrap_target", "wrap", "label", "word", "jmp", "wait", "push", "pull", "mov"):
+            names[name] = getattr(self, "_" + name)
+        namespace = function.__globals__
+        saved = dict(namespace)
+        namespace.clear()
+        namespace.update(names)
+        try:
+            self._pass(function, 0)
+            self.opt = self.sideset_count and self.num_sideset != len(self.words)
+            self._pass(function, 1)
+        finally:
+            namespace.clear()
+            namespace.update(saved)
+        count = self.sideset_count + (1 if self.opt else 0)
+        top = self.wrap_top if self.wrap_top is not None else len(self.words) - 1
+        return Program(
+            function.__name__,
+            self.words,
+            self.wrap_bottom,
+            top,
+            count,
+            bool(self.opt),
+            self.settings,
+        )
+
+    def _pass(self, function, number):
+        self.pass_number = number
+        self.words = []
+        self.num_sideset = 0
+        self.wrap_bottom = 0
+        self.wrap_top = None
+        function()
+
+    # directives
+    def _wrap_target(self):
+        self.wrap_bottom = len(self.words)
+
+    def _wrap(self):
+        self.wrap_top = len(self.words) - 1
+
+    def _label(self, name):
+        if self.pass_number == 0:
+            self.labels[name] = len(self.words)
+
+    # instructions
+    def _word(self, value, label=None):
+        if label is not None:
+            value |= self.labels.get(label, 0)
+        self.words.append(value)
+        return self
+
+    def side(self, value):
+        self.num_sideset += 1
+        if self.pass_number:
+            count = self.sideset_count + (1 if self.opt else 0)
+            bits = value << (13 - count)
+            if self.opt:
+                bits |= 1 << 12
+            self.words[-1] |= bits
+        return self
+
+    def __getitem__(self, delay):
+        self.words[-1] |= delay << 8
+        return self
+
+    def _jmp(self, condition, label=None):
+        if label is None:
+            condition, label = 0, condition
+        return self._word(condition << 5, label)
+
+    def _wait(self, polarity, source, index):
+        source = 1 if source == 6 else (0 if source == 0 else 2)
+        return self._word(0x2000 | polarity << 7 | source << 5 | index)
+
+    def _push(self, flags=0, more=0):
+        flags |= more
+        return self._word(0x8000 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
+
+    def _pull(self, flags=0, more=0):
+        flags |= more
+        return self._word(0x8080 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
+
+    def _mov(self, destination, source):
+        return self._word(0xA000 | (4 if destination == 8 else destination) << 5 | source)
 
 
 def _rp2(board):
     PIO = Namespace({"OUT_LOW": 2, "OUT_HIGH": 3, "JOIN_RX": 2, "JOIN_TX": 1})  # noqa: N806
 
     def asm_pio(**settings):
-        return lambda function: Program(function.__name__, settings)
+        def assemble(function):
+            program = Emitter(settings).assemble(function)
+            board.programs[program.name] = program.words
+            return program
+
+        return assemble
 
     class StateMachine:
         """[rp2_pio.c] init runs pio_sm_init (disabled, FIFOs cleared); a side-set pin
@@ -679,7 +801,7 @@ def lifecycle(script):
     the host), ``["run", us]`` (loop turns), ``["levels"]`` (the RS, GS, LED pads now),
     ``["fault"]`` (the next ``DMA.count`` read raises OSError: an exception in a turn).
     Returns what the host received, the levels, every pad's rising edges (cycles = device
-    ticks), the watchdog feeds and the PIO0 CTRL writes."""
+    ticks), the watchdog feeds, the PIO0 CTRL writes and the words ``asm_pio`` assembled."""
     board = Board()
     _hal, main = firmware(board)
     loop = main.MainLoop()
@@ -705,4 +827,5 @@ def lifecycle(script):
         "ctrl_writes": board.ctrl_writes,
         "frames_dropped": loop.serial.frames_dropped,
         "faults": loop.device.faults,
+        "programs": board.programs,
     }

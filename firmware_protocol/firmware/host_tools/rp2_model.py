@@ -47,6 +47,7 @@ from rp2_contract import (  # the parts both models share
     POLLIN,
     POLLOUT,
     TREQ_PERMANENT,
+    Emitter,
     ModelStop,  # noqa: F401 (part of this module's interface)
     Unmodelled,
     WatchdogReset,
@@ -129,18 +130,6 @@ class Gpio:
 
 
 # -- PIO ------------------------------------------------------------------------------
-
-
-class Program:
-    """What the model's ``asm_pio`` returns: the words and settings of one program."""
-
-    def __init__(self, words, wrap_target, wrap_top, sideset_count, sideset_opt, settings):
-        self.words = words
-        self.wrap_target = wrap_target
-        self.wrap_top = wrap_top
-        self.sideset_count = sideset_count  # including the opt bit
-        self.sideset_opt = sideset_opt
-        self.settings = settings  # the asm_pio keyword arguments
 
 
 _STROBE_WORDS = []  # the assembled strobe_timestamps words, filled on first use
@@ -1003,107 +992,6 @@ def _machine(board):
     return {"Pin": Pin, "mem32": _Mem32(), "freq": freq, "WDT": WDT}
 
 
-class _Emitter:
-    """The model's ``rp2.asm_pio``: runs the decorated function twice (labels, then words)
-    with the instruction names as its globals, as [rp2.py] does; encodings [DS 3.4]."""
-
-    CONSTANTS = {
-        "gpio": 0, "pins": 0, "x": 1, "y": 2, "null": 3, "pindirs": 4, "pc": 5,
-        "status": 5, "isr": 6, "osr": 7, "exec": 8, "not_x": 1, "x_dec": 2, "not_y": 3,
-        "y_dec": 4, "x_not_y": 5, "pin": 6, "not_osre": 7, "noblock": 0x01, "block": 0x21,
-        "iffull": 0x40, "ifempty": 0x40, "clear": 0x40,
-    }  # fmt: skip
-
-    def __init__(self, settings):
-        self.settings = settings
-        sideset = settings.get("sideset_init")
-        self.sideset_count = (
-            0 if sideset is None else (1 if isinstance(sideset, int) else len(sideset))
-        )
-        self.labels = {}
-
-    def assemble(self, function):
-        names = dict(self.CONSTANTS)
-        names["invert"] = lambda value: value | 0x08
-        names["reverse"] = lambda value: value | 0x10
-        for name in ("wrap_target", "wrap", "label", "word", "jmp", "wait", "push", "pull", "mov"):
-            names[name] = getattr(self, "_" + name)
-        namespace = function.__globals__
-        saved = dict(namespace)
-        namespace.clear()
-        namespace.update(names)
-        try:
-            self._pass(function, 0)
-            self.opt = self.sideset_count and self.num_sideset != len(self.words)
-            self._pass(function, 1)
-        finally:
-            namespace.clear()
-            namespace.update(saved)
-        count = self.sideset_count + (1 if self.opt else 0)
-        top = self.wrap_top if self.wrap_top is not None else len(self.words) - 1
-        return Program(self.words, self.wrap_bottom, top, count, bool(self.opt), self.settings)
-
-    def _pass(self, function, number):
-        self.pass_number = number
-        self.words = []
-        self.num_sideset = 0
-        self.wrap_bottom = 0
-        self.wrap_top = None
-        function()
-
-    # directives
-    def _wrap_target(self):
-        self.wrap_bottom = len(self.words)
-
-    def _wrap(self):
-        self.wrap_top = len(self.words) - 1
-
-    def _label(self, name):
-        if self.pass_number == 0:
-            self.labels[name] = len(self.words)
-
-    # instructions
-    def _word(self, value, label=None):
-        if label is not None:
-            value |= self.labels.get(label, 0)
-        self.words.append(value)
-        return self
-
-    def side(self, value):
-        self.num_sideset += 1
-        if self.pass_number:
-            count = self.sideset_count + (1 if self.opt else 0)
-            bits = value << (13 - count)
-            if self.opt:
-                bits |= 1 << 12
-            self.words[-1] |= bits
-        return self
-
-    def __getitem__(self, delay):
-        self.words[-1] |= delay << 8
-        return self
-
-    def _jmp(self, condition, label=None):
-        if label is None:
-            condition, label = 0, condition
-        return self._word(condition << 5, label)
-
-    def _wait(self, polarity, source, index):
-        source = 1 if source == 6 else (0 if source == 0 else 2)
-        return self._word(0x2000 | polarity << 7 | source << 5 | index)
-
-    def _push(self, flags=0, more=0):
-        flags |= more
-        return self._word(0x8000 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
-
-    def _pull(self, flags=0, more=0):
-        flags |= more
-        return self._word(0x8080 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
-
-    def _mov(self, destination, source):
-        return self._word(0xA000 | (4 if destination == 8 else destination) << 5 | source)
-
-
 def _rp2(board):
     class PIO:
         """[rp2_pio.c] the constants the firmware uses."""
@@ -1119,7 +1007,7 @@ def _rp2(board):
         JOIN_RX = 2
 
     def asm_pio(**settings):
-        return lambda function: _Emitter(settings).assemble(function)
+        return lambda function: Emitter(settings).assemble(function)
 
     def _gpio(pin):
         return None if pin is None else pin.number
