@@ -692,10 +692,10 @@ def test_strobe_edges_reach_the_host_as_events(firmware, board):
 # -- hal_rp2.py and main.py in the MicroPython VM ---------------------------------------------
 
 
-def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
-    """A host session through ``main.MainLoop`` in the MicroPython VM
-    (``host_tools/rp2_contract.py``): START, STOP, START, STOP keeping the RS train,
-    START on the kept train, STOP; the pads' levels after each STOP."""
+def _lifecycle_steps():
+    """A host session through ``main.MainLoop``: START, STOP, START, STOP keeping the RS
+    train, START on the kept train, STOP, START and an exception in a loop turn; the
+    pads' levels after each STOP and after the exception (``rp2_contract.lifecycle``)."""
     steps = []
     session = (
         (Hello(2, 1), 0), (SCHEDULE, 0), (Arm(), 0), (Start(0), 24_000), (Stop(), 500),
@@ -708,17 +708,52 @@ def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
             steps.append(["run", run_us])
         if isinstance(message, Stop):
             steps.append(["levels"])
-    steps += [["fault"], ["run", 500], ["levels"]]  # an exception in a turn, mid-run
-    return _run_micropython("rp2_contract.lifecycle", {"steps": steps}, firmware_dir)
+    return steps + [["fault"], ["run", 500], ["levels"]]
 
 
-def test_hal_and_main_run_unchanged_in_the_micropython_vm():
+def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
+    """The session in the MicroPython VM, on ``host_tools/rp2_contract.py``."""
+    return _run_micropython("rp2_contract.lifecycle", {"steps": _lifecycle_steps()}, firmware_dir)
+
+
+def _cpython_lifecycle(firmware, board):
+    """The same session in CPython, on the rp2 model (PIO words in pioemu)."""
+    hal, main = firmware
+    loop = main.MainLoop()
+    levels = []
+    for step in _lifecycle_steps():
+        if step[0] == "send":
+            board.usb.host_send(bytes.fromhex(step[1]))
+        elif step[0] == "run":
+            _run(loop, board, step[1])
+        elif step[0] == "levels":
+            levels.append([board.level(pin) for pin in OUTPUTS])
+        else:
+            channel = loop.hal._strobe_captures[0].dma.channel
+            board.read_faults[0x50000000 + 0x40 * channel + 0x08] = OSError(5, "EIO")
+    return {
+        "to_host": bytes(board.usb.to_host).hex(),
+        "levels": levels,
+        "rises": {str(pin): board.rising_edges(pin) for pin in OUTPUTS},
+        "feeds": board.watchdog.feeds,
+        "faults": loop.device.faults,
+        "frames_dropped": loop.serial.frames_dropped,
+        "programs": {name: hal.build_program(name).words for name in fw_programs.PROGRAMS},
+    }
+
+
+@pytest.mark.parametrize("interpreter", ["cpython", "micropython"])
+def test_hal_and_main_run_unchanged_through_a_lifecycle(firmware, board, interpreter):
     """Three runs with GS and LED pulses, the third on the RS train the second kept: each
     reports exactly the edges its pins carried, every output is low after each full STOP
     (the GS and LED outputs after the one that keeps the train), the kept train never
     skips a period, and nothing fails, waits or is dropped. A fourth run ends in an
-    exception in a loop turn: every output low, FIRMWARE_FAULT, the loop goes on."""
-    _check_vm_lifecycle(_vm_lifecycle())
+    exception in a loop turn: every output low, FIRMWARE_FAULT, the loop goes on. The
+    same session on both models: pioemu's edges and the contract's agree to the cycle."""
+    if interpreter == "cpython":
+        _check_lifecycle(_cpython_lifecycle(firmware, board))
+    else:
+        _check_lifecycle(_vm_lifecycle())
 
 
 @pytest.mark.parametrize(
@@ -743,10 +778,10 @@ def test_the_vm_model_fails_a_broken_firmware(tmp_path, module, correct, broken,
     assert source.count(correct) == 1, f"{correct!r} is no longer in {module}: update the test"
     (firmware_dir / module).write_text(source.replace(correct, broken))
     with pytest.raises(AssertionError, match=failure):
-        _check_vm_lifecycle(_vm_lifecycle(firmware_dir))
+        _check_lifecycle(_vm_lifecycle(firmware_dir))
 
 
-def _check_vm_lifecycle(result):
+def _check_lifecycle(result):
     chunks = bytes.fromhex(result["to_host"]).split(b"\x00")
     packets = [decode_payload(decode_frame_body(c)) for c in chunks if c]
     messages = [p.message for p in packets]
