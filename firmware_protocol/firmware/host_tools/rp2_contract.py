@@ -4,7 +4,9 @@ the MicroPython WebAssembly VM, unchanged.
 ``rp2_model.py`` is the detailed model (the PIO programs' words executed in pioemu, DMA
 moving every word, USB CDC with DTR); it needs CPython. This one states the same
 behaviours by their contracts, in MicroPython: an output state machine produces the edges
-its FIFO words stand for (``pio_plan``'s overheads: the RS train's first rising edge
+its FIFO words stand for (cycle counts read off the programs' text and stated here
+again, not taken from ``pio_plan``, so that a wrong overhead there shows: the RS train's
+first rising edge
 ``lead + 6`` cycles after its enable, phases of ``count + 2``; a sequencer's first rising
 edge ``gap + 7`` cycles after its origin, the SM start or the RS pin's next rising edge,
 then gaps of ``count + 4`` and highs of ``count + 2``), with the words after its prologue
