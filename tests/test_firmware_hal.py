@@ -8,6 +8,7 @@ and look at the modelled pins. Periods are short (a few hundred microseconds) to
 the emulation fast.
 """
 
+import shutil
 import sys
 
 import adafruit_pioasm
@@ -17,11 +18,16 @@ from firmware_protocol.errors import MessageError
 from firmware_protocol.framing import decode_frame_body, encode_frame
 from firmware_protocol.messages import (
     Arm,
+    Boot,
     Channel,
     ErrorEvent,
+    Flags,
     GsMode,
     Hello,
+    Info,
     McuErrorCode,
+    Nack,
+    NackCode,
     Ping,
     Pong,
     SetSchedule,
@@ -37,6 +43,7 @@ from firmware_protocol.messages import (
 )
 from firmware_protocol.pio_trace import FIRMWARE_DIR, firmware_module, run_strobe, trace_schedule
 from firmware_protocol.schedule import frame_edges
+from tests.test_firmware_device import _run_micropython
 
 sys.path.insert(0, str(FIRMWARE_DIR.parent / "host_tools"))
 import rp2_model  # noqa: E402 (the host tools are not a package)
@@ -60,6 +67,7 @@ SCHEDULE = SetSchedule(
     led_offsets_ticks=(0, 120 * US),
 )
 FIELDS = SCHEDULE.fields_dict()
+EVENTS = (TriggerEdge, StrobeEdge, ErrorEvent, Boot)
 PERIOD = SCHEDULE.rs_period_ticks
 
 
@@ -110,10 +118,29 @@ class Host:
         self.undecodable = 0
         self._pending = b""
 
-    def send(self, message):
-        self.seq += 1
-        self.board.usb.host_send(encode_frame(encode_payload(message, self.seq)))
+    def send(self, message, flags=Flags.NONE, resend=False):
+        self.seq += 0 if resend else 1
+        self.board.usb.host_send(encode_frame(encode_payload(message, self.seq, flags)))
         return self.seq
+
+    def request(self, loop, message):
+        """Send ``message`` until its reply comes, resending on a garbled frame or a
+        BAD_FRAME NACK as the host link does; ``(reply, every packet received)``."""
+        self.send(message)
+        received = []
+        for _attempt in range(5):
+            _run(loop, self.board, 1_000)
+            received += self.packets(strict=False)
+            for packet in received:
+                if packet.seq == self.seq and not isinstance(packet.message, EVENTS):
+                    return packet.message, received
+            self.send(message, Flags.RETRANSMIT, resend=True)
+        raise AssertionError(f"no reply to {message!r}")
+
+    def discard_input(self):
+        """What the host had received and not read is gone (the port was closed)."""
+        self.board.usb.to_host.clear()
+        self._pending = b""
 
     def packets(self, strict=True):
         """Every frame received since the last call, decoded (undecodable ones skipped
@@ -226,6 +253,34 @@ def test_start_stop_a_hundred_times_with_gs_and_led_pulses(firmware, board):
     assert not any(ch.busy for ch in board.dma.channels[:4])
 
 
+def _close_only(ring):
+    """The stop before the fix (4612850^ ``_DmaRing.close``): ``DMA.close()``, which on
+    MicroPython 1.22-1.27 only unclaims a channel; each START then claimed two channels
+    anew (the lowest free ones: the same two)."""
+    ring.reload.close()
+    ring.data.close()
+    ring.__init__((ring._txf - 0x50200010) // 4)
+
+
+def _rings(rp2):
+    return [sequencer._ring for sequencer in rp2._sequencers]
+
+
+def test_before_the_fix_the_second_start_hangs(firmware, board, monkeypatch):
+    """Defect 1 without its fix: the closed channels keep feeding the cleared FIFO, and
+    the next START's ``put`` of the prologue waits forever."""
+    hal, _main = firmware
+    monkeypatch.setattr(hal._DmaRing, "abort", _close_only)
+    rp2 = hal.Rp2Hal()
+    start = (board.now_us() + 1_200) * US
+    assert _start(rp2, board, start) == 0
+    _wait_until(board, start + PERIOD + PERIOD // 2)
+    rp2.stop()
+    assert [board.dma.channels[r.data.channel].busy for r in _rings(rp2)] == [True, True]  # on
+    with pytest.raises(rp2_model.WouldHang, match=r"StateMachine\(1\)\.put: the TX FIFO stays"):
+        rp2.start(FIELDS, (board.now_us() + 1_200) * US)
+
+
 # -- defects 2 and 4: late starts, the start's bound -------------------------------------
 
 
@@ -266,8 +321,9 @@ def test_a_late_start_is_measured_after_the_ctrl_write(firmware, board, where):
         assert late >= 700 * US and early < 2 * US
 
 
-def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, board):
-    _hal, main = firmware
+def _late_start(main, board):
+    """The main loop's run, with a 1 ms GC pause 400 us before its CTRL write is due: the
+    host's packets (the STOP's included) and the planned start."""
     loop = main.MainLoop()
     host = Host(board)
     for message in (Hello(2, 1), SCHEDULE, Arm()):
@@ -277,13 +333,48 @@ def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, boar
     host.send(Start(start))
     board.stall_at((start - 20 * US) // US - 500 - 400, 1_000)  # a GC pause at the start
     _run(loop, board, 8_000)
-    packets = host.packets()
+    host.send(Stop())
+    _run(loop, board, 300)
+    return host.packets(), start
+
+
+def test_the_main_loop_reports_a_late_start_as_schedule_underflow(firmware, board):
+    _hal, main = firmware
+    packets, start = _late_start(main, board)
     (ack,) = _of(packets, StartAck)
     (underflow,) = _of(packets, ErrorEvent)
     assert ack.start_time_ticks == start
     assert underflow.code == McuErrorCode.SCHEDULE_UNDERFLOW and 550 <= underflow.detail <= 650
     assert not _of(packets, TriggerEdge)
     assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
+
+
+def _service_unmeasured(self):
+    """``service`` before the fix (4612850^): the CTRL write whenever the loop gets there,
+    nothing measured, nothing returned."""
+    run, hal = self._run, sys.modules["hal_rp2"]
+    if run is None or run.started or hal.timer_us() < run.at_us - hal._START_SPIN_US:
+        return None
+    while hal.timer_us() < run.at_us:
+        pass
+    hal.machine.mem32[hal._PIO0_CTRL] = (run.mask << 8) | run.mask
+    run.started = True
+    return None
+
+
+def test_before_the_fix_a_late_start_is_reported_on_time(firmware, board, monkeypatch):
+    """Defect 2 without its fix: the same pause makes every edge 600 us late on the pins,
+    and TRIGGER_EDGE reports each at its planned time; no SCHEDULE_UNDERFLOW."""
+    hal, main = firmware
+    monkeypatch.setattr(hal.Rp2Hal, "service", _service_unmeasured)
+    packets, start = _late_start(main, board)
+    assert not _of(packets, ErrorEvent)
+    reported = [e.device_time_ticks for e in _of(packets, TriggerEdge) if e.channel == Channel.RS]
+    pins = _rises_ticks(board, RS)
+    assert reported[:3] == [start, start + PERIOD, start + 2 * PERIOD]  # as planned
+    late = [pin - edge for pin, edge in zip(pins, reported, strict=False)]
+    assert len(late) >= 5 and all(550 * US <= t <= 650 * US for t in late)
+    assert len(reported) > len(pins)  # the last ones reported never came out at all
 
 
 # -- defect 3: STOP reports every edge up to the moment the outputs stopped ------------------
@@ -316,9 +407,9 @@ def test_stop_returns_a_time_after_every_produced_edge_and_before_every_other(fi
         assert stopped - offset < start + 2 * PERIOD
 
 
-def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware, board):
-    """An interrupt holds up the STOP's CTRL write by 300 us: the edges in between are
-    produced, and reported (up to the time ``stop`` returns), and none after them."""
+def _stop_held_up(firmware, board):
+    """A run whose STOP's CTRL write an interrupt holds up by 300 us: the STOP_ACK, the
+    reported edges, the pins' edges (on the planned time scale) and when STOP arrived."""
     loop, host = _started(firmware, board)
     _run(loop, board, 21_000)
     stop_sent = board.cycle
@@ -331,9 +422,38 @@ def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware
     reported = sorted(e.device_time_ticks for e in _of(packets, TriggerEdge))
     offset = _rises_ticks(board, RS)[0] - ack.start_time_ticks
     pins = sorted(c - offset for pin in OUTPUTS for c in _rises_ticks(board, pin))
+    return stop_ack, reported, pins, stop_sent
+
+
+def test_the_main_loop_reports_every_edge_the_pins_carried_and_no_other(firmware, board):
+    """An interrupt holds up the STOP's CTRL write by 300 us: the edges in between are
+    produced, and reported (up to the time ``stop`` returns), and none after them."""
+    stop_ack, reported, pins, stop_sent = _stop_held_up(firmware, board)
     assert reported == pins and max(pins) <= stop_ack.stop_time_ticks
     assert len([t for t in pins if t > stop_sent + 50 * US]) >= 2
     assert stop_ack.rs_edges == len(_rises_ticks(board, RS)) > 3
+
+
+def _stop_polled_at_arrival(self, keep_rs_train, now):
+    """``Device``'s STOP before the fix (4612850^): edges reported up to the STOP's
+    arrival, which is also the stop time it reports."""
+    if self.state == 3:  # RUNNING
+        self._hal.stop(keep_rs_train)
+        self.poll(now)
+        self._pending_edges = []
+    self.state = 1 if self._schedule is not None else 0  # LOADED, IDLE
+    return now
+
+
+def test_before_the_fix_stop_loses_the_edges_before_the_outputs_stop(firmware, board, monkeypatch):
+    """Defect 3 without its fix: the edges the pins carried between the STOP's arrival
+    and the held-up CTRL write are never reported."""
+    _hal, main = firmware
+    monkeypatch.setattr(main.device.Device, "_stop", _stop_polled_at_arrival)
+    stop_ack, reported, pins, stop_sent = _stop_held_up(firmware, board)
+    lost = sorted(set(pins) - set(reported))
+    assert lost and all(t > stop_ack.stop_time_ticks for t in lost)
+    assert set(reported) < set(pins) and stop_ack.stop_time_ticks < stop_sent + 100 * US
 
 
 # -- the kept RS train ------------------------------------------------------------------------
@@ -495,6 +615,66 @@ def test_a_write_that_returns_none_counts_as_nothing_written(firmware, board, mo
     assert serial.frames_dropped == 2
 
 
+# -- the host closes the port mid-run and opens it again --------------------------------------
+
+
+def _rs_pins_after(board, after_ticks, pin=RS):
+    return [c for c in board.rising_edges(pin) if c > after_ticks]
+
+
+def test_a_host_that_closes_the_port_mid_run_and_comes_back_finds_the_run_going_on(firmware, board):
+    """The host closes the port in the middle of a command and of a run (DTR drops:
+    MicroPython's CDC takes every write at once into a FIFO that keeps the latest 256
+    bytes) and opens it again 40 ms later. The firmware cannot see the close: the run
+    goes on, every edge on its cycle, nothing waits or is dropped. The stale bytes and the
+    half command cost a BAD_FRAME NACK and one resend; the new HELLO is answered, the
+    new session's events are numbered on from INFO without a gap, its STOP ends the run
+    with every output low and the counts of every edge the pins carried, and a new
+    START/STOP reports exactly the edges the pins carry."""
+    loop, host = _started(firmware, board)
+    _run(loop, board, 30_000)
+    first = host.packets()
+    ((boot,), (ack,)) = _of(first, Boot), _of(first, StartAck)
+    host.seq += 1  # the host dies halfway through writing a PING
+    board.usb.host_send(encode_frame(encode_payload(Ping(1), host.seq))[:6])
+    board.usb.host_close()
+    _run(loop, board, 40_000)
+    assert loop.serial.frames_dropped == 0 and board.usb.overwritten > 0
+    host.discard_input()  # before the stale bytes arrive: the worst case
+    board.usb.host_open()
+    info, log = host.request(loop, Hello(2, 0xC0FFEE))
+    assert isinstance(info, Info) and info.host_nonce == 0xC0FFEE
+    assert info.boot_id == boot.boot_id  # no reset: the same boot, the run still on
+    assert any(isinstance(p.message, Nack) and p.message.code == NackCode.BAD_FRAME for p in log)
+    at_info = [p.message for p in log].index(info)
+    stale = [p for p in log[:at_info] if isinstance(p.message, EVENTS)]
+    assert stale and all(p.seq < info.next_event_seq for p in stale)  # ignored by the host
+    stop_ack, tail = host.request(loop, Stop())
+    assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
+    rs = _rises_ticks(board, RS)
+    assert [b - a for a, b in zip(rs, rs[1:], strict=False)] == [PERIOD] * (len(rs) - 1)
+    assert rs[-1] > ack.start_time_ticks + 250 * PERIOD // 1_000  # through the close
+    assert (stop_ack.rs_edges, stop_ack.gs_edges, stop_ack.led_edges) == tuple(
+        len(_rises_ticks(board, pin)) for pin in OUTPUTS
+    )
+    after = log[at_info + 1 :] + tail
+    seqs = [p.seq for p in after if isinstance(p.message, EVENTS)]
+    assert seqs == list(range(info.next_event_seq, info.next_event_seq + len(seqs))) and seqs
+    # A new run in the new session.
+    stopped = stop_ack.stop_time_ticks
+    host.request(loop, Arm())
+    start_ack, log = host.request(loop, Start(0))
+    _run(loop, board, 23_000)
+    second_stop, tail = host.request(loop, Stop())
+    events = [p.message for p in log + tail + host.packets()]
+    reported = sorted(e.device_time_ticks for e in events if isinstance(e, TriggerEdge))
+    offset = _rs_pins_after(board, stopped)[0] - start_ack.start_time_ticks
+    pins = sorted(c - offset for pin in OUTPUTS for c in _rs_pins_after(board, stopped, pin))
+    assert reported == pins and len(pins) > 50 and max(pins) <= second_stop.stop_time_ticks
+    assert not [e for e in events if isinstance(e, ErrorEvent)]
+    assert [board.level(pin) for pin in OUTPUTS] == [0, 0, 0]
+
+
 def test_strobe_edges_reach_the_host_as_events(firmware, board):
     _hal, main = firmware
     loop = main.MainLoop()
@@ -507,3 +687,138 @@ def test_strobe_edges_reach_the_host_as_events(firmware, board):
     strobes = _of(host.packets(), StrobeEdge)
     assert [(s.input, s.rising) for s in strobes] == [(1, 1), (1, 0)]
     assert abs(strobes[1].device_time_ticks - strobes[0].device_time_ticks - 8_000) <= 1
+
+
+# -- hal_rp2.py and main.py in the MicroPython VM ---------------------------------------------
+
+
+def _lifecycle_steps():
+    """A host session through ``main.MainLoop``: START, STOP, START, STOP keeping the RS
+    train, START on the kept train, STOP, START and an exception in a loop turn; the
+    pads' levels after each STOP and after the exception (``rp2_contract.lifecycle``)."""
+    steps = []
+    session = (
+        (Hello(2, 1), 0), (SCHEDULE, 0), (Arm(), 0), (Start(0), 24_000), (Stop(), 500),
+        (Arm(), 0), (Start(0), 24_000), (Stop(StopFlags.KEEP_RS_TRAIN), 500),
+        (Arm(), 0), (Start(0), 27_000), (Stop(), 500), (Arm(), 0), (Start(0), 22_000),
+    )  # fmt: skip
+    for seq, (message, run_us) in enumerate(session, start=1):
+        steps.append(["send", encode_frame(encode_payload(message, seq)).hex()])
+        if run_us:
+            steps.append(["run", run_us])
+        if isinstance(message, Stop):
+            steps.append(["levels"])
+    return steps + [["fault"], ["run", 500], ["levels"]]
+
+
+def _vm_lifecycle(firmware_dir=FIRMWARE_DIR):
+    """The session in the MicroPython VM, on ``host_tools/rp2_contract.py``."""
+    return _run_micropython("rp2_contract.lifecycle", {"steps": _lifecycle_steps()}, firmware_dir)
+
+
+def _cpython_lifecycle(firmware, board):
+    """The same session in CPython, on the rp2 model (PIO words in pioemu)."""
+    hal, main = firmware
+    loop = main.MainLoop()
+    levels = []
+    for step in _lifecycle_steps():
+        if step[0] == "send":
+            board.usb.host_send(bytes.fromhex(step[1]))
+        elif step[0] == "run":
+            _run(loop, board, step[1])
+        elif step[0] == "levels":
+            levels.append([board.level(pin) for pin in OUTPUTS])
+        else:
+            channel = loop.hal._strobe_captures[0].dma.channel
+            board.read_faults[0x50000000 + 0x40 * channel + 0x08] = OSError(5, "EIO")
+    return {
+        "to_host": bytes(board.usb.to_host).hex(),
+        "levels": levels,
+        "rises": {str(pin): board.rising_edges(pin) for pin in OUTPUTS},
+        "feeds": board.watchdog.feeds,
+        "faults": loop.device.faults,
+        "frames_dropped": loop.serial.frames_dropped,
+        "programs": {name: hal.build_program(name).words for name in fw_programs.PROGRAMS},
+    }
+
+
+@pytest.mark.parametrize("interpreter", ["cpython", "micropython"])
+def test_hal_and_main_run_unchanged_through_a_lifecycle(firmware, board, interpreter):
+    """Three runs with GS and LED pulses, the third on the RS train the second kept: each
+    reports exactly the edges its pins carried, every output is low after each full STOP
+    (the GS and LED outputs after the one that keeps the train), the kept train never
+    skips a period, and nothing fails, waits or is dropped. A fourth run ends in an
+    exception in a loop turn: every output low, FIRMWARE_FAULT, the loop goes on. The
+    same session on both models: pioemu's edges and the contract's agree to the cycle."""
+    if interpreter == "cpython":
+        _check_lifecycle(_cpython_lifecycle(firmware, board))
+    else:
+        _check_lifecycle(_vm_lifecycle())
+
+
+@pytest.mark.parametrize(
+    ("module", "correct", "broken", "failure"),
+    [
+        pytest.param("pio_plan.py", "SEQUENCE_START_OVERHEAD_CYCLES = 7",
+                     "SEQUENCE_START_OVERHEAD_CYCLES = 8", "assert", id="start overhead"),
+        pytest.param("pio_plan.py", "SEQUENCE_EDGE_OVERHEAD_CYCLES = 5 +",
+                     "SEQUENCE_EDGE_OVERHEAD_CYCLES = 6 +", "assert", id="rs edge overhead"),
+        pytest.param("hal_rp2.py", "        self.data.ctrl = self._data_ctrl & ~_DMA_ENABLE\n",
+                     "        self.reload.close()\n        self.data.close()\n"
+                     "        return self.__init__(self._txf // 4 % 4)\n",
+                     r"WouldHang: StateMachine\(1\)\.put", id="DMA close, no abort"),
+    ],
+)  # fmt: skip
+def test_the_vm_model_fails_a_broken_firmware(tmp_path, module, correct, broken, failure):
+    """The VM's contract model tells: one cycle off in a sequencer's start, or the pre-fix
+    stop (``DMA.close()``) that leaves the channels running, fails the lifecycle."""
+    firmware_dir = tmp_path / "rp2040"
+    shutil.copytree(FIRMWARE_DIR, firmware_dir)
+    source = (firmware_dir / module).read_text()
+    assert source.count(correct) == 1, f"{correct!r} is no longer in {module}: update the test"
+    (firmware_dir / module).write_text(source.replace(correct, broken))
+    with pytest.raises(AssertionError, match=failure):
+        _check_lifecycle(_vm_lifecycle(firmware_dir))
+
+
+def _check_lifecycle(result):
+    chunks = bytes.fromhex(result["to_host"]).split(b"\x00")
+    packets = [decode_payload(decode_frame_body(c)) for c in chunks if c]
+    messages = [p.message for p in packets]
+    (fault,) = [m for m in messages if isinstance(m, ErrorEvent | Nack)]
+    assert (fault.code, fault.detail) == (McuErrorCode.FIRMWARE_FAULT, 1)
+    assert isinstance(messages[-1], ErrorEvent)  # no edge after it
+    rises = {int(pin): edges for pin, edges in result["rises"].items()}
+    acks = [i for i, m in enumerate(messages) if isinstance(m, StartAck)]
+    stops = [i for i, m in enumerate(messages) if isinstance(m, StopAck)]
+    assert len(acks) == 4 and len(stops) == 3
+    counted = [0, 0, 0]
+    for ack_at, stop_at in zip(acks, stops, strict=False):
+        start, stop = messages[ack_at].start_time_ticks, messages[stop_at]
+        reported = [m for m in messages[ack_at:stop_at] if isinstance(m, TriggerEdge)]
+        offset = next(c for c in rises[RS] if c >= start) - start  # the start's window
+        assert 0 <= offset < 2 * US
+        earliest = start + min(SCHEDULE.gs_offsets_ticks + SCHEDULE.led_offsets_ticks)
+        pins = sorted(
+            c - offset
+            for pin in OUTPUTS
+            for c in rises[pin]
+            if earliest <= c - offset <= stop.stop_time_ticks
+        )
+        assert sorted(e.device_time_ticks for e in reported) == pins and len(pins) > 50
+        for channel in Channel:
+            counted[channel] += len([e for e in reported if e.channel == channel])
+        assert [stop.rs_edges, stop.gs_edges, stop.led_edges] == counted
+    full, kept, last, faulted = result["levels"]
+    assert full == last == faulted == [0, 0, 0] and kept[1:] == [0, 0]
+    assert rises[GS][-1] > messages[acks[3]].start_time_ticks  # the fourth run was on
+    second = messages[acks[1]].start_time_ticks
+    third_stop = messages[stops[2]].stop_time_ticks
+    train = [c for c in rises[RS] if second <= c <= third_stop]
+    assert [b - a for a, b in zip(train, train[1:], strict=False)] == [PERIOD] * (len(train) - 1)
+    assert result["feeds"] > 100 and result["faults"] == 1 and result["frames_dropped"] == 0
+    assembled = {
+        name: list(adafruit_pioasm.Program(text).assembled)
+        for name, text in fw_programs.PROGRAMS.items()
+    }
+    assert result["programs"] == assembled  # the asm_pio source, executed by MicroPython

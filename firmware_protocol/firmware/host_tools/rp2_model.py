@@ -19,6 +19,10 @@ over in one step, which changes no cycle. The strobe timestamper
 (``pio_programs.STROBE_TIMESTAMPS``) is modelled from its contract instead (the word it
 pushes for an edge; a test checks that against ``pioemu``).
 
+``rp2_contract.py`` is the same port for the MicroPython VM, with the output state
+machines by contract; the two share the exceptions, DMA ``pack_ctrl`` and channel claim,
+``time`` and ``select.poll``.
+
 Anything the firmware does that the model does not cover raises :class:`Unmodelled`;
 a busy-wait that could never end raises :class:`WouldHang`. Both are BaseExceptions, so
 the firmware's own ``except Exception`` cannot swallow them.
@@ -39,12 +43,25 @@ from collections import deque
 from pathlib import Path
 
 import pioemu
+from rp2_contract import (  # the parts both models share
+    POLLIN,
+    POLLOUT,
+    TREQ_PERMANENT,
+    Emitter,
+    ModelStop,  # noqa: F401 (part of this module's interface)
+    Unmodelled,
+    WatchdogReset,
+    WouldHang,
+    claim_dma_channel,
+    pack_dma_ctrl,
+    poll_type,
+    time_functions,
+)
 
 FIRMWARE_DIR = Path(__file__).resolve().parent.parent / "rp2040"
 SYS_CLOCK_HZ = 125_000_000
 CYCLES_PER_US = SYS_CLOCK_HZ // 1_000_000
 CALL_CYCLES = 40  # what the model charges for each modelled call (0.32 us)
-TICKS_US_PERIOD = 1 << 30  # time.ticks_us wraps here
 
 TIMER_RAWH = 0x40054024
 TIMER_RAWL = 0x40054028
@@ -55,23 +72,6 @@ DMA_MULTI_CHAN_TRIGGER = DMA_BASE + 0x430
 DMA_CHAN_ABORT = DMA_BASE + 0x444
 SRAM_BASE = 0x20000000
 GC_BLOCK_BYTES = 16
-TREQ_PERMANENT = 0x3F
-
-
-class ModelStop(BaseException):
-    """The model stopped the firmware (never caught by ``except Exception``)."""
-
-
-class WouldHang(ModelStop):
-    """A busy-wait on the board that would never end."""
-
-
-class WatchdogReset(ModelStop):
-    """The watchdog was not fed in time: the board would reset."""
-
-
-class Unmodelled(ModelStop):
-    """The firmware used something the model does not model."""
 
 
 def _signed32(value):
@@ -130,18 +130,6 @@ class Gpio:
 
 
 # -- PIO ------------------------------------------------------------------------------
-
-
-class Program:
-    """What the model's ``asm_pio`` returns: the words and settings of one program."""
-
-    def __init__(self, words, wrap_target, wrap_top, sideset_count, sideset_opt, settings):
-        self.words = words
-        self.wrap_target = wrap_target
-        self.wrap_top = wrap_top
-        self.sideset_count = sideset_count  # including the opt bit
-        self.sideset_opt = sideset_opt
-        self.settings = settings  # the asm_pio keyword arguments
 
 
 _STROBE_WORDS = []  # the assembled strobe_timestamps words, filled on first use
@@ -623,11 +611,22 @@ class Usb:
     """The USB CDC port and the host on the other side.
 
     [mp_usbd_cdc.c] received bytes wait in a ring the firmware reads from ``sys.stdin``;
-    a write (connected host) goes out in chunks of up to 64 bytes: while a chunk does not
-    fit in the 256-byte TX FIFO it waits up to MICROPY_HW_USB_CDC_TX_TIMEOUT (500 ms,
-    ports/rp2/mphalport.h), then writes what fits and returns the count written (0 stops
-    it); ``select`` reports the port writable while the FIFO has room. A reading host
-    empties the FIFO at once in the model.
+    a write to a connected host (DTR set) goes out in chunks of up to 64 bytes: while a
+    chunk does not fit in the 256-byte TX FIFO it waits up to
+    MICROPY_HW_USB_CDC_TX_TIMEOUT (500 ms, ports/rp2/mphalport.h), then writes what fits
+    and returns the count written (0 stops it); ``select`` reports the port writable
+    while the FIFO has room. A reading host empties the FIFO at once in the model.
+
+    A host that closes the port drops DTR ([tinyusb cdc_device.c] SET_CONTROL_LINE_STATE:
+    the TX FIFO becomes overwritable while DTR is clear). Then every write goes into the
+    FIFO whole, at once, overwriting the oldest bytes, and returns its full length; the
+    port is always writable ("always allow write when not connected, fifo will retain
+    latest", mp_usbd_cdc.c). The firmware cannot see DTR through stdin/stdout. Each
+    write flushes: the first packet (up to 64 bytes) leaves the FIFO for the IN endpoint
+    and waits there, unread. When the host opens the port again (DTR set) that packet and
+    then the FIFO's latest bytes reach it first (``tud_sof_cb`` flushes them), before
+    anything written after the open; bytes the host sent before it closed the port stay
+    in the receive ring.
     """
 
     TX_FIFO_BYTES = 256
@@ -639,8 +638,11 @@ class Usb:
         self.arriving = []  # [(cycle, bytes)] the host sends
         self.rx = bytearray()
         self.tx_fifo = bytearray()
+        self.in_flight = bytearray()  # the packet queued on the IN endpoint, unread
         self.to_host = bytearray()
         self.host_reading = True
+        self.connected = True  # DTR: a host has the port open
+        self.overwritten = 0  # bytes lost to the overwritable FIFO while disconnected
 
     def host_send(self, data, at_cycle=None):
         """The host sends ``data`` (arriving at ``at_cycle``, or now)."""
@@ -648,19 +650,47 @@ class Usb:
         self.arriving.append((at, bytes(data)))
         self.arriving.sort(key=lambda item: item[0])
 
+    def host_close(self):
+        """The host closes the port: DTR drops."""
+        self.update()
+        self.connected = False
+
+    def host_open(self):
+        """The host opens the port again: DTR set, the stale bytes go out first."""
+        self.connected = True
+        self.update()
+
     def update(self):
         now = self.board.cycle
         while self.arriving and self.arriving[0][0] <= now:
             self.rx += self.arriving.pop(0)[1]
-        if self.host_reading:
-            self.to_host += self.tx_fifo
+        if not self.connected:
+            if not self.in_flight and self.tx_fifo:  # tud_cdc_write_flush
+                self.in_flight += self.tx_fifo[: self.CHUNK_BYTES]
+                del self.tx_fifo[: self.CHUNK_BYTES]
+        elif self.host_reading:
+            self.to_host += self.in_flight + self.tx_fifo
+            self.in_flight.clear()
             self.tx_fifo.clear()
 
     def room(self):
         self.update()
         return self.TX_FIFO_BYTES - len(self.tx_fifo)
 
+    def writable(self):
+        """[mp_usbd_cdc.c mp_usbd_cdc_poll_interfaces] POLLOUT."""
+        return not self.connected or self.room() > 0
+
     def write(self, data):
+        if not self.connected:
+            self.update()
+            self.tx_fifo += data
+            excess = len(self.tx_fifo) - self.TX_FIFO_BYTES
+            if excess > 0:
+                del self.tx_fifo[:excess]
+                self.overwritten += excess
+            self.update()
+            return len(data)
         written = 0
         while written < len(data):
             n = min(self.CHUNK_BYTES, len(data) - written)
@@ -962,107 +992,6 @@ def _machine(board):
     return {"Pin": Pin, "mem32": _Mem32(), "freq": freq, "WDT": WDT}
 
 
-class _Emitter:
-    """The model's ``rp2.asm_pio``: runs the decorated function twice (labels, then words)
-    with the instruction names as its globals, as [rp2.py] does; encodings [DS 3.4]."""
-
-    CONSTANTS = {
-        "gpio": 0, "pins": 0, "x": 1, "y": 2, "null": 3, "pindirs": 4, "pc": 5,
-        "status": 5, "isr": 6, "osr": 7, "exec": 8, "not_x": 1, "x_dec": 2, "not_y": 3,
-        "y_dec": 4, "x_not_y": 5, "pin": 6, "not_osre": 7, "noblock": 0x01, "block": 0x21,
-        "iffull": 0x40, "ifempty": 0x40, "clear": 0x40,
-    }  # fmt: skip
-
-    def __init__(self, settings):
-        self.settings = settings
-        sideset = settings.get("sideset_init")
-        self.sideset_count = (
-            0 if sideset is None else (1 if isinstance(sideset, int) else len(sideset))
-        )
-        self.labels = {}
-
-    def assemble(self, function):
-        names = dict(self.CONSTANTS)
-        names["invert"] = lambda value: value | 0x08
-        names["reverse"] = lambda value: value | 0x10
-        for name in ("wrap_target", "wrap", "label", "word", "jmp", "wait", "push", "pull", "mov"):
-            names[name] = getattr(self, "_" + name)
-        namespace = function.__globals__
-        saved = dict(namespace)
-        namespace.clear()
-        namespace.update(names)
-        try:
-            self._pass(function, 0)
-            self.opt = self.sideset_count and self.num_sideset != len(self.words)
-            self._pass(function, 1)
-        finally:
-            namespace.clear()
-            namespace.update(saved)
-        count = self.sideset_count + (1 if self.opt else 0)
-        top = self.wrap_top if self.wrap_top is not None else len(self.words) - 1
-        return Program(self.words, self.wrap_bottom, top, count, bool(self.opt), self.settings)
-
-    def _pass(self, function, number):
-        self.pass_number = number
-        self.words = []
-        self.num_sideset = 0
-        self.wrap_bottom = 0
-        self.wrap_top = None
-        function()
-
-    # directives
-    def _wrap_target(self):
-        self.wrap_bottom = len(self.words)
-
-    def _wrap(self):
-        self.wrap_top = len(self.words) - 1
-
-    def _label(self, name):
-        if self.pass_number == 0:
-            self.labels[name] = len(self.words)
-
-    # instructions
-    def _word(self, value, label=None):
-        if label is not None:
-            value |= self.labels.get(label, 0)
-        self.words.append(value)
-        return self
-
-    def side(self, value):
-        self.num_sideset += 1
-        if self.pass_number:
-            count = self.sideset_count + (1 if self.opt else 0)
-            bits = value << (13 - count)
-            if self.opt:
-                bits |= 1 << 12
-            self.words[-1] |= bits
-        return self
-
-    def __getitem__(self, delay):
-        self.words[-1] |= delay << 8
-        return self
-
-    def _jmp(self, condition, label=None):
-        if label is None:
-            condition, label = 0, condition
-        return self._word(condition << 5, label)
-
-    def _wait(self, polarity, source, index):
-        source = 1 if source == 6 else (0 if source == 0 else 2)
-        return self._word(0x2000 | polarity << 7 | source << 5 | index)
-
-    def _push(self, flags=0, more=0):
-        flags |= more
-        return self._word(0x8000 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
-
-    def _pull(self, flags=0, more=0):
-        flags |= more
-        return self._word(0x8080 | ((flags | 0x20) if not flags & 1 else flags) & 0x60)
-
-    def _mov(self, destination, source):
-        return self._word(0xA000 | (4 if destination == 8 else destination) << 5 | source)
-
-
 def _rp2(board):
     class PIO:
         """[rp2_pio.c] the constants the firmware uses."""
@@ -1078,7 +1007,7 @@ def _rp2(board):
         JOIN_RX = 2
 
     def asm_pio(**settings):
-        return lambda function: _Emitter(settings).assemble(function)
+        return lambda function: Emitter(settings).assemble(function)
 
     def _gpio(pin):
         return None if pin is None else pin.number
@@ -1144,21 +1073,10 @@ def _rp2(board):
         A buffer given as an address is its data address (``uctypes.addressof``).
         """
 
-        FIELDS = {
-            "enable": (0, 1), "high_pri": (1, 1), "size": (2, 2), "inc_read": (4, 1),
-            "inc_write": (5, 1), "ring_size": (6, 4), "ring_sel": (10, 1), "chain_to": (11, 4),
-            "treq_sel": (15, 6), "irq_quiet": (21, 1), "bswap": (22, 1), "sniff_en": (23, 1),
-        }  # fmt: skip
-
         def __init__(self):
             board.touch()
-            for ch in board.dma.channels:
-                if not ch.claimed:
-                    ch.claimed = True
-                    self._ch = ch
-                    self.channel = ch.index
-                    return
-            raise OSError(16, "EBUSY")
+            self._ch = claim_dma_channel(board.dma.channels)
+            self.channel = self._ch.index
 
         def _check(self):
             if self._ch is None:
@@ -1168,15 +1086,7 @@ def _rp2(board):
             return DMA_BASE + 0x40 * self._ch.index
 
         def pack_ctrl(self, **fields):
-            value = 1 | 2 << 2 | 1 << 4 | 1 << 5 | TREQ_PERMANENT << 15 | 1 << 21
-            value |= (self.channel & 0xF) << 11
-            for name, field_value in fields.items():
-                shift, bits = self.FIELDS[name]
-                mask = (1 << bits) - 1
-                if int(field_value) & ~mask:
-                    raise ValueError("bad field value")
-                value = (value & ~(mask << shift)) | (int(field_value) << shift)
-            return value
+            return pack_dma_ctrl(self.channel, fields)
 
         def config(self, *, read=None, write=None, count=None, ctrl=None, trigger=False):
             self._check()
@@ -1249,20 +1159,7 @@ def _uctypes(board):
 
 
 def _time(board):
-    def ticks_us():
-        """[extmod/modtime.c, ports/rp2/mphalport.h] TIMERAWL masked to 30 bits."""
-        board.cpu()
-        return board.now_us() & (TICKS_US_PERIOD - 1)
-
-    def ticks_diff(a, b):
-        """[extmod/modtime.c] the signed difference of two wrapping tick values."""
-        half = TICKS_US_PERIOD // 2
-        return ((a - b + half) & (TICKS_US_PERIOD - 1)) - half
-
-    def sleep_us(us):
-        board.cpu(max(us, 0) * CYCLES_PER_US)
-
-    return {"ticks_us": ticks_us, "ticks_diff": ticks_diff, "sleep_us": sleep_us}
+    return time_functions(board)
 
 
 class _Stream:
@@ -1308,35 +1205,10 @@ def _os(board):
 
 
 def _select(board):
-    POLLIN = 1  # noqa: N806 (MicroPython's names)
-    POLLOUT = 4  # noqa: N806
-
-    class _Poll:
-        """[extmod/modselect.c, mp_usbd_cdc.c] stdin readable while bytes wait; stdout
-        writable while the TX FIFO has room. Only ``poll(0)`` is modelled."""
-
-        def __init__(self):
-            self._registered = []
-
-        def register(self, stream, mask=POLLIN | POLLOUT):
-            self._registered.append((stream, mask))
-
-        def poll(self, timeout_ms=-1):
-            if timeout_ms != 0:
-                raise Unmodelled("poll with a timeout")
-            board.cpu()
-            ready = []
-            for stream, mask in self._registered:
-                flags = 0
-                if mask & POLLIN and not stream.out and board.usb.rx:
-                    flags |= POLLIN
-                if mask & POLLOUT and stream.out and board.usb.room() > 0:
-                    flags |= POLLOUT
-                if flags:
-                    ready.append((stream, flags))
-            return ready
-
-    return {"poll": _Poll, "POLLIN": POLLIN, "POLLOUT": POLLOUT}
+    """[mp_usbd_cdc.c] stdin readable while bytes wait; stdout writable while the TX FIFO
+    has room or no host has the port open."""
+    poll = poll_type(board.cpu, lambda: bool(board.usb.rx), board.usb.writable)
+    return {"poll": poll, "POLLIN": POLLIN, "POLLOUT": POLLOUT}
 
 
 def _gc(board):
