@@ -222,6 +222,26 @@ def test_port_mode_checks_the_mcu_alone(tmp_path: Path) -> None:
     assert _by_name(idle)["usb_round_trip"]["measured"]["answered"] == 20
 
 
+def test_port_commands_stop_what_an_earlier_host_left_running() -> None:
+    """A host that closed the port mid-run leaves the outputs going (the MCU cannot tell):
+    the self-test and the port-mode check STOP first, and the MCU loads their schedules."""
+    from firmware_protocol.link import open_link
+    from firmware_protocol.messages import Arm, GsMode, SetSchedule, Start
+
+    with rig_sim_mcu("--loopback", "rs=0", "--loopback", "gs=1") as port:
+        earlier = open_link(port)
+        period = earlier.info.capabilities.tick_hz // 30
+        earlier.request(SetSchedule(period, 1000, 1000, 0, GsMode.PER_FRAME, 1, 0, 0, (0,), ()))
+        earlier.request(Arm())
+        earlier.request(Start(0))
+        earlier.close()  # gone without a STOP: the run goes on
+        selftest = run_rig("mcu", "selftest", "--port", port, "--duration-s", "0.5", "--json")
+        code, report = _port_check(port, "--loopback", "--duration-s", "1", "--pings", "10")
+    assert selftest.returncode == 0, selftest.stdout + selftest.stderr
+    assert json.loads(selftest.stdout)["edges_paired"] > 0
+    assert code == 0 and _by_name(report)["loopback_selftest"]["status"] == "pass", report
+
+
 def test_port_mode_without_loopback_wires_names_them() -> None:
     with rig_sim_mcu() as port:
         code, report = _port_check(port, "--loopback", "--duration-s", "1", "--pings", "10")

@@ -213,6 +213,7 @@ def mcu_selftest(
         period = round(period_us * tick_hz / 1e6)
         pulse = max(link.info.capabilities.min_pulse_ticks, round(100 * tick_hz / 1e6))
         offsets = (round(gs_offset_us * tick_hz / 1e6),)
+        link.request(Stop())  # a host before may have left a run going (or an RS train)
         link.request(SetSchedule(period, pulse, pulse, 0, GsMode.PER_FRAME, 1, 0, 0, offsets, ()))
         link.request(Arm())
         link.request(Start(0))

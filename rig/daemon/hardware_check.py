@@ -1090,6 +1090,7 @@ def run_mcu_only(port: str, options: Options) -> dict[str, Any]:
         checks += [skipped(name, "the MCU did not answer") for name in _MCU_CHECK_NAMES]
         return _port_report(checks, {}, facts, options)
     try:
+        sync.stop_rs_train()  # a host before may have left a run going (or an RS train)
         sync.wait_converged(doctor.CLOCK_WAIT_S)
         stats_before = dict(sync.link.stats.__dict__)
         meter = HostMeter({})
