@@ -394,7 +394,8 @@ def test_a_loaded_host_does_not_hide_a_wiring_fault() -> None:
 def test_the_host_meter_takes_queue_drops_over_the_probe(tmp_path) -> None:
     from types import SimpleNamespace
 
-    from rig.daemon.doctor import HostMeter, busy_fraction, cpu_jiffies
+    from rig.daemon.doctor import HostMeter
+    from rig.engine.host_load import busy_fraction, cpu_jiffies
 
     rs = SimpleNamespace(host_behind_drops=5)
     meter = HostMeter({"rs": rs, "gs": object()})  # the GS backend has no such counter (OAK)

@@ -28,7 +28,6 @@ The analysis functions are pure: they take what a probe collected and return a :
 
 from __future__ import annotations
 
-import os
 import statistics
 import threading
 import time
@@ -42,6 +41,7 @@ from firmware_protocol.messages import Channel, SetSchedule, StrobeEdge, Trigger
 from firmware_protocol.schedule import build_schedule
 from rig.backends.base import Frame
 from rig.backends.imu import ImuInfo
+from rig.engine import host_load
 from rig.engine.bus import CameraFrame, Topic
 from rig.engine.ports import SyncPort
 from rig.engine.schedule_run import RunPorts
@@ -68,9 +68,7 @@ LED_SPOT_MIN_DN = 3.0
 RS_STROBE_INPUT = 0  # the RS exposure-active output goes to strobe input 0, the GS to 1
 GS_STROBE_INPUT = 1
 LATE_DELIVERY_US = 200_000.0  # a frame received this long after its exposure ended is late
-HOST_BUSY_FRACTION = 0.9  # of all cores busy during a probe: the host is loaded
 HOST_LATE_FRACTION = 0.1  # of a camera's frames received late: the host fell behind
-PROC_STAT = "/proc/stat"
 HOST_FIX = "close other programs (or lower capture.fps) and re-run rig doctor"
 CAMERAS = (("rs", Channel.RS), ("gs", Channel.GS))
 
@@ -109,10 +107,8 @@ class HostLoad:
     max_delivery_lag_us: dict[str, float | None] = field(default_factory=lambda: _per_camera(None))
 
     def busy(self) -> bool:
-        """The CPU was (nearly) saturated during the probe (else the load average says so)."""
-        if self.cpu_busy_fraction is not None:
-            return self.cpu_busy_fraction >= HOST_BUSY_FRACTION
-        return self.load_per_core is not None and self.load_per_core >= 1.0
+        """The host was too busy to keep up during the probe (``host_load.saturated``)."""
+        return host_load.saturated(self.cpu_busy_fraction, self.load_per_core)
 
     def late_frames(self, camera: str) -> int:
         """The camera's frames received late, when they are a sign of a host behind (else 0)."""
@@ -359,44 +355,13 @@ def _delivery_lag_us(
     return (taken_ns - frame.host_time_ns) / 1000 - exposed_us
 
 
-def cpu_jiffies(path: str = PROC_STAT) -> tuple[int, int] | None:
-    """All cores' (busy, total) CPU time from ``/proc/stat``; None where there is none.
-
-    Busy is everything but idle and I/O wait (steal counts: the host could not run us).
-    """
-    try:
-        with open(path, encoding="ascii") as file:
-            fields = file.readline().split()
-    except OSError:
-        return None
-    if not fields or fields[0] != "cpu":
-        return None
-    values = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
-    total = sum(values)
-    return total - values[3] - values[4], total
-
-
-def busy_fraction(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
-    """The fraction of all cores busy between two :func:`cpu_jiffies` readings."""
-    if before is None or after is None or after[1] <= before[1]:
-        return None
-    return max(0.0, min(1.0, (after[0] - before[0]) / (after[1] - before[1])))
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 class HostMeter:
     """Measures the host while a probe runs: CPU, this process's CPU, backends' queue drops."""
 
     def __init__(self, backends: Mapping[str, object]) -> None:
         self._backends = backends
         self._drops = self._host_behind_drops()
-        self._jiffies = cpu_jiffies()
+        self._cpu = host_load.CpuMeter()
         self._process_s = time.process_time()
         self._wall_s = time.monotonic()
 
@@ -412,12 +377,9 @@ class HostMeter:
         wall_s = max(time.monotonic() - self._wall_s, 1e-6)
         drops = self._host_behind_drops()
         load = HostLoad(wall_s=round(wall_s, 2))
-        load.cpu_busy_fraction = busy_fraction(self._jiffies, cpu_jiffies())
+        load.cpu_busy_fraction = self._cpu.busy_fraction()
         load.daemon_cpu_cores = round((time.process_time() - self._process_s) / wall_s, 2)
-        try:
-            load.load_per_core = round(os.getloadavg()[0] / _cores(), 2)
-        except OSError:  # no load average here
-            load.load_per_core = None
+        load.load_per_core = host_load.load_per_core()
         for name, count in drops.items():
             load.host_behind_drops[name] = max(0, count - self._drops.get(name, 0))
         return load
@@ -983,7 +945,7 @@ def host_kept_up(probes: Mapping[str, Probe], checks: list[Check]) -> Check:
     A busy CPU or late frames alone do not fail it: they are shown for a lab member to see.
     """
     measured: dict[str, Any] = {
-        "cores": _cores(),
+        "cores": host_load.cores(),
         "late_after_ms": LATE_DELIVERY_US / 1000,
     }
     for label, probe in probes.items():

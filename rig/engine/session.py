@@ -33,6 +33,7 @@ from capture_sessions.space import ImageSizes, bytes_per_pair, planned_pairs, re
 from capture_sessions.timing import TimingPlan, plan_timing
 from rig.backends.base import Frame
 from rig.backends.imu import ImuInfo
+from rig.engine import host_load
 from rig.engine.bus import PairEvent
 from rig.engine.imu_recording import ImuRecording
 from rig.engine.pairing import Drop, Pair, Pairer
@@ -42,6 +43,11 @@ from strictdata import to_dict
 
 CLOCK_WAIT_S = 5.0
 FIRST_FRAMES_TIMEOUT_S = 3.0
+FIRST_FRAMES_TIMEOUT_BUSY_S = 30.0  # while the host is saturated (its frames may be late)
+RS_WIRING_FIX = (
+    "check the RS trigger wiring (FSIN, 1.8 V logic), the sensor mode, and that the camera is "
+    "in external-sync mode"
+)
 WRITER_QUEUE_PAIRS = 16  # pairs waiting for registration and the recorder, at most
 WRITER_DRAIN_WAIT_S = 5.0  # a stopping segment's last pairs wait this long for room, in all
 
@@ -172,6 +178,7 @@ class SessionRun:
         self._segment_pairs = 0  # pairs this segment accepted (see _pairs_in_flight_suffice)
         self._pairer: Pairer | None = None
         self._segment_started_s = 0.0
+        self._segment_cpu = host_load.CpuMeter()  # the host since the segment started
         self._writer: WriterQueue[tuple[int, Pair]] = WriterQueue(
             writer_queue_pairs, self._record_pair, "session-writer"
         )
@@ -317,6 +324,7 @@ class SessionRun:
         self._segment_results = 0
         self._segment_pairs = 0
         self._segment_started_s = time.monotonic()
+        self._segment_cpu.restart()
 
     def on_frame(self, camera: str, frame: Frame) -> None:
         """Frames are recorded as pairs only."""
@@ -346,16 +354,14 @@ class SessionRun:
             or self._pairs_in_flight_suffice(pairer)
         ):
             return SegmentOutcome.DONE
-        if (
-            pairer.stats.rs_frames == 0
-            and time.monotonic() - self._segment_started_s > FIRST_FRAMES_TIMEOUT_S
-        ):
-            self.end_reason = (
-                f"armed but no RS frames for {FIRST_FRAMES_TIMEOUT_S:.0f} s: check the "
-                "RS trigger wiring (FSIN, 1.8 V logic), the sensor mode, and that the "
-                "camera is in external-sync mode"
+        waited_s = time.monotonic() - self._segment_started_s
+        if pairer.stats.rs_frames == 0 and waited_s > FIRST_FRAMES_TIMEOUT_S:
+            reason = no_rs_frames_reason(
+                waited_s, self._segment_cpu.busy_fraction(), host_load.load_per_core()
             )
-            return SegmentOutcome.FAILED
+            if reason:
+                self.end_reason = reason
+                return SegmentOutcome.FAILED
         return None
 
     def on_results(self, results: list[Pair | Drop]) -> None:
@@ -518,3 +524,26 @@ class SessionRun:
             self.end_reason = f"{self.end_reason}; closing failed: {error}"
         self.ended.set()
         self._on_ended(self)
+
+
+def no_rs_frames_reason(
+    waited_s: float, cpu_busy_fraction: float | None, load_per_core: float | None
+) -> str:
+    """Why a segment whose RS camera sent nothing for ``waited_s`` ends ("" while it waits
+    on): after ``FIRST_FRAMES_TIMEOUT_S`` the wiring, unless the host is saturated, which
+    can hold every frame back; then after ``FIRST_FRAMES_TIMEOUT_BUSY_S``, naming the host."""
+    if not host_load.saturated(cpu_busy_fraction, load_per_core):
+        if waited_s <= FIRST_FRAMES_TIMEOUT_S:
+            return ""
+        return f"armed but no RS frames for {FIRST_FRAMES_TIMEOUT_S:.0f} s: {RS_WIRING_FIX}"
+    if waited_s <= FIRST_FRAMES_TIMEOUT_BUSY_S:
+        return ""
+    if cpu_busy_fraction is not None:
+        load = f"its CPU {100 * cpu_busy_fraction:.0f} % busy"
+    else:
+        load = f"load average {load_per_core:g} per core"
+    return (
+        f"armed but no RS frames for {waited_s:.0f} s while the host was saturated ({load}): "
+        "close what loads it (or lower capture.fps) and start again; if this persists on an "
+        f"idle host, {RS_WIRING_FIX}"
+    )
