@@ -13,9 +13,11 @@ misalignment (non-orthogonal axes, small angles), per axis and sensor.
 
 Its timestamps are on the board's own clock (``BoardClock``: an offset and a drift against
 the host's monotonic clock, the same clock the simulated RS camera stamps its frames'
-``device_time_ns`` with), plus jitter. Samples are taken at regular board-clock intervals
-and handed over in reports (``report_period_ms``); a report may be late or lost
-(``late_report_rate``, ``lost_report_rate``). The truth is kept for the tests.
+``device_time_ns`` with), plus jitter, and ``timestamp_delay_us`` after the sample was
+taken (a sensor's filter and processing delay: what ``rig calibrate imu`` measures as the
+IMU's time offset). Samples are taken at regular board-clock intervals and handed over in
+reports (``report_period_ms``); a report may be late or lost (``late_report_rate``,
+``lost_report_rate``). The truth is kept for the tests.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ from typing import Protocol
 
 import numpy as np
 
+from calibration.rotations import rotation_from_rotvec, rotvec_from_rotation
 from rig.backends.imu import ImuBatch, ImuError, ImuInfo
 from rig.backends.sim.mcu import SimMcu
-from rig.backends.sim.trajectory import Trajectory, rotation_from_rotvec
+from rig.backends.sim.trajectory import Trajectory
 from strictdata import limited
 
 Vec3 = tuple[float, float, float]
@@ -87,6 +90,9 @@ class SimImuConfig:
     board_offset_us: float = limited(1_234_567.0, low=-1e12, high=1e12, unit="us")
     board_drift_ppm: float = limited(15.0, low=-1000.0, high=1000.0, unit="ppm")
     timestamp_jitter_us: float = limited(5.0, low=0.0, high=10_000.0, unit="us")
+    # how long after it is taken the IMU stamps a sample (its filter and processing delay):
+    # the time offset rig calibrate imu measures
+    timestamp_delay_us: float = limited(0.0, low=-100_000.0, high=100_000.0, unit="us")
     report_period_ms: float = limited(20.0, low=1.0, high=1000.0, unit="ms")
     late_report_rate: float = limited(0.0, low=0.0, high=1.0)
     late_report_ms: float = 80.0
@@ -104,15 +110,6 @@ class SimImuConfig:
         return rotation_from_rotvec(np.deg2rad(np.asarray(self.rotation_deg)))[0]
 
 
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3) with angles below pi."""
-    trace = np.trace(r, axis1=1, axis2=2)
-    angle = np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
-    skew = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], 1)
-    scale = np.where(angle < 1e-8, 0.5, angle / (2.0 * np.sin(np.maximum(angle, 1e-8))))
-    return skew * scale[:, None]
-
-
 def imu_truth(
     trajectory: Trajectory, mcu_us: np.ndarray, config: SimImuConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -122,7 +119,7 @@ def imu_truth(
     h = GYRO_STEP_US
     before, _ = trajectory.pose_at(t - h)
     after, _ = trajectory.pose_at(t + h)
-    omega_rs = _rotvec(np.transpose(before, (0, 2, 1)) @ after) / (2.0 * h * 1e-6)
+    omega_rs = rotvec_from_rotation(np.transpose(before, (0, 2, 1)) @ after) / (2.0 * h * 1e-6)
     rotation, _ = trajectory.pose_at(t)
     lever = np.asarray(config.position_m)
 
@@ -269,10 +266,11 @@ class SimImu:
             self._next_gyro_ns = int(gyro_ns[-1] + 1e9 / c.gyro_rate_hz)
         if accel_ns.size:
             self._next_accel_ns = int(accel_ns[-1] + 1e9 / c.accel_rate_hz)
-        gyro_mcu_us = self._mcu_us(gyro_ns)
+        delay_ns = round(c.timestamp_delay_us * 1e3)
+        gyro_mcu_us = self._mcu_us(gyro_ns - delay_ns)
         trajectory = self.world.trajectory
         omega, _ = imu_truth(trajectory, gyro_mcu_us, c)
-        _, force = imu_truth(trajectory, self._mcu_us(accel_ns), c)
+        _, force = imu_truth(trajectory, self._mcu_us(accel_ns - delay_ns), c)
         for stamp, mcu_us, w in zip(gyro_ns, gyro_mcu_us, omega, strict=True):
             self.truth.append(ImuSampleTruth(int(stamp), float(mcu_us), tuple(map(float, w))))
         self._sequence += 1

@@ -30,26 +30,12 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from calibration.rotations import rotation_from_rotvec
 from strictdata import from_dict as config_from_dict
 from strictdata import show
 
 T = TypeVar("T")
 Vec3 = tuple[float, float, float]
-
-
-def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) from rotation vectors (N, 3) in radians (Rodrigues).
-
-    Uses sinc forms, so it is exact and smooth through zero angle.
-    """
-    rotvec = np.asarray(rotvec, dtype=np.float64).reshape(-1, 3)
-    theta = np.linalg.norm(rotvec, axis=1)
-    a = np.sinc(theta / np.pi)  # sin(theta) / theta
-    b = 0.5 * np.sinc(theta / (2.0 * np.pi)) ** 2  # (1 - cos(theta)) / theta^2
-    x, y, z = rotvec.T
-    zero = np.zeros_like(x)
-    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
-    return np.eye(3) + a[:, None, None] * skew + b[:, None, None] * (skew @ skew)
 
 
 @dataclass(frozen=True)
