@@ -1,12 +1,14 @@
-"""Assembling calibration records from fits: intrinsics, the rig calibration, new timing.
+"""Assembling calibration records from fits: intrinsics, the rig calibration, new timing,
+the IMU.
 
 ``rig calibrate`` fits and then stores; this module turns a fit into the record the store
 keeps. A rig calibration combines both cameras' intrinsics, the GS->RS homography and the
-timing of the calibration in force; a timing calibration replaces the timing of the one
-the daemon runs with. On a new rig the calibration in force may be missing or partial:
-each function then adds its part to what there is (:func:`with_intrinsics` adds one
-camera's intrinsics), and ``parts`` records when and on which cameras each part was made
-(:mod:`calibration.parts`). Ids are fresh ids of the store the record is meant for.
+timing (and IMU) of the calibration in force; a timing calibration replaces the timing of
+the one the daemon runs with; an IMU calibration adds the IMU to the one in force. On a new
+rig the calibration in force may be missing or partial: each function then adds its part
+to what there is (:func:`with_intrinsics` adds one camera's intrinsics), and ``parts``
+records when and on which cameras each part was made (:mod:`calibration.parts`). Ids are
+fresh ids of the store the record is meant for.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from typing import Any
 
 from calibration.charuco import BoardSpec
 from calibration.homography import HomographyResult
+from calibration.imu import ImuFit
 from calibration.intrinsics import IntrinsicsResult
-from calibration.model import CameraIntrinsics, RigCalibration, TimingCalibration
+from calibration.model import CameraIntrinsics, ImuCalibration, RigCalibration, TimingCalibration
 from calibration.parts import CameraIdentity, part_record, recorded_part
 from calibration.store import (
     CalibrationStore,
@@ -131,7 +134,7 @@ def with_intrinsics(
         homography = None
     kept = tuple(
         name
-        for name in ("rs_intrinsics", "gs_intrinsics", "homography", "timing")
+        for name in ("rs_intrinsics", "gs_intrinsics", "homography", "timing", "imu")
         if name != f"{camera}_intrinsics" and (name != "homography" or homography is not None)
     )
     return replace(
@@ -186,7 +189,7 @@ def rig_calibration(
     rs = camera(rs_record, in_force.rs if in_force else None)
     gs = camera(gs_record, in_force.gs if in_force else None)
     parts = {
-        **_carried_parts(in_force, ("timing",)),
+        **_carried_parts(in_force, ("timing", "imu")),
         **{
             f"{record.camera}_intrinsics": _intrinsics_part(record)
             for record in (rs_record, gs_record)
@@ -208,6 +211,7 @@ def rig_calibration(
             tuple(float(v) for v in row) for row in summary.pop("homography_gs_to_rs")
         ),
         timing=in_force.timing if in_force else None,
+        imu=in_force.imu if in_force else None,
         software_version=software_version,
         residuals={
             "homography_rms_px": summary["rms_px"],
@@ -261,7 +265,7 @@ def timing_calibration(
         method=f"{base.method}; timing: LED sweep" if base.method else "timing: LED sweep",
         timing=timing,
         parts={
-            **_carried_parts(base, ("rs_intrinsics", "gs_intrinsics", "homography")),
+            **_carried_parts(base, ("rs_intrinsics", "gs_intrinsics", "homography", "imu")),
             "timing": part_record(calibration_id, created_utc, cameras),
         },
         residuals={
@@ -276,3 +280,50 @@ def timing_calibration(
 def verify_error_rows(fit: dict[str, Any]) -> float:
     """LED lit row minus the commanded anchor row in an LED-sweep ``fit``, rows."""
     return fit["verify_measured_row"] - fit["verify_anchor_row"]
+
+
+def imu_calibration(
+    store: CalibrationStore,
+    base: RigCalibration,
+    fit: ImuFit,
+    *,
+    imu_name: str,
+    session_id: str,
+    now: datetime.datetime,
+) -> RigCalibration:
+    """``base`` (the calibration in force) with the IMU of ``fit``, made from ``session_id``.
+
+    The residuals keep what the fit left and over how many intervals; ``sources`` names
+    the session.
+    """
+    calibration_id = store.new_id("rig", now)
+    created_utc = now.isoformat(timespec="seconds")
+    imu = ImuCalibration(
+        rs_from_imu=tuple(tuple(float(v) for v in row) for row in fit.rs_from_imu),
+        time_offset_us=fit.time_offset_us,
+        gyro_bias_rad_s=tuple(float(v) for v in fit.gyro_bias_rad_s),
+        rotation_uncertainty_deg=fit.rotation_uncertainty_deg,
+        time_offset_uncertainty_us=fit.time_offset_uncertainty_us,
+        gyro_bias_uncertainty_rad_s=fit.gyro_bias_uncertainty_rad_s,
+        imu_name=imu_name,
+    )
+    rs = CameraIdentity.of(base.rs) if base.rs is not None else CameraIdentity("", "")
+    summary = fit.summary()
+    return replace(
+        base,
+        calibration_id=calibration_id,
+        created_utc=created_utc,
+        method=f"{base.method}; imu: GS frames against the gyroscope",
+        imu=imu,
+        sources={**base.sources, "imu_session": session_id},
+        parts={
+            **_carried_parts(base, ("rs_intrinsics", "gs_intrinsics", "homography", "timing")),
+            "imu": part_record(calibration_id, created_utc, {"rs": rs}),
+        },
+        residuals={
+            **base.residuals,
+            "imu_residual_rms_deg": summary["residual_rms_deg"],
+            "imu_intervals_used": summary["intervals_used"],
+            "imu_speed_correlation": summary["speed_correlation"],
+        },
+    )

@@ -1,4 +1,5 @@
-"""A rig calibration: both cameras' intrinsics, the GS->RS homography and the RS/GS timing.
+"""A rig calibration: both cameras' intrinsics, the GS->RS homography, the RS/GS timing and
+(optionally) the board's IMU against the RS camera.
 
 Stored as one human-readable JSON file per calibration, never overwritten (the store of
 the calibration issue keeps them versioned); the daemon records ``calibration_id`` in
@@ -7,7 +8,8 @@ every session and builds its registration maps from the one in force.
 A new rig is calibrated part by part (:data:`PARTS`), so a calibration may be partial: a
 part not calibrated yet is None (:meth:`RigCalibration.missing_parts`). Only a complete
 calibration registers pairs and places anchors; ``parts`` records when and on which
-cameras each part was made (:mod:`calibration.parts`).
+cameras each part was made (:mod:`calibration.parts`). The IMU part (:data:`OPTIONAL_PARTS`)
+is not needed for a complete calibration: a board may have no IMU.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from strictdata import ConfigError, from_dict, in_file, limited, load_json, show
 
 SCHEMA_VERSION = 1
 PARTS = ("rs_intrinsics", "gs_intrinsics", "homography", "timing")
+OPTIONAL_PARTS = ("imu",)  # not needed for sessions (a board without an IMU records as well)
+ALL_PARTS = PARTS + OPTIONAL_PARTS
 CALIBRATION_FILE = "calibration file"  # how messages name a file of the store
 MAX_IMAGE_PX = 16_384  # the widest or tallest image a sensor mode, output or crop may have
 # The physically sensible ranges (strictdata.limited), shared with the config and simulator.
@@ -84,6 +88,46 @@ class TimingCalibration:
     gs_latency_uncertainty_us: float = limited(0.0, **UNCERTAINTY_US)
 
 
+def check_rotation(matrix: np.ndarray, name: str) -> None:
+    """ValueError unless ``matrix`` (3x3) is a rotation: orthonormal, determinant +1."""
+    if matrix.shape != (3, 3):
+        raise ValueError(f"{name} must be a 3x3 matrix, got shape {matrix.shape}")
+    if np.abs(matrix @ matrix.T - np.eye(3)).max() > 1e-6 or np.linalg.det(matrix) < 0:
+        raise ValueError(
+            f"{name} is not a rotation (orthonormal, determinant +1): recalibrate it "
+            "(rig calibrate imu) or restore the file"
+        )
+
+
+@dataclass(frozen=True)
+class ImuCalibration:
+    """The board's IMU against the RS camera (``rig calibrate imu``, docs/calibration.md).
+
+    ``rs_from_imu`` turns a vector in IMU axes into RS camera axes (``v_rs = R @ v_imu``).
+    ``time_offset_us`` is how late the IMU's recorded MCU times are: an IMU sample recorded at
+    ``t`` was taken when the cameras' clock read ``t - time_offset_us``. The gyroscope reads
+    ``gyro_bias_rad_s`` (IMU axes) at rest. Uncertainties are one standard error of the fit.
+    """
+
+    rs_from_imu: tuple[tuple[float, float, float], ...] = limited(
+        low=-1.0, high=1.0, counts=(3,), note=" rows of 3 (a 3x3 rotation matrix)"
+    )
+    time_offset_us: float = limited(low=-1e6, high=1e6, unit="us")
+    gyro_bias_rad_s: tuple[float, float, float] = limited(low=-1.0, high=1.0, unit="rad/s")
+    rotation_uncertainty_deg: float = limited(0.0, low=0.0, high=180.0, unit="deg")
+    time_offset_uncertainty_us: float = limited(0.0, **UNCERTAINTY_US)
+    gyro_bias_uncertainty_rad_s: float = limited(0.0, low=0.0, high=1.0, unit="rad/s")
+    imu_name: str = ""  # the IMU it was made on, as the session named it
+
+    def __post_init__(self) -> None:
+        check_rotation(np.asarray(self.rs_from_imu, dtype=np.float64), "rs_from_imu")
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """``rs_from_imu`` as a 3x3 array."""
+        return np.asarray(self.rs_from_imu, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class RigCalibration:
     """Everything the daemon needs to register pairs and place anchors (None: not yet)."""
@@ -103,6 +147,7 @@ class RigCalibration:
     board: dict = field(default_factory=dict)  # the ChArUco board used (BoardSpec.as_dict)
     sources: dict = field(default_factory=dict)  # ids of the calibrations combined into this
     parts: dict = field(default_factory=dict)  # part -> when and on which cameras it was made
+    imu: ImuCalibration | None = None  # optional (OPTIONAL_PARTS): files before it load
 
     @property
     def homography(self) -> np.ndarray:
@@ -112,16 +157,17 @@ class RigCalibration:
         return np.array(self.homography_gs_to_rs, dtype=np.float64)
 
     def part(self, name: str) -> object | None:
-        """The value of part ``name`` (one of :data:`PARTS`), None if not calibrated."""
+        """The value of part ``name`` (one of :data:`ALL_PARTS`), None if not calibrated."""
         return {
             "rs_intrinsics": self.rs,
             "gs_intrinsics": self.gs,
             "homography": self.homography_gs_to_rs,
             "timing": self.timing,
+            "imu": self.imu,
         }[name]
 
     def missing_parts(self) -> list[str]:
-        """The parts not calibrated yet, in calibration order."""
+        """The parts a complete calibration needs that are not calibrated yet, in order."""
         return [name for name in PARTS if self.part(name) is None]
 
     def as_dict(self) -> dict[str, Any]:
@@ -146,8 +192,8 @@ class RigCalibration:
         fields = {key: value for key, value in data.items() if key != "schema_version"}
         calibration = from_dict(cls, fields, "")
         for name, record in calibration.parts.items():
-            if name not in PARTS:
-                raise ConfigError(f"unknown key parts.{name}; known keys: {', '.join(PARTS)}")
+            if name not in ALL_PARTS:
+                raise ConfigError(f"unknown key parts.{name}; known keys: {', '.join(ALL_PARTS)}")
             from_dict(PartRecord, record, f"parts.{name}")
         return calibration
 

@@ -2,9 +2,11 @@
 
 A new rig is calibrated part by part (:data:`calibration.model.PARTS`): each camera's
 intrinsics, the GS->RS homography and the timing, each by its own ``rig calibrate``
-command. :func:`part_record` is what a calibration keeps about a part (``parts``: when,
-from which calibration, on which cameras); :func:`part_status` compares that with the
-cameras the rig has now: a part made on another camera (serial) or sensor mode is stale.
+command; the board's IMU (``rig calibrate imu``) is optional
+(:data:`calibration.model.OPTIONAL_PARTS`). :func:`part_record` is what a calibration
+keeps about a part (``parts``: when, from which calibration, on which cameras);
+:func:`part_status` compares that with the cameras the rig has now: a part made on another
+camera (serial) or sensor mode is stale.
 """
 
 from __future__ import annotations
@@ -13,19 +15,21 @@ import datetime
 from dataclasses import dataclass
 from typing import Any
 
-from calibration.model import PARTS, CameraIntrinsics, RigCalibration
+from calibration.model import ALL_PARTS, OPTIONAL_PARTS, PARTS, CameraIntrinsics, RigCalibration
 
 SUPPLY_COMMANDS = {
     "rs_intrinsics": "rig calibrate intrinsics --camera rs --live 15",
     "gs_intrinsics": "rig calibrate intrinsics --camera gs --live 15",
     "homography": "rig calibrate homography --live 15",
     "timing": "rig calibrate timing --live",
+    "imu": "rig calibrate imu SESSION (a session turning the rig about all three axes)",
 }
 PART_TITLES = {
     "rs_intrinsics": "RS intrinsics",
     "gs_intrinsics": "GS intrinsics",
     "homography": "GS->RS homography",
     "timing": "RS/GS timing",
+    "imu": "IMU to RS camera",
 }
 # Which cameras a part depends on.
 PART_CAMERAS = {
@@ -33,6 +37,7 @@ PART_CAMERAS = {
     "gs_intrinsics": ("gs",),
     "homography": ("rs", "gs"),
     "timing": ("rs", "gs"),
+    "imu": ("rs",),  # its rotation is to the RS camera's axes
 }
 
 
@@ -117,17 +122,19 @@ def part_status(
     cameras: dict[str, CameraIdentity] | None,
     now: datetime.datetime,
 ) -> list[dict[str, Any]]:
-    """Per part: present, from which calibration, created when, age, stale reason, command.
+    """Per part: present, optional, from which calibration, created when, age, stale reason,
+    command.
 
     ``cameras`` are the rig's cameras now (None: unknown, so nothing is called stale).
     """
     rows = []
-    for name in PARTS:
+    for name in ALL_PARTS:
         present = calibration is not None and calibration.part(name) is not None
         row: dict[str, Any] = {
             "part": name,
             "title": PART_TITLES[name],
             "present": present,
+            "optional": name in OPTIONAL_PARTS,
             "calibration_id": None,
             "created_utc": None,
             "age_s": None,

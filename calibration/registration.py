@@ -40,6 +40,19 @@ class OutputCrop:
         )
         return (np.asarray(xy_out, dtype=np.float64) + 0.5) * scale - 0.5 + [self.x_px, self.y_px]
 
+    def camera_matrix(self, rs: CameraIntrinsics) -> np.ndarray:
+        """3x3 K of the output image: a pinhole in the RS camera's axes (it is the
+        undistorted RS view, cropped and resized; the GS image is registered onto it)."""
+        sx = self.output_width_px / self.width_px
+        sy = self.output_height_px / self.height_px
+        return np.array(
+            [
+                [rs.fx_px * sx, 0.0, (rs.cx_px - self.x_px + 0.5) * sx - 0.5],
+                [0.0, rs.fy_px * sy, (rs.cy_px - self.y_px + 0.5) * sy - 0.5],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
     def rs_to_output(self, xy_rs: np.ndarray) -> np.ndarray:
         """Undistorted RS pixel coordinates (N, 2) -> output pixel coordinates."""
         scale = np.array(

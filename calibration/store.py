@@ -144,6 +144,7 @@ def _summary(calibration: Calibration) -> str:
     return (
         kind
         + (f", homography {show(rms)} px RMS" if rms is not None else "")
+        + (", with the IMU" if calibration.imu is not None else "")
         + (f" (no {', '.join(missing)})" if missing else "")
     )
 

@@ -6,9 +6,11 @@ import datetime
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from calibration.assemble import with_intrinsics
+from calibration.assemble import imu_calibration, with_intrinsics
+from calibration.imu import ImuFit
 from calibration.model import CameraIntrinsics, RigCalibration, TimingCalibration
 from calibration.nominal import nominal_homography, nominal_timing, working_calibration
 from calibration.parts import (
@@ -18,7 +20,8 @@ from calibration.parts import (
     part_status,
     require_complete,
 )
-from calibration.store import CalibrationStore, IntrinsicsCalibration
+from calibration.store import CalibrationStore, IntrinsicsCalibration, load_calibration
+from strictdata import ConfigError
 
 NOW = datetime.datetime(2026, 3, 4, 5, 6, 7, tzinfo=datetime.UTC)
 RS = CameraIntrinsics(640, 400, 500.0, 500.0, 319.5, 199.5, serial="rs-1", sensor_mode="A 640x400")
@@ -101,3 +104,50 @@ def test_the_working_calibration_fills_only_the_missing_parts() -> None:
     assert working.homography_gs_to_rs == nominal_homography(640)
     bare = working_calibration(None, RS, nominal_gs, timing)
     assert bare.calibration_id == "uncalibrated" and bare.missing_parts() == []
+
+
+def _imu_fit() -> ImuFit:
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg about z
+    return ImuFit(
+        turn, 1500.0, np.array([0.002, -0.001, 0.0015]), 0.05, 20.0, 2e-4, 0.03, 0.999, 60, 4,
+        (70.0, 40.0, 20.0),
+    )  # fmt: skip
+
+
+def test_the_imu_is_an_optional_part_added_to_the_calibration_in_force(tmp_path: Path) -> None:
+    store = CalibrationStore(tmp_path)
+    timing = TimingCalibration(40.0, 60.0, 25.0, 400)
+    base = RigCalibration(
+        "rig-1", "2026-03-04T00:00:00+00:00", "charuco", RS, GS,
+        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), timing,
+    )  # fmt: skip
+    rows = {row["part"]: row for row in part_status(base, CAMERAS, NOW)}
+    assert not rows["imu"]["present"] and rows["imu"]["optional"]
+    assert rows["imu"]["command"].startswith("rig calibrate imu SESSION")
+    assert base.missing_parts() == [] and missing_message(base) == ""  # complete without it
+    with_imu = imu_calibration(store, base, _imu_fit(), imu_name="sim-imu", session_id="s-1",
+                               now=NOW)  # fmt: skip
+    store.save(with_imu)
+    loaded = load_calibration(store.path_of(with_imu.calibration_id))
+    assert loaded == with_imu and loaded.imu.time_offset_us == 1500.0
+    assert loaded.imu.imu_name == "sim-imu" and loaded.sources["imu_session"] == "s-1"
+    assert loaded.timing == timing and loaded.rs == RS
+    rows = {row["part"]: row for row in part_status(loaded, CAMERAS, NOW)}
+    assert rows["imu"]["present"] and rows["imu"]["calibration_id"] == with_imu.calibration_id
+    assert (
+        "with the IMU"
+        in {e.calibration_id: e for e in store.entries()}[with_imu.calibration_id].summary
+    )
+    # a later calibration of another part keeps the IMU
+    again = with_intrinsics(store, loaded, _intrinsics_record("rs", RS, "rs-intrinsics-2"),
+                            rig_name="r", software_version="1", now=NOW)  # fmt: skip
+    assert again.imu == loaded.imu and "imu" in again.parts
+
+
+def test_an_imu_part_that_is_not_a_rotation_is_refused_where_it_is_loaded(tmp_path: Path) -> None:
+    store = CalibrationStore(tmp_path)
+    base = RigCalibration("rig-1", "2026-03-04T00:00:00+00:00", "charuco", RS, GS, None, None)
+    data = imu_calibration(store, base, _imu_fit(), imu_name="", session_id="s", now=NOW).as_dict()
+    data["imu"]["rs_from_imu"][2][2] = -1.0  # a reflection
+    with pytest.raises(ConfigError, match=r"imu: rs_from_imu is not a rotation.*rig calibrate imu"):
+        RigCalibration.from_data(data)

@@ -1,4 +1,5 @@
-"""``rig calibrate``: intrinsics and the GS->RS homography from ChArUco images, and the store.
+"""``rig calibrate``: intrinsics and the GS->RS homography from ChArUco images, the timing
+from the LED, the IMU from a session, and the store.
 
 Calibrations are versioned files in the store (the directory of the config's
 ``rig.calibration``, or ``--store DIR``); see :mod:`calibration.store` and
@@ -126,10 +127,10 @@ def _board(board_file, board_squares, square_mm, marker_mm, dictionary, legacy_p
     return _guard(BoardSpec, columns, rows, square_mm, marker_mm, dictionary, legacy_pattern)
 
 
-def _progress(total: int, description: str):
+def _progress(total: int, description: str, unit: str = "view"):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=description, unit="view", disable=None, leave=False)
+    return tqdm(total=total, desc=description, unit=unit, disable=None, leave=False)
 
 
 @click.group(cls=FullHelpGroup)
@@ -139,7 +140,8 @@ def calibrate() -> None:
     First the intrinsics of each camera (rig calibrate intrinsics --camera rs / gs), then
     the GS->RS homography (rig calibrate homography), which combines them with the timing
     of the calibration in force into a new rig calibration; rig calibrate use ID puts it
-    in force. See docs/calibration.md.
+    in force. The timing comes from the LED (rig calibrate timing --live); the optional
+    IMU from a recorded session (rig calibrate imu SESSION). See docs/calibration.md.
     """
 
 
@@ -569,6 +571,107 @@ def timing_command(
         click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
 
 
+@calibrate.command("imu")
+@click.argument("session_ref", metavar="SESSION")
+@click.option(
+    "--max-offset-us",
+    type=click.FloatRange(1000.0, 1e6),
+    default=50_000.0,
+    show_default=True,
+    help="The IMU time offsets searched: +- this.",
+)
+@click.option(
+    "--min-rate-deg-s",
+    type=click.FloatRange(0.1),
+    default=10.0,
+    show_default=True,
+    help="The RMS angular rate the session needs about the camera's least-turned axis.",
+)
+@config_option()
+@SET_OPTION
+@STORE_OPTION
+@json_option()
+def imu_command(
+    session_ref, max_offset_us, min_rate_deg_s, config_path, overrides, store_dir, as_json
+) -> None:
+    """Fit the IMU's rotation to the RS camera, its time offset and the gyro bias.
+
+    SESSION (a directory, or an id under the config's data root) is a recorded session in
+    which the rig was turned about all three axes, ideally about the camera (10-20 s, a
+    textured scene a few metres away). The camera's rotation between GS frames, from the
+    images, is compared with the gyroscope over the same intervals. The result is saved as
+    a new calibration: the one in force with the IMU added (rig calibrate use ID puts it
+    in force). See docs/calibration.md, The IMU.
+    """
+    from calibration.assemble import imu_calibration
+    from calibration.imu import ImuLimits, calibrate_imu
+    from calibration.model import RigCalibration
+    from calibration.store import check_same_camera, utc_now
+    from capture_sessions.imu_calibration import session_gyro, session_intervals
+    from capture_sessions.store import open_session
+    from rig.cli.options import session_errors
+
+    context = _Context(config_path, overrides, store_dir)
+    in_force = context.in_force()
+    if in_force is None:
+        raise click.ClickException(
+            f"no calibration in force ({context.store.in_force_path}): the IMU is added to "
+            "it; see rig calibrate status"
+        )
+    with session_errors():
+        reader = open_session(session_ref, context.config.data_root)
+    recorded_with = _guard(RigCalibration.from_data, reader.record["calibration"])
+    if in_force.rs is not None and recorded_with.rs is not None:
+        _guard(check_same_camera, in_force.rs, recorded_with.rs,
+               f"session {reader.session_id} (RS camera)")  # fmt: skip
+    gyro, imu_name = _guard(session_gyro, reader)
+    with _progress(0, "matching GS frames", "interval") as bar, session_errors():
+        intervals = _guard(
+            session_intervals, reader, gyro, bar.update, lambda n: bar.reset(total=n)
+        )
+    limits = ImuLimits(min_rate_deg_s=min_rate_deg_s, max_offset_us=max_offset_us)
+    fit = _guard(calibrate_imu, intervals, gyro, limits)
+    calibration = imu_calibration(
+        context.store, in_force, fit, imu_name=imu_name, session_id=reader.session_id,
+        now=utc_now(),
+    )  # fmt: skip
+    path = _guard(context.store.save, calibration)
+    summary = fit.summary()
+    if as_json:
+        click.echo(
+            json.dumps(
+                {
+                    "calibration_id": calibration.calibration_id,
+                    "path": str(path),
+                    "session_id": reader.session_id,
+                    "imu_name": imu_name,
+                    "intervals_measured": len(intervals),
+                    **summary,
+                }
+            )
+        )
+        return
+    click.echo(f"calibration: {calibration.calibration_id} ({path})")
+    rotation = ", ".join(f"{v:.3f}" for v in summary["rotation_deg"])
+    click.echo(
+        f"IMU {imu_name or '(unnamed)'} to RS camera: rotation vector [{rotation}] deg "
+        f"(+- {fit.rotation_uncertainty_deg:.3f} deg)"
+    )
+    click.echo(
+        f"time offset: {fit.time_offset_us:.1f} +- {fit.time_offset_uncertainty_us:.1f} us "
+        "(the IMU's recorded times are late by this)"
+    )
+    bias = ", ".join(f"{v:.5f}" for v in fit.gyro_bias_rad_s)
+    click.echo(f"gyro bias: [{bias}] rad/s (+- {fit.gyro_bias_uncertainty_rad_s:.5f})")
+    rates = ", ".join(f"{v:.1f}" for v in fit.rate_rms_deg_s)
+    click.echo(
+        f"fit: {fit.intervals_used} of {len(intervals)} intervals ({fit.intervals_dropped} "
+        f"poor image matches left out), {fit.residual_rms_deg:.3f} deg RMS left per interval, "
+        f"angular speeds correlate {fit.speed_correlation:.4f}; turned at {rates} deg/s RMS"
+    )
+    click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
+
+
 @calibrate.command("status")
 @socket_option("Control socket of the daemon (as for rig status).")
 @config_option()
@@ -606,7 +709,8 @@ def status_command(socket_path, config_path, overrides, store_dir, as_json) -> N
     click.echo(f"in force: {status['calibration_id'] or 'none'} ({status['path']})")
     for part in status["parts"]:
         if not part["present"]:
-            click.echo(f"  {part['title']:18s} missing: {part['command']}")
+            missing = "not calibrated (optional)" if part["optional"] else "missing"
+            click.echo(f"  {part['title']:18s} {missing}: {part['command']}")
             continue
         age = part["age_s"]
         age_text = "age unknown" if age is None else _age_text(age)
