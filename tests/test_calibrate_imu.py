@@ -76,6 +76,7 @@ def test_a_session_without_imu_samples_is_refused_and_nothing_is_saved(sim_rig_f
 
 
 def test_a_session_of_a_few_frames_is_refused_naming_the_count(sim_rig: SimRig) -> None:
+    assert "reports, not calibrated (rig calibrate imu)" in sim_rig.rig("status").stdout
     session = sim_rig.record("--scene", "short", "--pairs", "12")  # the IMU placed at the end
     before = _calibration_files(sim_rig)
     result = sim_rig.rig("calibrate", "imu", str(session), *sim_rig.config_options)

@@ -120,9 +120,10 @@ def status(socket_path: str | None, as_json: bool) -> None:
         click.echo(f"imu:          none ({imu['absent']})")
     elif imu:
         error = f"; {imu['last_error']}" if imu["last_error"] else ""
+        calibrated = "calibrated" if imu["calibrated"] else "not calibrated (rig calibrate imu)"
         click.echo(
             f"imu:          {imu['name']}, gyro {imu['gyro_rate_hz']:g} Hz, accel "
-            f"{imu['accel_rate_hz']:g} Hz, {imu['reports']} reports{error}"
+            f"{imu['accel_rate_hz']:g} Hz, {imu['reports']} reports, {calibrated}{error}"
         )
     click.echo(f"calibration:  {reply['calibration_id'] or 'none'}")
     if reply["calibration_missing"]:

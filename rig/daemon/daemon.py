@@ -317,6 +317,7 @@ class RigDaemon:
             "accel_rate_hz": info.accel_rate_hz,
             "reports": self.imu_reader.reports,
             "last_error": self.imu_reader.last_error,
+            "calibrated": self.calibration is not None and self.calibration.imu is not None,
         }
 
     def _ports_for(self, config: RigConfig, calibration: RigCalibration | None) -> RunPorts:
