@@ -1,5 +1,6 @@
-"""The IMU calibration's estimator (calibration/imu.py) and the camera's rotation between two
-images (calibration/frame_rotation.py), on synthetic data with a known answer."""
+"""The IMU calibration's estimator (calibration/imu.py), the camera's rotation between two
+images (calibration/frame_rotation.py) and the intervals a session's frames make
+(capture_sessions/imu_calibration.py), on synthetic data with a known answer."""
 
 from __future__ import annotations
 
@@ -8,10 +9,17 @@ import numpy as np
 import pytest
 
 from calibration.frame_rotation import frame_rotation
-from calibration.imu import CameraIntervals, GyroSamples, ImuCalibrationError, calibrate_imu
+from calibration.imu import (
+    CameraIntervals,
+    GyroAttitude,
+    GyroSamples,
+    ImuCalibrationError,
+    calibrate_imu,
+)
 from calibration.model import CameraIntrinsics
 from calibration.registration import OutputCrop
 from calibration.rotations import rotation_angle_deg, rotation_from_rotvec
+from capture_sessions.imu_calibration import MAX_ANGLE_DEG, interval_frames
 
 RS_FROM_IMU = rotation_from_rotvec(np.deg2rad([[3.0, -2.0, 90.0]]))[0]
 OFFSET_US = 2_300.0
@@ -144,3 +152,22 @@ def test_the_output_camera_matrix_projects_as_the_crop_maps() -> None:
     rs_px = (rays @ rs.camera_matrix.T)[:, :2]
     out_px = (rays @ k_out.T)[:, :2]
     np.testing.assert_allclose(crop.output_to_rs(out_px), rs_px, atol=1e-9)
+
+
+def test_intervals_pair_each_frame_with_its_next_ones_and_the_least_turned_later_one() -> None:
+    # the camera swings 30 deg either way about z once a second; frames every 50 ms
+    gyro_us = np.arange(0.0, 4e6, 2500.0)
+    rate = np.zeros((len(gyro_us), 3))
+    rate[:, 2] = np.deg2rad(30.0) * 2 * np.pi * np.cos(2 * np.pi * gyro_us * 1e-6)
+    attitude = GyroAttitude(GyroSamples(gyro_us, rate), np.zeros(3))
+    frames_us = np.arange(200_000.0, 3_000_000.0, 50_000.0)
+    pairs = interval_frames(frames_us, attitude)
+    first, second = np.array(pairs).T
+    angles = rotation_angle_deg(attitude.between(frames_us[first], frames_us[second]))
+    assert angles.max() <= MAX_ANGLE_DEG  # frames turned further apart share too little
+    lags = second - first
+    assert {1, 2, 3} <= set(lags[frames_us[second] - frames_us[first] < 300_000.0])
+    # a second later the camera is back where it was: that frame is each one's long partner
+    long = lags == 20
+    assert set(first[long]) == set(np.flatnonzero(frames_us + 1e6 < frames_us[-1] + 1.0))
+    assert angles[long].max() < 0.5
