@@ -112,7 +112,9 @@ def test_a_bare_rig_is_calibrated_from_nothing_and_records(tmp_path: Path) -> No
 
         status = json.loads(_ok(run_rig("calibrate", "status", *live)).stdout)
         assert status["complete"] and status["calibration_id"] == timing["calibration_id"]
-        assert [p["stale"] for p in status["parts"]] == ["", "", "", ""]
+        required = [p for p in status["parts"] if not p["optional"]]
+        assert [(p["present"], p["stale"]) for p in required] == [(True, "")] * 4
+        assert [p["part"] for p in status["parts"] if not p["present"]] == ["imu"]  # optional
 
         _ok(run_rig("sim", "scene", "room", *socket))
         session = _ok(

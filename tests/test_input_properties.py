@@ -40,6 +40,14 @@ TRUTH = truth_calibration(SimRigConfig.from_dict({}))
 CALIBRATIONS = [
     TRUTH.as_dict(),
     {**TRUTH.as_dict(), "timing": None, "parts": {"rs_intrinsics": {"calibration_id": "a"}}},
+    {
+        **TRUTH.as_dict(),
+        "imu": {
+            "rs_from_imu": [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+            "time_offset_us": 1500.0,
+            "gyro_bias_rad_s": [0.002, -0.001, 0.0015],
+        },
+    },
     IntrinsicsCalibration("rs-1", TRUTH.created_utc, "rs", TRUTH.rs, residuals={}).as_dict(),
 ]
 NOW = datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC)
