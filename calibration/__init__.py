@@ -20,7 +20,7 @@ _EXPORTS = {
         "output_row_to_sensor_row",
         "sensor_row_to_output_row",
     ),
-    "model": ("CameraIntrinsics", "RigCalibration", "TimingCalibration"),
+    "model": ("CameraIntrinsics", "ImuCalibration", "RigCalibration", "TimingCalibration"),
     "store": ("CalibrationStore", "StoreError", "load_calibration"),
     "geometry": ("SessionGeometry", "session_geometry"),
     "registration": ("OutputCrop", "RegistrationMaps", "build_maps"),
@@ -28,6 +28,8 @@ _EXPORTS = {
     "intrinsics": ("IntrinsicsResult", "calibrate_intrinsics"),
     "homography": ("HomographyResult", "calibrate_homography"),
     "led_timing": ("TimingCalibrationError", "TimingResult", "fit_timing", "plan_sweep"),
+    "imu": ("CameraIntervals", "GyroSamples", "ImuCalibrationError", "ImuFit", "calibrate_imu"),
+    "frame_rotation": ("FrameRotation", "frame_rotation"),
     "distortion": ("distort_pixels", "undistort_pixels"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}

@@ -4,7 +4,7 @@
 images, :mod:`calibration.frame_rotation`) with the gyroscope integrated over the same
 intervals (:class:`GyroAttitude`). The camera turns by ``R @ G @ R.T`` when the gyro
 integrates to ``G``, with ``R`` the IMU-to-RS rotation, once the gyro's clock is shifted by
-the time offset and its bias taken out. :func:`calibrate_imu` finds the three in turn:
+the time offset and its bias taken out. :func:`calibrate_imu` finds them in turn:
 
 1. the time offset: the camera's angular speed over every interval against the gyro's over
    the same interval at a trial offset (speeds do not depend on ``R``); the offset that
