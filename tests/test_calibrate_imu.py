@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,8 +32,13 @@ def _truth() -> dict:
     return json.loads(result.stdout)["imu"]
 
 
-def _calibration_files(rig: SimRig) -> set[str]:
-    return {path.name for path in rig.calibration_path.parent.glob("*.json")}
+def _refused(rig: SimRig, session: Path) -> str:
+    """What ``rig calibrate imu SESSION`` printed, which must exit 2 and write nothing."""
+    before = {path.name for path in rig.calibration_path.parent.glob("*.json")}
+    result = rig.rig("calibrate", "imu", str(session), *rig.config_options)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert {path.name for path in rig.calibration_path.parent.glob("*.json")} == before
+    return result.stderr
 
 
 @pytest.mark.sim_rig(*TRUTH, *RIG_SETTINGS)
@@ -65,22 +71,25 @@ def test_rig_calibrate_imu_recovers_the_rotation_offset_and_bias(sim_rig: SimRig
 def test_a_session_without_imu_samples_is_refused_and_nothing_is_saved(sim_rig_factory) -> None:
     rig = sim_rig_factory("sim.imu.present=false")
     session = rig.record("--scene", "no-imu", "--pairs", "5")
-    before = _calibration_files(rig)
-    result = rig.rig("calibrate", "imu", str(session), *rig.config_options)
-    assert result.returncode == 2, result.stdout + result.stderr
-    assert (
-        "has no gyroscope samples on the MCU clock: record it on a rig whose board has an IMU"
-        in (result.stderr)
-    )
-    assert _calibration_files(rig) == before
+    message = _refused(rig, session)
+    assert "has no gyroscope samples on the MCU clock: record it on a rig whose board" in message
 
 
 def test_a_session_of_a_few_frames_is_refused_naming_the_count(sim_rig: SimRig) -> None:
     assert "reports, not calibrated (rig calibrate imu)" in sim_rig.rig("status").stdout
     session = sim_rig.record("--scene", "short", "--pairs", "12")  # the IMU placed at the end
-    before = _calibration_files(sim_rig)
-    result = sim_rig.rig("calibrate", "imu", str(session), *sim_rig.config_options)
-    assert result.returncode == 2, result.stdout + result.stderr
-    assert "has 12 GS frames (needs 40 and more" in result.stderr
-    assert "record a longer session" in result.stderr
-    assert _calibration_files(sim_rig) == before
+    message = _refused(sim_rig, session)
+    assert "has 12 GS frames (needs 40 and more): record a longer session" in message
+
+
+def test_a_session_panning_only_is_refused_naming_the_rate_about_the_other_axes(
+    sim_rig_factory,
+) -> None:
+    rig = sim_rig_factory(
+        "sim.trajectory.kind=constant", "sim.trajectory.angular_velocity_deg_s=[0,5,0]",
+        *RIG_SETTINGS,
+    )  # fmt: skip
+    session = rig.record("--scene", "pan", "--pairs", "45")
+    message = _refused(rig, session)
+    assert "the camera turned at 0.0 deg/s RMS about its least-turned axis (needs 10" in message
+    assert "about all three axes (pan, tilt and roll" in message
