@@ -46,7 +46,7 @@ class _GsFrame:
 def session_gyro(reader: SessionReader) -> tuple[GyroSamples, str]:
     """The session's gyroscope samples on the MCU clock and the IMU's name;
     ImuCalibrationError if it has none."""
-    imu = SessionImu.of(reader)
+    imu = SessionImu.of(reader, calibrated=False)  # the offset is what is measured
     recorded = len(reader.imu("gyro").report)
     if imu is None and recorded:
         raise ImuCalibrationError(
@@ -59,7 +59,13 @@ def session_gyro(reader: SessionReader) -> tuple[GyroSamples, str]:
             "it on a rig whose board has an IMU (rig status shows it; sessions recorded "
             "before the IMU was recorded have none)"
         )
-    return GyroSamples(imu.gyro.mcu_time_us, imu.gyro.values), str(imu.info.get("name", ""))
+    if len(imu.epochs) > 1:  # the frames' and samples' MCU times would mix two clocks
+        raise ImuCalibrationError(
+            f"session {reader.session_id}: the MCU reset during it ({len(imu.epochs) - 1} "
+            "times; its clock restarted): record a session without a reset"
+        )
+    gyro = imu.epochs[0].gyro
+    return GyroSamples(gyro.mcu_time_us, gyro.values), str(imu.info.get("name", ""))
 
 
 def session_intervals(

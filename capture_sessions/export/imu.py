@@ -8,7 +8,9 @@ uncertainty of the samples used. Per sequence: ``imu0/data.csv`` in the EuRoC la
 (timestamps in ns on the MCU clock; gyroscope rad/s and accelerometer m/s^2 at the
 gyroscope's times, the accelerometer interpolated) and ``imu0/sensor.yaml`` with the rate
 and the noise figures calibration tools expect (Kalibr's names), covering the sequence's
-pairs with ``MARGIN_US`` on each side.
+pairs with ``MARGIN_US`` on each side. Where the session's calibration has the IMU
+(``rig calibrate imu``), sample times are corrected by its time offset and ``T_BS`` is its
+rotation into the RS camera's axes.
 
 An MCU reset restarts its clock mid-session: the samples then fall into clock epochs (a
 step back of ``CLOCK_RESTART_US`` in recording order starts the next, as it does for the
@@ -17,6 +19,7 @@ pairs), and a pair's fields come only from the samples of its own epoch.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from dataclasses import dataclass
 from typing import Any
@@ -51,11 +54,19 @@ class SessionImu:
     rs_latency_us: float
     gs_latency_us: float
     rows_read_out: int
+    rs_from_imu: np.ndarray | None  # the calibrated rotation (None: not calibrated)
 
     @classmethod
-    def of(cls, reader: SessionReader) -> SessionImu | None:
-        """The session's IMU, None when it recorded none (or none placed on the MCU clock)."""
-        gyro, accel = (_epochs(reader.imu(sensor)) for sensor in ("gyro", "accel"))
+    def of(cls, reader: SessionReader, calibrated: bool = True) -> SessionImu | None:
+        """The session's IMU, None when it recorded none (or none placed on the MCU clock).
+
+        ``calibrated``: where the session's calibration has an IMU part (rig calibrate imu),
+        its time offset is taken off the sample times and its rotation is given as T_BS;
+        without, the times are as recorded (what rig calibrate imu itself measures).
+        """
+        part = reader.record["calibration"].get("imu") if calibrated else None
+        offset_us = float(part["time_offset_us"]) if part else 0.0
+        gyro, accel = (_epochs(reader.imu(sensor), offset_us) for sensor in ("gyro", "accel"))
         if not any(len(g.mcu_time_us) >= 2 for g in gyro):
             return None
         accel += [_placed(ImuStream.empty())] * (len(gyro) - len(accel))
@@ -66,8 +77,9 @@ class SessionImu:
         )  # fmt: skip
         timing = reader.record["calibration"]["timing"]
         epochs = [ImuEpoch(g, a) for g, a in zip(gyro, accel, strict=False)]
+        rotation = np.asarray(part["rs_from_imu"], dtype=np.float64) if part else None
         return cls(epochs, _pair_epochs(reader), info, timing["rs_latency_us"],
-                   timing["gs_latency_us"], timing["rows_read_out"])  # fmt: skip
+                   timing["gs_latency_us"], timing["rows_read_out"], rotation)  # fmt: skip
 
     def pair_fields(self, record: dict[str, Any]) -> dict[str, Any]:
         """The index row fields of one pair (empty where the IMU does not cover it)."""
@@ -125,14 +137,21 @@ class SessionImu:
     def _yaml(self) -> bytes:
         """The sensor's figures in the layout of EuRoC's (and Kalibr's) imu.yaml."""
         info = self.info
+        transform = np.eye(4)
+        if self.rs_from_imu is None:
+            t_bs = "T_BS:  # IMU axes to body: not calibrated yet (rig calibrate imu)"
+            when = "timestamps on the sync MCU clock"
+        else:
+            transform[:3, :3] = self.rs_from_imu
+            t_bs = "T_BS:  # IMU axes to body (the RS camera's): rig calibrate imu, no lever arm"
+            when = "timestamps on the sync MCU clock, less the calibrated IMU time offset"
         lines = [
             "sensor_type: imu",
-            f"comment: {info.get('name', 'IMU')}, raw, in its own axes; timestamps on the sync "
-            "MCU clock",
-            "T_BS:  # IMU axes to body: not calibrated yet (rig calibrate imu)",
+            f"comment: {info.get('name', 'IMU')}, raw, in its own axes; {when}",
+            t_bs,
             "  cols: 4",
             "  rows: 4",
-            f"  data: {np.eye(4).ravel().tolist()}",
+            f"  data: {[round(float(v), 9) for v in transform.ravel()]}",
             f"rate_hz: {info.get('gyro_rate_hz', _rate_hz(self.epochs[0].gyro.mcu_time_us)):g}",
             f"gyroscope_noise_density: {info.get('gyro_noise_density', 0.0):g}",
             f"gyroscope_random_walk: {info.get('gyro_random_walk', 0.0):g}",
@@ -142,8 +161,10 @@ class SessionImu:
         return ("\n".join(lines) + "\n").encode()
 
 
-def _epochs(stream: ImuStream) -> list[ImuStream]:
-    """The placed samples split into MCU clock epochs (recording order), each in time order."""
+def _epochs(stream: ImuStream, offset_us: float = 0.0) -> list[ImuStream]:
+    """The placed samples split into MCU clock epochs (recording order), each in time order,
+    their MCU times less ``offset_us``."""
+    stream = dataclasses.replace(stream, mcu_time_us=stream.mcu_time_us - offset_us)
     placed = np.flatnonzero(np.isfinite(stream.mcu_time_us))
     times = stream.mcu_time_us[placed]
     starts = np.flatnonzero(np.diff(times) < -CLOCK_RESTART_US) + 1

@@ -1,4 +1,5 @@
-"""The export's IMU across an MCU reset: each pair reads the samples of its own clock epoch.
+"""A session's IMU across an MCU reset: the export gives each pair the samples of its own
+clock epoch, and rig calibrate imu refuses such a session.
 
 After a reset the MCU clock starts again near zero, so the samples of two epochs share MCU
 times. Here the two epochs turn the rig in opposite directions: a pair given the other
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 from capture_sessions.export.imu import SessionImu
+from capture_sessions.imu_calibration import ImuCalibrationError, session_gyro
 from capture_sessions.store import ImuStream
 
 RATE_HZ = 400.0
@@ -31,6 +33,7 @@ class TwoEpochSession:
             [np.full(len(t), w) for t, (_, _, w) in zip(times, spans_s, strict=True)]
         )
         self.record = {"calibration": {"timing": TIMING}}
+        self.session_id = "reset-once"
         starts_s = [1.0, 1.5, 2.0, 2.5, 3.0, 0.5, 1.0, 1.5, 2.0]  # the reset after 3.0 s
         self._pairs = [_pair(i, t * 1e6) for i, t in enumerate(starts_s)]
 
@@ -88,3 +91,39 @@ def test_pairs_of_an_epoch_without_placed_samples_get_no_imu() -> None:
     assert all(f["imu_gyro_anchor_rad_s"][0] == pytest.approx(0.5) for f in fields[:5])
     assert fields[5:] == [{}] * 4
     assert imu.euroc_files(session.pairs()[5:]) == {}
+
+
+def test_rig_calibrate_imu_refuses_a_session_the_mcu_reset_in() -> None:
+    with pytest.raises(ImuCalibrationError, match="the MCU reset during it .1 times"):
+        session_gyro(TwoEpochSession())
+    gyro, _ = session_gyro(TwoEpochSession(epochs=1))
+    assert len(gyro.time_us) == 2000 and np.all(gyro.rate_rad_s[:, 0] == 0.5)
+
+
+class CalibratedSession(TwoEpochSession):
+    """One epoch turning at a rate that grows 1 rad/s per second, calibrated: the IMU's
+    times 1 ms late, its axes a quarter turn about z from the RS camera's."""
+
+    ROTATION = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+
+    def __init__(self) -> None:
+        super().__init__(epochs=1)
+        self._rate = self._mcu_us / 1e6
+        imu = {"rs_from_imu": self.ROTATION, "time_offset_us": 1000.0}
+        self.record = {"calibration": {"timing": TIMING, "imu": imu}}
+
+
+def test_the_calibrated_time_offset_and_rotation_reach_the_export() -> None:
+    session = CalibratedSession()
+    pair = session.pairs()[2]
+    anchor_s = (pair["gs_trigger_time_us"] + TIMING["gs_latency_us"] + 1000.0) / 1e6
+    calibrated = SessionImu.of(session).pair_fields(pair)["imu_gyro_anchor_rad_s"][0]
+    assert calibrated == pytest.approx(anchor_s + 1e-3, abs=1e-6)  # sampled 1 ms earlier
+    as_recorded = SessionImu.of(session, calibrated=False).pair_fields(pair)
+    assert as_recorded["imu_gyro_anchor_rad_s"][0] == pytest.approx(anchor_s, abs=1e-6)
+    yaml = SessionImu.of(session).euroc_files(session.pairs())["imu0/sensor.yaml"].decode()
+    assert "rig calibrate imu, no lever arm" in yaml and "less the calibrated IMU time" in yaml
+    data = [line for line in yaml.splitlines() if line.startswith("  data:")][0]
+    assert data.endswith(
+        "[0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]"
+    )
