@@ -21,12 +21,12 @@ from tests.test_recorder import timing
 SIZE_PX = (32, 24)  # width, height of the pairs
 
 
-def record_session(root: Path, pairs: int = 4, raw: bool = False) -> Path:
+def record_session(root: Path, pairs: int = 4, raw: bool = False, scene: str = "lab") -> Path:
     """A finished session of ``pairs`` still pairs (GS = the RS's green channel: QA finds no
     motion and flags nothing to fail on), with what the export needs in session.json."""
     recorder = SessionRecorder.create(
         root,
-        scene="lab",
+        scene=scene,
         calibration_id="cal-1",
         software_version="0.1.0",
         calibration={"timing": {"rows_read_out": SIZE_PX[1]}},

@@ -1,4 +1,5 @@
-"""`rig session info`: one summary of a recorded session, checked against its own files."""
+"""`rig session info`: one summary of a recorded session, checked against its own files;
+`rig session list`: one line per session, in columns."""
 
 from __future__ import annotations
 
@@ -11,6 +12,13 @@ from pathlib import Path
 from capture_sessions import open_session
 from rig.testing.cli import run_rig
 from rig.testing.plugin import RECORDED_PAIRS
+from tests.dataset_support import (
+    assert_clear,
+    edit_manifest,
+    edit_session_json,
+    record_session,
+    rig,
+)
 
 
 def test_info_summarises_the_session_from_its_files(recorded_session: Path) -> None:
@@ -59,3 +67,23 @@ def test_info_as_text_lines_up_its_names(recorded_session: Path) -> None:
     value_columns = {re.match(r"[\w ]+:\s+", line).end() for line in lines}
     assert len(value_columns) == 1  # every value starts in the same column
     assert "pairs:" in result.stdout and "per anchor: 0.0: " in result.stdout
+
+
+def test_session_list_lines_up_its_columns(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    for scene, pairs in (("a", 1), ("a-much-longer-scene-name", 12), ("mid-scene", 0)):
+        record_session(data, pairs=pairs, scene=scene)
+    crashed = record_session(data, pairs=3, scene="crash")
+    edit_session_json(crashed, stop=None)  # no stop record: it reads as crashed
+    edit_manifest(crashed, "DELETE FROM events WHERE kind = 'stop'")
+    listed = rig("session", "list", "--data-root", data)
+    assert_clear(listed, 0)
+    lines = listed.output.splitlines()
+    assert len(lines) == 4
+    # name, pair count (right-aligned), "pairs", status: the counts end, and the statuses
+    # start, at one offset on every line
+    columns = [re.fullmatch(r"\S+ +\d+( pairs  )(\S.*)", line) for line in lines]
+    assert all(columns), lines
+    assert len({match.start(1) for match in columns}) == 1
+    assert len({match.start(2) for match in columns}) == 1
+    assert {match.group(2) for match in columns} >= {"pairs reached", "crashed (no stop record)"}
