@@ -1,10 +1,14 @@
-"""The README's set-up puts `rig` on the PATH of a fresh shell."""
+"""The README's set-up puts `rig` on the PATH of a fresh shell, and installs without
+setuptools' warnings."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -47,3 +51,47 @@ def test_make_install_links_rig_for_every_shell(tmp_path) -> None:
     result = _fresh_shell("rig --version", f"{bindir}:{BARE_PATH}", tmp_path)
     assert result.returncode == 0, result.stderr
     assert __version__ in result.stdout
+
+
+# The editable build `make demo` runs (pip install -e), in this process's setuptools, with
+# every warning recorded. InformationOnly is setuptools' notice that an install is editable,
+# whatever the project says (the Makefile silences it).
+EDITABLE_BUILD = """
+import json, sys, warnings
+from setuptools import build_meta
+wheel_dir, warnings_path = sys.argv[1:]  # the build replaces sys.argv
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    build_meta.build_editable(wheel_dir)
+lines = [f"{w.category.__name__}: {str(w.message).strip()}" for w in caught
+         if w.category.__name__ != "InformationOnly"]
+with open(warnings_path, "w") as out:
+    json.dump(lines, out)
+"""
+
+
+def _packaging_copy(destination: Path) -> Path:
+    """pyproject.toml, the readme and the packages it finds, copied to ``destination``."""
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())
+    destination.mkdir()
+    for name in ("pyproject.toml", project["project"]["readme"]):
+        shutil.copy2(REPO / name, destination / name)
+    for pattern in project["tool"]["setuptools"]["packages"]["find"]["include"]:
+        package = pattern.rstrip("*")
+        shutil.copytree(
+            REPO / package, destination / package, ignore=shutil.ignore_patterns("__pycache__")
+        )
+    return destination
+
+
+def test_the_packaging_builds_without_setuptools_warnings(tmp_path) -> None:
+    source = _packaging_copy(tmp_path / "source")  # the build writes into its source tree
+    (tmp_path / "wheel").mkdir()
+    warnings_file = tmp_path / "warnings.json"
+    build = subprocess.run(
+        [sys.executable, "-c", EDITABLE_BUILD, str(tmp_path / "wheel"), str(warnings_file)],
+        cwd=source, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stderr
+    assert json.loads(warnings_file.read_text()) == []
+    assert list((tmp_path / "wheel").glob("*.whl"))
