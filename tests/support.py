@@ -1,4 +1,5 @@
-"""Helpers shared by the link tests: polling and raw pseudo-terminals."""
+"""Helpers shared by the tests: polling, raw pseudo-terminals, and the daemon's activity
+watched while a run goes on."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import os
 import select
 import threading
 import time
+from typing import Self
 
 
 def wait_for(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
@@ -29,7 +31,26 @@ def pty_pair() -> tuple[int, str]:
     return master, path
 
 
-class ScriptedDevice:
+class _InBackground:
+    """Runs ``_run`` in a daemon thread inside a ``with`` block; ``_stop`` is set at its end."""
+
+    def __init__(self, name: str) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+class ScriptedDevice(_InBackground):
     """A device on a raw pty that answers every command frame the host sends.
 
     ``answer(packet)`` returns the bytes to write back (frames or anything else); a frame
@@ -44,16 +65,10 @@ class ScriptedDevice:
         self.received: list = []
         self.master, self.port = pty_pair()
         self._decoder = FrameDecoder()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="scripted-device", daemon=True)
-
-    def __enter__(self) -> ScriptedDevice:
-        self._thread.start()
-        return self
+        super().__init__("scripted-device")
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
+        super().__exit__(*exc)
         os.close(self.master)
 
     def _run(self) -> None:
@@ -106,3 +121,29 @@ def send_and_read(path, data: bytes, timeout_s: float = 10.0) -> bytes:
         while chunk := conn.recv(65536):
             answer += chunk
     return answer
+
+
+class ActivityWatch(_InBackground):
+    """Polls a daemon's ``status`` (what ``rig status --json`` prints) in a thread and keeps
+    every ``activity`` it showed, in order. Use as a context manager around the run."""
+
+    def __init__(self, socket_path, interval_s: float = 0.2) -> None:
+        self.socket_path = socket_path
+        self.interval_s = interval_s
+        self.seen: list[dict] = []
+        super().__init__("activity watch")
+
+    def _run(self) -> None:
+        from rig.daemon.control import ControlError, request
+
+        while not self._stop.wait(self.interval_s):
+            try:
+                activity = request(self.socket_path, "status", timeout_s=5.0).get("activity")
+            except ControlError:  # a status that times out under load: the next one comes
+                continue
+            if activity:
+                self.seen.append(activity)
+
+    def of(self, what: str) -> list[dict]:
+        """The activities of the run named ``what``."""
+        return [activity for activity in self.seen if activity["what"] == what]

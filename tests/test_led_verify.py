@@ -9,9 +9,8 @@ subtracts exactly the GS latency that the mid-exposure pulse adds back.
 
 from __future__ import annotations
 
-import threading
-
 from rig.daemon.control import request
+from tests.support import ActivityWatch
 
 PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
     "sim.trajectory.kind=static",
@@ -26,22 +25,13 @@ def _verify(sim_rig_factory, calibration_gs_latency_us: float, seen: list | None
     truth = [*PANEL, f"sim.gs.trigger_latency_us={TRUE_GS_LATENCY_US}"]
     calibration = [*PANEL, f"sim.gs.trigger_latency_us={calibration_gs_latency_us}"]
     rig = sim_rig_factory(*truth, calibration_overrides=tuple(calibration))
-    done = threading.Event()
-
-    def watch() -> None:
-        while not done.wait(0.2):
-            seen.append(request(rig.socket_path, "status", timeout_s=10.0)["activity"])
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    if seen is not None:
-        watcher.start()
-    try:
+    if seen is None:
         return request(rig.socket_path, "verify_timing", timeout_s=120.0, pulse_us=200.0)
-    finally:
-        done.set()
-        if seen is not None:
-            watcher.join()
-            seen.append(request(rig.socket_path, "status", timeout_s=10.0)["activity"])
+    with ActivityWatch(rig.socket_path) as watch:
+        reply = request(rig.socket_path, "verify_timing", timeout_s=120.0, pulse_us=200.0)
+    seen.extend(watch.seen)
+    seen.append(request(rig.socket_path, "status", timeout_s=10.0)["activity"])
+    return reply
 
 
 def test_right_gs_latency_passes(sim_rig_factory) -> None:

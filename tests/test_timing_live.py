@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from calibration.model import RigCalibration
+from rig.cli.calibrate import sweep_announcement
+from rig.daemon.control import request
+from rig.engine import led_sweep
+from rig.engine.led_sweep import sweep_plan
+from rig.engine.schedule_run import RunPorts
+from rig.testing.fake_rig import fake_rig_ports
 from rig.testing.sim_rig import SimRig
+from tests.support import ActivityWatch
 
 PANEL = [  # a static rig looking at an LED diffuser panel that fills both views
     "sim.trajectory.kind=static",
@@ -32,8 +41,17 @@ def test_timing_recovers_values_the_calibration_did_not_have(sim_rig_factory) ->
     # delivering them seconds late (an unbounded queue let the RS train, rendered between runs
     # too, pile up behind a loaded host until a run's frames came after its settle time).
     sim_rig = sim_rig_factory(*PANEL, *TRUTH, calibration_overrides=tuple(PANEL))
-    result = _calibrate(sim_rig)
+    plan = request(sim_rig.socket_path, "timing_plan", pulse_us=200.0)
+    with ActivityWatch(sim_rig.socket_path) as watch:
+        result = _calibrate(sim_rig)
     assert result.returncode == 0, result.stdout + result.stderr
+    # the sweep announced its plan, and its progress followed the plan's runs
+    assert f"{plan['runs']} schedule runs" in result.stderr
+    assert f"about {plan['expected_s']:.0f} s" in result.stderr
+    sweep = watch.of("timing calibration")
+    assert {activity["total"] for activity in sweep} == {plan["runs"]}
+    done = [activity["done"] for activity in sweep]
+    assert done == sorted(done) and len(set(done)) > 1, done  # rising, run by run
     fit = json.loads(result.stdout)
     assert abs(fit["line_time_us"] - 37.3) / 37.3 < 0.002
     assert abs(fit["rs_latency_us"] - 83.0) < 5.0
@@ -88,3 +106,54 @@ def test_a_sweep_step_waits_for_late_frames_but_not_for_dropped_ones(tmp_path, m
     assert not collector.delivered()  # frames are still coming
     clock.now_s += 0.2 * led_sweep.DELIVERY_QUIET_S
     assert collector.delivered()  # none for longer than DELIVERY_QUIET_S: the last was dropped
+
+
+def _with_gs_exposure(ports: RunPorts, exposure_us: float) -> RunPorts:
+    config = ports.context.config
+    cameras = replace(config.cameras, gs=replace(config.cameras.gs, exposure_us=exposure_us))
+    context = replace(ports.context, config=replace(config, cameras=cameras))
+    return replace(ports, context=context)
+
+
+def _announced(plan: led_sweep.SweepPlan, nominal_first: bool) -> str:
+    """The announcement of ``plan``, from the fields the daemon's timing_plan sends."""
+    return sweep_announcement(
+        {
+            "runs": len(plan.runs),
+            "frames": plan.frames,
+            "frame_rate_hz": 1 / plan.period_s,
+            "expected_s": plan.expected_s,
+            "nominal_first": nominal_first,
+        }
+    )
+
+
+def test_the_sweeps_expected_duration_is_its_runs_sum(tmp_path: Path) -> None:
+    ports, _ = fake_rig_ports(tmp_path)
+    plan = sweep_plan(ports, pulse_us=200.0, nominal_guess=False)
+    names = [name for name, _ in plan.runs]
+    assert names[0] == "sweep: dark frames" and names[-1] == "verifying"
+    period_s = 1 / ports.context.config.capture.fps
+    assert plan.period_s == pytest.approx(period_s)
+    # each run as long as the collector triggers it, plus the stop and the last frames
+    triggered_s = [
+        led_sweep._FrameCollector(ports, frames, period_s).duration_s for _, frames in plan.runs
+    ]
+    assert plan.expected_s == pytest.approx(
+        sum(triggered_s) + len(plan.runs) * led_sweep.RUN_OVERHEAD_S
+    )
+    assert plan.frames == sum(frames for _, frames in plan.runs) > len(plan.runs) * 2
+    assert f"{len(plan.runs)} schedule runs" in _announced(plan, False)
+    assert f"about {plan.expected_s:.0f} s" in _announced(plan, False)
+
+
+def test_a_longer_sweep_is_announced_longer(tmp_path: Path) -> None:
+    ports, _ = fake_rig_ports(tmp_path)
+    plan = sweep_plan(ports, pulse_us=200.0, nominal_guess=False)
+    # a first sweep on the nominal timing: more runs, a longer estimate
+    first = sweep_plan(ports, pulse_us=200.0, nominal_guess=True)
+    assert len(first.runs) > len(plan.runs) and first.expected_s > plan.expected_s
+    assert "a first sweep on the nominal timing" in _announced(first, True)
+    # a longer GS exposure: more GS delays to sweep, more steps
+    wider = sweep_plan(_with_gs_exposure(ports, 3_000.0), pulse_us=200.0, nominal_guess=False)
+    assert len(wider.runs) > len(plan.runs) and wider.expected_s > plan.expected_s

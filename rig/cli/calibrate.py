@@ -447,6 +447,19 @@ def homography_command(
         click.echo(f"put it in force: rig calibrate use {calibration.calibration_id}")
 
 
+def sweep_announcement(plan: dict) -> str:
+    """The line that starts the LED sweep: its runs and frames, and how long they take."""
+    twice = (
+        ", a first sweep on the nominal timing (no timing in force) and one on its fit"
+        if plan["nominal_first"]
+        else ""
+    )
+    return (
+        f"running the LED sweep in the daemon: {plan['runs']} schedule runs, {plan['frames']} "
+        f"frames at {plan['frame_rate_hz']:g} fps{twice}; about {plan['expected_s']:.0f} s..."
+    )
+
+
 @calibrate.command("timing")
 @click.option(
     "--live",
@@ -493,7 +506,8 @@ def timing_command(
     from rig.cli.progress import call_daemon_with_bar
 
     context = _Context(config_path, overrides, store_dir)
-    click.echo("running the LED sweep in the daemon (a minute or two)...", err=True)
+    plan = call_daemon(socket_path, "timing_plan", pulse_us=pulse_us)
+    click.echo(sweep_announcement(plan), err=True)
     started_s = time.monotonic()
     fit = call_daemon_with_bar(
         socket_path, "calibrate_timing", description="LED sweep", timeout_s=600.0,

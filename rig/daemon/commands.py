@@ -147,6 +147,11 @@ class CalibrateTiming(_LedPulse):
 
 
 @dataclass(frozen=True)
+class TimingPlanRequest(_LedPulse):
+    """The LED sweep calibrate_timing would run now (nothing is run)."""
+
+
+@dataclass(frozen=True)
 class VerifyTiming(_LedPulse):
     """Verify the timing of the calibration in force with the LED (no sweep)."""
 
@@ -257,6 +262,7 @@ REQUESTS: dict[str, type] = {
     "preview_status": PreviewStatusRequest,
     "preview_stop": PreviewStop,
     "calibrate_timing": CalibrateTiming,
+    "timing_plan": TimingPlanRequest,
     "verify_timing": VerifyTiming,
     "capture_views": CaptureViews,
     "doctor": Doctor,
@@ -397,6 +403,17 @@ class SimImuTruth:
 
 
 @dataclass(frozen=True)
+class TimingPlan:
+    """The schedule runs of the LED sweep, the frames they trigger and how long they take."""
+
+    runs: int
+    frames: int
+    frame_rate_hz: float
+    expected_s: float
+    nominal_first: bool  # no timing in force: a first sweep on the nominal timing
+
+
+@dataclass(frozen=True)
 class SceneSwitched:
     """What the simulated cameras see now."""
 
@@ -438,6 +455,7 @@ if TYPE_CHECKING:
         | PreviewStopped
         | TimingVerified
         | TimingCalibrated
+        | TimingPlan
         | ViewsCaptured
         | DoctorReport
         | HardwareCheckReport

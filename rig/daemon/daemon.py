@@ -54,7 +54,7 @@ from rig.engine.camera_controls import camera_settings, check_feasible, with_cam
 from rig.engine.context import RigContext
 from rig.engine.faults import FaultMonitor
 from rig.engine.lease import Lease, McuLease
-from rig.engine.led_sweep import run_led_sweep, verify_timing
+from rig.engine.led_sweep import run_led_sweep, sweep_plan, verify_timing
 from rig.engine.progress import Progress
 from rig.engine.schedule_run import RunPorts, is_run_check_fault
 from rig.engine.session import SessionMode, SessionRequest, SessionRun, SessionSummary
@@ -283,6 +283,7 @@ class RigDaemon:
                 cmd.PreviewStatusRequest: lambda r: self.preview.client_status(r.preview_id),
                 cmd.PreviewStop: lambda r: self.preview.stop_client(r.preview_id),
                 cmd.CalibrateTiming: lambda r: self.calibrate_timing(r.pulse_us),
+                cmd.TimingPlanRequest: lambda r: self.timing_plan(r.pulse_us),
                 cmd.VerifyTiming: lambda r: self.verify_timing(r.pulse_us),
                 cmd.CaptureViews: lambda r: self.capture_views(r.views, r.capture_timeout_s),
                 cmd.Doctor: lambda _: self.doctor(),
@@ -578,10 +579,12 @@ class RigDaemon:
         Without a timing in force the sweep starts from the nominal timing and is run twice
         (the second on the first's fit).
         """
-        nominal = self.calibration is None or self.calibration.timing is None
         with self._mcu_run("timing calibration") as progress:
             outcome = run_led_sweep(
-                self.ports, pulse_us=pulse_us, nominal_guess=nominal, progress=progress
+                self.ports,
+                pulse_us=pulse_us,
+                nominal_guess=self._timing_unknown(),
+                progress=progress,
             )
         result, verification = outcome.result, outcome.verification
         return cmd.TimingCalibrated(
@@ -605,6 +608,22 @@ class RigDaemon:
             rows_read_out=self.ports.context.rs_sensor.rows_read_out,
             calibration_id=self._calibration_id(),
             cameras=self._camera_dicts(),
+        )
+
+    def _timing_unknown(self) -> bool:
+        """No timing in force: the sweep is planned on the nominal timing, and run twice."""
+        return self.calibration is None or self.calibration.timing is None
+
+    def timing_plan(self, pulse_us: float) -> cmd.TimingPlan:
+        """The LED sweep :meth:`calibrate_timing` would run now, and its expected length."""
+        nominal = self._timing_unknown()
+        plan = sweep_plan(self.ports, pulse_us=pulse_us, nominal_guess=nominal)
+        return cmd.TimingPlan(
+            runs=len(plan.runs),
+            frames=plan.frames,
+            frame_rate_hz=1.0 / plan.period_s,
+            expected_s=plan.expected_s,
+            nominal_first=nominal,
         )
 
     def _calibration_id(self) -> str:

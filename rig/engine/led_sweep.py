@@ -57,9 +57,14 @@ VERIFY_ATTEMPTS = 3  # runs of the verification when every frame of a pulse was 
 GS_TOLERANCE_US = 8.0  # largest disagreement of the GS window edges with the timing
 START_LEAD_S = 0.1  # the schedule starts this long after it is sent
 DELIVERY_QUIET_S = 1.0  # no frame for this long after a stop: the missing ones will not come
+COLLECT_SPARE_PERIODS = 2  # a run triggers this many RS periods beyond the frames it needs
+COLLECT_SPARE_S = 0.15
+RUN_OVERHEAD_S = 0.2  # per run beyond its triggers (stop, last frames): 0.02-0.4 s on the sim
 
 # The verification's LED pulses, in the order they cycle over the frames.
 MID, WINDOW_START, WINDOW_END = 0, 1, 2
+VERIFY_PULSES = (MID, WINDOW_START, WINDOW_END)
+VERIFY_FRAMES = SETTLE_FRAMES + len(VERIFY_PULSES) * VERIFY_CYCLES
 
 
 @dataclass(frozen=True)
@@ -96,6 +101,33 @@ class SweepOutcome:
     gs_samples: list[tuple[float, float]]
 
 
+def trigger_duration_s(frames: int, period_s: float) -> float:
+    """How long a run that needs ``frames`` RS frames triggers (from the schedule's send)."""
+    return START_LEAD_S + (frames + COLLECT_SPARE_PERIODS) * period_s + COLLECT_SPARE_S
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """The schedule runs of a timing calibration: each one's step name and frames needed."""
+
+    runs: tuple[tuple[str, int], ...]
+    period_s: float  # the RS frame period the runs trigger at
+
+    @property
+    def frames(self) -> int:
+        """RS frames the runs need in all."""
+        return sum(frames for _, frames in self.runs)
+
+    def run_s(self, frames: int) -> float:
+        """Expected length of one run: its triggers, the stop and the last frames' delivery."""
+        return trigger_duration_s(frames, self.period_s) + RUN_OVERHEAD_S
+
+    @property
+    def expected_s(self) -> float:
+        """Expected length of the whole calibration (no verification run repeated)."""
+        return sum(self.run_s(frames) for _, frames in self.runs)
+
+
 class _FrameCollector(ClientBase):
     """Collects the frames of a schedule run that triggers ``frames`` RS periods.
 
@@ -108,7 +140,7 @@ class _FrameCollector(ClientBase):
     def __init__(self, ports: RunPorts, frames: int, period_s: float) -> None:
         self._ports = ports
         self.wanted = frames
-        self.duration_s = START_LEAD_S + (frames + 2) * period_s + 0.15
+        self.duration_s = trigger_duration_s(frames, period_s)
         self.frames: list[tuple[str, Frame]] = []
         self.start_ticks = 0
         self._start_us = 0.0
@@ -213,6 +245,31 @@ def dark_frames(ports: RunPorts, gs_offset_us: float) -> dict[str, np.ndarray]:
 NOMINAL_RS_POINTS = 96
 NOMINAL_GS_MARGIN_US = 800.0  # GS window margin
 NOMINAL_GS_STEP_US = 20.0
+NOMINAL_PLAN = {
+    "rs_points": NOMINAL_RS_POINTS,
+    "gs_margin_us": NOMINAL_GS_MARGIN_US,
+    "gs_step_us": NOMINAL_GS_STEP_US,
+}
+FIRST_SWEEP = "first sweep, nominal timing"
+SWEEP = "sweep"
+
+
+def sweep_plan(ports: RunPorts, *, pulse_us: float, nominal_guess: bool) -> SweepPlan:
+    """The runs :func:`run_led_sweep` plans: per sweep its dark frames and steps, then the
+    verification (a sweep's length does not depend on its guesses, so the sweep on the
+    first sweep's fit has as many steps as one planned on the calibration in force)."""
+    guess = ports.context.calibration.timing
+    sweeps = [(FIRST_SWEEP, _plan(ports, guess, pulse_us, **NOMINAL_PLAN))] if nominal_guess else []
+    sweeps.append((SWEEP, _plan(ports, guess, pulse_us)))
+    runs = []
+    for name, steps in sweeps:
+        runs.append((f"{name}: dark frames", DARK_FRAMES))
+        runs += [
+            (f"{name}: step {number}/{len(steps)}", SETTLE_FRAMES + step.schedule.led_count)
+            for number, step in enumerate(steps, 1)
+        ]
+    runs.append(("verifying", VERIFY_FRAMES))
+    return SweepPlan(tuple(runs), _period_us(ports) / 1e6)
 
 
 def run_led_sweep(
@@ -232,24 +289,15 @@ def run_led_sweep(
     context = ports.context
     guess: TimingCalibration = context.calibration.timing
     rows = context.rs_sensor.rows_read_out
-    first_options = {
-        "rs_points": NOMINAL_RS_POINTS,
-        "gs_margin_us": NOMINAL_GS_MARGIN_US,
-        "gs_step_us": NOMINAL_GS_STEP_US,
-    }
-    first_steps = _plan(ports, guess, pulse_us, **first_options) if nominal_guess else []
-    # A sweep's length does not depend on its guesses: the last sweep has as many as this.
-    last_runs = 1 + len(_plan(ports, guess, pulse_us))
-    progress.plan((1 + len(first_steps) if first_steps else 0) + last_runs + 1)
+    first_steps = _plan(ports, guess, pulse_us, **NOMINAL_PLAN) if nominal_guess else []
+    progress.plan(len(sweep_plan(ports, pulse_us=pulse_us, nominal_guess=nominal_guess).runs))
     if first_steps:
-        first = _sweep_and_fit(
-            ports, first_steps, guess, pulse_us, progress, "first sweep, nominal timing"
-        )
+        first = _sweep_and_fit(ports, first_steps, guess, pulse_us, progress, FIRST_SWEEP)
         guess = TimingCalibration(
             first.result.line_time_us, first.result.rs_latency_us, first.result.gs_latency_us, rows
         )
     steps = _plan(ports, guess, pulse_us)
-    outcome = _sweep_and_fit(ports, steps, guess, pulse_us, progress, "sweep")
+    outcome = _sweep_and_fit(ports, steps, guess, pulse_us, progress, SWEEP)
     result = outcome.result
     fitted = TimingCalibration(
         result.line_time_us, result.rs_latency_us, result.gs_latency_us, rows
@@ -376,7 +424,7 @@ def verify_timing(
         gs_pulse_us=TRIGGER_PULSE_US,
         gs_offsets_us=(delay_us,),
         led_pulse_us=pulse_us,
-        led_offsets_us=tuple(led_us[k] for k in (MID, WINDOW_START, WINDOW_END)),
+        led_offsets_us=tuple(led_us[k] for k in VERIFY_PULSES),
     )
     gs_delay_us = schedule.gs_offsets_ticks[0] * 1e6 / caps.tick_hz
     rs_rows: list[float] = []
@@ -387,7 +435,7 @@ def verify_timing(
         progress.step(
             "verifying" if attempt == 1 else f"verifying again ({attempt}/{VERIFY_ATTEMPTS})"
         )
-        run = _collect(ports, schedule, SETTLE_FRAMES + len(led_us) * VERIFY_CYCLES)
+        run = _collect(ports, schedule, VERIFY_FRAMES)
         frames_lost += run.lost
         for camera, frame in run.frames:
             latency = timing.rs_latency_us if camera == "rs" else gs_delay_us + timing.gs_latency_us
