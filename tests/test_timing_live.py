@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from calibration.model import RigCalibration
+from rig.backends.base import Frame
 from rig.cli.calibrate import sweep_announcement
 from rig.daemon.control import request
 from rig.engine import led_sweep
@@ -49,7 +53,8 @@ def test_timing_recovers_values_the_calibration_did_not_have(sim_rig_factory) ->
     assert f"{plan['runs']} schedule runs" in result.stderr
     assert f"about {plan['expected_s']:.0f} s" in result.stderr
     sweep = watch.of("timing calibration")
-    assert {activity["total"] for activity in sweep} == {plan["runs"]}
+    totals = [activity["total"] for activity in sweep]
+    assert plan["runs"] in totals and totals == sorted(totals)  # a verification re-run adds one
     done = [activity["done"] for activity in sweep]
     assert done == sorted(done) and len(set(done)) > 1, done  # rising, run by run
     fit = json.loads(result.stdout)
@@ -74,38 +79,50 @@ def test_led_never_seen_writes_no_calibration(sim_rig) -> None:
     assert sorted(p.name for p in store.glob("*.json")) == ["calibration.json"]
 
 
-def test_a_sweep_step_waits_for_late_frames_but_not_for_dropped_ones(tmp_path, monkeypatch) -> None:
-    import time
-    from types import SimpleNamespace
+class _Delivery:
+    """A sweep step's frame collector (3 frames wanted) on a clock the test moves."""
 
-    import numpy as np
+    def __init__(self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.now_s = 100.0
+        monkeypatch.setattr(led_sweep, "time", SimpleNamespace(monotonic=lambda: self.now_s))
+        self.ports, _ = fake_rig_ports(tmp_path)
+        self.collector = led_sweep._FrameCollector(self.ports, frames=3, period_s=0.01)
+        self.collector.started(0, pairer=None)  # type: ignore[arg-type]
 
-    from rig.backends.base import Frame
-    from rig.engine import led_sweep
-    from rig.testing.fake_rig import fake_rig_ports
-
-    clock = SimpleNamespace(now_s=100.0)
-    monkeypatch.setattr(led_sweep, "time", SimpleNamespace(monotonic=lambda: clock.now_s))
-    ports, _ = fake_rig_ports(tmp_path)
-    collector = led_sweep._FrameCollector(ports, frames=3, period_s=0.01)
-    collector.started(0, pairer=None)  # type: ignore[arg-type]
-
-    def frame(camera: str, sequence: int) -> None:
-        sensor = ports.context.rs_sensor if camera == "rs" else ports.context.gs_sensor
+    def frame(self, camera: str, sequence: int) -> None:
+        sensor = self.ports.context.rs_sensor if camera == "rs" else self.ports.context.gs_sensor
         host_ns = time.monotonic_ns()
         image = np.zeros((4, 4), np.uint8)
-        collector.on_frame(camera, Frame(image, sequence, host_ns, host_ns, 1e3, sensor))
+        self.collector.on_frame(camera, Frame(image, sequence, host_ns, host_ns, 1e3, sensor))
 
+    def wait(self, fraction_of_quiet: float) -> None:
+        self.now_s += fraction_of_quiet * led_sweep.DELIVERY_QUIET_S
+
+
+def test_a_sweep_step_waits_for_late_frames_but_not_for_dropped_ones(tmp_path, monkeypatch) -> None:
+    step = _Delivery(tmp_path, monkeypatch)
     for sequence in range(3):
-        frame("rs", sequence)
-    frame("gs", 0)
-    assert not collector.delivered()  # two GS frames are still on their way
-    clock.now_s += 0.9 * led_sweep.DELIVERY_QUIET_S
-    frame("gs", 1)  # a late one comes
-    clock.now_s += 0.9 * led_sweep.DELIVERY_QUIET_S
-    assert not collector.delivered()  # frames are still coming
-    clock.now_s += 0.2 * led_sweep.DELIVERY_QUIET_S
-    assert collector.delivered()  # none for longer than DELIVERY_QUIET_S: the last was dropped
+        step.frame("rs", sequence)
+    step.frame("gs", 0)
+    assert not step.collector.delivered()  # two GS frames are still on their way
+    step.wait(0.9)
+    step.frame("gs", 1)  # a late one comes
+    step.wait(0.9)
+    assert not step.collector.delivered()  # frames are still coming
+    step.wait(0.2)
+    assert step.collector.delivered()  # none for longer than DELIVERY_QUIET_S: the last was dropped
+
+
+def test_a_free_running_rs_does_not_keep_the_wait_for_a_dropped_gs_frame(
+    tmp_path, monkeypatch
+) -> None:
+    step = _Delivery(tmp_path, monkeypatch)
+    step.frame("gs", 0)
+    step.frame("gs", 1)  # the third GS frame was dropped
+    for sequence in range(12):  # after the stop the RS free-runs: its frames keep coming
+        step.frame("rs", sequence)
+        step.wait(0.15)
+        assert step.collector.delivered() == (sequence >= 6), sequence  # 1.05 quiet periods
 
 
 def _with_gs_exposure(ports: RunPorts, exposure_us: float) -> RunPorts:

@@ -133,8 +133,9 @@ class _FrameCollector(ClientBase):
 
     After the stop it waits until both cameras delivered that many frames of this run
     (:meth:`delivered`): a camera that delivers late (a loaded host) only makes it longer,
-    and a frame that never comes (a dropped one) ends the wait once no frame has come for
-    ``DELIVERY_QUIET_S``.
+    and a frame that never comes (a dropped one) ends the wait once no frame of its camera
+    has come for ``DELIVERY_QUIET_S`` (the RS free-runs after the stop: its frames do not
+    keep a wait for a GS frame going).
     """
 
     def __init__(self, ports: RunPorts, frames: int, period_s: float) -> None:
@@ -147,7 +148,7 @@ class _FrameCollector(ClientBase):
         self._started_s = 0.0
         self._counts = {"rs": 0, "gs": 0}
         self.lost = 0  # frames the host queue lost (their notices)
-        self._last_frame_s = time.monotonic()
+        self._last_frame_s = dict.fromkeys(self._counts, time.monotonic())
 
     def started(self, start_ticks: int, pairer: Pairer) -> None:
         """Time the run from here."""
@@ -158,7 +159,7 @@ class _FrameCollector(ClientBase):
     def on_frame(self, camera: str, frame: Frame) -> None:
         """Keep a frame of this run (exposed after its start: not one of an earlier run
         delivered late) and count it; count a lost one's notice apart."""
-        self._last_frame_s = time.monotonic()
+        self._last_frame_s[camera] = time.monotonic()
         if frame.lost:
             self.lost += 1
             return
@@ -175,9 +176,12 @@ class _FrameCollector(ClientBase):
         return None
 
     def delivered(self) -> bool:
-        """True once both cameras delivered the run's frames, or frames stopped coming."""
-        quiet_s = time.monotonic() - self._last_frame_s
-        return min(self._counts.values()) >= self.wanted or quiet_s > DELIVERY_QUIET_S
+        """True once each camera delivered the run's frames, or its frames stopped coming."""
+        now_s = time.monotonic()
+        return all(
+            count >= self.wanted or now_s - self._last_frame_s[camera] > DELIVERY_QUIET_S
+            for camera, count in self._counts.items()
+        )
 
 
 def _collect(ports: RunPorts, schedule: SetSchedule, frames: int) -> _FrameCollector:
