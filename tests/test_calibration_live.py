@@ -8,8 +8,10 @@ import numpy as np
 
 from calibration.store import load_calibration
 from rig.backends.sim.rig import SimRigConfig
+from rig.daemon.control import request
 from rig.testing.cli import run_rig
 from rig.testing.sim_rig import SimRig
+from tests.support import ActivityWatch
 from tests.test_calibration import (
     BOARD_ARGS,
     POSES,
@@ -78,3 +80,20 @@ def test_live_capture_without_a_still_board_gives_advice(sim_rig: SimRig) -> Non
         timeout=300,
     )  # fmt: skip
     assert result.returncode != 0 and "hold the board still" in result.stderr
+
+
+def test_rig_status_counts_the_views_a_live_capture_keeps(sim_rig_factory) -> None:
+    views = 3
+    held = "sim.trajectory.hold_s=1.5"  # each view's count shows for a while
+    sim_rig: SimRig = sim_rig_factory(*_poses_overrides(rig_config()), held)
+    with ActivityWatch(sim_rig.socket_path) as watch:
+        reply = request(
+            sim_rig.socket_path, "capture_views", timeout_s=120.0, views=views,
+            capture_timeout_s=60.0,
+        )  # fmt: skip
+    assert reply["views"] == views
+    capture = watch.of("view capture")
+    assert {(activity["total"], activity["unit"]) for activity in capture} == {(views, "view")}
+    done = [activity["done"] for activity in capture]
+    assert done == sorted(done) and {1, 2} <= set(done) and max(done) <= views, done
+    assert request(sim_rig.socket_path, "status")["activity"] is None  # ended with the run
