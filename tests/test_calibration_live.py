@@ -1,16 +1,19 @@
-"""`rig calibrate ... --live N` through the daemon: still views of a board shown in turn."""
+"""`rig calibrate ... --live N` through the daemon: still views of a board shown in turn; and
+one calibration store for `rig calibrate status`, `show` and `list`, daemon or not."""
 
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 
 from calibration.store import load_calibration
 from rig.backends.sim.rig import SimRigConfig
 from rig.daemon.control import request
-from rig.testing.cli import run_rig
-from rig.testing.sim_rig import SimRig
+from rig.testing.cli import PACKAGE_ROOT, run_rig
+from rig.testing.sim_rig import SIM_CONFIG, SimRig
 from tests.support import ActivityWatch
 from tests.test_calibration import (
     BOARD_ARGS,
@@ -97,3 +100,54 @@ def test_rig_status_counts_the_views_a_live_capture_keeps(sim_rig_factory) -> No
     done = [activity["done"] for activity in capture]
     assert done == sorted(done) and {1, 2} <= set(done) and max(done) <= views, done
     assert request(sim_rig.socket_path, "status")["activity"] is None  # ended with the run
+
+
+def _calibrate_json(*args: str, env: dict[str, str] | None = None) -> dict:
+    result = run_rig("calibrate", *args, "--json", env=env)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return json.loads(result.stdout)
+
+
+def _one_store(config: tuple[str, ...], socket: Path, env: dict[str, str] | None = None):
+    """What status, show and list say (same config, same daemon socket): they agree."""
+    status = _calibrate_json("status", *config, "--socket", str(socket), env=env)
+    shown = _calibrate_json("show", *config, env=env)
+    listed = _calibrate_json("list", *config, env=env)
+    assert status["store"] == listed["store"]
+    assert status["calibration_id"] == shown["calibration_id"] == listed["in_force"] != ""
+    return status
+
+
+def test_status_show_and_list_name_the_configs_store(sim_rig: SimRig, tmp_path: Path) -> None:
+    status = _one_store(sim_rig.config_options, sim_rig.socket_path)
+    assert status["store"] == str(sim_rig.calibration_path.parent)
+    assert status["daemon"] and status["daemon_calibration"] is None
+    assert status["cameras"]  # the daemon's cameras: staleness checked against them
+
+    # another config's store beside the running daemon: its calibration, the daemon named
+    other = tmp_path / "other" / "current.json"
+    other_config = ("--config", str(SIM_CONFIG), "--set", f'rig.calibration="{other}"')
+    assert run_rig("sim", "calibration", *other_config).returncode == 0
+    status = _one_store(other_config, sim_rig.socket_path)
+    assert status["store"] == str(other.parent) and status["path"] == str(other)
+    daemon_runs = request(sim_rig.socket_path, "calibration_status")["calibration_id"]
+    assert status["daemon_calibration"] == {
+        "calibration_id": daemon_runs,
+        "path": str(sim_rig.calibration_path),
+    }
+    text = sim_rig.rig("calibrate", "status", *other_config).stdout
+    assert f"in force: {status['calibration_id']} ({other})" in text
+    assert f"the daemon runs {daemon_runs} from {sim_rig.calibration_path}" in text
+
+
+def test_after_the_demos_calibration_status_and_show_agree(tmp_path: Path) -> None:
+    """make demo writes the simulator's truth into configs/sim.toml's store, and its daemon
+    has stopped: status, show and list (with $RIG_CONFIG) name that store and calibration."""
+    config = tmp_path / "configs" / "sim.toml"  # its data paths lead to tmp_path / "data"
+    config.parent.mkdir()
+    shutil.copy(PACKAGE_ROOT / "configs" / "sim.toml", config)
+    assert run_rig("sim", "calibration", "--config", str(config)).returncode == 0
+    no_daemon = tmp_path / "stopped" / "rig.sock"
+    status = _one_store((), no_daemon, env={"RIG_CONFIG": str(config)})
+    assert status["store"] == str(tmp_path / "data" / "calibrations")
+    assert not status["daemon"] and status["complete"]

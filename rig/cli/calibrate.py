@@ -592,28 +592,46 @@ def timing_command(
 def status_command(socket_path, config_path, overrides, store_dir, as_json) -> None:
     """What the calibration in force has and lacks, how old each part is, what is stale.
 
-    A part is stale when it was made on another camera (serial) or in another sensor mode
-    than the daemon's cameras now; without a running daemon staleness is not checked.
+    The calibration in force is the config's (the store ``show`` and ``list`` read). A part
+    is stale when it was made on another camera (serial) or in another sensor mode than
+    the running daemon's cameras; without a daemon staleness is not checked. A daemon that
+    runs another calibration is named.
     """
-    from calibration.parts import missing_message, part_status
+    from calibration.parts import CameraIdentity, missing_message, part_status
     from calibration.store import utc_now
     from rig.daemon.control import ControlError, request
 
+    context = _Context(config_path, overrides, store_dir)
+    calibration = context.in_force()
+    calibration_id = calibration.calibration_id if calibration else ""
     try:
-        status = request(socket_path_or_default(socket_path), "calibration_status")
-        status["daemon"] = True
+        daemon = request(socket_path_or_default(socket_path), "calibration_status")
     except (ControlError, OSError):
-        context = _Context(config_path, overrides, store_dir)
-        calibration = context.in_force()
-        status = {
-            "calibration_id": calibration.calibration_id if calibration else "",
-            "path": str(context.store.in_force_path),
-            "complete": not missing_message(calibration),
-            "missing": missing_message(calibration),
-            "parts": part_status(calibration, None, utc_now()),
-            "cameras": {},
-            "daemon": False,
-        }
+        daemon = None
+    cameras = (
+        {name: CameraIdentity(**identity) for name, identity in daemon["cameras"].items()}
+        if daemon
+        else None
+    )
+    daemon_runs_other = daemon is not None and (
+        daemon["calibration_id"] != calibration_id
+        or Path(daemon["path"]).resolve() != context.store.in_force_path.resolve()
+    )
+    status = {
+        "store": str(context.store.root),
+        "calibration_id": calibration_id,
+        "path": str(context.store.in_force_path),
+        "complete": not missing_message(calibration),
+        "missing": missing_message(calibration),
+        "parts": part_status(calibration, cameras, utc_now()),
+        "cameras": daemon["cameras"] if daemon else {},
+        "daemon": daemon is not None,
+        "daemon_calibration": (
+            {"calibration_id": daemon["calibration_id"], "path": daemon["path"]}
+            if daemon_runs_other
+            else None
+        ),
+    }
     if as_json:
         click.echo(json.dumps(status))
         return
@@ -628,7 +646,24 @@ def status_command(socket_path, config_path, overrides, store_dir, as_json) -> N
         click.echo(f"  {part['title']:18s} {part['calibration_id']}, {age_text}{stale}")
     if not status["daemon"]:
         click.echo("(no daemon running: staleness against the cameras not checked)")
+    elif status["daemon_calibration"]:
+        click.echo(_daemon_runs_other_note(status))
     click.echo("complete" if status["complete"] else "incomplete: sessions are refused")
+
+
+def _daemon_runs_other_note(status: dict) -> str:
+    """What the daemon runs instead of the config's calibration, and how to agree them."""
+    other = status["daemon_calibration"]
+    running = f"note: the daemon runs {other['calibration_id'] or 'no calibration'}"
+    if Path(other["path"]).resolve() != Path(status["path"]).resolve():
+        return (
+            f"{running} from {other['path']}, another config's: give --socket of the daemon "
+            "that runs this config, or restart the daemon with it"
+        )
+    return (
+        f"{running}, loaded before {status['path']} changed: rig calibrate use "
+        f"{status['calibration_id'] or 'ID'} has it reload"
+    )
 
 
 def _age_text(age_s: float) -> str:
