@@ -12,6 +12,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import click
 
@@ -314,13 +315,19 @@ def session_info_command(session_ref, config_path, overrides, data_root, as_json
 )  # fmt: skip
 @click.option("--web", is_flag=True, help="Serve the web viewer on localhost (Ctrl-C ends).")
 @click.option(
+    "--web-port", type=click.IntRange(1, 65535), default=REPLAY_WEB_PORT, show_default=True,
+    help="The web viewer's port (with --web).",
+)  # fmt: skip
+@click.option(
     "--flagged", is_flag=True,
     help="Only the pairs rig qa flagged (run rig qa SESSION first).",
 )  # fmt: skip
 @config_option()
 @SET_OPTION
 @DATA_ROOT_OPTION
-def session_replay(session_ref, save_path, web, flagged, config_path, overrides, data_root):
+def session_replay(
+    session_ref, save_path, web, web_port, flagged, config_path, overrides, data_root
+) -> None:
     """Play SESSION_REF back into rerun: its pairs, anchor rows and QA flags, pair by pair.
 
     The preview's layout and timelines (trigger_index, mcu_time): scrub the viewer's own
@@ -329,7 +336,7 @@ def session_replay(session_ref, save_path, web, flagged, config_path, overrides,
     import rerun as rr
 
     from capture_sessions.names import printable
-    from rig.preview.paths import blueprint
+    from rig.preview.paths import blueprint, free_port
     from rig.preview.replay import APPLICATION_ID, replay_session
 
     if save_path and web:
@@ -345,9 +352,10 @@ def session_replay(session_ref, save_path, web, flagged, config_path, overrides,
     if not save_path:
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(session_dir).name)
         if web:
-            target = recording.serve_grpc(default_blueprint=blueprint())
-            rr.serve_web_viewer(web_port=REPLAY_WEB_PORT, open_browser=False, connect_to=target)
-            click.echo(f"replay: web viewer at http://localhost:{REPLAY_WEB_PORT}/?url={target}")
+            target = recording.serve_grpc(grpc_port=free_port(), default_blueprint=blueprint())
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=target)
+            address = f"http://localhost:{web_port}/?url={quote(target, safe='')}"
+            click.echo(f"replay: web viewer at {address}")
         else:
             recording.spawn(default_blueprint=blueprint())
     with session_errors():

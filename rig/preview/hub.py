@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import socket
 import threading
 import time
 import uuid
@@ -80,6 +79,7 @@ from rig.preview.paths import (
     TRIGGER_JITTER,
     TRIGGER_RATE,
     blueprint,
+    free_port,
 )
 
 QUEUE_LENGTH = 4
@@ -145,12 +145,6 @@ class _Client:
     images: int = 0
     scalars: int = 0
     error: str = ""
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 class PreviewHub:
@@ -228,7 +222,7 @@ class PreviewHub:
             recording.save(path, default_blueprint=blueprint())
             kind, target = "save", str(path)
         else:
-            port = int(grpc_port) if grpc_port else _free_port()
+            port = int(grpc_port) if grpc_port else free_port()
             target = recording.serve_grpc(
                 grpc_port=port,
                 default_blueprint=blueprint(),

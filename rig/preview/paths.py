@@ -1,4 +1,5 @@
-"""The preview's rerun layout: stable entity paths, timelines and the default blueprint.
+"""The preview's rerun layout: stable entity paths, timelines and the default blueprint
+(and the free port a gRPC server of it takes).
 
 The entity paths are part of the preview's interface (docs/preview.md): analysis scripts and
 saved recordings rely on them. Pair data is logged on the timelines ``trigger_index`` (the
@@ -7,6 +8,8 @@ samples on the latest trigger index and the MCU time of the sample.
 """
 
 from __future__ import annotations
+
+import socket
 
 # -- entity paths (stable: documented in docs/preview.md) -------------------------------------
 RS_IMAGE = "rs/image"
@@ -111,3 +114,10 @@ def blueprint():
         rrb.TimePanel(timeline=TRIGGER_INDEX_TIMELINE),
         collapse_panels=True,
     )
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback interface now (for a viewer's server)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]

@@ -3,8 +3,11 @@
 Each pair is logged on the preview's timelines (``trigger_index``, ``mcu_time``) at the
 preview's entity paths and with its blueprint: the RS image with its recorded anchor row
 (and the row its pixels give, where ``rig qa`` measured one), the GS registered onto it,
-the overlays, and the pair's QA flags as a text log (``replay/flags``), so the viewer's
-own time line jumps between pairs and ``--flagged`` keeps only the flagged ones.
+the overlays, and the pair's QA flags as a text log (``replay/flags``, a warning for a
+flagged pair), so the viewer's own time line jumps between pairs and ``--flagged`` keeps
+only the flagged ones. The flagged pairs are also on a timeline of their own
+(``flagged_pair``: 0, 1, ... in pair order): with it chosen, the time line steps from one
+flagged pair to the next.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from rig.preview.paths import (
 
 APPLICATION_ID = "rsgs-rig-replay"
 REPLAY_FLAGS = "replay/flags"
+FLAGGED_TIMELINE = "flagged_pair"
 JPEG_QUALITY = 85
 
 
@@ -90,7 +94,7 @@ def replay_session(
         except SessionFileError as error:  # outside the session, or altered since recorded
             skipped.append(str(error))
             continue
-        _log_pair(recording, record, row, *images)
+        _log_pair(recording, record, row, *images, flagged_number=flagged if flags else None)
         pairs += 1
         flagged += bool(flags)
     recording.flush()
@@ -105,8 +109,14 @@ def _checked_image(session_dir: Path, recorded: RecordedFile) -> np.ndarray:
 
 
 def _log_pair(
-    recording: Any, record: dict, qa_row: dict | None, rs: np.ndarray, gs: np.ndarray
+    recording: Any,
+    record: dict,
+    qa_row: dict | None,
+    rs: np.ndarray,
+    gs: np.ndarray,
+    flagged_number: int | None,
 ) -> None:
+    """Log one pair; ``flagged_number`` (None: not flagged) places it on the flagged timeline."""
     import rerun as rr
 
     rs_luma, gs_luma = _luma(rs), _luma(gs)
@@ -114,6 +124,8 @@ def _log_pair(
     recording.reset_time()
     recording.set_time(TRIGGER_INDEX_TIMELINE, sequence=record["rs_trigger_index"])
     recording.set_time(MCU_TIME_TIMELINE, duration=record["rs_trigger_time_us"] / 1e6)
+    if flagged_number is not None:
+        recording.set_time(FLAGGED_TIMELINE, sequence=flagged_number)
 
     def jpeg(image: np.ndarray):
         return rr.Image(np.ascontiguousarray(image)).compress(jpeg_quality=JPEG_QUALITY)
