@@ -7,15 +7,23 @@ The doctor looks for the LED by comparing lit and dark frames, so the rig stands
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import re
+import struct
 import subprocess
 import sys
+import termios
+import threading
 
 import pytest
 
 from rig.backends.sim.cameras import SimGsConfig
+from rig.daemon.doctor import LED_STEPS, PROBE_STEPS
+from rig.testing.cli import RIG, rig_env
 from rig.testing.sim_rig import SimRig
+from tests.support import ActivityWatch
 
 # The simulator renders every frame however late a loaded host makes it (an unbounded host
 # queue): no frame is lost, and the doctor waits for the backlog.
@@ -69,15 +77,58 @@ def test_doctor_passes_on_a_healthy_rig(sim_rig_factory) -> None:
     assert abs(gs["latency_us"] - true_latency_us) <= -gs["plausible_latency_us"][0]
 
 
-def test_doctor_prints_a_checklist(sim_rig_factory) -> None:
+def _doctor_on_a_terminal(rig: SimRig) -> tuple[int, str, str]:
+    """``rig doctor`` with its stderr on a terminal (a pty, 200 columns): exit status,
+    stdout and everything the terminal got (the progress bar too)."""
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 200, 0, 0))
+    process = subprocess.Popen(
+        [*RIG, "doctor", "--socket", str(rig.socket_path)],
+        stdout=subprocess.PIPE, stderr=slave, text=True, env=rig_env(),
+    )  # fmt: skip
+    os.close(slave)
+    terminal = bytearray()
+
+    def read_terminal() -> None:
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:  # the command closed the terminal
+                return
+            if not data:
+                return
+            terminal.extend(data)
+
+    reader = threading.Thread(target=read_terminal, daemon=True)
+    reader.start()
+    try:
+        stdout, _ = process.communicate(timeout=180)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        reader.join(timeout=10)
+        os.close(master)
+    return process.returncode, stdout, terminal.decode(errors="replace")
+
+
+def test_doctor_prints_a_checklist_and_its_progress(sim_rig_factory) -> None:
     rig = sim_rig_factory(*STILL, "sim.wiring.strobes_connected=false")
-    result = rig.rig("doctor", timeout=180)
-    assert result.returncode == 1
-    assert "[pass] mcu:" in result.stdout
-    assert "[FAIL] strobes_wired:" in result.stdout
-    assert "fix: RS: 0 exposure windows on strobe input 0" in result.stdout
-    assert "{" not in result.stdout  # the figures as "name value", not JSON
-    assert "probing the rig" in result.stderr
+    with ActivityWatch(rig.socket_path) as watch:
+        code, stdout, terminal = _doctor_on_a_terminal(rig)
+    assert code == 1
+    assert "[pass] mcu:" in stdout
+    assert "[FAIL] strobes_wired:" in stdout
+    assert "fix: RS: 0 exposure windows on strobe input 0" in stdout
+    assert "{" not in stdout  # the figures as "name value", not JSON
+    assert "probing the rig" in terminal
+    steps = len(PROBE_STEPS) + len(LED_STEPS)
+    # rig status shows the doctor's steps as they go, and the terminal a bar of them
+    doctor = watch.of("rig doctor")
+    assert {(activity["total"], activity["unit"]) for activity in doctor} == {(steps, "step")}
+    done = [activity["done"] for activity in doctor]
+    assert done == sorted(done) and len(set(done)) > 1, done
+    assert {activity["step"] for activity in doctor} <= {*PROBE_STEPS, *LED_STEPS}
+    assert re.search(rf"rig doctor: .* [1-{steps}]/{steps} steps .*probe", terminal), terminal
 
 
 def test_measured_figures_read_as_names_and_values() -> None:
@@ -497,7 +548,9 @@ def test_the_checklist_marks_the_host_apart_from_the_wiring(monkeypatch) -> None
             "host": True,
         },
     ]
-    monkeypatch.setattr(cli, "call_daemon", lambda *_a, **_k: {"passed": False, "checks": checks})
+    monkeypatch.setattr(
+        cli, "call_daemon_with_bar", lambda *_a, **_k: {"passed": False, "checks": checks}
+    )
     result = CliRunner().invoke(cli.doctor, [])
     assert result.exit_code == 1
     assert "[pass] mcu:" in result.output and "[FAIL]" not in result.output

@@ -7,7 +7,8 @@ import sys
 
 import click
 
-from rig.cli.options import call_daemon, json_option, socket_option
+from rig.cli.options import json_option, socket_option
+from rig.cli.progress import call_daemon_with_bar
 
 DOCTOR_TIMEOUT_S = 120.0
 
@@ -60,7 +61,9 @@ def doctor(socket_path: str | None, as_json: bool) -> None:
     """
     if not as_json:
         click.echo("probing the rig (the MCU, both cameras, the LED: about 10 s)...", err=True)
-    reply = call_daemon(socket_path, "doctor", timeout_s=DOCTOR_TIMEOUT_S)
+    reply = call_daemon_with_bar(
+        socket_path, "doctor", description="rig doctor", timeout_s=DOCTOR_TIMEOUT_S
+    )
     report = {"ok": reply["passed"], "checks": reply["checks"]}
     if as_json:
         click.echo(json.dumps(report))

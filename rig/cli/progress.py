@@ -1,4 +1,4 @@
-"""A progress bar for a daemon run the CLI waits for (the LED sweep, a view capture).
+"""A progress bar for a daemon run the CLI waits for (the LED sweep, a view capture, rig doctor).
 
 The request runs in a thread; meanwhile the CLI asks the daemon for ``status`` on a second
 connection and draws the run's ``activity`` (rig.engine.progress) on stderr: its steps,

@@ -669,9 +669,9 @@ class RigDaemon:
 
     def doctor(self) -> cmd.DoctorReport:
         """Run the bring-up checks (no session may be recording); see rig.daemon.doctor."""
-        with self._mcu_run("rig doctor"):
+        with self._mcu_run("rig doctor", unit="step") as progress:
             try:
-                checks = run_doctor(self._doctor_inputs())
+                checks = run_doctor(self._doctor_inputs(), progress)
             finally:
                 self._start_rs_train()  # the probes stop it and change its period
         return cmd.DoctorReport(

@@ -44,6 +44,7 @@ from rig.backends.base import Frame
 from rig.backends.imu import ImuInfo
 from rig.engine.bus import CameraFrame, Topic
 from rig.engine.ports import SyncPort
+from rig.engine.progress import Progress
 from rig.engine.schedule_run import RunPorts
 
 TRIGGER_PULSE_US = 10.0
@@ -73,6 +74,13 @@ HOST_LATE_FRACTION = 0.1  # of a camera's frames received late: the host fell be
 PROC_STAT = "/proc/stat"
 HOST_FIX = "close other programs (or lower capture.fps) and re-run rig doctor"
 CAMERAS = (("rs", Channel.RS), ("gs", Channel.GS))
+# The doctor's steps, as its progress names them; the LED's only with an LED output.
+PROBE_STEPS = (
+    "waiting for the clock model",
+    "probe A: both trigger lines at the capture rate",
+    "probe B: the RS at a longer period",
+)
+LED_STEPS = ("probe C: the LED off", "probe C: the LED on")
 
 
 @dataclass(frozen=True)
@@ -203,17 +211,26 @@ class DoctorInputs:
     imu_absent: str = ""
 
 
-def run_doctor(inputs: DoctorInputs) -> list[Check]:
-    """Run every check on the live rig (the caller holds the MCU); return the checklist."""
+def run_doctor(inputs: DoctorInputs, progress: Progress | None = None) -> list[Check]:
+    """Run every check on the live rig (the caller holds the MCU); return the checklist.
+
+    Each step (the clock, probe A, probe B, probe C dark and lit) is a step of ``progress``.
+    """
+    progress = progress or Progress("rig doctor", unit="step")
     ports = inputs.ports
     context = ports.context
+    led_steps = len(LED_STEPS) if ports.sync.info.capabilities.has_led else 0
+    progress.plan(len(PROBE_STEPS) + led_steps)
     period_us = 1e6 / context.config.capture.fps
+    progress.step(PROBE_STEPS[0])
     ports.sync.wait_converged(CLOCK_WAIT_S)
     checks = [mcu_check(inputs), *camera_checks(inputs)]
+    progress.step(PROBE_STEPS[1])
     probe_a = run_probe(
         inputs, _schedule(ports, period_us, (0.25 * period_us, 0.75 * period_us)), PROBE_A_S
     )
     changed_us = period_us * CHANGED_PERIOD_FACTOR
+    progress.step(PROBE_STEPS[2])
     probe_b = run_probe(inputs, _schedule(ports, changed_us, (0.25 * changed_us,)), PROBE_B_S)
     cal = context.calibration.timing
     checks += [
@@ -221,7 +238,7 @@ def run_doctor(inputs: DoctorInputs) -> list[Check]:
         gs_follows_trigger(probe_a, context.config.cameras.gs.frames_to_discard, cal.gs_latency_us),
         lines_not_swapped(probe_a, cal.rs_latency_us, cal.gs_latency_us),
         strobes_wired(probe_a),
-        led_in_view(inputs),
+        led_in_view(inputs, progress),
         drops_and_throughput(probe_a),
         timing_offsets(probe_a, cal.rs_latency_us, cal.gs_latency_us, inputs.last_run_check),
     ]
@@ -866,8 +883,9 @@ def strobes_wired(probe: Probe) -> Check:
     return Check("strobes_wired", not fix, measured, fix)
 
 
-def led_in_view(inputs: DoctorInputs) -> Check:
-    """The LED, pulsed inside the GS exposure, lights an RS band and the GS frame."""
+def led_in_view(inputs: DoctorInputs, progress: Progress) -> Check:
+    """The LED, pulsed inside the GS exposure, lights an RS band and the GS frame (each of
+    its two probes a step of ``progress``)."""
     ports = inputs.ports
     if not ports.sync.info.capabilities.has_led:
         return Check("led_in_view", False, {"has_led": False}, "this MCU has no LED output")
@@ -883,7 +901,9 @@ def led_in_view(inputs: DoctorInputs) -> Check:
     frame_exposure_us = (cal.rows_read_out - 1) * cal.line_time_us + e_rs
     pulse_us = min(frame_exposure_us, LED_MAX_DUTY * period_us)
     led_offset_us = cal.rs_latency_us
+    progress.step(LED_STEPS[0])
     dark = run_probe(inputs, _schedule(ports, period_us, (gs_offset_us,)), PROBE_LED_S)
+    progress.step(LED_STEPS[1])
     lit = run_probe(
         inputs, _schedule(ports, period_us, (gs_offset_us,), (led_offset_us, pulse_us)), PROBE_LED_S
     )

@@ -1,4 +1,4 @@
-"""Progress of a long run outside a session (the LED sweep, a view capture).
+"""Progress of a long run outside a session (the LED sweep, a view capture, rig doctor).
 
 The run reports its steps to a :class:`Progress`; the daemon keeps the one of the run in
 force, ``rig status`` shows its snapshot, and the CLI polls that snapshot to draw a progress
