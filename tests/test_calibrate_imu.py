@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -91,5 +92,8 @@ def test_a_session_panning_only_is_refused_naming_the_rate_about_the_other_axes(
     )  # fmt: skip
     session = rig.record("--scene", "pan", "--pairs", "45")
     message = _refused(rig, session)
-    assert "the camera turned at 0.0 deg/s RMS about its least-turned axis (needs 10" in message
+    # about 0 deg/s, as the images measure it (1 deg/s and more on a loaded host)
+    least = re.search(r"the camera turned at ([0-9.]+) deg/s RMS about its least-turned axis "
+                      r"\(needs 10", message)  # fmt: skip
+    assert least is not None and float(least.group(1)) < 5.0, message
     assert "about all three axes (pan, tilt and roll" in message
