@@ -92,22 +92,24 @@ def rasterise(
     map_y = cv2.divide(full[1], full[2])
     # 4. The exact spans, pixel by pixel.
     span_rows, span_index = np.nonzero(exact)
-    cols = (span_index[:, None] * step - step // 2 + np.arange(step)[None]).ravel()
-    rows_px = np.repeat(span_rows, step)
-    inside_image = (cols >= 0) & (cols < width)
-    rows_px, cols = rows_px[inside_image], cols[inside_image]
+    cols = span_index[:, None] * step - step // 2 + np.arange(step)  # (spans, step)
     led = tables["led_index"]
     led_mask = None
     if led is not None:  # the LED's pixels: its uniform spans, then its exact pixels
         uniform = (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
         led_mask = np.repeat(uniform, step, axis=1)[:, step // 2 : step // 2 + width]
-    if rows_px.size == 0:
+    if span_rows.size == 0:
         return FrameMaps(map_x, map_y, led_mask)
-    fine_x, fine_y, fine_led = _exact_pixels(tables, disc, g_all, grid, visible, rows_px, cols)
-    map_x[rows_px, cols] = fine_x
-    map_y[rows_px, cols] = fine_y
+    fine_x, fine_y, fine_led = _exact_spans(
+        tables, disc, g_all, grid, span_rows, np.clip(cols, 0, width - 1)
+    )
+    inside_image = (cols >= 0) & (cols < width)
+    rows_px = np.broadcast_to(span_rows[:, None], cols.shape)[inside_image]
+    cols = cols[inside_image]
+    map_x[rows_px, cols] = fine_x[inside_image]
+    map_y[rows_px, cols] = fine_y[inside_image]
     if led_mask is not None:
-        led_mask[rows_px, cols] = fine_led
+        led_mask[rows_px, cols] = fine_led[inside_image]
     return FrameMaps(map_x, map_y, led_mask)
 
 
@@ -116,40 +118,41 @@ def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
     return np.floor((np.asarray(column) + step // 2) / step).astype(np.int64)
 
 
-def _exact_pixels(
+def _exact_spans(
     tables: dict,
     disc: tuple[bool, ...],
     g_all: np.ndarray,
     grid: RayGrid,
-    visible: list[tuple[slice, slice] | None],
-    rows_px: np.ndarray,
+    span_rows: np.ndarray,
     cols: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Atlas x, y and LED flag of pixels (row-major order), every plane at every pixel.
+    """Atlas x, y and LED flag (spans, step) of the pixels ``cols`` (spans, step) of rows
+    ``span_rows``, every plane at every pixel (the reference's way).
 
-    The pixels of a row go side by side into a (rows, k) array padded with column 0, so
-    each plane is one batched matmul over its rows, as in the coarse pass.
+    All planes at once: ``q`` (pixels, planes, 3) from the row's ``G`` (gathered once per
+    span), then the nearest plane whose outline holds the hit (the first on a tie, as in
+    the z-buffer).
     """
-    n_rows = grid.shape[0]
-    counts = np.bincount(rows_px, minlength=n_rows)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    position = np.arange(rows_px.size) - first[rows_px]
-    padded_cols = np.zeros((n_rows, int(counts.max())), dtype=np.int64)
-    padded_cols[rows_px, position] = cols
-    pixel = np.arange(n_rows)[:, None] * grid.shape[1] + padded_cols
-    dirs = np.ascontiguousarray(grid.dirs_by_pixel[pixel].transpose(0, 2, 1))
-    hits = _Hits(padded_cols.shape)
-    for i, block in enumerate(visible):
-        if block is None:
-            continue
-        rows = block[0]
-        g = g_all[:, 3 * i : 3 * i + 3]
-        q = (g if g.shape[0] == 1 else g[rows]) @ dirs[rows]
-        hits.add(i, disc[i], (rows, slice(None)), q[:, 0], q[:, 1], q[:, 2])
-    q_atlas = hits.atlas_q(tables)[:, rows_px, position]
+    d = grid.dirs_by_pixel[span_rows[:, None] * grid.shape[1] + cols]  # (spans, step, 3)
+    g = g_all if g_all.shape[0] == 1 else g_all[span_rows]  # (1 or spans, 3P, 3)
+    g = g[:, None]
+    q = g[..., 0] * d[..., 0:1] + g[..., 1] * d[..., 1:2] + g[..., 2] * d[..., 2:3]
+    q = q.reshape(cols.size, -1, 3)
+    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
+    inside = np.where(
+        np.asarray(disc), q1 * q1 + q2 * q2 <= q3 * q3, np.maximum(np.abs(q1), np.abs(q2)) <= q3
+    )
+    key = np.where(inside, q3, NO_HIT_Q3)
+    nearest = key.argmax(axis=1)[:, None]
+    hit = np.take_along_axis(key, nearest, axis=1)[:, 0] > NO_HIT_Q3
+    index = np.where(hit, nearest[:, 0] + 1, 0).astype(np.uint8)
+    q1, q2 = (np.take_along_axis(c, nearest, axis=1)[:, 0] for c in (q1, q2))
+    q3 = np.where(hit, np.take_along_axis(q3, nearest, axis=1)[:, 0], np.float32(1.0))
+    map_x = (tables["scale_x"][index] * q1 + tables["offset_x"][index] * q3) / q3
+    map_y = (tables["scale_y"][index] * q2 + tables["offset_y"][index] * q3) / q3
     led = tables["led_index"]
-    is_led = hits.index[rows_px, position] == (led if led is not None else -1)
-    return q_atlas[0] / q_atlas[2], q_atlas[1] / q_atlas[2], is_led
+    is_led = index == (led if led is not None else -1)
+    return map_x.reshape(cols.shape), map_y.reshape(cols.shape), is_led.reshape(cols.shape)
 
 
 class _Hits:
@@ -194,12 +197,6 @@ class _Hits:
 
 def _copy_where(source: np.ndarray, mask: np.ndarray, target: np.ndarray, region: tuple) -> None:
     """``target[region][mask] = source[mask]`` in place."""
-    if len(region) == 1:  # a fancy index: gather, select, scatter
-        index = region[0]
-        selected = target[index]
-        np.copyto(selected, source, where=mask)
-        target[index] = selected
-        return
     cv2.copyTo(source, mask.view(np.uint8), target[region])
 
 
@@ -226,18 +223,7 @@ def _spans_a_plane_could_hide_in(
     ]
     if not planes:
         return marked
-    px = px[:, planes]
-    if px.shape[0] > 1:  # the outlines at every CORNER_ROW_STRIDE-th row's pose
-        px = np.repeat(px, CORNER_ROW_STRIDE, axis=0)[:n_rows]
-    x0, y0 = px[..., 0], px[..., 1]
-    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
-    row_of = np.arange(n_rows, dtype=np.float64).reshape(-1, 1, 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (row_of - y0) / (y1 - y0)  # (rows, P', K)
-        crosses = (t >= 0) & (t <= 1)
-        x = x0 + t * (x1 - x0)
-    lo = np.where(crosses, x, np.inf).min(-1)  # (rows, P')
-    hi = np.where(crosses, x, -np.inf).max(-1)
+    lo, hi = _chords(px[:, planes], n_rows)
     seen = np.isfinite(lo) & np.isfinite(hi) & (hi > -step) & (lo < (n_spans + 1) * step)
     # Narrow chords: the spans from lo to hi, one more either side.
     narrow = seen & (hi - lo < 2 * step)
@@ -251,3 +237,32 @@ def _spans_a_plane_could_hide_in(
         ok = (span <= last) & (span >= 0) & (span < n_spans)
         marked[r_idx[ok], span[ok]] = True
     return marked
+
+
+def _chords(outlines_px: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Leftmost and rightmost x (rows, P) where each row crosses each closed outline.
+
+    ``outlines_px`` (N', P, K, 2) at N' = 1 pose or one pose per ``CORNER_ROW_STRIDE`` rows
+    (each stands for the rows from its own to the next one's). Only the pieces a row
+    crosses are evaluated, at ``x0 + t (x1 - x0)``, ``t = (row - y0) / (y1 - y0)`` in
+    [0, 1]; a row crossing none gets inf and -inf.
+    """
+    n_poses, n_planes, n_points = outlines_px.shape[:3]
+    x0, y0 = outlines_px[..., 0], outlines_px[..., 1]
+    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
+    stride = n_rows if n_poses == 1 else CORNER_ROW_STRIDE
+    own_rows = np.arange(n_poses).reshape(-1, 1, 1) * stride
+    first = np.maximum(np.ceil(np.minimum(y0, y1)), own_rows)
+    last = np.minimum(np.floor(np.maximum(y0, y1)), np.minimum(own_rows + stride, n_rows) - 1)
+    count = np.where(y1 != y0, np.clip(last - first + 1, 0, None), 0).astype(np.int64).ravel()
+    piece = np.repeat(np.arange(count.size), count)
+    starts = np.cumsum(count) - count
+    row = first.ravel()[piece] + (np.arange(piece.size) - starts[piece])
+    x0, y0, x1, y1 = (v.ravel()[piece] for v in (x0, y0, x1, y1))
+    x = x0 + (row - y0) / (y1 - y0) * (x1 - x0)
+    at = (row.astype(np.int64), piece // n_points % n_planes)
+    lo = np.full((n_rows, n_planes), np.inf)
+    hi = np.full((n_rows, n_planes), -np.inf)
+    np.minimum.at(lo, at, x)
+    np.maximum.at(hi, at, x)
+    return lo, hi

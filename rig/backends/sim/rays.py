@@ -116,33 +116,43 @@ class RayGrid:
         cannot see it. None: no pixel can; a corner at or behind the camera plane: all.
         """
         cam = corners_cam
-        n_polygons = cam.shape[1]
         n_rows, width = self.shape
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2]
         box = np.stack([x.min(-1), x.max(-1), y.min(-1), y.max(-1)], axis=-1)  # (N, P, 4)
-        box = np.broadcast_to(box, (n_rows,) + box.shape[1:])
-        behind = np.any(cam[..., 2] <= 1e-9, axis=(0, 2))  # (P,)
         row_ok = boxes_overlap(self.row_bounds[:, None], box)  # (rows, P)
+        # Each polygon's box over the rows that can see it, against the columns' bounds.
+        box = np.broadcast_to(box, row_ok.shape + (4,))
+        union = np.stack(
+            [
+                np.where(row_ok, box[..., 0], np.inf).min(0),
+                np.where(row_ok, box[..., 1], -np.inf).max(0),
+                np.where(row_ok, box[..., 2], np.inf).min(0),
+                np.where(row_ok, box[..., 3], -np.inf).max(0),
+            ],
+            axis=-1,
+        )  # (P, 4)
+        col_ok = boxes_overlap(self.col_bounds[:, None], union)  # (W, P)
+        behind = np.any(cam[..., 2] <= 1e-9, axis=(0, 2))  # (P,)
+        rows, cols = _first_and_end(row_ok), _first_and_end(col_ok)
         blocks: list[tuple[slice, slice] | None] = []
-        for i in range(n_polygons):
+        for i in range(cam.shape[1]):
             if behind[i]:
                 blocks.append((slice(0, n_rows), slice(0, width)))
-                continue
-            rows = np.flatnonzero(row_ok[:, i])
-            if rows.size == 0:
+            elif rows[i] is None or cols[i] is None:
                 blocks.append(None)
-                continue
-            seen = box[rows, i]
-            union = np.array(
-                [seen[:, 0].min(), seen[:, 1].max(), seen[:, 2].min(), seen[:, 3].max()]
-            )
-            cols = np.flatnonzero(boxes_overlap(self.col_bounds, union))
-            if cols.size == 0:
-                blocks.append(None)
-                continue
-            blocks.append((slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)))
+            else:
+                blocks.append((rows[i], cols[i]))
         return blocks
+
+
+def _first_and_end(ok: np.ndarray) -> list[slice | None]:
+    """Per column of ``ok`` (n, P), the slice from its first to its last True (None: none)."""
+    any_ok = ok.any(0)
+    first = ok.argmax(0)
+    end = ok.shape[0] - ok[::-1].argmax(0)
+    pairs = zip(first.tolist(), end.tolist(), any_ok.tolist(), strict=True)
+    return [slice(a, b) if hit else None for a, b, hit in pairs]
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
