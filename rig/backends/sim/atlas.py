@@ -5,7 +5,7 @@ A frame is shaded with one bilinear ``cv2.remap`` of the uint8 atlas (``rgb_u8``
 caster (:meth:`rig.backends.sim.scene.Scene.shade`) samples the float32 atlas (``rgb``,
 ``mono``; OpenCV 5 float remap interpolates exactly). Besides the atlas,
 :func:`build_tables` stacks the plane geometry the shading needs (centres, axes, half
-sizes, corners).
+sizes, outlines).
 """
 
 from __future__ import annotations
@@ -90,7 +90,6 @@ def build_tables(planes: Sequence[Plane]) -> dict[str, Any]:
         "centres": np.stack([p.centre_m for p in planes]),
         "axes": np.stack([p.axes for p in planes]),
         "half_sizes": np.array([p.half_size_m for p in planes]),
-        "corners": np.stack([p.corners_m() for p in planes]),
         "outline": np.stack([p.outline_m() for p in planes]),
         "rgb": rgb,
         "mono": mono,

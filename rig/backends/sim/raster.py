@@ -29,7 +29,7 @@ from rig.backends.sim.atlas import lookup
 from rig.backends.sim.rays import RayGrid
 
 NO_HIT_Q3 = np.float32(1e-30)  # below any real 1/range; keeps q1/q3 finite for misses
-CORNER_ROW_STRIDE = 4  # rows between the poses at which an RS frame's corners are projected
+OUTLINE_ROW_STRIDE = 16  # rows between the poses at which an RS frame's outlines are projected
 
 
 @dataclass(frozen=True)
@@ -51,20 +51,20 @@ def rasterise(
     disc: tuple[bool, ...],
     g_all: np.ndarray,
     grid: RayGrid,
-    corners_cam: np.ndarray,
     outline_cam: np.ndarray,
 ) -> FrameMaps:
     """Atlas coordinates for a grid posed by ``g_all`` (N, 3 * planes, 3), N = 1 or rows.
 
     ``tables`` are the atlas tables (:func:`rig.backends.sim.atlas.build_tables`), ``disc``
-    which planes are discs, ``corners_cam`` (N, P, 4, 3) the planes' corners in the camera
-    frame at the same poses (:meth:`RayGrid.corners_in_camera`), ``outline_cam``
-    (N', P, K, 3) their outlines at every ``CORNER_ROW_STRIDE``-th pose.
+    which planes are discs, ``outline_cam`` (M, P, K, 3) the planes' outlines in the
+    camera frame (:meth:`RayGrid.corners_in_camera`) at the poses of the rows
+    :func:`outline_rows` (one pose for N = 1).
     """
     n_rows, width = grid.shape
     step = grid.coarse_step_px
     n_coarse = grid.coarse_dirs.shape[2]
-    visible = grid.blocks_seeing(corners_cam)
+    pose_rows = outline_rows(n_rows if g_all.shape[0] > 1 else 1)
+    visible = grid.blocks_seeing(outline_cam, pose_rows)
     # 1. Every plane at the coarse columns (a pixel block's samples: the spans holding it).
     coarse = _Hits((n_rows, n_coarse))
     for i, block in enumerate(visible):
@@ -79,7 +79,7 @@ def rasterise(
     # 2. Spans to evaluate at every pixel, against every plane: the two ends see different
     #    planes, or a plane could hide between them (a narrow chord).
     exact = coarse.index[:, 1:] != coarse.index[:, :-1]
-    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, grid, outline_cam)
+    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, grid, outline_cam, pose_rows)
     # 3. The homogeneous coordinates interpolated along each row (module docstring).
     q_coarse = coarse.atlas_q(tables)
     full = [
@@ -113,6 +113,15 @@ def rasterise(
     return FrameMaps(map_x, map_y, led_mask)
 
 
+def outline_rows(n_poses: int) -> np.ndarray:
+    """Rows at whose poses a frame of ``n_poses`` row poses projects the planes' outlines.
+
+    Every ``OUTLINE_ROW_STRIDE``-th row and the last (the outlines move by well under a
+    pixel between them at the trajectories' speeds); ``[0]`` for one pose.
+    """
+    return np.unique(np.append(np.arange(0, n_poses, OUTLINE_ROW_STRIDE), n_poses - 1))
+
+
 def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
     """The span (between coarse samples ``j`` and ``j + 1``) that holds pixel ``column``."""
     return np.floor((np.asarray(column) + step // 2) / step).astype(np.int64)
@@ -129,21 +138,24 @@ def _exact_spans(
     """Atlas x, y and LED flag (spans, step) of the pixels ``cols`` (spans, step) of rows
     ``span_rows``, every plane at every pixel (the reference's way).
 
-    All planes at once: ``q`` (pixels, planes, 3) from the row's ``G`` (gathered once per
-    span), then the nearest plane whose outline holds the hit (the first on a tie, as in
-    the z-buffer).
+    All planes at once, in arrays (step, planes, spans) with the spans innermost: ``q``
+    from the row's ``G``, then the nearest plane whose outline holds the hit (the first on
+    a tie, as in the z-buffer).
     """
-    d = grid.dirs_by_pixel[span_rows[:, None] * grid.shape[1] + cols]  # (spans, step, 3)
-    g = g_all if g_all.shape[0] == 1 else g_all[span_rows]  # (1 or spans, 3P, 3)
-    g = g[:, None]
-    q = g[..., 0] * d[..., 0:1] + g[..., 1] * d[..., 1:2] + g[..., 2] * d[..., 2:3]
-    q = q.reshape(cols.size, -1, 3)
-    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
-    inside = np.where(
-        np.asarray(disc), q1 * q1 + q2 * q2 <= q3 * q3, np.maximum(np.abs(q1), np.abs(q2)) <= q3
-    )
+    pixel = span_rows * grid.shape[1] + cols.T  # (step, spans)
+    d = grid.dirs_by_component[:, pixel]  # (3, step, spans)
+    g = g_all.transpose(1, 2, 0)  # (3P, 3, N)
+    g = g if g.shape[2] == 1 else g[..., span_rows]
+    q = g[:, 0] * d[0][:, None] + g[:, 1] * d[1][:, None] + g[:, 2] * d[2][:, None]
+    q = q.reshape(cols.shape[1], -1, 3, span_rows.size)  # (step, planes, 3, spans)
+    q1, q2, q3 = q[:, :, 0], q[:, :, 1], q[:, :, 2]
+    inside = np.maximum(np.abs(q1), np.abs(q2)) <= q3
+    discs = np.flatnonzero(disc)
+    if discs.size:
+        c1, c2, c3 = q1[:, discs], q2[:, discs], q3[:, discs]
+        inside[:, discs] = c1 * c1 + c2 * c2 <= c3 * c3
     key = np.where(inside, q3, NO_HIT_Q3)
-    nearest = key.argmax(axis=1)[:, None]
+    nearest = key.argmax(axis=1)[:, None]  # (step, 1, spans)
     hit = np.take_along_axis(key, nearest, axis=1)[:, 0] > NO_HIT_Q3
     index = np.where(hit, nearest[:, 0] + 1, 0).astype(np.uint8)
     q1, q2 = (np.take_along_axis(c, nearest, axis=1)[:, 0] for c in (q1, q2))
@@ -152,7 +164,7 @@ def _exact_spans(
     map_y = (tables["scale_y"][index] * q2 + tables["offset_y"][index] * q3) / q3
     led = tables["led_index"]
     is_led = index == (led if led is not None else -1)
-    return map_x.reshape(cols.shape), map_y.reshape(cols.shape), is_led.reshape(cols.shape)
+    return map_x.T, map_y.T, is_led.T
 
 
 class _Hits:
@@ -205,6 +217,7 @@ def _spans_a_plane_could_hide_in(
     visible: list[tuple[slice, slice] | None],
     grid: RayGrid,
     outline_cam: np.ndarray,
+    pose_rows: np.ndarray,
 ) -> np.ndarray:
     """(rows, spans) True where a plane could fall between a span's two samples.
 
@@ -223,7 +236,7 @@ def _spans_a_plane_could_hide_in(
     ]
     if not planes:
         return marked
-    lo, hi = _chords(px[:, planes], n_rows)
+    lo, hi = _chords(px[:, planes], pose_rows, n_rows)
     seen = np.isfinite(lo) & np.isfinite(hi) & (hi > -step) & (lo < (n_spans + 1) * step)
     # Narrow chords: the spans from lo to hi, one more either side.
     narrow = seen & (hi - lo < 2 * step)
@@ -239,21 +252,24 @@ def _spans_a_plane_could_hide_in(
     return marked
 
 
-def _chords(outlines_px: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+def _chords(
+    outlines_px: np.ndarray, pose_rows: np.ndarray, n_rows: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Leftmost and rightmost x (rows, P) where each row crosses each closed outline.
 
-    ``outlines_px`` (N', P, K, 2) at N' = 1 pose or one pose per ``CORNER_ROW_STRIDE`` rows
-    (each stands for the rows from its own to the next one's). Only the pieces a row
-    crosses are evaluated, at ``x0 + t (x1 - x0)``, ``t = (row - y0) / (y1 - y0)`` in
-    [0, 1]; a row crossing none gets inf and -inf.
+    ``outlines_px`` (M, P, K, 2) at the poses of rows ``pose_rows`` (M,); each pose
+    stands for the rows from its own to the next one's (the last pose, if it is not the
+    only one, stands for the last row alone). Only the pieces a row crosses are
+    evaluated, at ``x0 + t (x1 - x0)``, ``t = (row - y0) / (y1 - y0)`` in [0, 1]; a row
+    crossing none gets inf and -inf.
     """
     n_poses, n_planes, n_points = outlines_px.shape[:3]
     x0, y0 = outlines_px[..., 0], outlines_px[..., 1]
     x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
-    stride = n_rows if n_poses == 1 else CORNER_ROW_STRIDE
-    own_rows = np.arange(n_poses).reshape(-1, 1, 1) * stride
-    first = np.maximum(np.ceil(np.minimum(y0, y1)), own_rows)
-    last = np.minimum(np.floor(np.maximum(y0, y1)), np.minimum(own_rows + stride, n_rows) - 1)
+    own_first = pose_rows.reshape(-1, 1, 1)
+    own_last = np.append(pose_rows[1:] - 1, n_rows - 1)
+    first = np.maximum(np.ceil(np.minimum(y0, y1)), own_first)
+    last = np.minimum(np.floor(np.maximum(y0, y1)), own_last.reshape(-1, 1, 1))
     count = np.where(y1 != y0, np.clip(last - first + 1, 0, None), 0).astype(np.int64).ravel()
     piece = np.repeat(np.arange(count.size), count)
     starts = np.cumsum(count) - count

@@ -32,13 +32,13 @@ class RayGrid:
     (between pixels, from before the first to past the last). ``cam_from_frame`` rotates
     them into the camera frame, where every ray has z > 0 and ``(x/z, y/z)`` are its
     undistorted normalized coordinates; the per-row and per-column min/max of those
-    coordinates bound which pixels can see a plane. ``dirs_by_pixel`` (rows * W, 3) holds
-    ``dirs`` pixel by pixel, row-major, for gathering.
+    coordinates bound which pixels can see a plane. ``dirs_by_component`` (3, rows * W)
+    holds ``dirs`` component by component, each row-major, for gathering.
     ``k`` and ``dist`` project camera-frame points to pixels (polygon corners, for culling).
     """
 
     dirs: np.ndarray
-    dirs_by_pixel: np.ndarray
+    dirs_by_component: np.ndarray
     coarse_dirs: np.ndarray
     coarse_step_px: int
     cam_from_frame: np.ndarray
@@ -76,7 +76,7 @@ class RayGrid:
         dirs = posed(rays_cam)
         return cls(
             dirs=dirs,
-            dirs_by_pixel=np.ascontiguousarray(dirs.transpose(0, 2, 1).reshape(-1, 3)),
+            dirs_by_component=np.ascontiguousarray(dirs.transpose(1, 0, 2).reshape(3, -1)),
             coarse_dirs=posed(coarse_rays_cam),
             coarse_step_px=coarse_step_px,
             cam_from_frame=np.asarray(cam_from_frame, dtype=np.float64),
@@ -107,19 +107,32 @@ class RayGrid:
             xy = np.clip(corners_cam[..., :2] / z, -1e3, 1e3)
             return normalised_to_pixels(self.k, distort_normalised(self.dist, xy))
 
-    def blocks_seeing(self, corners_cam: np.ndarray) -> list[tuple[slice, slice] | None]:
+    def blocks_seeing(
+        self, points_cam: np.ndarray, pose_rows: np.ndarray
+    ) -> list[tuple[slice, slice] | None]:
         """Per convex polygon, the rows and columns of the pixels that can see it.
 
-        ``corners_cam`` (N, P, 4, 3) from :meth:`corners_in_camera`, N = 1 or rows. In
-        front of the camera a polygon's image is the hull of its corners' images, so a
-        pixel whose normalized coordinates fall outside the corners' box at its row's pose
-        cannot see it. None: no pixel can; a corner at or behind the camera plane: all.
+        ``points_cam`` (M, P, K, 3) from :meth:`corners_in_camera`: the polygons' outline
+        points at the poses of rows ``pose_rows`` (M,), increasing (M = 1: one pose for all
+        rows). In front of the camera a polygon's image is the hull of its points' images,
+        so a pixel whose normalized coordinates fall outside the points' box cannot see it.
+        A row between two of those rows takes the union of their boxes (the motion between
+        them is smooth), and every box is one pixel wider. None: no pixel can see the
+        polygon; a point at or behind the camera plane: all can.
         """
-        cam = corners_cam
+        cam = points_cam
         n_rows, width = self.shape
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2]
-        box = np.stack([x.min(-1), x.max(-1), y.min(-1), y.max(-1)], axis=-1)  # (N, P, 4)
+        box = np.stack([x.min(-1), x.max(-1), y.min(-1), y.max(-1)], axis=-1)  # (M, P, 4)
+        if box.shape[0] > 1:
+            between = np.searchsorted(pose_rows, np.arange(n_rows), "right") - 1
+            between = np.clip(between, 0, box.shape[0] - 2)
+            lower, upper = box[between], box[between + 1]
+            box = np.concatenate(
+                [np.minimum(lower, upper)[..., 0::2], np.maximum(lower, upper)[..., 1::2]], -1
+            )[..., [0, 2, 1, 3]]
+        box = box + np.array([-1.0, 1.0, -1.0, 1.0]) / np.diag(self.k)[[0, 0, 1, 1]]
         row_ok = boxes_overlap(self.row_bounds[:, None], box)  # (rows, P)
         # Each polygon's box over the rows that can see it, against the columns' bounds.
         box = np.broadcast_to(box, row_ok.shape + (4,))

@@ -33,7 +33,7 @@ from rig.backends.sim.charuco_board import (
 )
 from rig.backends.sim.led import LedConfig, led_on_fraction, led_plane
 from rig.backends.sim.planes import Plane, plane_axes
-from rig.backends.sim.raster import CORNER_ROW_STRIDE, NO_HIT_Q3, FrameMaps, rasterise
+from rig.backends.sim.raster import NO_HIT_Q3, FrameMaps, outline_rows, rasterise
 from rig.backends.sim.rays import RayGrid
 from rig.backends.sim.textures import procedural_texture
 from strictdata import from_dict as config_from_dict
@@ -93,10 +93,12 @@ class Scene:
         geo = self._tables
         r_wc = np.asarray(r_wc, dtype=np.float64).reshape(-1, 3, 3)
         c_w = np.asarray(c_w, dtype=np.float64).reshape(-1, 3)
-        axes = geo["axes"]  # (P, 3, 3): columns u, v, normal
-        rt_axes = np.swapaxes(np.swapaxes(r_wc, 1, 2)[:, None] @ axes, 2, 3)  # (N, P, axis, 3)
-        offset = c_w[:, None] - geo["centres"][None]  # (N, P, 3): c - p
-        along = (offset[:, :, None] @ axes)[:, :, 0]  # (N, P, 3): axis . (c - p)
+        n_poses, n_planes = r_wc.shape[0], len(self.planes)
+        axes = geo["axes"].transpose(1, 0, 2).reshape(3, -1)  # (3, 3P): each plane's u, v, n
+        rt_axes = (np.swapaxes(r_wc, 1, 2) @ axes).reshape(n_poses, 3, n_planes, 3)
+        rt_axes = rt_axes.transpose(0, 2, 3, 1)  # (N, P, axis, 3): R.T @ axis
+        centres_along = np.einsum("pi,pik->pk", geo["centres"], geo["axes"])  # axis . p
+        along = (c_w @ axes).reshape(n_poses, n_planes, 3) - centres_along  # axis . (c - p)
         depth = -along[..., 2]  # n . (p - c)
         degenerate = np.abs(depth) < 1e-9  # origin in the plane: never a hit
         h3 = rt_axes[:, :, 2] / np.where(degenerate, 1.0, depth)[..., None]
@@ -135,28 +137,23 @@ class Scene:
             borderValue=(float(np.rint(self.background_level * 255.0)),) * 4,
         )
         fraction = np.broadcast_to(np.asarray(led_on_fraction), (grid.shape[0],))
-        on_rows = np.flatnonzero(fraction > 0)
-        if self.led is None or maps.led_mask is None or on_rows.size == 0:
+        if self.led is None or maps.led_mask is None or not np.any(fraction > 0):
             return image
-        mask = maps.led_mask[on_rows]
-        if not mask.any():
-            return image
-        add_dn = (self.led.on_level * 255.0 * fraction[on_rows])[:, None] * mask
-        lit = image[on_rows] + (add_dn if image.ndim == 2 else add_dn[..., None])
-        # floor(x + u) leaves an unlit pixel's whole DN as it is.
+        rows, cols = np.nonzero(maps.led_mask & (fraction > 0)[:, None])
+        add_dn = self.led.on_level * 255.0 * fraction[rows]
+        lit = image[rows, cols] + (add_dn if image.ndim == 2 else add_dn[:, None])
+        # Rounding with dither: floor(x + u), u uniform in [0, 1) (0.5 without noise).
         lit = np.floor(lit + (0.5 if dither is None else dither.random(lit.shape)))
-        image[on_rows] = np.clip(lit, 0, 255).astype(np.uint8)
+        image[rows, cols] = np.clip(lit, 0, 255).astype(np.uint8)
         return image
 
     def frame_maps(self, r_wc: np.ndarray, c_w: np.ndarray, grid: RayGrid) -> FrameMaps:
         """Atlas coordinates of every pixel of a posed grid (see :meth:`render_rows`)."""
         g_all = self.plane_homographies(r_wc, c_w)
-        t = self._tables
-        corners_cam = grid.corners_in_camera(t["corners"], r_wc, c_w)
-        stride = CORNER_ROW_STRIDE  # the outlines move little between these poses
-        outline_cam = grid.corners_in_camera(t["outline"], r_wc[::stride], c_w[::stride])
+        rows = outline_rows(r_wc.shape[0])
+        outline_cam = grid.corners_in_camera(self._tables["outline"], r_wc[rows], c_w[rows])
         discs = tuple(p.disc for p in self.planes)
-        return rasterise(t, discs, g_all, grid, corners_cam, outline_cam)
+        return rasterise(self._tables, discs, g_all, grid, outline_cam)
 
     def shade(
         self,
