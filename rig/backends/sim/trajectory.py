@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, TypeVar
 
 import numpy as np
@@ -114,14 +115,20 @@ class HandheldConfig:
         """Parse a plain dict; unknown keys are an error."""
         return config_from_dict(cls, d, cls.__name__)
 
-    def motion(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation vector (N, 3) rad and offset (N, 3) m in the start frame at ``t_s``."""
+    @cached_property
+    def _sinusoids(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frequency (Hz), phase (rad) and amplitude (6, components) of every sinusoid."""
         rng = np.random.default_rng(self.seed)
         lo, hi = np.log(self.band_hz[0]), np.log(self.band_hz[1])
         freq_hz = np.exp(rng.uniform(lo, hi, size=(6, self.components)))
         phase_rad = rng.uniform(0.0, 2.0 * np.pi, size=(6, self.components))
         peak = np.concatenate([np.deg2rad(self.rate_peak_deg_s), self.speed_peak_m_s])
         amplitude = peak[:, None] / (self.components * 2.0 * np.pi * freq_hz)
+        return freq_hz, phase_rad, amplitude
+
+    def motion(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation vector (N, 3) rad and offset (N, 3) m in the start frame at ``t_s``."""
+        freq_hz, phase_rad, amplitude = self._sinusoids
         # Shift each sinusoid so that the start pose is exact at t = 0.
         arg = 2.0 * np.pi * freq_hz[None] * t_s[:, None, None] + phase_rad[None]
         signal = (amplitude[None] * (np.sin(arg) - np.sin(phase_rad)[None])).sum(axis=2)
@@ -240,9 +247,14 @@ class Trajectory:
         """Rig-to-world rotations (N, 3, 3) and rig centres in world (N, 3) m at ``t_us``."""
         t_s = (np.atleast_1d(np.asarray(t_us, dtype=np.float64)) - self.config.t0_us) * 1e-6
         rotvec, offset_m = self.config.motion(t_s.ravel())
-        r0 = rotation_from_rotvec(np.deg2rad(self.config.start_rotation_deg))[0]
-        c0 = np.asarray(self.config.start_position_m, dtype=np.float64)
+        r0, c0 = self._start_pose
         return r0 @ rotation_from_rotvec(rotvec), c0 + offset_m @ r0.T
+
+    @cached_property
+    def _start_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rig-to-world rotation (3, 3) and centre (3,) m at the start."""
+        r0 = rotation_from_rotvec(np.deg2rad(self.config.start_rotation_deg))[0]
+        return r0, np.asarray(self.config.start_position_m, dtype=np.float64)
 
 
 def trajectory_from_config(cfg: Mapping[str, Any]) -> Trajectory:
