@@ -37,13 +37,13 @@ class FrameMaps:
     """Atlas coordinates of every pixel and the pixels that see the LED.
 
     ``map_x``, ``map_y`` (rows, W) float32 index the scene's atlas (a miss points far
-    outside it, at the background); ``led_mask`` (rows, W) is True where the nearest hit
-    is the LED disc (None: the scene has no LED).
+    outside it, at the background); ``led_pixels`` are the rows and columns (n,) of the
+    pixels whose nearest hit is the LED disc (None: the scene has no LED).
     """
 
     map_x: np.ndarray
     map_y: np.ndarray
-    led_mask: np.ndarray | None
+    led_pixels: tuple[np.ndarray, np.ndarray] | None
 
 
 def rasterise(
@@ -94,23 +94,30 @@ def rasterise(
     span_rows, span_index = np.nonzero(exact)
     cols = span_index[:, None] * step - step // 2 + np.arange(step)  # (spans, step)
     led = tables["led_index"]
-    led_mask = None
+    led_rows: list[np.ndarray] = []
+    led_cols: list[np.ndarray] = []
     if led is not None:  # the LED's pixels: its uniform spans, then its exact pixels
-        uniform = (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
-        led_mask = np.repeat(uniform, step, axis=1)[:, step // 2 : step // 2 + width]
-    if span_rows.size == 0:
-        return FrameMaps(map_x, map_y, led_mask)
-    fine_x, fine_y, fine_led = _exact_spans(
-        tables, disc, g_all, grid, span_rows, np.clip(cols, 0, width - 1)
-    )
-    inside_image = (cols >= 0) & (cols < width)
-    rows_px = np.broadcast_to(span_rows[:, None], cols.shape)[inside_image]
-    cols = cols[inside_image]
-    map_x[rows_px, cols] = fine_x[inside_image]
-    map_y[rows_px, cols] = fine_y[inside_image]
-    if led_mask is not None:
-        led_mask[rows_px, cols] = fine_led[inside_image]
-    return FrameMaps(map_x, map_y, led_mask)
+        uniform_rows, uniform_spans = np.nonzero(
+            (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
+        )
+        uniform_cols = uniform_spans[:, None] * step - step // 2 + np.arange(step)
+        in_image = (uniform_cols >= 0) & (uniform_cols < width)
+        led_rows.append(np.broadcast_to(uniform_rows[:, None], uniform_cols.shape)[in_image])
+        led_cols.append(uniform_cols[in_image])
+    if span_rows.size:
+        fine_x, fine_y, fine_led = _exact_spans(
+            tables, disc, g_all, grid, span_rows, np.clip(cols, 0, width - 1)
+        )
+        inside_image = (cols >= 0) & (cols < width)
+        rows_px = np.broadcast_to(span_rows[:, None], cols.shape)[inside_image]
+        cols = cols[inside_image]
+        map_x[rows_px, cols] = fine_x[inside_image]
+        map_y[rows_px, cols] = fine_y[inside_image]
+        fine_led = fine_led[inside_image]
+        led_rows.append(rows_px[fine_led])
+        led_cols.append(cols[fine_led])
+    led_pixels = (np.concatenate(led_rows), np.concatenate(led_cols)) if led is not None else None
+    return FrameMaps(map_x, map_y, led_pixels)
 
 
 def outline_rows(n_poses: int) -> np.ndarray:

@@ -137,9 +137,11 @@ class Scene:
             borderValue=(float(np.rint(self.background_level * 255.0)),) * 4,
         )
         fraction = np.broadcast_to(np.asarray(led_on_fraction), (grid.shape[0],))
-        if self.led is None or maps.led_mask is None or not np.any(fraction > 0):
+        if self.led is None or maps.led_pixels is None:
             return image
-        rows, cols = np.nonzero(maps.led_mask & (fraction > 0)[:, None])
+        rows, cols = maps.led_pixels
+        lit = fraction[rows] > 0
+        rows, cols = rows[lit], cols[lit]
         add_dn = self.led.on_level * 255.0 * fraction[rows]
         lit = image[rows, cols] + (add_dn if image.ndim == 2 else add_dn[:, None])
         # Rounding with dither: floor(x + u), u uniform in [0, 1) (0.5 without noise).
