@@ -1,21 +1,25 @@
 """Rasterise a posed pixel grid into atlas coordinates: exact planes, few evaluations.
 
 Every row of a frame has its own pose (an RS row's mid-exposure; one pose for a GS frame),
-so each row is computed on its own, which keeps an RS row bit-identical to a GS frame
-rendered at that row's time. Within a row, the homogeneous texture coordinates of a plane,
-``Q = A_i @ G_i @ d`` (the scene module's ``G``, the atlas scale and offset ``A_i``), are
-linear in the ray direction ``d``; ``d`` varies smoothly along the row (the lens), so:
+so each row is computed on its own, which keeps an RS row equal to a GS frame rendered at
+that row's time (within 1 DN: the two may pick different spans to evaluate exactly).
+Within a row, the homogeneous texture coordinates of a plane, ``Q = A_i @ G_i @ d`` (the
+scene module's ``G``, the atlas scale and offset ``A_i``), are linear in the ray direction
+``d``; ``d`` varies smoothly along the row (the lens), so:
 
-1. every plane is evaluated and z-buffered only at the coarse columns ``0, s, 2s, ...``;
+1. every plane is evaluated and z-buffered only at the coarse columns ``0, s, 2s, ...``,
+   inside the block of rows and columns that can see it (:meth:`RayGrid.blocks_seeing`);
 2. a span between two coarse samples that see the same plane, with no narrow polygon
-   chord and no disc in it, takes ``Q`` interpolated linearly between them and its coordinates as
-   ``Q1 / Q3, Q2 / Q3`` (exact in an undistorted camera, within ~0.005 texel through the
+   chord in it, takes ``Q`` interpolated linearly between them and its coordinates as
+   ``Q1 / Q3, Q2 / Q3`` (exact in an undistorted camera, within ~0.03 texel through the
    default lenses);
-3. every other span (an occlusion edge, a thin plane or corner, the LED) is evaluated
-   exactly at every pixel, as the reference ray caster :meth:`Scene.shade` does.
+3. every other span (an occlusion edge, a thin plane or corner) is evaluated exactly at
+   every pixel, every plane at once, as the reference ray caster :meth:`Scene.shade` does.
 
 A plane can only hide between two samples where its chord in a row is shorter than ``s``
-(a thin plane, or next to its top or bottom corner): such spans are exact too.
+(a thin plane, or next to its top or bottom corner): such spans are exact too. The chords
+and the blocks come from the planes' outlines projected at every ``OUTLINE_ROW_STRIDE``-th
+row's pose (docs/decisions/0016-sim-render-outline-poses.md).
 """
 
 from __future__ import annotations
