@@ -149,24 +149,23 @@ def _exact_spans(
     """Atlas x, y and LED flag (spans, step) of the pixels ``cols`` (spans, step) of rows
     ``span_rows``, every plane at every pixel (the reference's way).
 
-    All planes at once, in arrays (step, planes, spans) with the spans innermost: ``q``
-    from the row's ``G``, then the nearest plane whose outline holds the hit (the first on
-    a tie, as in the z-buffer).
+    All planes at once: ``q`` (spans, step, 3 * planes) is one batched matmul of each
+    span's rays with its row's ``G``; then the nearest plane whose outline holds the hit
+    (the first on a tie, as in the z-buffer).
     """
-    pixel = span_rows * grid.shape[1] + cols.T  # (step, spans)
-    d = grid.dirs_by_component[:, pixel]  # (3, step, spans)
-    g = g_all.transpose(1, 2, 0)  # (3P, 3, N)
-    g = g if g.shape[2] == 1 else g[..., span_rows]
-    q = g[:, 0] * d[0][:, None] + g[:, 1] * d[1][:, None] + g[:, 2] * d[2][:, None]
-    q = q.reshape(cols.shape[1], -1, 3, span_rows.size)  # (step, planes, 3, spans)
-    q1, q2, q3 = q[:, :, 0], q[:, :, 1], q[:, :, 2]
+    n_spans = span_rows.size
+    d = grid.dirs_by_pixel[span_rows[:, None] * grid.shape[1] + cols]  # (spans, step, 3)
+    g = g_all.transpose(0, 2, 1)  # (N, 3, 3P)
+    g = np.broadcast_to(g, (n_spans,) + g.shape[1:]) if g.shape[0] == 1 else g[span_rows]
+    q = (d @ g).reshape(cols.size, -1, 3)  # (pixels, planes, 3)
+    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
     inside = np.maximum(np.abs(q1), np.abs(q2)) <= q3
     discs = np.flatnonzero(disc)
     if discs.size:
         c1, c2, c3 = q1[:, discs], q2[:, discs], q3[:, discs]
         inside[:, discs] = c1 * c1 + c2 * c2 <= c3 * c3
     key = np.where(inside, q3, NO_HIT_Q3)
-    nearest = key.argmax(axis=1)[:, None]  # (step, 1, spans)
+    nearest = key.argmax(axis=1)[:, None]
     hit = np.take_along_axis(key, nearest, axis=1)[:, 0] > NO_HIT_Q3
     index = np.where(hit, nearest[:, 0] + 1, 0).astype(np.uint8)
     q1, q2 = (np.take_along_axis(c, nearest, axis=1)[:, 0] for c in (q1, q2))
@@ -175,7 +174,7 @@ def _exact_spans(
     map_y = (tables["scale_y"][index] * q2 + tables["offset_y"][index] * q3) / q3
     led = tables["led_index"]
     is_led = index == (led if led is not None else -1)
-    return map_x.T, map_y.T, is_led.T
+    return map_x.reshape(cols.shape), map_y.reshape(cols.shape), is_led.reshape(cols.shape)
 
 
 class _Hits:

@@ -32,13 +32,13 @@ class RayGrid:
     (between pixels, from before the first to past the last). ``cam_from_frame`` rotates
     them into the camera frame, where every ray has z > 0 and ``(x/z, y/z)`` are its
     undistorted normalized coordinates; the per-row and per-column min/max of those
-    coordinates bound which pixels can see a plane. ``dirs_by_component`` (3, rows * W)
-    holds ``dirs`` component by component, each row-major, for gathering.
+    coordinates bound which pixels can see a plane. ``dirs_by_pixel`` (rows * W, 3) holds
+    ``dirs`` pixel by pixel, row-major, for gathering.
     ``k`` and ``dist`` project camera-frame points to pixels (polygon corners, for culling).
     """
 
     dirs: np.ndarray
-    dirs_by_component: np.ndarray
+    dirs_by_pixel: np.ndarray
     coarse_dirs: np.ndarray
     coarse_step_px: int
     cam_from_frame: np.ndarray
@@ -76,7 +76,7 @@ class RayGrid:
         dirs = posed(rays_cam)
         return cls(
             dirs=dirs,
-            dirs_by_component=np.ascontiguousarray(dirs.transpose(1, 0, 2).reshape(3, -1)),
+            dirs_by_pixel=np.ascontiguousarray(dirs.transpose(0, 2, 1).reshape(-1, 3)),
             coarse_dirs=posed(coarse_rays_cam),
             coarse_step_px=coarse_step_px,
             cam_from_frame=np.asarray(cam_from_frame, dtype=np.float64),
