@@ -1,21 +1,25 @@
 """Rasterise a posed pixel grid into atlas coordinates: exact planes, few evaluations.
 
 Every row of a frame has its own pose (an RS row's mid-exposure; one pose for a GS frame),
-so each row is computed on its own, which keeps an RS row bit-identical to a GS frame
-rendered at that row's time. Within a row, the homogeneous texture coordinates of a plane,
-``Q = A_i @ G_i @ d`` (the scene module's ``G``, the atlas scale and offset ``A_i``), are
-linear in the ray direction ``d``; ``d`` varies smoothly along the row (the lens), so:
+so each row is computed on its own, which keeps an RS row equal to a GS frame rendered at
+that row's time (within 1 DN: the two may pick different spans to evaluate exactly).
+Within a row, the homogeneous texture coordinates of a plane, ``Q = A_i @ G_i @ d`` (the
+scene module's ``G``, the atlas scale and offset ``A_i``), are linear in the ray direction
+``d``; ``d`` varies smoothly along the row (the lens), so:
 
-1. every plane is evaluated and z-buffered only at the coarse columns ``0, s, 2s, ...``;
+1. every plane is evaluated and z-buffered only at the coarse columns ``0, s, 2s, ...``,
+   inside the block of rows and columns that can see it (:meth:`RayGrid.blocks_seeing`);
 2. a span between two coarse samples that see the same plane, with no narrow polygon
-   chord and no disc in it, takes ``Q`` interpolated linearly between them and its coordinates as
-   ``Q1 / Q3, Q2 / Q3`` (exact in an undistorted camera, within ~0.005 texel through the
+   chord in it, takes ``Q`` interpolated linearly between them and its coordinates as
+   ``Q1 / Q3, Q2 / Q3`` (exact in an undistorted camera, within ~0.03 texel through the
    default lenses);
-3. every other span (an occlusion edge, a thin plane or corner, the LED) is evaluated
-   exactly at every pixel, as the reference ray caster :meth:`Scene.shade` does.
+3. every other span (an occlusion edge, a thin plane or corner) is evaluated exactly at
+   every pixel, every plane at once, as the reference ray caster :meth:`Scene.shade` does.
 
 A plane can only hide between two samples where its chord in a row is shorter than ``s``
-(a thin plane, or next to its top or bottom corner): such spans are exact too.
+(a thin plane, or next to its top or bottom corner): such spans are exact too. The chords
+and the blocks come from the planes' outlines projected at every ``OUTLINE_ROW_STRIDE``-th
+row's pose (docs/decisions/0016-sim-render-outline-poses.md).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from rig.backends.sim.atlas import lookup
 from rig.backends.sim.rays import RayGrid
 
 NO_HIT_Q3 = np.float32(1e-30)  # below any real 1/range; keeps q1/q3 finite for misses
-CORNER_ROW_STRIDE = 4  # rows between the poses at which an RS frame's corners are projected
+OUTLINE_ROW_STRIDE = 8  # rows between the poses at which an RS frame's outlines are projected
 
 
 @dataclass(frozen=True)
@@ -37,13 +41,13 @@ class FrameMaps:
     """Atlas coordinates of every pixel and the pixels that see the LED.
 
     ``map_x``, ``map_y`` (rows, W) float32 index the scene's atlas (a miss points far
-    outside it, at the background); ``led_mask`` (rows, W) is True where the nearest hit
-    is the LED disc (None: the scene has no LED).
+    outside it, at the background); ``led_pixels`` are the rows and columns (n,) of the
+    pixels whose nearest hit is the LED disc (None: the scene has no LED).
     """
 
     map_x: np.ndarray
     map_y: np.ndarray
-    led_mask: np.ndarray | None
+    led_pixels: tuple[np.ndarray, np.ndarray] | None
 
 
 def rasterise(
@@ -51,20 +55,20 @@ def rasterise(
     disc: tuple[bool, ...],
     g_all: np.ndarray,
     grid: RayGrid,
-    corners_cam: np.ndarray,
     outline_cam: np.ndarray,
 ) -> FrameMaps:
     """Atlas coordinates for a grid posed by ``g_all`` (N, 3 * planes, 3), N = 1 or rows.
 
     ``tables`` are the atlas tables (:func:`rig.backends.sim.atlas.build_tables`), ``disc``
-    which planes are discs, ``corners_cam`` (N, P, 4, 3) the planes' corners in the camera
-    frame at the same poses (:meth:`RayGrid.corners_in_camera`), ``outline_cam``
-    (N', P, K, 3) their outlines at every ``CORNER_ROW_STRIDE``-th pose.
+    which planes are discs, ``outline_cam`` (M, P, K, 3) the planes' outlines in the
+    camera frame (:meth:`RayGrid.corners_in_camera`) at the poses of the rows
+    :func:`outline_rows` (one pose for N = 1).
     """
     n_rows, width = grid.shape
     step = grid.coarse_step_px
     n_coarse = grid.coarse_dirs.shape[2]
-    visible = grid.blocks_seeing(corners_cam)
+    pose_rows = outline_rows(n_rows if g_all.shape[0] > 1 else 1)
+    visible = grid.blocks_seeing(outline_cam, pose_rows)
     # 1. Every plane at the coarse columns (a pixel block's samples: the spans holding it).
     coarse = _Hits((n_rows, n_coarse))
     for i, block in enumerate(visible):
@@ -79,7 +83,7 @@ def rasterise(
     # 2. Spans to evaluate at every pixel, against every plane: the two ends see different
     #    planes, or a plane could hide between them (a narrow chord).
     exact = coarse.index[:, 1:] != coarse.index[:, :-1]
-    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, grid, outline_cam)
+    exact |= _spans_a_plane_could_hide_in(n_coarse - 1, visible, grid, outline_cam, pose_rows)
     # 3. The homogeneous coordinates interpolated along each row (module docstring).
     q_coarse = coarse.atlas_q(tables)
     full = [
@@ -92,23 +96,41 @@ def rasterise(
     map_y = cv2.divide(full[1], full[2])
     # 4. The exact spans, pixel by pixel.
     span_rows, span_index = np.nonzero(exact)
-    cols = (span_index[:, None] * step - step // 2 + np.arange(step)[None]).ravel()
-    rows_px = np.repeat(span_rows, step)
-    inside_image = (cols >= 0) & (cols < width)
-    rows_px, cols = rows_px[inside_image], cols[inside_image]
+    cols = span_index[:, None] * step - step // 2 + np.arange(step)  # (spans, step)
     led = tables["led_index"]
-    led_mask = None
+    led_rows: list[np.ndarray] = []
+    led_cols: list[np.ndarray] = []
     if led is not None:  # the LED's pixels: its uniform spans, then its exact pixels
-        uniform = (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
-        led_mask = np.repeat(uniform, step, axis=1)[:, step // 2 : step // 2 + width]
-    if rows_px.size == 0:
-        return FrameMaps(map_x, map_y, led_mask)
-    fine_x, fine_y, fine_led = _exact_pixels(tables, disc, g_all, grid, visible, rows_px, cols)
-    map_x[rows_px, cols] = fine_x
-    map_y[rows_px, cols] = fine_y
-    if led_mask is not None:
-        led_mask[rows_px, cols] = fine_led
-    return FrameMaps(map_x, map_y, led_mask)
+        uniform_rows, uniform_spans = np.nonzero(
+            (coarse.index[:, :-1] == led) & (coarse.index[:, 1:] == led) & ~exact
+        )
+        uniform_cols = uniform_spans[:, None] * step - step // 2 + np.arange(step)
+        in_image = (uniform_cols >= 0) & (uniform_cols < width)
+        led_rows.append(np.broadcast_to(uniform_rows[:, None], uniform_cols.shape)[in_image])
+        led_cols.append(uniform_cols[in_image])
+    if span_rows.size:
+        fine_x, fine_y, fine_led = _exact_spans(
+            tables, disc, g_all, grid, span_rows, np.clip(cols, 0, width - 1)
+        )
+        inside_image = (cols >= 0) & (cols < width)
+        rows_px = np.broadcast_to(span_rows[:, None], cols.shape)[inside_image]
+        cols = cols[inside_image]
+        map_x[rows_px, cols] = fine_x[inside_image]
+        map_y[rows_px, cols] = fine_y[inside_image]
+        fine_led = fine_led[inside_image]
+        led_rows.append(rows_px[fine_led])
+        led_cols.append(cols[fine_led])
+    led_pixels = (np.concatenate(led_rows), np.concatenate(led_cols)) if led is not None else None
+    return FrameMaps(map_x, map_y, led_pixels)
+
+
+def outline_rows(n_poses: int) -> np.ndarray:
+    """Rows at whose poses a frame of ``n_poses`` row poses projects the planes' outlines.
+
+    Every ``OUTLINE_ROW_STRIDE``-th row and the last (at the trajectory presets' peak
+    rates the outlines move by under a pixel between them); ``[0]`` for one pose.
+    """
+    return np.unique(np.append(np.arange(0, n_poses, OUTLINE_ROW_STRIDE), n_poses - 1))
 
 
 def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
@@ -116,40 +138,43 @@ def span_of(column: float | np.ndarray, step: int) -> np.ndarray:
     return np.floor((np.asarray(column) + step // 2) / step).astype(np.int64)
 
 
-def _exact_pixels(
+def _exact_spans(
     tables: dict,
     disc: tuple[bool, ...],
     g_all: np.ndarray,
     grid: RayGrid,
-    visible: list[tuple[slice, slice] | None],
-    rows_px: np.ndarray,
+    span_rows: np.ndarray,
     cols: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Atlas x, y and LED flag of pixels (row-major order), every plane at every pixel.
+    """Atlas x, y and LED flag (spans, step) of the pixels ``cols`` (spans, step) of rows
+    ``span_rows``, every plane at every pixel (the reference's way).
 
-    The pixels of a row go side by side into a (rows, k) array padded with column 0, so
-    each plane is one batched matmul over its rows, as in the coarse pass.
+    All planes at once: ``q`` (spans, step, 3 * planes) is one batched matmul of each
+    span's rays with its row's ``G``; then the nearest plane whose outline holds the hit
+    (the first on a tie, as in the z-buffer).
     """
-    n_rows = grid.shape[0]
-    counts = np.bincount(rows_px, minlength=n_rows)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    position = np.arange(rows_px.size) - first[rows_px]
-    padded_cols = np.zeros((n_rows, int(counts.max())), dtype=np.int64)
-    padded_cols[rows_px, position] = cols
-    pixel = np.arange(n_rows)[:, None] * grid.shape[1] + padded_cols
-    dirs = np.ascontiguousarray(grid.dirs_by_pixel[pixel].transpose(0, 2, 1))
-    hits = _Hits(padded_cols.shape)
-    for i, block in enumerate(visible):
-        if block is None:
-            continue
-        rows = block[0]
-        g = g_all[:, 3 * i : 3 * i + 3]
-        q = (g if g.shape[0] == 1 else g[rows]) @ dirs[rows]
-        hits.add(i, disc[i], (rows, slice(None)), q[:, 0], q[:, 1], q[:, 2])
-    q_atlas = hits.atlas_q(tables)[:, rows_px, position]
+    n_spans = span_rows.size
+    d = grid.dirs_by_pixel[span_rows[:, None] * grid.shape[1] + cols]  # (spans, step, 3)
+    g = g_all.transpose(0, 2, 1)  # (N, 3, 3P)
+    g = np.broadcast_to(g, (n_spans,) + g.shape[1:]) if g.shape[0] == 1 else g[span_rows]
+    q = (d @ g).reshape(cols.size, -1, 3)  # (pixels, planes, 3)
+    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
+    inside = np.maximum(np.abs(q1), np.abs(q2)) <= q3
+    discs = np.flatnonzero(disc)
+    if discs.size:
+        c1, c2, c3 = q1[:, discs], q2[:, discs], q3[:, discs]
+        inside[:, discs] = c1 * c1 + c2 * c2 <= c3 * c3
+    key = np.where(inside, q3, NO_HIT_Q3)
+    nearest = key.argmax(axis=1)[:, None]
+    hit = np.take_along_axis(key, nearest, axis=1)[:, 0] > NO_HIT_Q3
+    index = np.where(hit, nearest[:, 0] + 1, 0).astype(np.uint8)
+    q1, q2 = (np.take_along_axis(c, nearest, axis=1)[:, 0] for c in (q1, q2))
+    q3 = np.where(hit, np.take_along_axis(q3, nearest, axis=1)[:, 0], np.float32(1.0))
+    map_x = (tables["scale_x"][index] * q1 + tables["offset_x"][index] * q3) / q3
+    map_y = (tables["scale_y"][index] * q2 + tables["offset_y"][index] * q3) / q3
     led = tables["led_index"]
-    is_led = hits.index[rows_px, position] == (led if led is not None else -1)
-    return q_atlas[0] / q_atlas[2], q_atlas[1] / q_atlas[2], is_led
+    is_led = index == (led if led is not None else -1)
+    return map_x.reshape(cols.shape), map_y.reshape(cols.shape), is_led.reshape(cols.shape)
 
 
 class _Hits:
@@ -194,12 +219,6 @@ class _Hits:
 
 def _copy_where(source: np.ndarray, mask: np.ndarray, target: np.ndarray, region: tuple) -> None:
     """``target[region][mask] = source[mask]`` in place."""
-    if len(region) == 1:  # a fancy index: gather, select, scatter
-        index = region[0]
-        selected = target[index]
-        np.copyto(selected, source, where=mask)
-        target[index] = selected
-        return
     cv2.copyTo(source, mask.view(np.uint8), target[region])
 
 
@@ -208,6 +227,7 @@ def _spans_a_plane_could_hide_in(
     visible: list[tuple[slice, slice] | None],
     grid: RayGrid,
     outline_cam: np.ndarray,
+    pose_rows: np.ndarray,
 ) -> np.ndarray:
     """(rows, spans) True where a plane could fall between a span's two samples.
 
@@ -226,18 +246,7 @@ def _spans_a_plane_could_hide_in(
     ]
     if not planes:
         return marked
-    px = px[:, planes]
-    if px.shape[0] > 1:  # the outlines at every CORNER_ROW_STRIDE-th row's pose
-        px = np.repeat(px, CORNER_ROW_STRIDE, axis=0)[:n_rows]
-    x0, y0 = px[..., 0], px[..., 1]
-    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
-    row_of = np.arange(n_rows, dtype=np.float64).reshape(-1, 1, 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (row_of - y0) / (y1 - y0)  # (rows, P', K)
-        crosses = (t >= 0) & (t <= 1)
-        x = x0 + t * (x1 - x0)
-    lo = np.where(crosses, x, np.inf).min(-1)  # (rows, P')
-    hi = np.where(crosses, x, -np.inf).max(-1)
+    lo, hi = _chords(px[:, planes], pose_rows, n_rows)
     seen = np.isfinite(lo) & np.isfinite(hi) & (hi > -step) & (lo < (n_spans + 1) * step)
     # Narrow chords: the spans from lo to hi, one more either side.
     narrow = seen & (hi - lo < 2 * step)
@@ -251,3 +260,35 @@ def _spans_a_plane_could_hide_in(
         ok = (span <= last) & (span >= 0) & (span < n_spans)
         marked[r_idx[ok], span[ok]] = True
     return marked
+
+
+def _chords(
+    outlines_px: np.ndarray, pose_rows: np.ndarray, n_rows: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Leftmost and rightmost x (rows, P) where each row crosses each closed outline.
+
+    ``outlines_px`` (M, P, K, 2) at the poses of rows ``pose_rows`` (M,); each pose
+    stands for the rows from its own to the next one's (the last pose, if it is not the
+    only one, stands for the last row alone). Only the pieces a row crosses are
+    evaluated, at ``x0 + t (x1 - x0)``, ``t = (row - y0) / (y1 - y0)`` in [0, 1]; a row
+    crossing none gets inf and -inf.
+    """
+    n_poses, n_planes, n_points = outlines_px.shape[:3]
+    x0, y0 = outlines_px[..., 0], outlines_px[..., 1]
+    x1, y1 = np.roll(x0, -1, -1), np.roll(y0, -1, -1)  # each point's piece to the next one
+    own_first = pose_rows.reshape(-1, 1, 1)
+    own_last = np.append(pose_rows[1:] - 1, n_rows - 1)
+    first = np.maximum(np.ceil(np.minimum(y0, y1)), own_first)
+    last = np.minimum(np.floor(np.maximum(y0, y1)), own_last.reshape(-1, 1, 1))
+    count = np.where(y1 != y0, np.clip(last - first + 1, 0, None), 0).astype(np.int64).ravel()
+    piece = np.repeat(np.arange(count.size), count)
+    starts = np.cumsum(count) - count
+    row = first.ravel()[piece] + (np.arange(piece.size) - starts[piece])
+    x0, y0, x1, y1 = (v.ravel()[piece] for v in (x0, y0, x1, y1))
+    x = x0 + (row - y0) / (y1 - y0) * (x1 - x0)
+    at = (row.astype(np.int64), piece // n_points % n_planes)
+    lo = np.full((n_rows, n_planes), np.inf)
+    hi = np.full((n_rows, n_planes), -np.inf)
+    np.minimum.at(lo, at, x)
+    np.maximum.at(hi, at, x)
+    return lo, hi
