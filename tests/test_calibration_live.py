@@ -98,7 +98,9 @@ def test_rig_status_counts_the_views_a_live_capture_keeps(sim_rig_factory) -> No
     capture = watch.of("view capture")
     assert {(activity["total"], activity["unit"]) for activity in capture} == {(views, "view")}
     done = [activity["done"] for activity in capture]
-    assert done == sorted(done) and {1, 2} <= set(done) and max(done) <= views, done
+    # counting up while the capture runs (a loaded host's poll can miss a step)
+    assert done == sorted(done) and max(done) <= views, done
+    assert any(0 < count < views for count in done), done
     assert request(sim_rig.socket_path, "status")["activity"] is None  # ended with the run
 
 

@@ -151,6 +151,8 @@ def _last_metrics(stdout: str) -> dict[str, float]:
 
 
 def _record_alignment(sim_rig: SimRig, rrd: Path, seconds: float = 3.5):
+    """Record ``seconds`` of ``rig preview --align`` (long enough for a loaded host to
+    measure every metric at least once); its stdout, images and scalars."""
     result = sim_rig.rig("preview", "--save", str(rrd), "--duration", str(seconds), "--align")
     assert result.returncode == 0, result.stderr
     summary = re.search(r"preview: (\d+) images, (\d+) scalars", result.stdout)
@@ -215,7 +217,7 @@ def test_headless_alignment_recording_has_every_view_and_metric(
 @pytest.mark.sim_rig(*STILL_WITH_BOARD, "sim.gs.beam_splitter.baseline_m=[0.02,0,0]")
 def test_alignment_metrics_respond_to_a_baseline(sim_rig: SimRig, tmp_path: Path) -> None:
     """A 2 cm baseline between the optical centres: parallax between board and wall."""
-    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "baseline.rrd", seconds=2.5)
+    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "baseline.rrd")
     metrics = _last_metrics(stdout)
     assert metrics["parallax"] > 2.0
     assert metrics["board"] > 4.0 and metrics["residual"] > 1.0
@@ -228,7 +230,7 @@ def test_alignment_metrics_respond_to_a_rotation_since_calibration(
     sim_rig: SimRig, tmp_path: Path
 ) -> None:
     """The GS rolled by 0.9 degrees after calibration (of the nominal rig): hardly any parallax."""
-    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "rotation.rrd", seconds=2.5)
+    stdout, _, _ = _record_alignment(sim_rig, tmp_path / "rotation.rrd")
     metrics = _last_metrics(stdout)
     assert metrics["residual"] > 1.0 and metrics["board"] > 0.8
     assert metrics["parallax"] < 0.6
