@@ -125,14 +125,13 @@ class RayGrid:
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = cam[..., 0] / cam[..., 2], cam[..., 1] / cam[..., 2]
         box = np.stack([x.min(-1), x.max(-1), y.min(-1), y.max(-1)], axis=-1)  # (M, P, 4)
-        if box.shape[0] > 1:
+        is_min = np.array([True, False, True, False])
+        if box.shape[0] > 1:  # each row: the union of the boxes at the poses around it
             between = np.searchsorted(pose_rows, np.arange(n_rows), "right") - 1
             between = np.clip(between, 0, box.shape[0] - 2)
-            lower, upper = box[between], box[between + 1]
-            box = np.concatenate(
-                [np.minimum(lower, upper)[..., 0::2], np.maximum(lower, upper)[..., 1::2]], -1
-            )[..., [0, 2, 1, 3]]
-        box = box + np.array([-1.0, 1.0, -1.0, 1.0]) / np.diag(self.k)[[0, 0, 1, 1]]
+            before, after = box[between], box[between + 1]
+            box = np.where(is_min, np.minimum(before, after), np.maximum(before, after))
+        box = box + np.where(is_min, -1.0, 1.0) / np.diag(self.k)[[0, 0, 1, 1]]  # one pixel
         row_ok = boxes_overlap(self.row_bounds[:, None], box)  # (rows, P)
         # Each polygon's box over the rows that can see it, against the columns' bounds.
         box = np.broadcast_to(box, row_ok.shape + (4,))

@@ -140,8 +140,8 @@ class Scene:
         if self.led is None or maps.led_pixels is None:
             return image
         rows, cols = maps.led_pixels
-        lit = fraction[rows] > 0
-        rows, cols = rows[lit], cols[lit]
+        on = fraction[rows] > 0
+        rows, cols = rows[on], cols[on]
         add_dn = self.led.on_level * 255.0 * fraction[rows]
         lit = image[rows, cols] + (add_dn if image.ndim == 2 else add_dn[:, None])
         # Rounding with dither: floor(x + u), u uniform in [0, 1) (0.5 without noise).
