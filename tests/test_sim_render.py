@@ -290,8 +290,17 @@ def test_led_on_fraction_sums_intervals(scene):
     np.testing.assert_allclose(fraction, [15 / 40, 7 / 17, 0.0, 0.0])
 
 
-@pytest.mark.parametrize("seed", [5, 6])
-def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam, seed):
+@pytest.mark.parametrize(
+    ("motion", "after_us"),
+    [
+        ({"kind": "handheld", "seed": 5}, 30_000),
+        ({"kind": "handheld", "seed": 6}, 30_000),
+        # The legged gait's fastest vertical motion, at the panel's lower corner.
+        ({"kind": "legged"}, 130_000),
+    ],
+    ids=["handheld-5", "handheld-6", "legged"],
+)
+def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam, motion, after_us):
     """The fast rasteriser against the reference ray caster, at every pixel of a frame.
 
     Geometry: each pixel's atlas coordinates within 0.05 texel of the reference (a pixel
@@ -299,8 +308,9 @@ def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam, seed):
     OpenCV's 1/32-texel interpolation weights keep every value within 2.5 DN of the
     reference's unrounded float intensity.
     """
-    traj = trajectory_from_config({"kind": "handheld", "seed": seed, "t0_us": T0_US})
-    mids = rs_row_times_us(400, T0_US + 30_000, LINE_TIME_US, EXPOSURE_US, "top_down")
+    traj = trajectory_from_config({**motion, "t0_us": T0_US})
+    start_us = T0_US + after_us
+    mids = rs_row_times_us(400, start_us, LINE_TIME_US, EXPOSURE_US, "top_down")
     r_wc, c_w = traj.pose_at(mids)
     dirs_world = pixel_rays(rs_cam.K, rs_cam.dist, 640, 400) @ np.swapaxes(r_wc, 1, 2)
     origins = np.repeat(c_w[:, None], 640, axis=1).reshape(-1, 3)
@@ -312,7 +322,7 @@ def test_shade_agrees_with_fast_renderer_under_motion(scene, rs_cam, seed):
     error = np.hypot(maps.map_x - ref_x.reshape(400, 640), maps.map_y - ref_y.reshape(400, 640))
     assert error[hit].max() < 0.05, error[hit].max()
     intensity, depth = scene.shade(origins, dirs_world.reshape(-1, 3))
-    image = render_rs(scene, traj, rs_cam, T0_US + 30_000, LINE_TIME_US, EXPOSURE_US, "top_down")
+    image = render_rs(scene, traj, rs_cam, start_us, LINE_TIME_US, EXPOSURE_US, "top_down")
     difference = np.abs(image - intensity.reshape(400, 640, 3) * 255.0)
     assert difference.max() <= 2.5 and difference.mean() < 0.4, difference.max()
     assert np.all(np.isfinite(depth)) and depth.min() > 1.0 and depth.max() < 12.0

@@ -33,7 +33,7 @@ from rig.backends.sim.atlas import lookup
 from rig.backends.sim.rays import RayGrid
 
 NO_HIT_Q3 = np.float32(1e-30)  # below any real 1/range; keeps q1/q3 finite for misses
-OUTLINE_ROW_STRIDE = 8  # rows between the poses at which an RS frame's outlines are projected
+OUTLINE_ROW_STRIDE = 4  # rows between the poses at which an RS frame's outlines are projected
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,8 @@ def outline_rows(n_poses: int) -> np.ndarray:
     """Rows at whose poses a frame of ``n_poses`` row poses projects the planes' outlines.
 
     Every ``OUTLINE_ROW_STRIDE``-th row and the last (at the trajectory presets' peak
-    rates the outlines move by under a pixel between them); ``[0]`` for one pose.
+    rates the outlines move by a pixel at most between them: the legged gait's 0.25 px
+    per row at 640x400 with a 20 ms readout); ``[0]`` for one pose.
     """
     return np.unique(np.append(np.arange(0, n_poses, OUTLINE_ROW_STRIDE), n_poses - 1))
 
