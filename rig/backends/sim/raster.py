@@ -19,7 +19,7 @@ scene module's ``G``, the atlas scale and offset ``A_i``), are linear in the ray
 A plane can only hide between two samples where its chord in a row is shorter than ``s``
 (a thin plane, or next to its top or bottom corner): such spans are exact too. The chords
 and the blocks come from the planes' outlines projected at every ``OUTLINE_ROW_STRIDE``-th
-row's pose (docs/decisions/0016-sim-render-outline-poses.md).
+row's pose (docs/decisions/0017-sim-render-outline-poses.md).
 """
 
 from __future__ import annotations
