@@ -50,6 +50,7 @@ fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -249,6 +250,24 @@ def _prepare(rs_small: np.ndarray, gs_small: np.ndarray) -> _Pair:
                  count_weights)  # fmt: skip
 
 
+_thread_dis = threading.local()  # each thread's DIS instances (a DIS calc is not thread-safe)
+
+
+def _grid_dis(preset: int, patch_stride_px: int | None) -> cv2.DISOpticalFlow:
+    """This thread's DIS of ``preset`` one pyramid level less deep (and with patches
+    ``patch_stride_px`` apart if given), made once: a calc keeps no state from the last
+    one, and reusing the instance saves its set-up and buffers per pair."""
+    instances = _thread_dis.__dict__.setdefault("instances", {})
+    dis = instances.get((preset, patch_stride_px))
+    if dis is None:
+        dis = cv2.DISOpticalFlow_create(preset)
+        dis.setFinestScale(max(0, dis.getFinestScale() - 1))
+        if patch_stride_px is not None:
+            dis.setPatchStride(patch_stride_px)
+        instances[(preset, patch_stride_px)] = dis
+    return dis
+
+
 def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
                patch_stride_px: int | None = None) -> np.ndarray:  # fmt: skip
     """(h // 2, w // 2, 2) flow (reduced px) at the grid's pixels: DIS of the half-size
@@ -256,10 +275,7 @@ def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
     image, so the flow is the same without the cost of a full-size level). It starts from
     ``initial_px`` (the same shape and units) if given, else from zero; patches are
     ``patch_stride_px`` apart if given, else as the preset has them."""
-    dis = cv2.DISOpticalFlow_create(preset)
-    dis.setFinestScale(max(0, dis.getFinestScale() - 1))
-    if patch_stride_px is not None:
-        dis.setPatchStride(patch_stride_px)
+    dis = _grid_dis(preset, patch_stride_px)
     start = None
     if initial_px is not None:
         start = np.ascontiguousarray(initial_px * np.float32(1 / GRID_STEP_PX), np.float32)
