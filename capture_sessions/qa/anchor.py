@@ -279,7 +279,9 @@ def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
     start = None
     if initial_px is not None:
         start = np.ascontiguousarray(initial_px * np.float32(1 / GRID_STEP_PX), np.float32)
-    return dis.calc(pair.rs_half, pair.gs_half, start) * np.float32(GRID_STEP_PX)
+    flow = dis.calc(pair.rs_half, pair.gs_half, start)
+    flow *= np.float32(GRID_STEP_PX)
+    return flow
 
 
 def cell_means(grid_flow: np.ndarray, pair: _Pair) -> np.ndarray:
@@ -417,6 +419,7 @@ class _Profile:
     """The fit ``(y - k)(a + b z)`` of every curve at every candidate row ``k``: the
     weighted residual (K,) and the sums its coefficients come from (curves, K)."""
 
+    total: float  # the weighted sum of squares of the data (what no fit explains)
     rss: np.ndarray
     s11: np.ndarray
     s12: np.ndarray
@@ -449,8 +452,8 @@ def _profile(design: _Design, d: np.ndarray, w: np.ndarray) -> _Profile:
     det = product - s12 * s12
     det += 1e-9 * product + 1e-300  # a curve without data explains nothing
     explained = (r1 * (s22 * r1 - 2.0 * s12 * r2) + s11 * r2 * r2) / det
-    rss = float((wd * d).sum()) - explained.sum(axis=0)
-    return _Profile(rss, s11, s12, s22, r1, r2, det)
+    total = float((wd * d).sum())
+    return _Profile(total, total - explained.sum(axis=0), s11, s12, s22, r1, r2, det)
 
 
 def _tukey_weights(residual: np.ndarray, base: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -510,7 +513,7 @@ def _local_fit(design: _Design, d: np.ndarray, robust: np.ndarray, coefficients:
     rss_at = np.interp((row, row - delta, row + delta), candidates, rss)
     rss_here = max(float(rss_at[0]), 1e-12)
     separation = _separation(row, height, rss_at, rss_here / dof)
-    total = float((weights * d * d).sum())
+    total = profile.total
     explained = min(max(1.0 - rss_here / total, 0.0), 1.0) if total > 0 else 0.0
     confidence = explained * (1.0 - math.exp(-separation / CONFIDENCE_SEPARATION))
     return _Local(row, confidence, best, False, profile)
@@ -524,14 +527,13 @@ def _basins(rss: np.ndarray, height: int, step: float) -> list[int]:
     the other when the velocity changes down the image)."""
     apart = max(1, round(BASIN_SEPARATION_SHARE * height / step))
     least, last = int(np.argmin(rss)), len(rss) - 1
-    values = rss.tolist()  # Python floats: the loops below compare a few of them
-    limit = BASIN_RSS_RATIO * values[least]
-    minima = [i for i in range(1, last) if values[i] <= limit
-              and values[i] <= values[i - 1] and values[i] <= values[i + 1]]  # fmt: skip
-    if least in (0, last) and values[last - least] <= limit:
-        minima.append(last - least)
+    limit = BASIN_RSS_RATIO * float(rss[least])
+    inner = rss[1:-1]
+    minima = np.flatnonzero((inner <= limit) & (inner <= rss[:-2]) & (inner <= rss[2:])) + 1
+    if least in (0, last) and rss[last - least] <= limit:
+        minima = np.append(minima, last - least)
     chosen = [least]
-    for index in sorted(minima, key=values.__getitem__):
+    for index in minima[np.argsort(rss[minima], kind="stable")].tolist():
         if all(abs(index - other) >= apart for other in chosen):
             chosen.append(index)
     return chosen[:MAX_BASINS]

@@ -82,10 +82,10 @@ FLAGS = (
 def sharpness(luma: np.ndarray) -> float:
     """Variance of the Laplacian of a uint8 luma image (higher is sharper)."""
     # OpenCV's Laplacian kernel (ksize 1) on float32: the same values as cv2.Laplacian into
-    # int16, in two thirds of its time; its variance from two sums, in a third of meanStdDev's.
+    # int16, in two thirds of its time; its variance from one pass over them (meanStdDev,
+    # sums in double: the two sums' value to float rounding, in three fifths of their time).
     laplacian = cv2.filter2D(luma.astype(np.float32), cv2.CV_32F, LAPLACIAN_KERNEL)
-    mean = cv2.sumElems(laplacian)[0] / laplacian.size
-    return cv2.norm(laplacian, cv2.NORM_L2SQR) / laplacian.size - mean * mean
+    return float(cv2.meanStdDev(laplacian)[1][0, 0]) ** 2
 
 
 def measure_pair(rs: np.ndarray, gs: np.ndarray, recorded_anchor_row: float) -> dict[str, Any]:
