@@ -319,12 +319,15 @@ class _CellRefiner:
         textured = pair.textured[: height * step // GRID_STEP_PX].view(np.uint8)
         valid = cv2.resize(textured, size, interpolation=cv2.INTER_NEAREST)[:, :width]
         self.valid = valid.astype(np.float32)
-        measured = np.arange(height) * step
-        below = rs[np.minimum(measured + 1, rs.shape[0] - 1), :width]
-        above = rs[np.maximum(measured - 1, 0), :width]
-        planes = np.zeros((6, height, width), np.float32)  # 1, gx, gy, gx^2, gy^2, gx gy
+        # Views, not copies: the cells end at or above the last row, so every measured row
+        # has one below it.
+        rows = rs[: height * step : step, :width]
+        below = rs[1 : height * step : step, :width]
+        above = rs[np.maximum(np.arange(height) * step - 1, 0), :width]
+        planes = np.empty((6, height, width), np.float32)  # 1, gx, gy, gx^2, gy^2, gx gy
         planes[0] = self.valid
-        planes[1, :, 1:-1] = 0.5 * (rs[measured, 2:width] - rs[measured, : width - 2])
+        planes[1, :, [0, -1]] = 0.0
+        planes[1, :, 1:-1] = 0.5 * (rows[:, 2:] - rows[:, :-2])
         planes[1] *= self.valid
         planes[2] = 0.5 * (below - above) * self.valid
         self.gx, self.gy = planes[1].copy(), planes[2].copy()
@@ -332,7 +335,7 @@ class _CellRefiner:
         np.multiply(self.gy, self.gy, out=planes[4])
         np.multiply(self.gx, self.gy, out=planes[5])
         sums = cells.sums(planes)
-        self.rs = rs[measured, :width] * self.valid
+        self.rs = rows * self.valid
         self.count = np.maximum(sums[0], 1.0)
         self.mean_gx, self.mean_gy = sums[1] / self.count, sums[2] / self.count
         gxx = sums[3] - self.count * self.mean_gx**2 + LK_REGULARISATION
