@@ -50,6 +50,7 @@ fraction is ``anchor_row / (H - 1)`` (the middle scanline of H rows is fraction 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -249,6 +250,24 @@ def _prepare(rs_small: np.ndarray, gs_small: np.ndarray) -> _Pair:
                  count_weights)  # fmt: skip
 
 
+_thread_dis = threading.local()  # each thread's DIS instances (a DIS calc is not thread-safe)
+
+
+def _grid_dis(preset: int, patch_stride_px: int | None) -> cv2.DISOpticalFlow:
+    """This thread's DIS of ``preset`` one pyramid level less deep (and with patches
+    ``patch_stride_px`` apart if given), made once: a calc keeps no state from the last
+    one, and reusing the instance saves its set-up and buffers per pair."""
+    instances = _thread_dis.__dict__.setdefault("instances", {})
+    dis = instances.get((preset, patch_stride_px))
+    if dis is None:
+        dis = cv2.DISOpticalFlow_create(preset)
+        dis.setFinestScale(max(0, dis.getFinestScale() - 1))
+        if patch_stride_px is not None:
+            dis.setPatchStride(patch_stride_px)
+        instances[(preset, patch_stride_px)] = dis
+    return dis
+
+
 def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
                patch_stride_px: int | None = None) -> np.ndarray:  # fmt: skip
     """(h // 2, w // 2, 2) flow (reduced px) at the grid's pixels: DIS of the half-size
@@ -256,14 +275,13 @@ def _grid_flow(pair: _Pair, preset: int, initial_px: np.ndarray | None = None,
     image, so the flow is the same without the cost of a full-size level). It starts from
     ``initial_px`` (the same shape and units) if given, else from zero; patches are
     ``patch_stride_px`` apart if given, else as the preset has them."""
-    dis = cv2.DISOpticalFlow_create(preset)
-    dis.setFinestScale(max(0, dis.getFinestScale() - 1))
-    if patch_stride_px is not None:
-        dis.setPatchStride(patch_stride_px)
+    dis = _grid_dis(preset, patch_stride_px)
     start = None
     if initial_px is not None:
         start = np.ascontiguousarray(initial_px * np.float32(1 / GRID_STEP_PX), np.float32)
-    return dis.calc(pair.rs_half, pair.gs_half, start) * np.float32(GRID_STEP_PX)
+    flow = dis.calc(pair.rs_half, pair.gs_half, start)
+    flow *= np.float32(GRID_STEP_PX)
+    return flow
 
 
 def cell_means(grid_flow: np.ndarray, pair: _Pair) -> np.ndarray:
@@ -301,12 +319,15 @@ class _CellRefiner:
         textured = pair.textured[: height * step // GRID_STEP_PX].view(np.uint8)
         valid = cv2.resize(textured, size, interpolation=cv2.INTER_NEAREST)[:, :width]
         self.valid = valid.astype(np.float32)
-        measured = np.arange(height) * step
-        below = rs[np.minimum(measured + 1, rs.shape[0] - 1), :width]
-        above = rs[np.maximum(measured - 1, 0), :width]
-        planes = np.zeros((6, height, width), np.float32)  # 1, gx, gy, gx^2, gy^2, gx gy
+        # Views, not copies: the cells end at or above the last row, so every measured row
+        # has one below it.
+        rows = rs[: height * step : step, :width]
+        below = rs[1 : height * step : step, :width]
+        above = rs[np.maximum(np.arange(height) * step - 1, 0), :width]
+        planes = np.empty((6, height, width), np.float32)  # 1, gx, gy, gx^2, gy^2, gx gy
         planes[0] = self.valid
-        planes[1, :, 1:-1] = 0.5 * (rs[measured, 2:width] - rs[measured, : width - 2])
+        planes[1, :, [0, -1]] = 0.0
+        planes[1, :, 1:-1] = 0.5 * (rows[:, 2:] - rows[:, :-2])
         planes[1] *= self.valid
         planes[2] = 0.5 * (below - above) * self.valid
         self.gx, self.gy = planes[1].copy(), planes[2].copy()
@@ -314,7 +335,7 @@ class _CellRefiner:
         np.multiply(self.gy, self.gy, out=planes[4])
         np.multiply(self.gx, self.gy, out=planes[5])
         sums = cells.sums(planes)
-        self.rs = rs[measured, :width] * self.valid
+        self.rs = rows * self.valid
         self.count = np.maximum(sums[0], 1.0)
         self.mean_gx, self.mean_gy = sums[1] / self.count, sums[2] / self.count
         gxx = sums[3] - self.count * self.mean_gx**2 + LK_REGULARISATION
@@ -401,6 +422,7 @@ class _Profile:
     """The fit ``(y - k)(a + b z)`` of every curve at every candidate row ``k``: the
     weighted residual (K,) and the sums its coefficients come from (curves, K)."""
 
+    total: float  # the weighted sum of squares of the data (what no fit explains)
     rss: np.ndarray
     s11: np.ndarray
     s12: np.ndarray
@@ -433,8 +455,8 @@ def _profile(design: _Design, d: np.ndarray, w: np.ndarray) -> _Profile:
     det = product - s12 * s12
     det += 1e-9 * product + 1e-300  # a curve without data explains nothing
     explained = (r1 * (s22 * r1 - 2.0 * s12 * r2) + s11 * r2 * r2) / det
-    rss = float((wd * d).sum()) - explained.sum(axis=0)
-    return _Profile(rss, s11, s12, s22, r1, r2, det)
+    total = float((wd * d).sum())
+    return _Profile(total, total - explained.sum(axis=0), s11, s12, s22, r1, r2, det)
 
 
 def _tukey_weights(residual: np.ndarray, base: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -494,7 +516,7 @@ def _local_fit(design: _Design, d: np.ndarray, robust: np.ndarray, coefficients:
     rss_at = np.interp((row, row - delta, row + delta), candidates, rss)
     rss_here = max(float(rss_at[0]), 1e-12)
     separation = _separation(row, height, rss_at, rss_here / dof)
-    total = float((weights * d * d).sum())
+    total = profile.total
     explained = min(max(1.0 - rss_here / total, 0.0), 1.0) if total > 0 else 0.0
     confidence = explained * (1.0 - math.exp(-separation / CONFIDENCE_SEPARATION))
     return _Local(row, confidence, best, False, profile)
@@ -508,14 +530,13 @@ def _basins(rss: np.ndarray, height: int, step: float) -> list[int]:
     the other when the velocity changes down the image)."""
     apart = max(1, round(BASIN_SEPARATION_SHARE * height / step))
     least, last = int(np.argmin(rss)), len(rss) - 1
-    values = rss.tolist()  # Python floats: the loops below compare a few of them
-    limit = BASIN_RSS_RATIO * values[least]
-    minima = [i for i in range(1, last) if values[i] <= limit
-              and values[i] <= values[i - 1] and values[i] <= values[i + 1]]  # fmt: skip
-    if least in (0, last) and values[last - least] <= limit:
-        minima.append(last - least)
+    limit = BASIN_RSS_RATIO * float(rss[least])
+    inner = rss[1:-1]
+    minima = np.flatnonzero((inner <= limit) & (inner <= rss[:-2]) & (inner <= rss[2:])) + 1
+    if least in (0, last) and rss[last - least] <= limit:
+        minima = np.append(minima, last - least)
     chosen = [least]
-    for index in sorted(minima, key=values.__getitem__):
+    for index in minima[np.argsort(rss[minima], kind="stable")].tolist():
         if all(abs(index - other) >= apart for other in chosen):
             chosen.append(index)
     return chosen[:MAX_BASINS]
