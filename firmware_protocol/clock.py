@@ -15,8 +15,10 @@ smallest RTT, where that bias vanishes; with symmetric jitter the term fits to z
 The reported uncertainty is three standard errors (the larger of the textbook and a
 jackknife estimate, see :class:`_Fit`) of the prediction plus an allowance
 for an asymmetric link (up and down latencies that differ on average), taken as
-``asymmetry_fraction`` (default 10 %) of half the smallest RTT. Half the smallest RTT is
-the hard bound no asymmetry can exceed; it is reported as ``bound_us``.
+``asymmetry_fraction`` (default 25 %) of half the smallest RTT. Half the smallest RTT is
+the hard bound no asymmetry can exceed; it is reported as ``bound_us``. The host's own
+wake-up when a reply arrives falls on the way back only (tens of microseconds in Python):
+on the simulated link the midpoint's bias reached 9-17 % of the bound on a quiet host.
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ class ClockModel:
         window: int = 400,
         rtt_gate: float = 1.5,
         target_uncertainty_us: float = 250.0,
-        asymmetry_fraction: float = 0.1,
+        asymmetry_fraction: float = 0.25,
     ) -> None:
         if tick_hz <= 0:
             raise ValueError(f"a clock model needs a positive tick rate, got {tick_hz} Hz")

@@ -42,7 +42,9 @@ def test_recovers_offset_and_drift_within_reported_uncertainty() -> None:
     estimate = model.estimate(at_ns)
     true_offset = 12_345.0 + 200e-6 * at_ns / 1000
     assert estimate.converged, estimate.reason
-    assert abs(estimate.offset_us - true_offset) < estimate.uncertainty_us < 40
+    # within what it says, and that is useful: the asymmetry allowance (25 % of the 150 us
+    # bound) plus three standard errors
+    assert abs(estimate.offset_us - true_offset) < estimate.uncertainty_us < 60
     assert abs(estimate.drift_ppm - 200.0) < 5.0
     assert abs(estimate.drift_ppm - 200.0) < estimate.drift_uncertainty_ppm < 10.0
     assert estimate.n_used < estimate.n_samples  # the stalled exchanges were discarded
